@@ -1,0 +1,11 @@
+"""Pytest configuration: make `tests/` and the repository root importable."""
+from __future__ import annotations
+
+import os
+import sys
+
+_TESTS_DIR = os.path.dirname(os.path.abspath(__file__))
+_REPO_ROOT = os.path.dirname(_TESTS_DIR)
+for _p in (_TESTS_DIR, _REPO_ROOT):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
