@@ -350,3 +350,13 @@ def test_bad_select_keyframes_input():
         select_keyframes(torch.randn(4, 3), 1)
     with pytest.raises(TypeError, match="floating"):
         select_keyframes(torch.ones(1, 4, 3, dtype=torch.long), 1)
+
+
+def test_compile_fullgraph_inductor():
+    """The default backend (inductor) with keyframes chosen inside the compiled graph."""
+    x, pos, layout = make_inputs(2, 4, 4, 6)
+    attn = make_attention(4, 6)
+    da = DescriptorAttention.from_attention(attn, ratio=2, keyframe_every=2)
+    compiled = torch.compile(da, fullgraph=True)
+    with torch.no_grad():
+        torch.testing.assert_close(compiled(x, pos, layout=layout), da(x, pos, layout=layout), rtol=1e-5, atol=1e-5)
