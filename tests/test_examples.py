@@ -1,0 +1,24 @@
+"""The README's quickstart runs as documented (default path, made small)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_quickstart_default_path():
+    cmd = [sys.executable, os.path.join(ROOT, "examples", "quickstart.py"), "--frames", "5", "--size", "56", "--repeats", "1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    exact = re.search(r"r=1 vs dense.*?: (.*)", out.stdout).group(1)
+    values = [float(v) for v in re.findall(r"[-+0-9.]+e[-+]\d+", exact)]
+    assert len(values) == 5 and max(values) <= 1e-5
+    compressed = re.search(r"r=4 vs dense.*?: (.*)", out.stdout).group(1)
+    assert max(float(v) for v in re.findall(r"[-+0-9.]+e[-+]\d+", compressed)) > 1e-6
+    kv = re.search(r"dense (\d+), descriptor (\d+)", out.stdout)
+    assert int(kv.group(2)) < int(kv.group(1))
+    assert "faster" in out.stdout
