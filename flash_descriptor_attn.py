@@ -28,6 +28,7 @@ from torch import Tensor, nn
 __all__ = [
     "FrameLayout",
     "DescriptorAttention",
+    "DescriptorCache",
     "select_keyframes",
     "num_keyframes",
     "KMEANS_ITERS",
@@ -152,6 +153,10 @@ class DescriptorAttention(nn.Module):
     special_tokens: keep every frame's camera + register tokens in the key/value set.
     first_frame: keep frame 0's patch tokens at full resolution.
     keyframes: keep the keyframes' patch tokens at full resolution.
+    chunk_size, retain_every: the streaming-equivalent training mode (chunk_size=None: off). Each
+        query frame then sees exactly what chunk-recursive inference (`DescriptorCache`) gives it:
+        frame 0's patches, the units of frames 0, p, 2p, ... of every earlier chunk of c frames,
+        and all units of its own chunk; no keyframes. c = p = 1 is the paper's causal stage.
     """
 
     def __init__(
@@ -172,6 +177,8 @@ class DescriptorAttention(nn.Module):
         special_tokens: bool = True,
         first_frame: bool = True,
         keyframes: bool = True,
+        chunk_size: int | None = None,
+        retain_every: int = 5,
     ) -> None:
         super().__init__()
         _check_int("dim", dim, 1)
@@ -195,12 +202,13 @@ class DescriptorAttention(nn.Module):
             special_tokens=special_tokens,
             first_frame=first_frame,
             keyframes=keyframes,
+            chunk_size=chunk_size,
+            retain_every=retain_every,
         )
 
     # -- construction -------------------------------------------------------------------------
 
-    OPTIONS = ("ratio", "keyframe_every", "special_tokens", "first_frame", "keyframes")
-    _SUBMODULES = ("qkv", "q_norm", "k_norm", "attn_drop", "proj", "proj_drop")
+    OPTIONS = ("ratio", "keyframe_every", "special_tokens", "first_frame", "keyframes", "chunk_size", "retain_every")
 
     @staticmethod
     def check_options(**options) -> dict:
@@ -208,10 +216,13 @@ class DescriptorAttention(nn.Module):
         unknown = sorted(set(options) - set(DescriptorAttention.OPTIONS))
         if unknown:
             raise TypeError(f"unknown DescriptorAttention option(s) {unknown}; expected a subset of {list(DescriptorAttention.OPTIONS)}")
-        opts = dict(ratio=4, keyframe_every=200, special_tokens=True, first_frame=True, keyframes=True)
+        opts = dict(ratio=4, keyframe_every=200, special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5)
         opts.update(options)
         _check_int("ratio", opts["ratio"], 1)
         _check_int("keyframe_every", opts["keyframe_every"], 1)
+        if opts["chunk_size"] is not None:
+            _check_int("chunk_size", opts["chunk_size"], 1)
+        _check_int("retain_every", opts["retain_every"], 1)
         for flag in ("special_tokens", "first_frame", "keyframes"):
             if not isinstance(opts[flag], bool):
                 raise TypeError(f"{flag} must be a bool, got {type(opts[flag]).__name__} {opts[flag]!r}")
@@ -262,11 +273,14 @@ class DescriptorAttention(nn.Module):
         return self
 
     def extra_repr(self) -> str:
-        return (
+        text = (
             f"heads={self.num_heads}, head_dim={self.head_dim}, ratio={self.ratio}, "
             f"keyframe_every={self.keyframe_every}, special_tokens={self.special_tokens}, "
             f"first_frame={self.first_frame}, keyframes={self.keyframes}, fused_attn={self.fused_attn}"
         )
+        if self.chunk_size is not None:
+            text += f", chunk_size={self.chunk_size}, retain_every={self.retain_every}"
+        return text
 
     # -- the key/value set ----------------------------------------------------------------------
 
@@ -283,59 +297,190 @@ class DescriptorAttention(nn.Module):
         k = num_keyframes(S, self.keyframe_every) if self.keyframes else 0
         return S * ((psi if self.special_tokens else 0) + hd * wd) + (int(self.first_frame) + k) * hw
 
-    def kv_tokens(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, keyframes: Tensor | None):
-        """Gather the key/value tokens from x (pre-projection) and their positions.
+    def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> tuple[Tensor, Tensor | None]:
+        """Each frame's key/value unit, before projection: [special tokens, descriptors].
 
-        x: (B, S*P, C), pos: (B, S*P, 2) integer or None, keyframes: (B, k) long or None.
-        Returns kv (B, L, C) and kv_pos (B, L, 2) or None.
-        Order: per frame [special tokens, descriptors], then frame 0's patches, then keyframes'.
+        x: (B, S*P, C), pos: (B, S*P, 2) or None. Returns (B, S, U, C) and (B, S, U, 2) or None,
+        U = psi + h'*w' (h'*w' with special_tokens=False). At ratio 1 a unit is the whole frame.
         """
-        B, N, C = x.shape
+        B, _, C = x.shape
         S, h, w, psi = layout.frames, layout.height, layout.width, layout.patch_start_idx
-        if self.ratio == 1:
-            return x, pos
-        hd, wd = self.descriptor_size(layout)
         frames = x.view(B, S, psi + h * w, C)
+        fpos = None if pos is None else pos.view(B, S, psi + h * w, 2)
+        if self.ratio == 1:
+            return frames, fpos
+        hd, wd = self.descriptor_size(layout)
         grid = frames[:, :, psi:].reshape(B * S, h, w, C).permute(0, 3, 1, 2)  # (B*S, C, h, w)
         work = torch.promote_types(x.dtype, torch.float32)  # bf16/fp16 -> float32; float64 stays
         desc = F.interpolate(grid.to(work), size=(hd, wd), mode="bilinear", align_corners=False, antialias=False)
-        desc = desc.to(x.dtype).permute(0, 2, 3, 1).reshape(B, S, hd * wd, C)
-        parts = [torch.cat([frames[:, :, :psi], desc], dim=2) if self.special_tokens else desc]
-        parts = [parts[0].reshape(B, -1, C)]  # (B, S*(psi'+hd*wd), C)
+        desc = desc.to(x.dtype).permute(0, 2, 3, 1).reshape(B, S, hd * wd, C)  # (B, S, h'*w', C)
+        units = torch.cat([frames[:, :, :psi], desc], dim=2) if self.special_tokens else desc
+        if fpos is None:
+            return units, None
+        gpos = fpos[:, :, psi:].reshape(B * S, h, w, 2).permute(0, 3, 1, 2)  # (B*S, 2, h, w)
+        dpos = F.interpolate(gpos.float(), size=(hd, wd), mode="nearest").to(pos.dtype)
+        dpos = dpos.permute(0, 2, 3, 1).reshape(B, S, hd * wd, 2)
+        upos = torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos
+        return units, upos
 
-        if pos is not None:
-            fpos = pos.view(B, S, psi + h * w, 2)
-            gpos = fpos[:, :, psi:].reshape(B * S, h, w, 2).permute(0, 3, 1, 2)  # (B*S, 2, h, w)
-            dpos = F.interpolate(gpos.float(), size=(hd, wd), mode="nearest").to(pos.dtype)
-            dpos = dpos.permute(0, 2, 3, 1).reshape(B, S, hd * wd, 2)
-            pos_parts = [torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos]
-            pos_parts = [pos_parts[0].reshape(B, -1, 2)]
+    @staticmethod
+    def anchor_tokens(x: Tensor, pos: Tensor | None, layout: FrameLayout, frames: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Full-resolution patch tokens of the frames `frames` (B, a): (B, a*h*w, C), (B, a*h*w, 2)."""
+        B, _, C = x.shape
+        S, psi, hw = layout.frames, layout.patch_start_idx, layout.height * layout.width
+        a = frames.shape[1]
+        flat = (frames + S * torch.arange(B, device=x.device)[:, None]).reshape(-1)  # (B*a,)
+        tokens = x.view(B * S, psi + hw, C)[:, psi:].index_select(0, flat).reshape(B, a * hw, C)
+        if pos is None:
+            return tokens, None
+        return tokens, pos.view(B * S, psi + hw, 2)[:, psi:].index_select(0, flat).reshape(B, a * hw, 2)
 
+    def kv_tokens(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, keyframes: Tensor | None):
+        """The whole-sequence key/value tokens, before projection, and their positions.
+
+        x: (B, S*P, C), pos: (B, S*P, 2) integer or None, keyframes: (B, k) long or None (then
+        chosen from x). Returns (B, L, C) and (B, L, 2) or None.
+        Order: every frame's unit [special tokens, descriptors], then frame 0's patches, then the
+        keyframes' patches.
+        """
+        B, _, C = x.shape
+        S, psi = layout.frames, layout.patch_start_idx
+        units, upos = self.frame_units(x, pos, layout)
+        kv, kv_pos = units.reshape(B, -1, C), None if upos is None else upos.reshape(B, -1, 2)
+        if self.ratio == 1:
+            return kv, kv_pos
         anchors = []  # (B, a) frame indices kept at full resolution
         if self.first_frame:
             anchors.append(torch.zeros(B, 1, dtype=torch.long, device=x.device))
         if self.keyframes:
             if keyframes is None:
                 k = num_keyframes(S, self.keyframe_every)
-                keyframes = select_keyframes(frames[:, :, psi:].mean(dim=2), k) if k > 0 else None
+                if k > 0:
+                    keyframes = select_keyframes(x.view(B, S, -1, C)[:, :, psi:].mean(dim=2), k)
             if keyframes is not None and keyframes.shape[1] > 0:
                 anchors.append(keyframes.to(device=x.device, dtype=torch.long))
-        if anchors:
-            idx = torch.cat(anchors, dim=1)  # (B, a)
-            a = idx.shape[1]
-            flat = (idx + S * torch.arange(B, device=x.device)[:, None]).reshape(-1)  # (B*a,)
-            patches = frames[:, :, psi:].reshape(B * S, h * w, C)
-            parts.append(patches.index_select(0, flat).reshape(B, a * h * w, C))
-            if pos is not None:
-                ppos = fpos[:, :, psi:].reshape(B * S, h * w, 2)
-                pos_parts.append(ppos.index_select(0, flat).reshape(B, a * h * w, 2))
-        kv = torch.cat(parts, dim=1)
-        kv_pos = torch.cat(pos_parts, dim=1) if pos is not None else None
+        if not anchors:
+            return kv, kv_pos
+        tokens, tpos = self.anchor_tokens(x, pos, layout, torch.cat(anchors, dim=1))
+        kv = torch.cat([kv, tokens], dim=1)
+        kv_pos = None if pos is None else torch.cat([kv_pos, tpos], dim=1)
         return kv, kv_pos
+
+    # -- projections and attention ----------------------------------------------------------------
+
+    def project_q(self, x: Tensor, pos: Tensor | None) -> Tensor:
+        """Queries from the first C rows of qkv, q_norm, rope: (B, N, C) -> (B, heads, N, D)."""
+        B, N, C = x.shape
+        bias = None if self.qkv.bias is None else self.qkv.bias[:C]
+        q = F.linear(x, self.qkv.weight[:C], bias).view(B, N, self.num_heads, self.head_dim).transpose(1, 2)
+        q = self.q_norm(q)
+        return q if self.rope is None else self.rope(q, pos)
+
+    def project_kv(self, tokens: Tensor, pos: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Keys/values from the last 2C rows of qkv, k_norm, rope: (B, L, C) -> 2 x (B, heads, L, D)."""
+        B, L, C = tokens.shape
+        bias = None if self.qkv.bias is None else self.qkv.bias[C:]
+        kv = F.linear(tokens, self.qkv.weight[C:], bias).view(B, L, 2, self.num_heads, self.head_dim)
+        k, v = kv.permute(2, 0, 3, 1, 4).unbind(0)  # (B, heads, L, D)
+        k = self.k_norm(k)
+        return (k if self.rope is None else self.rope(k, pos)), v
+
+    def attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        """Unmasked attention, (B, heads, N, D) x (B, heads, L, D) -> (B, heads, N, D)."""
+        if self.fused_attn:
+            return F.scaled_dot_product_attention(q, k, v, dropout_p=self.attn_drop.p if self.training else 0.0)
+        attn = (q * self.scale) @ k.transpose(-2, -1)  # (B, heads, N, L)
+        return self.attn_drop(attn.softmax(dim=-1)) @ v
 
     # -- forward -----------------------------------------------------------------------------
 
-    def _check_inputs(self, x: Tensor, pos: Tensor | None, layout: FrameLayout | None, keyframes: Tensor | None) -> None:
+    def forward(
+        self,
+        x: Tensor,
+        pos: Tensor | None = None,
+        *,
+        layout: FrameLayout | None = None,
+        keyframes: Tensor | None = None,
+        cache: DescriptorCache | None = None,
+    ) -> Tensor:
+        """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer
+        (y, x) or None; layout: the FrameLayout of x; keyframes: (B, k) frame indices, or None to
+        choose them from x (per-frame mean of patch tokens); cache: a DescriptorCache to run x as
+        the next chunk of chunk-recursive inference (it is updated). Returns (B, S*P, C)."""
+        self._check_inputs(x, pos, layout, keyframes, cache)
+        B, N, C = x.shape
+        q = self.project_q(x, pos)  # (B, H, N, D)
+        if cache is not None:
+            out = self._attend_streaming(q, x, pos, layout, cache)
+        elif self.chunk_size is not None:
+            out = self._attend_chunked(q, x, pos, layout)
+        else:
+            out = self.attend(q, *self.project_kv(*self.kv_tokens(x, pos, layout, keyframes)))
+        out = out.transpose(1, 2).reshape(B, N, C)  # (B, N, C)
+        return self.proj_drop(self.proj(out))
+
+    def _frame0(self, x: Tensor, pos: Tensor | None, layout: FrameLayout):
+        frame0 = torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device)
+        return self.anchor_tokens(x, pos, layout, frame0)
+
+    def _attend_chunked(self, q: Tensor, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> Tensor:
+        """Streaming-equivalent training: one attention call per chunk of c frames over
+        [frame 0's patches, retained units of earlier chunks, this chunk's units]."""
+        S, P = layout.frames, layout.tokens_per_frame
+        c, p = self.chunk_size, self.retain_every
+        units, upos = self.frame_units(x, pos, layout)  # (B, S, U, C)
+        B, _, U, C = units.shape
+        k, v = self.project_kv(units.reshape(B, S * U, C), None if upos is None else upos.reshape(B, S * U, 2))
+        k, v = k.unflatten(2, (S, U)), v.unflatten(2, (S, U))  # (B, H, S, U, D)
+        keys, values = [], []  # the memory: anchor first, then retained units in frame order
+        if self.first_frame and self.ratio > 1:
+            ka, va = self.project_kv(*self._frame0(x, pos, layout))
+            keys.append(ka), values.append(va)
+        outs = []
+        for start in range(0, S, c):
+            stop = min(start + c, S)
+            kt = torch.cat([*keys, k[:, :, start:stop].flatten(2, 3)], dim=2)
+            vt = torch.cat([*values, v[:, :, start:stop].flatten(2, 3)], dim=2)
+            outs.append(self.attend(q[:, :, start * P:stop * P], kt, vt))
+            keys.append(k[:, :, start:stop:p].flatten(2, 3))
+            values.append(v[:, :, start:stop:p].flatten(2, 3))
+        return torch.cat(outs, dim=2)
+
+    def _attend_streaming(self, q: Tensor, x: Tensor, pos: Tensor | None, layout: FrameLayout, cache: DescriptorCache) -> Tensor:
+        """One chunk of chunk-recursive inference: keys/values [memory, this chunk's units]; then
+        the memory gains this chunk's units of frames 0, p, 2p, ... (and frame 0's patches on the
+        first chunk)."""
+        B, _, C = x.shape
+        s, p = layout.frames, cache.retain_every
+        units, upos = self.frame_units(x, pos, layout)  # (B, s, U, C)
+        U = units.shape[2]
+        flat = lambda t, last: None if t is None else t.reshape(B, -1, last)  # noqa: E731
+        new = []  # what joins the memory before this chunk's units: frame 0's patches
+        if cache.frames == 0 and self.first_frame and self.ratio > 1:
+            new.append(self._frame0(x, pos, layout))
+        cur = (flat(units, C), flat(upos, 2))
+        kept = (flat(units[:, ::p], C), flat(None if upos is None else upos[:, ::p], 2))
+        if cache.store == "kv":
+            projected = [self.project_kv(*t) for t in (*new, cur)]
+            k = torch.cat([*cache.tensors[:1], *(kv[0] for kv in projected)], dim=2)
+            v = torch.cat([*cache.tensors[1:], *(kv[1] for kv in projected)], dim=2)
+            out = self.attend(q, k, v)
+            ks, vs = projected[-1]
+            keep_k = ks.unflatten(2, (s, U))[:, :, ::p].flatten(2, 3)
+            keep_v = vs.unflatten(2, (s, U))[:, :, ::p].flatten(2, 3)
+            cache.append([*(kv[0] for kv in projected[:-1]), keep_k], [*(kv[1] for kv in projected[:-1]), keep_v])
+        else:
+            parts = [*new, cur]
+            tokens = torch.cat([*cache.tensors[:1], *(t[0] for t in parts)], dim=1)
+            tpos = None if pos is None else torch.cat([*cache.tensors[1:], *(t[1] for t in parts)], dim=1)
+            out = self.attend(q, *self.project_kv(tokens, tpos))
+            cache.append([*(t[0] for t in new), kept[0]], None if pos is None else [*(t[1] for t in new), kept[1]])
+        cache.frames += s
+        return out
+
+    # -- input validation ---------------------------------------------------------------------------
+
+    def _check_inputs(self, x, pos, layout, keyframes, cache) -> None:
         if not isinstance(x, Tensor) or x.dim() != 3:
             got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
             raise ValueError(f"x must be a (B, S*P, C) tensor, got {got}")
@@ -363,6 +508,10 @@ class DescriptorAttention(nn.Module):
                 raise ValueError(f"pos must have shape (B, S*P, 2) = {(B, N, 2)}, got {got}")
             if pos.is_floating_point() or pos.is_complex() or pos.dtype == torch.bool:
                 raise ValueError(f"pos must have an integer dtype (positions index the RoPE table), got {pos.dtype}")
+        if cache is not None:
+            if not isinstance(cache, DescriptorCache):
+                raise TypeError(f"cache must be a DescriptorCache, got {type(cache).__name__}")
+            cache.check(B, layout)
         if keyframes is not None:
             if not isinstance(keyframes, Tensor) or keyframes.dim() != 2 or keyframes.shape[0] != B:
                 got = tuple(keyframes.shape) if isinstance(keyframes, Tensor) else type(keyframes).__name__
@@ -375,37 +524,56 @@ class DescriptorAttention(nn.Module):
                 if lo < 0 or hi >= layout.frames:
                     raise ValueError(f"keyframes must lie in [0, S) = [0, {layout.frames}), got values in [{lo}, {hi}]")
 
-    def forward(
-        self,
-        x: Tensor,
-        pos: Tensor | None = None,
-        *,
-        layout: FrameLayout | None = None,
-        keyframes: Tensor | None = None,
-    ) -> Tensor:
-        """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer
-        (y, x) or None; layout: the FrameLayout of x; keyframes: (B, k) frame indices, or None to
-        choose them from x (per-frame mean of patch tokens). Returns (B, S*P, C)."""
-        self._check_inputs(x, pos, layout, keyframes)
-        B, N, C = x.shape
-        H, D = self.num_heads, self.head_dim
-        w_q, w_kv = self.qkv.weight[:C], self.qkv.weight[C:]
-        b_q, b_kv = (None, None) if self.qkv.bias is None else (self.qkv.bias[:C], self.qkv.bias[C:])
 
-        q = F.linear(x, w_q, b_q).view(B, N, H, D).transpose(1, 2)  # (B, H, N, D)
-        kv, kv_pos = self.kv_tokens(x, pos, layout, keyframes)  # (B, L, C), (B, L, 2)
-        L = kv.shape[1]
-        k, v = F.linear(kv, w_kv, b_kv).view(B, L, 2, H, D).permute(2, 0, 3, 1, 4).unbind(0)  # (B, H, L, D)
-        q, k = self.q_norm(q), self.k_norm(k)
-        if self.rope is not None:
-            q = self.rope(q, pos)
-            k = self.rope(k, kv_pos)
+class DescriptorCache:
+    """The memory M_t of chunk-recursive inference for one global layer (paper sec. 3.3).
 
-        if self.fused_attn:
-            out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.attn_drop.p if self.training else 0.0)
+    Pass it as `cache=` to DescriptorAttention.forward once per chunk, in order. The keys/values
+    of a chunk are [memory, the chunk's units (special tokens + descriptors)]; afterwards the
+    memory gains the units of the chunk's frames 0, p, 2p, ... (p = retain_every: M_t =
+    [M_{t-1}, D_t[::p]]), and, on the first chunk, frame 0's full-resolution patches (the anchor,
+    first in the memory). No keyframes: future frames are unknown.
+
+    store="kv" keeps projected, normed, rotated keys and values (2C numbers a token, nothing
+    recomputed); store="tokens" keeps pre-projection tokens and their positions (C numbers a
+    token, keys/values re-projected every chunk).
+    """
+
+    STORES = ("kv", "tokens")
+
+    def __init__(self, retain_every: int = 5, store: str = "kv") -> None:
+        _check_int("retain_every", retain_every, 1)
+        if store not in self.STORES:
+            raise ValueError(f"store must be one of {self.STORES}, got {store!r}")
+        self.retain_every = retain_every
+        self.store = store
+        self.frames = 0  # frames seen so far
+        self.tensors: list[Tensor] = []  # [k, v] (B, H, M, D) or [tokens (B, M, C), pos (B, M, 2)]
+        self._shape: tuple | None = None  # (B, height, width, patch_start_idx) of the first chunk
+
+    def check(self, batch: int, layout: FrameLayout) -> None:
+        shape = (batch, layout.height, layout.width, layout.patch_start_idx)
+        if self._shape is None:
+            self._shape = shape
+        elif shape != self._shape:
+            raise ValueError(
+                f"a chunk must match the first chunk's (batch, height, width, patch_start_idx) = {self._shape}, got {shape}"
+            )
+
+    def append(self, first: list[Tensor], second: list[Tensor] | None) -> None:
+        groups = [first] if second is None else [first, second]
+        dim = 2 if self.store == "kv" else 1
+        if self.tensors:
+            self.tensors = [torch.cat([old, *new], dim=dim) for old, new in zip(self.tensors, groups)]
         else:
-            attn = (q * self.scale) @ k.transpose(-2, -1)  # (B, H, N, L)
-            attn = self.attn_drop(attn.softmax(dim=-1))
-            out = attn @ v
-        out = out.transpose(1, 2).reshape(B, N, C)  # (B, N, C)
-        return self.proj_drop(self.proj(out))
+            self.tensors = [torch.cat(new, dim=dim) for new in groups]
+
+    def __len__(self) -> int:
+        """Tokens in the memory."""
+        if not self.tensors:
+            return 0
+        return self.tensors[0].shape[2] if self.store == "kv" else self.tensors[0].shape[1]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in self.tensors)
