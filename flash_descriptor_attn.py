@@ -305,8 +305,8 @@ class DescriptorAttention(nn.Module):
         """
         B, _, C = x.shape
         S, h, w, psi = layout.frames, layout.height, layout.width, layout.patch_start_idx
-        frames = x.view(B, S, psi + h * w, C)
-        fpos = None if pos is None else pos.view(B, S, psi + h * w, 2)
+        frames = x.reshape(B, S, psi + h * w, C)
+        fpos = None if pos is None else pos.reshape(B, S, psi + h * w, 2)
         if self.ratio == 1:
             return frames, fpos
         hd, wd = self.descriptor_size(layout)
@@ -330,10 +330,10 @@ class DescriptorAttention(nn.Module):
         S, psi, hw = layout.frames, layout.patch_start_idx, layout.height * layout.width
         a = frames.shape[1]
         flat = (frames + S * torch.arange(B, device=x.device)[:, None]).reshape(-1)  # (B*a,)
-        tokens = x.view(B * S, psi + hw, C)[:, psi:].index_select(0, flat).reshape(B, a * hw, C)
+        tokens = x.reshape(B * S, psi + hw, C)[:, psi:].index_select(0, flat).reshape(B, a * hw, C)
         if pos is None:
             return tokens, None
-        return tokens, pos.view(B * S, psi + hw, 2)[:, psi:].index_select(0, flat).reshape(B, a * hw, 2)
+        return tokens, pos.reshape(B * S, psi + hw, 2)[:, psi:].index_select(0, flat).reshape(B, a * hw, 2)
 
     def kv_tokens(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, keyframes: Tensor | None):
         """The whole-sequence key/value tokens, before projection, and their positions.
@@ -356,7 +356,7 @@ class DescriptorAttention(nn.Module):
             if keyframes is None:
                 k = num_keyframes(S, self.keyframe_every)
                 if k > 0:
-                    keyframes = select_keyframes(x.view(B, S, -1, C)[:, :, psi:].mean(dim=2), k)
+                    keyframes = select_keyframes(x.reshape(B, S, -1, C)[:, :, psi:].mean(dim=2), k)
             if keyframes is not None and keyframes.shape[1] > 0:
                 anchors.append(keyframes.to(device=x.device, dtype=torch.long))
         if not anchors:

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from flash_descriptor_attn import DescriptorAttention, FrameLayout, num_keyframes, select_keyframes
+from flash_descriptor_attn import DescriptorAttention, DescriptorCache, FrameLayout, _check_int, num_keyframes, select_keyframes
 
-__all__ = ["patch_vggt", "unpatch_vggt", "is_patched", "get_aggregator"]
+__all__ = ["patch_vggt", "unpatch_vggt", "stream_vggt", "StreamOutput", "is_patched", "get_aggregator"]
 
 _STATE = "_flash_descriptor_state"  # attribute on the aggregator (plain object: not in the state dict)
 _CTX = "_flash_descriptor_ctx"  # attribute on each global block's input tensor
@@ -80,6 +80,8 @@ class _PatchState:
         self.patch_size = _patch_size(agg)
         self.current: _Context | None = None  # set during an aggregator forward
         self.active: _Context | None = None  # the context of the global block being run
+        self.caches: list[DescriptorCache] | None = None  # per global layer, while streaming
+        self.layer = 0  # index of the global block being run
         self.handles = []
 
     # -- hooks ------------------------------------------------------------------------------
@@ -118,7 +120,7 @@ class _PatchState:
     def on_patch_embed(self, module, args, output):
         ctx = self.current
         opts = self.options
-        if ctx is None or opts["ratio"] == 1 or not opts["keyframes"]:
+        if ctx is None or opts["ratio"] == 1 or not opts["keyframes"] or opts["chunk_size"] is not None or self.caches is not None:
             return
         k = num_keyframes(ctx.layout.frames, opts["keyframe_every"])
         if k == 0:
@@ -138,13 +140,28 @@ class _PatchState:
             ctx = self.current
             setattr(tokens, _CTX, ctx)
         self.active = ctx
+        if self.caches is not None:
+            self.layer = next(i for i, b in enumerate(self.aggregator.global_blocks) if b is block)
 
     def on_attention(self, attn, args, kwargs):
         ctx = self.active
         if ctx is not None:
             kwargs.setdefault("layout", ctx.layout)
             kwargs.setdefault("keyframes", ctx.keyframes)
+            if self.caches is not None:
+                kwargs.setdefault("cache", self.caches[self.layer])
         return args, kwargs
+
+    def other_frames_slot(self, block, args, kwargs):
+        """First block of a later chunk: its first frame gets the "other frames" camera/register
+        slot, as it would in one forward over the whole sequence (the aggregator gave it slot 0)."""
+        tokens = args[0] if args else kwargs["x"]
+        agg, layout = self.aggregator, self.current.layout
+        special = torch.cat([agg.camera_token[0, 1], agg.register_token[0, 1]], dim=0)  # (psi, C)
+        tokens = tokens.clone()  # (B*S, P, C) or (B, S*P, C)
+        view = tokens.view(-1, layout.frames, layout.tokens_per_frame, tokens.shape[-1])  # (B, S, P, C)
+        view[:, 0, : layout.patch_start_idx] = special.to(tokens.dtype)
+        return ((tokens, *args[1:]), kwargs) if args else (args, {**kwargs, "x": tokens})
 
 
 def _targets(agg: nn.Module) -> list[nn.Module]:
@@ -162,7 +179,10 @@ def patch_vggt(model: nn.Module, *, ratio: int = 4, keyframe_every: int = 200, *
 
     ratio: descriptor compression r (each frame's h x w grid -> max(1, h//r) x max(1, w//r)).
     keyframe_every: one k-means keyframe per this many frames (k = min(S // keyframe_every, S - 1)).
-    options: special_tokens, first_frame, keyframes (bools, default True) -- see DescriptorAttention.
+    options: special_tokens, first_frame, keyframes (bools, default True) -- see DescriptorAttention;
+        chunk_size=c, retain_every=p (default None, 5): the streaming-equivalent training mode, in
+        which every query frame sees exactly the keys/values that `stream_vggt` with the same c
+        and p gives it (no keyframes). chunk_size=1, retain_every=1 is the paper's causal stage.
 
     Returns `model`, changed in place. Patching a patched model reconfigures it. Everything is
     validated before anything changes.
@@ -209,3 +229,148 @@ def unpatch_vggt(model: nn.Module) -> nn.Module:
         block.attn = original
     delattr(agg, _STATE)
     return model
+
+
+# -- chunk-recursive streaming ---------------------------------------------------------------------
+
+
+class StreamOutput(dict):
+    """VGGT-style predictions, plus `cache_bytes`: the descriptor memory's size (all global layers)
+    after the chunk (per-chunk outputs) or after the last chunk (the whole stream)."""
+
+    cache_bytes: int = 0
+
+
+def _as_chunks(images, chunk_size: int):
+    """Frames from a tensor or an iterable of chunks, regrouped into chunks of `chunk_size`."""
+    if isinstance(images, Tensor):
+        if images.dim() == 4:
+            images = images[None]
+        if images.dim() != 5:
+            raise ValueError(f"images must be (S, 3, H, W), (B, S, 3, H, W) or an iterable of chunks, got shape {tuple(images.shape)}")
+        yield from images.split(chunk_size, dim=1)
+        return
+    if not hasattr(images, "__iter__"):
+        raise TypeError(f"images must be a tensor or an iterable of (B, s, 3, H, W) chunks, got {type(images).__name__}")
+    pending, count, first = [], 0, None
+    for chunk in images:
+        if not isinstance(chunk, Tensor) or chunk.dim() not in (4, 5):
+            got = tuple(chunk.shape) if isinstance(chunk, Tensor) else type(chunk).__name__
+            raise ValueError(f"each chunk must be a (B, s, 3, H, W) tensor, got {got}")
+        chunk = chunk[None] if chunk.dim() == 4 else chunk
+        if first is None:
+            first = (chunk.shape[0], *chunk.shape[2:])
+        elif (chunk.shape[0], *chunk.shape[2:]) != first:
+            raise ValueError(f"every chunk must have the first chunk's (B, 3, H, W) = {first}, got {(chunk.shape[0], *chunk.shape[2:])}")
+        pending.append(chunk)
+        count += chunk.shape[1]
+        while count >= chunk_size:
+            frames = torch.cat(pending, dim=1)
+            yield frames[:, :chunk_size]
+            pending, count = [frames[:, chunk_size:]], count - chunk_size
+    if count:
+        yield torch.cat(pending, dim=1)
+
+
+def stream_vggt(
+    model: nn.Module,
+    images,
+    *,
+    chunk_size: int = 10,
+    retain_every: int = 5,
+    ratio: int = 4,
+    output_device: torch.device | str | None = None,
+    on_chunk=None,
+    query_points: Tensor | None = None,
+    store: str = "kv",
+    **options,
+) -> StreamOutput:
+    """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global
+    attention reading a per-layer memory of earlier chunks' descriptors.
+
+    model: a VGGT (patched or not; if not, it is patched for the call and restored after, even on
+        error; if so, its options are restored after). images: (S, 3, H, W), (B, S, 3, H, W), or an
+        iterable of chunks (B, s, 3, H, W) of any sizes, regrouped into chunks of `chunk_size`.
+    Per chunk and global layer, keys/values = [memory, the chunk's special tokens + descriptors].
+    The memory starts with frame 0's full-resolution patches and gains the units of each chunk's
+    frames 0, p, 2p, ... (p = retain_every). No keyframes. Later chunks' frames get the
+    "other frames" camera/register slot, exactly as in one full forward.
+    The depth and point heads run per chunk; their outputs go to `output_device` (default: the
+    images' device) and to `on_chunk(index, predictions)` as soon as they exist. The camera head
+    runs once at the end over all frames' camera tokens.
+    store: "kv" (default) keeps projected keys/values, "tokens" keeps pre-projection tokens.
+    options: special_tokens, first_frame (see DescriptorAttention).
+    Returns a StreamOutput with pose_enc, depth, depth_conf, world_points, world_points_conf over
+    all S frames (those whose heads the model has) and cache_bytes.
+    """
+    _check_int("chunk_size", chunk_size, 1)
+    _check_int("retain_every", retain_every, 1)
+    if query_points is not None:
+        raise ValueError("stream_vggt does not support the tracking head: query_points must be None")
+    if store not in DescriptorCache.STORES:
+        raise ValueError(f"store must be one of {DescriptorCache.STORES}, got {store!r}")
+    if "keyframes" in options or "chunk_size" in options:
+        raise TypeError("stream_vggt uses no keyframes and takes chunk_size itself; got " + ", ".join(sorted(options)))
+    agg = get_aggregator(model)
+    if agg is model:
+        raise ValueError("stream_vggt needs the whole VGGT model (its heads), got its Aggregator")
+    opts = DescriptorAttention.check_options(ratio=ratio, keyframes=False, **options)
+    blocks = _targets(agg)
+    first_kind = agg.aa_order[0] if getattr(agg, "aa_order", None) else "frame"
+    first_block = (agg.frame_blocks if first_kind == "frame" else agg.global_blocks)[0]
+    camera, register = getattr(agg, "camera_token", None), getattr(agg, "register_token", None)
+    if not (isinstance(camera, Tensor) and isinstance(register, Tensor) and camera.shape[1] == 2 == register.shape[1]
+            and camera.shape[2] + register.shape[2] == agg.patch_start_idx):
+        raise ValueError("expected aggregator.camera_token (1, 2, 1, C) and register_token (1, 2, R, C) with 1 + R = patch_start_idx")
+
+    saved = getattr(agg, _STATE, None)
+    saved = None if saved is None else dict(saved.options)
+    patch_vggt(model, **opts)
+    state = getattr(agg, _STATE)
+    handle = None
+    try:
+        state.caches = [DescriptorCache(retain_every, store) for _ in blocks]
+        cams, outputs, first = [], {}, None
+        with torch.no_grad():
+            for index, chunk in enumerate(_as_chunks(images, chunk_size)):
+                if first is None:
+                    first = chunk.shape
+                elif chunk.shape[0] != first[0] or chunk.shape[2:] != first[2:]:
+                    raise ValueError(f"every chunk must have the first chunk's (B, 3, H, W) = {(first[0], *first[2:])}, got {(chunk.shape[0], *chunk.shape[2:])}")
+                device = output_device if output_device is not None else chunk.device
+                if index == 1:
+                    handle = first_block.register_forward_pre_hook(state.other_frames_slot, with_kwargs=True)
+                tokens, psi = agg(chunk)
+                cams.append(tokens[-1][:, :, :1])  # (B, s, 1, 2C): what the camera head reads
+                predictions = StreamOutput()
+                for name, keys in (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf"))):
+                    head = getattr(model, name, None)
+                    if head is not None:
+                        pred, conf = head(tokens, chunk, psi)
+                        predictions[keys[0]], predictions[keys[1]] = pred.to(device), conf.to(device)
+                del tokens
+                predictions.cache_bytes = sum(c.nbytes for c in state.caches)
+                for key, value in predictions.items():
+                    outputs.setdefault(key, []).append(value)
+                if on_chunk is not None:
+                    on_chunk(index, predictions)
+            if first is None:
+                raise ValueError("images held no frames")
+            result = StreamOutput()
+            if getattr(model, "camera_head", None) is not None:
+                cam_tokens = torch.cat(cams, dim=1)  # (B, S, 1, 2C)
+                pose = model.camera_head([None] * (len(blocks) - 1) + [cam_tokens])
+                result["pose_enc"] = (pose[-1] if isinstance(pose, (list, tuple)) else pose).to(device)
+            for key, values in outputs.items():
+                result[key] = torch.cat(values, dim=1)
+            result.cache_bytes = sum(c.nbytes for c in state.caches)
+        return result
+    finally:
+        if handle is not None:
+            handle.remove()
+        state.caches = None
+        state.current = state.active = None
+        if saved is None:
+            unpatch_vggt(model)
+        else:
+            patch_vggt(model, **saved)
