@@ -330,7 +330,8 @@ def stream_vggt(
     handle = None
     try:
         state.caches = [DescriptorCache(retain_every, store) for _ in blocks]
-        cams, outputs, first = [], {}, None
+        cams, outputs, first, done = [], {}, None, 0
+        total = images.shape[-4] if isinstance(images, Tensor) and images.dim() in (4, 5) else None  # S
         with torch.no_grad():
             for index, chunk in enumerate(_as_chunks(images, chunk_size)):
                 if first is None:
@@ -351,7 +352,13 @@ def stream_vggt(
                 del tokens
                 predictions.cache_bytes = sum(c.nbytes for c in state.caches)
                 for key, value in predictions.items():
-                    outputs.setdefault(key, []).append(value)
+                    if total is None:  # frames of unknown number: concatenate at the end
+                        outputs.setdefault(key, []).append(value)
+                        continue
+                    if key not in outputs:  # known number: write in place, no second copy
+                        outputs[key] = value.new_empty((value.shape[0], total, *value.shape[2:]))
+                    outputs[key][:, done:done + value.shape[1]] = value
+                done += chunk.shape[1]
                 if on_chunk is not None:
                     on_chunk(index, predictions)
             if first is None:
@@ -362,7 +369,7 @@ def stream_vggt(
                 pose = model.camera_head([None] * (len(blocks) - 1) + [cam_tokens])
                 result["pose_enc"] = (pose[-1] if isinstance(pose, (list, tuple)) else pose).to(device)
             for key, values in outputs.items():
-                result[key] = torch.cat(values, dim=1)
+                result[key] = values if total is not None else torch.cat(values, dim=1)
             result.cache_bytes = sum(c.nbytes for c in state.caches)
         return result
     finally:

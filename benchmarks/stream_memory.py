@@ -1,0 +1,158 @@
+"""Memory of chunk-recursive streaming, measured on CPU with the reference VGGT.
+
+For N = 100, 200, 400, 800 frames (each in a fresh process, so that peak RSS means something) it
+streams synthetic frames through the reference model (C=128, 4 layers, 224x224: a 16x16 grid) with
+`stream_vggt(chunk_size=10, retain_every=5, ratio=4)` and records the descriptor memory's size in
+bytes, the process's peak RSS and the wall time. The StreamVGGT-style cache (every token of every
+frame, r = 1, p = 1) is given by its formula, L * N * P * 2C * 4 bytes, and checked against a
+measured stream with r = 1, p = 1 at N = --check-frames. It also times the two cache stores
+("kv": projected keys/values; "tokens": pre-projection tokens, re-projected every chunk) side by
+side in one process.
+
+    python benchmarks/stream_memory.py                 # the README's table, about 3 minutes on 2 cores
+    python benchmarks/stream_memory.py --frames 100 200 --csv /tmp/mem.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
+
+CONFIG = dict(img_size=224, embed_dim=128, depth=4, num_heads=4, init_values=1.0)
+SIZE, CHUNK, RETAIN, RATIO = 224, 10, 5, 4
+
+
+def frames(n: int, chunk: int, seed: int = 0):
+    """Synthetic frames, generated chunk by chunk (nothing of the whole sequence is held)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    for start in range(0, n, chunk):
+        s = min(chunk, n - start)
+        coarse = torch.rand(1, s, 3, 8, 8, generator=g)
+        yield torch.nn.functional.interpolate(coarse.flatten(0, 1), size=(SIZE, SIZE), mode="bilinear").view(1, s, 3, SIZE, SIZE)
+
+
+def rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+
+
+def child(n: int, ratio: int, retain: int, store: str) -> dict:
+    """One stream in this process; returns the measurements."""
+    import torch
+
+    from patch_vggt import stream_vggt
+    from reference_vggt import VGGT
+
+    torch.manual_seed(0)
+    model = VGGT(**CONFIG).eval()
+    before = rss_mib()
+    sizes = []
+    t0 = time.perf_counter()
+    out = stream_vggt(model, frames(n, CHUNK), chunk_size=CHUNK, retain_every=retain, ratio=ratio, store=store,
+                      on_chunk=lambda i, pred: sizes.append(pred.cache_bytes))
+    seconds = time.perf_counter() - t0
+    outputs = sum(v.numel() * v.element_size() for v in out.values())
+    return dict(frames=n, ratio=ratio, retain_every=retain, store=store, cache_bytes=out.cache_bytes,
+                output_bytes=outputs, rss_before_mib=round(before, 1), peak_rss_mib=round(rss_mib(), 1),
+                seconds=round(seconds, 2), cache_after_first_chunk=sizes[0])
+
+
+def run_child(n: int, ratio: int, retain: int, store: str) -> dict:
+    cmd = [sys.executable, __file__, "--child", str(n), str(ratio), str(retain), store]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def streamvggt_bytes(n: int) -> int:
+    P = 5 + (SIZE // 14) ** 2
+    return CONFIG["depth"] * n * P * 2 * CONFIG["embed_dim"] * 4
+
+
+def time_stores(n: int, repeats: int) -> dict:
+    """Both cache stores, interleaved in this process: median seconds per stream of n frames."""
+    import torch
+
+    from patch_vggt import stream_vggt
+    from reference_vggt import VGGT
+
+    torch.manual_seed(0)
+    model = VGGT(**CONFIG).eval()
+    times = {"kv": [], "tokens": []}
+    for _ in range(repeats):
+        for store in times:
+            t0 = time.perf_counter()
+            stream_vggt(model, frames(n, CHUNK), chunk_size=CHUNK, retain_every=RETAIN, ratio=RATIO, store=store)
+            times[store].append(time.perf_counter() - t0)
+    return {store: statistics.median(t) for store, t in times.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, nargs="+", default=[100, 200, 400, 800])
+    ap.add_argument("--check-frames", type=int, default=100, help="N for the measured r=1, p=1 stream (0: skip)")
+    ap.add_argument("--store-frames", type=int, default=200, help="N for timing kv vs tokens stores (0: skip)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--csv", default=os.path.join(ROOT, "benchmarks", "stream_memory.csv"))
+    ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        n, ratio, retain, store = args.child
+        print(json.dumps(child(int(n), int(ratio), int(retain), store)))
+        return
+
+    import torch
+
+    print(f"reference VGGT {CONFIG}, {SIZE}x{SIZE}, chunk_size={CHUNK}, {torch.get_num_threads()} threads")
+    rows = []
+    for n in args.frames:
+        for store in ("kv", "tokens"):
+            row = run_child(n, RATIO, RETAIN, store)
+            row["streamvggt_bytes"] = streamvggt_bytes(n)
+            rows.append(row)
+            print(json.dumps(row))
+    if args.check_frames:
+        row = run_child(args.check_frames, 1, 1, "kv")
+        row["streamvggt_bytes"] = streamvggt_bytes(args.check_frames)
+        rows.append(row)
+        print(json.dumps(row))
+        assert row["cache_bytes"] == row["streamvggt_bytes"], "the r=1, p=1 stream should keep every token"
+    with open(args.csv, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+    print("\n| frames | cache, kv store | cache, tokens store | StreamVGGT-style cache (r=1, p=1) | kv / StreamVGGT | peak RSS kv / tokens | time kv / tokens |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    mib = lambda b: f"{b / 2**20:.2f} MiB"  # noqa: E731
+    for n in args.frames:
+        kv = next(r for r in rows if r["frames"] == n and r["store"] == "kv" and r["ratio"] == RATIO)
+        tok = next(r for r in rows if r["frames"] == n and r["store"] == "tokens" and r["ratio"] == RATIO)
+        print(f"| {n} | {mib(kv['cache_bytes'])} | {mib(tok['cache_bytes'])} | {mib(kv['streamvggt_bytes'])} |"
+              f" 1/{kv['streamvggt_bytes'] / kv['cache_bytes']:.0f} | {kv['peak_rss_mib']:.0f} / {tok['peak_rss_mib']:.0f} MiB |"
+              f" {kv['seconds']:.1f} / {tok['seconds']:.1f} s |")
+    ns = [n for n in args.frames]
+    if len(ns) > 1:
+        kv = {r["frames"]: r["cache_bytes"] for r in rows if r["store"] == "kv" and r["ratio"] == RATIO}
+        growth = (kv[ns[-1]] - kv[ns[0]]) / (ns[-1] - ns[0])
+        sv = streamvggt_bytes(2) - streamvggt_bytes(1)
+        print(f"\ncache growth per frame: ours {growth:.0f} B, StreamVGGT-style {sv} B -> 1/{sv / growth:.1f}"
+              f" (bound 1/(p r^2) = 1/{RETAIN * RATIO**2})")
+    if args.store_frames:
+        t = time_stores(args.store_frames, args.repeats)
+        print(f"\nstores side by side, {args.store_frames} frames, median of {args.repeats}: kv {t['kv']:.2f} s,"
+              f" tokens {t['tokens']:.2f} s (tokens/kv = {t['tokens'] / t['kv']:.3f})")
+
+
+if __name__ == "__main__":
+    main()
