@@ -283,6 +283,7 @@ def stream_vggt(
     on_chunk=None,
     query_points: Tensor | None = None,
     store: str = "kv",
+    keep_outputs: bool = True,
     **options,
 ) -> StreamOutput:
     """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global
@@ -299,6 +300,8 @@ def stream_vggt(
     images' device) and to `on_chunk(index, predictions)` as soon as they exist. The camera head
     runs once at the end over all frames' camera tokens.
     store: "kv" (default) keeps projected keys/values, "tokens" keeps pre-projection tokens.
+    keep_outputs: False hands the per-frame outputs to `on_chunk` only (nothing accumulates: for
+        unbounded online streams); the result then holds pose_enc alone.
     options: special_tokens, first_frame (see DescriptorAttention).
     Returns a StreamOutput with pose_enc, depth, depth_conf, world_points, world_points_conf over
     all S frames (those whose heads the model has) and cache_bytes.
@@ -351,7 +354,7 @@ def stream_vggt(
                         predictions[keys[0]], predictions[keys[1]] = pred.to(device), conf.to(device)
                 del tokens
                 predictions.cache_bytes = sum(c.nbytes for c in state.caches)
-                for key, value in predictions.items():
+                for key, value in (predictions.items() if keep_outputs else ()):
                     if total is None:  # frames of unknown number: concatenate at the end
                         outputs.setdefault(key, []).append(value)
                         continue

@@ -3,7 +3,9 @@
 For N = 100, 200, 400, 800 frames (each in a fresh process, so that peak RSS means something) it
 streams synthetic frames through the reference model (C=128, 4 layers, 224x224: a 16x16 grid) with
 `stream_vggt(chunk_size=10, retain_every=5, ratio=4)` and records the descriptor memory's size in
-bytes, the process's peak RSS and the wall time. The StreamVGGT-style cache (every token of every
+bytes, the process's peak RSS and the wall time. The per-frame outputs go to an `on_chunk`
+consumer and are not kept (`keep_outputs=False`), as in an online application, so that peak RSS
+shows the model, its activations and the cache rather than N frames of depth and point maps. The StreamVGGT-style cache (every token of every
 frame, r = 1, p = 1) is given by its formula, L * N * P * 2C * 4 bytes, and checked against a
 measured stream with r = 1, p = 1 at N = --check-frames. It also times the two cache stores
 ("kv": projected keys/values; "tokens": pre-projection tokens, re-projected every chunk) side by
@@ -59,10 +61,16 @@ def child(n: int, ratio: int, retain: int, store: str) -> dict:
     before = rss_mib()
     sizes = []
     t0 = time.perf_counter()
+    outputs = []
+
+    def consume(index, pred):  # an online consumer: look at the chunk's outputs, keep nothing
+        sizes.append(pred.cache_bytes)
+        outputs.append(sum(v.numel() * v.element_size() for v in pred.values()))
+
     out = stream_vggt(model, frames(n, CHUNK), chunk_size=CHUNK, retain_every=retain, ratio=ratio, store=store,
-                      on_chunk=lambda i, pred: sizes.append(pred.cache_bytes))
+                      on_chunk=consume, keep_outputs=False)
     seconds = time.perf_counter() - t0
-    outputs = sum(v.numel() * v.element_size() for v in out.values())
+    outputs = sum(outputs)
     return dict(frames=n, ratio=ratio, retain_every=retain, store=store, cache_bytes=out.cache_bytes,
                 output_bytes=outputs, rss_before_mib=round(before, 1), peak_rss_mib=round(rss_mib(), 1),
                 seconds=round(seconds, 2), cache_after_first_chunk=sizes[0])

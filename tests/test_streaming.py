@@ -241,3 +241,13 @@ def test_chunked_attention_compiles():
     compiled = torch.compile(da, fullgraph=True, backend="eager")
     with torch.no_grad():
         torch.testing.assert_close(compiled(x, pos, layout=layout), da(x, pos, layout=layout))
+
+
+def test_keep_outputs_false_hands_outputs_to_on_chunk_only():
+    model = make_model()
+    images = make_images(1, 5)
+    seen = []
+    out = stream_vggt(model, images, chunk_size=2, keep_outputs=False, on_chunk=lambda i, pred: seen.append(pred))
+    full = stream_vggt(model, images, chunk_size=2)
+    assert set(out) == {"pose_enc"} and torch.equal(out["pose_enc"], full["pose_enc"])
+    assert torch.equal(torch.cat([p["depth"] for p in seen], dim=1), full["depth"])
