@@ -1,0 +1,306 @@
+"""GPU benchmark: dense vs descriptor attention on the VGGT-1B-sized reference model, in bf16.
+
+For S = 100, 200, 400 frames at 392x518 and each variant (dense; patched = patch_vggt(model,
+ratio=4, keyframe_every=200) on the same model, undone with unpatch_vggt) it times full forwards
+(no_grad, eval, random weights) with CUDA events after a warm-up and records
+torch.cuda.max_memory_allocated (peak stats reset per measurement, after the warm-up; the peak
+includes the weights and the input). One JSON line per measurement on stdout, progress on stderr.
+
+Precision: --precision bf16 (default) casts the model with model.to(torch.bfloat16) and feeds
+bf16 images (weights 2 bytes a parameter; attention runs in bf16, so SDPA can use its flash
+kernel); --precision autocast keeps float32 weights and runs under torch.autocast(bfloat16), as
+upstream VGGT's demo does.
+
+Time limit: the whole run aims to stay under --budget seconds of measuring (default 360: under 8
+minutes on an H100 with model construction). The forward time of S frames is estimated from the
+same variant at the previous S (times (S/S')^2, an over-estimate for the patched model); a
+measurement that would not fit is skipped and reported (status "skipped"). A forward estimated
+over --long seconds gets no warm-up of its own (the shapes before it warmed the kernels; the line
+says warmup=0). Repeats: as many as fit in --per-measurement seconds, at most --repeats, at least
+one. Out of memory: reported as status "oom"; that variant is then skipped at larger S.
+
+    python benchmarks/gpu.py                         # H100, S = 100 200 400 at 392x518
+    python benchmarks/gpu.py --meta-estimate         # also the meta-device peak-memory estimate
+    python benchmarks/gpu.py --device cpu --tiny     # smoke test: tiny model, 2 and 4 frames, seconds
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import math
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402  (sets up import paths)
+
+import torch  # noqa: E402
+
+from flash_descriptor_attn import FrameLayout  # noqa: E402
+from patch_vggt import patch_vggt, unpatch_vggt  # noqa: E402
+
+VARIANTS = ("dense", "patched")
+
+
+def log(msg: str) -> None:
+    print(f"[gpu.py {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def emit(record: dict) -> None:
+    print(json.dumps(record), flush=True)
+
+
+def first_line(err: BaseException, limit: int = 500) -> str:
+    lines = str(err).splitlines()
+    return f"{type(err).__name__}: {lines[0] if lines else ''}"[:limit]
+
+
+def is_oom(err: BaseException) -> bool:
+    oom = getattr(torch, "OutOfMemoryError", None) or getattr(torch.cuda, "OutOfMemoryError", None)
+    return (oom is not None and isinstance(err, oom)) or (isinstance(err, RuntimeError) and "out of memory" in str(err).lower())
+
+
+class Timer:
+    """Wall time of one call: CUDA events on a GPU, perf_counter elsewhere."""
+
+    def __init__(self, device: torch.device):
+        self.cuda = device.type == "cuda"
+
+    def __call__(self, fn) -> float:  # seconds
+        if self.cuda:
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            torch.cuda.synchronize()
+            start.record()
+            fn()
+            end.record()
+            torch.cuda.synchronize()
+            return start.elapsed_time(end) / 1e3
+        t = time.perf_counter()
+        fn()
+        return time.perf_counter() - t
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda", help="cuda, cuda:N or cpu (default cuda)")
+    ap.add_argument("--tiny", action="store_true", help="tiny model (C=64, depth 2, 112x112) for smoke tests")
+    ap.add_argument("--frames", type=int, nargs="+", default=None, help="default 100 200 400 (tiny: 2 4)")
+    ap.add_argument("--height", type=int, default=None, help="default 392 (tiny: 112)")
+    ap.add_argument("--width", type=int, default=None, help="default 518 (tiny: 112)")
+    ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=["patched", "dense"],
+                    help="measured in this order at each S (default: patched first, so a long dense run cannot starve it)")
+    ap.add_argument("--precision", choices=("bf16", "autocast", "fp32"), default="bf16",
+                    help="bf16: model.to(bfloat16) (default); autocast: fp32 weights + torch.autocast(bfloat16); fp32")
+    ap.add_argument("--ratio", type=int, default=4)
+    ap.add_argument("--keyframe-every", type=int, default=200)
+    ap.add_argument("--warmup", type=int, default=1, help="warm-up forwards per measurement (default 1)")
+    ap.add_argument("--repeats", type=int, default=3, help="at most this many timed forwards per measurement")
+    ap.add_argument("--per-measurement", type=float, default=60.0, help="seconds of timed forwards to aim for per measurement")
+    ap.add_argument("--budget", type=float, default=360.0, help="seconds for all measurements (default 360)")
+    ap.add_argument("--long", type=float, default=20.0, help="no own warm-up for forwards estimated over this (s)")
+    ap.add_argument("--meta-estimate", action="store_true", help="add the meta-device peak-memory estimate (benchmarks/flops.py)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads for CPU runs (default: leave torch's)")
+    ap.add_argument("--fail-at", default=None, help=argparse.SUPPRESS)  # "variant:frames": raise an OOM there (tests)
+    args = ap.parse_args(argv)
+    H0, W0 = _common.TINY_IMAGE if args.tiny else _common.VGGT_1B_IMAGE
+    args.frames = args.frames or ([2, 4] if args.tiny else [100, 200, 400])
+    args.height = args.height or H0
+    args.width = args.width or W0
+    if any(s < 1 for s in args.frames):
+        ap.error(f"--frames must be >= 1, got {args.frames}")
+    if args.height % 14 or args.width % 14 or args.height < 14 or args.width < 14:
+        ap.error(f"--height and --width must be positive multiples of the patch size 14, got {args.height}x{args.width}")
+    if args.warmup < 0 or args.repeats < 1 or args.ratio < 1 or args.keyframe_every < 1:
+        ap.error("need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1")
+    if args.budget < 0 or args.per_measurement <= 0:
+        ap.error("need --budget >= 0 and --per-measurement > 0")
+    if args.threads is not None and args.threads < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
+    args.frames = sorted(set(args.frames))
+    args.fail = None
+    if args.fail_at:
+        variant, _, frames = args.fail_at.partition(":")
+        if variant not in VARIANTS or not frames.isdigit():
+            ap.error(f"--fail-at must be VARIANT:FRAMES, got {args.fail_at!r}")
+        args.fail = (variant, int(frames))
+    return args
+
+
+def resolve_device(name: str) -> tuple[torch.device | None, str | None]:
+    """The torch.device, or None and why it cannot be used."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError) as err:
+        return None, f"invalid --device {name!r}: {err}"
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            return None, "CUDA is not available (torch.cuda.is_available() is False); use --device cpu --tiny for a smoke test"
+        index = 0 if device.index is None else device.index
+        if index >= torch.cuda.device_count():
+            return None, f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)"
+        return torch.device("cuda", index), None
+    if device.type != "cpu":
+        return None, f"--device {name!r}: only cuda and cpu are supported"
+    return device, None
+
+
+def meta_estimate(cfg: dict, variant: str, S: int, H: int, W: int, args) -> int:
+    from flops import peak_memory
+
+    model = _common.build_vggt(cfg, "meta")
+    if args.precision == "bf16":
+        model = model.to(torch.bfloat16)
+    if variant == "patched":
+        patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every)
+    dtype = torch.bfloat16 if args.precision == "bf16" else torch.float32
+    return peak_memory(model, torch.empty(1, S, 3, H, W, device="meta", dtype=dtype))["total"]
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    base = dict(bench="vggt_forward", model="tiny" if args.tiny else "vggt-1b-ref", device=args.device,
+                precision=args.precision, torch=torch.__version__)
+    device, problem = resolve_device(args.device)
+    if device is None:
+        emit(dict(base, status="error", error=problem))
+        log(problem)
+        return 2
+    cuda = device.type == "cuda"
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    base["threads"] = torch.get_num_threads()
+    base["device"] = str(device)
+    base["device_name"] = torch.cuda.get_device_name(device) if cuda else _common.cpu_model()
+    if cuda:
+        torch.cuda.set_device(device)
+    cfg = _common.TINY if args.tiny else _common.VGGT_1B
+    H, W = args.height, args.width
+    g = (H // cfg["patch_size"], W // cfg["patch_size"])
+    dtype = torch.bfloat16 if args.precision == "bf16" else torch.float32
+    base.update(dtype=str(dtype).replace("torch.", ""), height=H, width=W, ratio=args.ratio, keyframe_every=args.keyframe_every)
+
+    t_start = time.perf_counter()
+    torch.manual_seed(args.seed)
+    try:
+        with torch.device(device):
+            model = _common.build_vggt(cfg)
+        model = model.to(dtype).eval()
+    except Exception as err:  # noqa: BLE001  (an OOM or a broken build: say so as JSON)
+        emit(dict(base, status="oom" if is_oom(err) else "error", error=first_line(err)))
+        return 1
+    weights = sum(p.numel() * p.element_size() for p in model.parameters())
+    log(f"{base['model']} on {base['device_name']}: {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
+        f"{args.precision}, built in {time.perf_counter() - t_start:.1f} s")
+    timer = Timer(device)
+    use_amp = args.precision == "autocast"
+
+    def forward(images):
+        with torch.no_grad():
+            if use_amp:
+                with torch.autocast(device.type, dtype=torch.bfloat16):
+                    out = model(images)
+            else:
+                out = model(images)
+        del out
+
+    def set_variant(variant):
+        if variant == "patched":
+            patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every)
+        else:
+            unpatch_vggt(model)
+
+    # one tiny forward per variant: CUDA context, cuBLAS handles, lazily loaded kernels
+    try:
+        small = torch.rand(1, 2, 3, H, W, device=device, dtype=dtype)
+        for variant in args.variants:
+            set_variant(variant)
+            forward(small)
+        del small
+    except Exception as err:  # noqa: BLE001
+        emit(dict(base, status="oom" if is_oom(err) else "error", error=f"initial warm-up: {first_line(err)}"))
+        return 1
+    t_bench = time.perf_counter()
+    last: dict[str, tuple[int, float]] = {}  # variant -> (frames, seconds per forward)
+    failed: dict[str, int] = {}  # variant -> frames at which it ran out of memory
+    errors = 0
+
+    for S in args.frames:
+        for variant in args.variants:
+            set_variant(variant)
+            rec = dict(base, variant=variant, frames=S, tokens=S * (model.aggregator.patch_start_idx + g[0] * g[1]),
+                       kv_len=None, time_ms=None, time_ms_all=[], repeats=0, warmup=0, weights_bytes=weights,
+                       max_memory_allocated_bytes=None, max_memory_reserved_bytes=None)
+            layout = FrameLayout(S, g[0], g[1], model.aggregator.patch_start_idx)
+            attn = model.aggregator.global_blocks[0].attn
+            rec["kv_len"] = attn.kv_length(layout) if variant == "patched" else rec["tokens"]
+            if args.meta_estimate and args.precision != "autocast":
+                try:
+                    rec["est_peak_bytes"] = meta_estimate(cfg, variant, S, H, W, args)
+                except Exception as err:  # noqa: BLE001  (the estimate must not cost the measurement)
+                    rec["est_error"] = first_line(err, 300)
+            elapsed = time.perf_counter() - t_bench
+            est = None
+            if variant in last:
+                s0, t0 = last[variant]
+                est = t0 * (S / s0) ** 2
+            rec["est_forward_s"] = est
+            warmup = args.warmup if est is None or est <= args.long else 0
+            if variant in failed:
+                emit(dict(rec, status="skipped", reason=f"failed (out of memory or error) at {failed[variant]} frames"))
+                continue
+            if elapsed >= args.budget:
+                emit(dict(rec, status="skipped", reason=f"time budget of {args.budget:.0f} s spent"))
+                continue
+            if est is not None and elapsed + est * (warmup + 1) > args.budget:
+                emit(dict(rec, status="skipped", reason=f"estimated {est * (warmup + 1):.0f} s would exceed the time budget "
+                                                          f"({args.budget - elapsed:.0f} s left)"))
+                continue
+            log(f"{variant} S={S}: estimated {'?' if est is None else f'{est:.1f}'} s a forward, warm-up {warmup}")
+            images = None
+            try:
+                torch.manual_seed(args.seed + S)
+                images = torch.rand(1, S, 3, H, W, device=device, dtype=dtype)
+                if args.fail == (variant, S):
+                    raise (getattr(torch, "OutOfMemoryError", None) or torch.cuda.OutOfMemoryError)(
+                        "simulated out of memory (--fail-at)")
+                for _ in range(warmup):
+                    forward(images)
+                rec["warmup"] = warmup
+                if cuda:
+                    torch.cuda.synchronize()
+                    torch.cuda.reset_peak_memory_stats(device)
+                times = [timer(lambda: forward(images))]
+                fit = args.per_measurement / times[0]
+                left = args.budget - (time.perf_counter() - t_bench)
+                n = max(1, min(args.repeats, math.floor(fit), math.floor(left / times[0]) if left > 0 else 1))
+                times += [timer(lambda: forward(images)) for _ in range(n - 1)]
+                rec.update(status="ok", time_ms=statistics.median(times) * 1e3, time_ms_all=[t * 1e3 for t in times],
+                           repeats=len(times))
+                if cuda:
+                    rec["max_memory_allocated_bytes"] = torch.cuda.max_memory_allocated(device)
+                    rec["max_memory_reserved_bytes"] = torch.cuda.max_memory_reserved(device)
+                last[variant] = (S, statistics.median(times))
+            except Exception as err:  # noqa: BLE001  (report it and go on with the next measurement)
+                failed[variant] = S
+                rec.update(status="oom" if is_oom(err) else "error", error=first_line(err))
+                errors += rec["status"] == "error"
+                if cuda:
+                    rec["max_memory_allocated_bytes"] = torch.cuda.max_memory_allocated(device)
+            finally:
+                images = None
+                gc.collect()
+                if cuda:
+                    torch.cuda.empty_cache()
+            emit(rec)
+    unpatch_vggt(model)
+    log(f"done in {time.perf_counter() - t_start:.0f} s")
+    return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

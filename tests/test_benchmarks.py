@@ -1,0 +1,175 @@
+"""Smoke tests of the benchmark scripts (benchmarks/): they run, and their output is well formed.
+
+No timing is asserted. The two scripts run in subprocesses started together (their start-up,
+mostly importing torch, overlaps); the error paths of gpu.py are checked in-process.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import importlib.util
+import io
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BENCH = os.path.join(ROOT, "benchmarks")
+
+EXPECTED_KEYS = {
+    "bench", "status", "model", "variant", "frames", "height", "width", "tokens", "kv_len", "device",
+    "device_name", "precision", "dtype", "threads", "time_ms", "time_ms_all", "repeats", "warmup",
+    "weights_bytes", "max_memory_allocated_bytes", "max_memory_reserved_bytes", "torch",
+}
+
+
+@pytest.fixture(scope="module")
+def scripts(tmp_path_factory):
+    """Start `gpu.py --device cpu --tiny` and `flops.py --tiny --frames 8` side by side."""
+    csv_path = str(tmp_path_factory.mktemp("flops") / "flops.csv")
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # a loaded 2-core machine: one thread is faster and steadier
+    cmds = {
+        "gpu": [sys.executable, os.path.join(BENCH, "gpu.py"), "--device", "cpu", "--tiny", "--threads", "1"],
+        "flops": [sys.executable, os.path.join(BENCH, "flops.py"), "--tiny", "--frames", "8", "--csv", csv_path],
+    }
+    procs = {k: subprocess.Popen(c, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for k, c in cmds.items()}
+    results = {}
+    try:
+        for k, p in procs.items():
+            out, err = p.communicate(timeout=120)
+            results[k] = (p.returncode, out, err)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    results["flops_csv"] = csv_path
+    return results
+
+
+def _load_gpu_module():
+    spec = importlib.util.spec_from_file_location("benchmarks_gpu", os.path.join(BENCH, "gpu.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run_gpu_main(argv):
+    """gpu.main(argv) in this process: (return code, parsed stdout lines). Restores torch's threads."""
+    gpu = _load_gpu_module()
+    threads = torch.get_num_threads()
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+            rc = gpu.main(argv)
+    finally:
+        torch.set_num_threads(threads)
+    return rc, [json.loads(line) for line in out.getvalue().splitlines() if line.strip()]
+
+
+def test_gpu_smoke_mode_prints_one_json_line_per_measurement(scripts):
+    rc, out, err = scripts["gpu"]
+    assert rc == 0, err
+    lines = [line for line in out.splitlines() if line.strip()]
+    records = [json.loads(line) for line in lines]  # every stdout line is JSON
+    assert len(records) == 4
+    assert {(r["variant"], r["frames"]) for r in records} == {(v, s) for v in ("dense", "patched") for s in (2, 4)}
+    for r in records:
+        assert EXPECTED_KEYS <= r.keys(), EXPECTED_KEYS - r.keys()
+        assert r["status"] == "ok"
+        assert r["bench"] == "vggt_forward" and r["model"] == "tiny" and r["device"] == "cpu"
+        assert r["dtype"] == "bfloat16" and r["precision"] == "bf16" and r["threads"] == 1
+        assert r["time_ms"] > 0
+        assert r["repeats"] == len(r["time_ms_all"]) >= 1
+        assert all(t > 0 for t in r["time_ms_all"])
+        assert min(r["time_ms_all"]) <= r["time_ms"] <= max(r["time_ms_all"])
+        assert r["max_memory_allocated_bytes"] is None  # no CUDA allocator on CPU
+        assert r["weights_bytes"] > 0
+        if r["variant"] == "dense":
+            assert r["kv_len"] == r["tokens"]
+        else:
+            assert 0 < r["kv_len"] < r["tokens"]
+
+
+def test_flops_script_counts_patched_below_dense(scripts):
+    rc, out, err = scripts["flops"]
+    assert rc == 0, err
+    assert "FLOPs" in out
+    with open(scripts["flops_csv"]) as f:
+        (row,) = list(csv.DictReader(f))
+    assert int(row["frames"]) == 8
+    dense, patched = int(row["dense_flops"]), int(row["patched_flops"])
+    assert 0 < patched < dense
+    assert float(row["ratio_dense_patched"]) == pytest.approx(dense / patched)
+    for name in ("dense", "patched"):
+        # the counted encoder + frame + global blocks equal the closed form, and the parts add up
+        parts = ("encoder", "frame_blocks", "global_proj", "global_attn", "global_mlp")
+        counted = sum(int(row[f"{name}_{p}"]) for p in parts)
+        assert counted == pytest.approx(float(row[f"{name}_analytic"]), rel=1e-9)
+        total = counted + sum(int(row[f"{name}_{p}"]) for p in ("heads", "aggregator_other", "other"))
+        assert total == int(row[f"{name}_flops"])
+        assert int(row[f"{name}_peak_bytes"]) > int(row[f"{name}_weights_bytes"]) > 0
+    assert int(row["patched_global_attn"]) < int(row["dense_global_attn"])
+    assert int(row["patched_kv_len"]) < int(row["dense_kv_len"])
+    assert int(row["patched_global_attn_working_set_bytes"]) < int(row["dense_global_attn_working_set_bytes"])
+
+
+def test_gpu_reports_out_of_memory_and_skips_that_variant_at_larger_frames():
+    rc, records = _run_gpu_main(["--device", "cpu", "--tiny", "--threads", "1", "--frames", "2", "4",
+                                 "--warmup", "0", "--repeats", "1", "--fail-at", "dense:2"])
+    assert rc == 0
+    status = {(r["variant"], r["frames"]): r["status"] for r in records}
+    assert status == {("dense", 2): "oom", ("patched", 2): "ok", ("dense", 4): "skipped", ("patched", 4): "ok"}
+    oom = next(r for r in records if r["status"] == "oom")
+    assert "out of memory" in oom["error"] and oom["time_ms"] is None
+    for r in records:
+        assert EXPECTED_KEYS <= r.keys()
+
+
+def test_gpu_meta_estimate_of_peak_memory():
+    gpu = _load_gpu_module()
+    args = gpu.parse_args(["--device", "cpu", "--tiny"])
+    cfg = gpu._common.TINY
+    dense = gpu.meta_estimate(cfg, "dense", 4, 112, 112, args)
+    patched = gpu.meta_estimate(cfg, "patched", 4, 112, 112, args)
+    weights = sum(p.numel() * 2 for p in gpu._common.build_vggt(cfg, "meta").parameters())  # bf16
+    assert dense > weights and patched > weights
+
+
+def test_gpu_skips_measurements_beyond_the_time_budget():
+    rc, records = _run_gpu_main(["--device", "cpu", "--tiny", "--threads", "1", "--budget", "0"])
+    assert rc == 0
+    assert len(records) == 4 and all(r["status"] == "skipped" and "budget" in r["reason"] for r in records)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message given when CUDA is missing")
+def test_gpu_without_cuda_says_so_as_json():
+    rc, records = _run_gpu_main(["--tiny"])
+    assert rc == 2
+    (r,) = records
+    assert r["status"] == "error" and "CUDA is not available" in r["error"]
+
+
+@pytest.mark.parametrize("argv", [
+    ["--frames", "0"],
+    ["--height", "100"],
+    ["--repeats", "0"],
+    ["--budget", "-1"],
+    ["--device", "cpu", "--threads", "0"],
+    ["--precision", "fp8"],
+    ["--fail-at", "dense"],
+])
+def test_gpu_rejects_bad_arguments(argv):
+    gpu = _load_gpu_module()
+    with contextlib.redirect_stderr(io.StringIO()), pytest.raises(SystemExit) as exc:
+        gpu.parse_args(argv)
+    assert exc.value.code == 2
+
+
+def test_gpu_rejects_unknown_devices():
+    rc, records = _run_gpu_main(["--device", "nonsense", "--tiny"])
+    assert rc == 2 and records[0]["status"] == "error" and "nonsense" in records[0]["error"]
