@@ -1,0 +1,168 @@
+"""examples/finetune.py: distillation fine-tuning of a patched reference VGGT, in one process and under torchrun."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import os
+import socket
+import subprocess
+import sys
+import zlib
+
+import numpy as np
+import pytest
+import torch
+
+from reference_vggt import tiny_vggt
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "examples", "finetune.py")
+DIST_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+
+# small and quick: 56 px frames (4 x 4 patches), 2-4 frames, a fixed pool of 2 clips per rank
+FAST = ["--model", "tiny", "--image-size", "56", "--min-frames", "2", "--max-frames", "4", "--batch-size", "2",
+        "--clips", "2", "--lr", "1e-3", "--warmup", "3", "--eval-every", "0", "--log-every", "5", "--seed", "0"]
+
+
+def load_finetune():
+    spec = importlib.util.spec_from_file_location("finetune_example", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def plain_model_loads(path: str) -> int:
+    """Load a saved state dict into a plain, unpatched reference VGGT with strict=True; returns its size."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    model = tiny_vggt(img_size=56, init_values=1.0)
+    model.load_state_dict(state, strict=True)
+    assert set(state) == set(model.state_dict())
+    return len(state)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_loss_falls_and_checkpoint_loads_into_plain_vggt(tmp_path, monkeypatch, capsys):
+    for name in DIST_ENV:
+        monkeypatch.delenv(name, raising=False)
+    out, curve = tmp_path / "student.pt", tmp_path / "curve.csv"
+    ft = load_finetune()
+    result = ft.main(FAST + ["--steps", "30", "--out", str(out), "--curve", str(curve)])
+
+    losses = [row["loss"] for row in result["curve"]]
+    assert len(losses) == 30 and all(np.isfinite(losses))
+    first, last = np.mean(losses[:5]), np.mean(losses[-5:])
+    assert last < 0.7 * first, f"distillation loss did not fall: first 5 steps {first:.5f}, last 5 {last:.5f}"
+
+    with open(curve) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 30 and {"step", "frames", "loss", "lr", "elapsed"} <= set(rows[0])
+    frames = [int(r["frames"]) for r in rows]
+    assert min(frames) >= 2 and max(frames) <= 4
+    lrs = [float(r["lr"]) for r in rows]
+    assert lrs[0] < lrs[2] == pytest.approx(1e-3) and lrs[-1] < 0.05 * 1e-3  # warm-up, then cosine decay
+
+    assert plain_model_loads(out) > 0
+    assert "strict=True" in capsys.readouterr().out
+
+
+def test_only_the_aggregator_trains():
+    ft = load_finetune()
+    args = ft.parse_args(["--image-size", "56"])
+    model = ft.make_student(ft.build_model(args), args)
+    trainable = {id(p) for p in ft.freeze_all_but_aggregator(model)}
+    agg = model.aggregator
+    assert trainable == {id(p) for p in agg.parameters()} - {id(p) for p in agg.patch_embed.parameters()}
+    assert model.training and agg.training  # the aggregator checkpoints its blocks in train mode
+    assert not agg.patch_embed.training and not model.depth_head.training
+
+
+def _png(img: np.ndarray, filters) -> bytes:
+    """A PNG (8-bit RGB) whose rows use the given filter types, to check the example's decoder."""
+    h, w, c = img.shape
+    x = img.astype(np.int32).reshape(h, w * c)
+    rows, prev = [], np.zeros(w * c, np.int32)
+    for y in range(h):
+        f, line = filters[y % len(filters)], x[y]
+        left = np.concatenate([np.zeros(c, np.int32), line[:-c]])
+        ul = np.concatenate([np.zeros(c, np.int32), prev[:-c]])
+        if f == 0:
+            pred = np.zeros_like(line)
+        elif f == 1:
+            pred = left
+        elif f == 2:
+            pred = prev
+        elif f == 3:
+            pred = (left + prev) // 2
+        else:
+            p = left + prev - ul
+            pa, pb, pc = abs(p - left), abs(p - prev), abs(p - ul)
+            pred = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, prev, ul))
+        rows.append(bytes([f]) + ((line - pred) % 256).astype(np.uint8).tobytes())
+        prev = line
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
+
+    head = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", head) + chunk(b"IDAT", zlib.compress(b"".join(rows))) + chunk(b"IEND", b"")
+
+
+def test_image_readers(tmp_path):
+    ft = load_finetune()
+    img = np.random.default_rng(0).integers(0, 256, (9, 7, 3), dtype=np.uint8)
+    (tmp_path / "a.png").write_bytes(_png(img, [0, 1, 2, 3, 4]))
+    (tmp_path / "b.ppm").write_bytes(b"P6\n# comment\n7 9\n255\n" + img.tobytes())
+    np.save(tmp_path / "c.npy", img)
+    np.testing.assert_array_equal(ft._read_png(str(tmp_path / "a.png")), img)
+    np.testing.assert_array_equal(ft._read_pnm(str(tmp_path / "b.ppm")), img)
+    frames = ft.load_frames(str(tmp_path), 28)
+    assert frames.shape == (3, 3, 28, 28) and 0 <= frames.min() and frames.max() <= 1
+    torch.testing.assert_close(frames[0], frames[1])
+    torch.testing.assert_close(frames[0], frames[2])
+
+
+def test_trains_on_a_directory_of_frames(tmp_path, monkeypatch):
+    for name in DIST_ENV:
+        monkeypatch.delenv(name, raising=False)
+    rng = np.random.default_rng(1)
+    for i in range(5):
+        np.save(tmp_path / f"frame_{i:02d}.npy", rng.integers(0, 256, (60, 80, 3), dtype=np.uint8))
+    ft = load_finetune()
+    i = FAST.index("--clips")
+    argv = FAST[:i] + FAST[i + 2 :]  # fresh windows every step
+    result = ft.main(argv + ["--images", str(tmp_path), "--max-frames", "8", "--steps", "3", "--out", str(tmp_path / "s.pt")])
+    assert result["steps"] == 3 and all(row["frames"] <= 5 for row in result["curve"])  # capped at the 5 frames
+    assert plain_model_loads(tmp_path / "s.pt") > 0
+
+
+def test_torchrun_two_processes_gloo(tmp_path):
+    out = tmp_path / "ddp.pt"
+    env = {k: v for k, v in os.environ.items() if k not in DIST_ENV}
+    env["OMP_NUM_THREADS"] = "1"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--nnodes=1",
+           "--master_addr=127.0.0.1", f"--master_port={free_port()}", SCRIPT,
+           *FAST, "--steps", "6", "--out", str(out), "--curve", str(tmp_path / "curve.csv")]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, log[-4000:]
+    assert "world_size=2" in proc.stdout and proc.stdout.count("world_size=") == 1  # rank 0 logs alone
+    assert "identical on all 2 ranks" in proc.stdout  # DDP kept the replicas in step
+    assert "strict=True" in proc.stdout
+    assert plain_model_loads(out) > 0
+
+
+def test_causal_stage_trains_with_the_streaming_equivalent_mode(tmp_path, monkeypatch):
+    for name in DIST_ENV:
+        monkeypatch.delenv(name, raising=False)
+    ft = load_finetune()
+    out = tmp_path / "causal.pt"
+    result = ft.main(FAST + ["--stage", "causal", "--chunk-size", "2", "--retain-every", "1", "--steps", "20", "--out", str(out)])
+    losses = [row["loss"] for row in result["curve"]]
+    assert np.mean(losses[-5:]) < np.mean(losses[:5])
+    assert plain_model_loads(out) > 0
