@@ -534,14 +534,14 @@ class DescriptorCache:
     [M_{t-1}, D_t[::p]]), and, on the first chunk, frame 0's full-resolution patches (the anchor,
     first in the memory). No keyframes: future frames are unknown.
 
-    store="kv" keeps projected, normed, rotated keys and values (2C numbers a token, nothing
-    recomputed); store="tokens" keeps pre-projection tokens and their positions (C numbers a
-    token, keys/values re-projected every chunk).
+    store="tokens" (default) keeps pre-projection tokens and their positions (C numbers a token,
+    keys/values re-projected every chunk); store="kv" keeps projected, normed, rotated keys and
+    values (2C numbers a token, nothing recomputed).
     """
 
     STORES = ("kv", "tokens")
 
-    def __init__(self, retain_every: int = 5, store: str = "kv") -> None:
+    def __init__(self, retain_every: int = 5, store: str = "tokens") -> None:
         _check_int("retain_every", retain_every, 1)
         if store not in self.STORES:
             raise ValueError(f"store must be one of {self.STORES}, got {store!r}")

@@ -282,7 +282,7 @@ def stream_vggt(
     output_device: torch.device | str | None = None,
     on_chunk=None,
     query_points: Tensor | None = None,
-    store: str = "kv",
+    store: str = "tokens",
     keep_outputs: bool = True,
     **options,
 ) -> StreamOutput:
@@ -299,7 +299,8 @@ def stream_vggt(
     The depth and point heads run per chunk; their outputs go to `output_device` (default: the
     images' device) and to `on_chunk(index, predictions)` as soon as they exist. The camera head
     runs once at the end over all frames' camera tokens.
-    store: "kv" (default) keeps projected keys/values, "tokens" keeps pre-projection tokens.
+    store: "tokens" (default) keeps pre-projection tokens (half the bytes; keys/values re-projected
+        every chunk), "kv" keeps projected, normed, rotated keys/values (no recompute).
     keep_outputs: False hands the per-frame outputs to `on_chunk` only (nothing accumulates: for
         unbounded online streams); the result then holds pose_enc alone.
     options: special_tokens, first_frame (see DescriptorAttention).
@@ -345,7 +346,7 @@ def stream_vggt(
                 if index == 1:
                     handle = first_block.register_forward_pre_hook(state.other_frames_slot, with_kwargs=True)
                 tokens, psi = agg(chunk)
-                cams.append(tokens[-1][:, :, :1])  # (B, s, 1, 2C): what the camera head reads
+                cams.append(tokens[-1][:, :, :1].clone())  # (B, s, 1, 2C): what the camera head reads; a copy, not a view of the layer
                 predictions = StreamOutput()
                 for name, keys in (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf"))):
                     head = getattr(model, name, None)

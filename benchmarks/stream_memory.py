@@ -105,6 +105,36 @@ def time_stores(n: int, repeats: int) -> dict:
     return {store: statistics.median(t) for store, t in times.items()}
 
 
+def plot(rows: list[dict], path: str) -> bool:
+    """Cache size against frames, ours (both stores) vs the StreamVGGT-style cache (matplotlib optional)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    ours = [r for r in rows if int(r["ratio"]) == RATIO]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for store, colour in (("kv", "tab:blue"), ("tokens", "tab:green")):
+        pts = sorted((int(r["frames"]), int(r["cache_bytes"]) / 2**20) for r in ours if r["store"] == store)
+        ax.plot(*zip(*pts), "o-", color=colour, label=f"descriptor memory, store={store} (r={RATIO}, p={RETAIN})")
+    pts = sorted({(int(r["frames"]), int(r["streamvggt_bytes"]) / 2**20) for r in ours})
+    ax.plot(*zip(*pts), "s--", color="tab:red", label="StreamVGGT-style cache (every token; formula)")
+    checks = [(int(r["frames"]), int(r["cache_bytes"]) / 2**20) for r in rows if int(r["ratio"]) == 1]
+    if checks:
+        ax.plot(*zip(*checks), "x", color="black", markersize=9, label="r=1, p=1 stream, measured")
+    ax.set_xlabel("frames streamed")
+    ax.set_ylabel("cache size, MiB (all layers)")
+    ax.set_yscale("log")
+    ax.set_title(f"Streaming cache, reference VGGT (C={CONFIG['embed_dim']}, {CONFIG['depth']} layers, {SIZE}x{SIZE})", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    return True
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, nargs="+", default=[100, 200, 400, 800])
@@ -112,11 +142,18 @@ def main() -> None:
     ap.add_argument("--store-frames", type=int, default=200, help="N for timing kv vs tokens stores (0: skip)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--csv", default=os.path.join(ROOT, "benchmarks", "stream_memory.csv"))
+    ap.add_argument("--plot", default=os.path.join(ROOT, "benchmarks", "stream_memory.png"), help="PNG (needs matplotlib)")
+    ap.add_argument("--from-csv", action="store_true", help="only redraw the plot from --csv")
     ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         n, ratio, retain, store = args.child
         print(json.dumps(child(int(n), int(ratio), int(retain), store)))
+        return
+
+    if args.from_csv:
+        with open(args.csv) as f:
+            print("plot:", plot(list(csv.DictReader(f)), args.plot) and args.plot)
         return
 
     import torch
@@ -139,6 +176,8 @@ def main() -> None:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
+    if plot(rows, args.plot):
+        print(f"wrote {args.plot}")
 
     print("\n| frames | cache, kv store | cache, tokens store | StreamVGGT-style cache (r=1, p=1) | kv / StreamVGGT | peak RSS kv / tokens | time kv / tokens |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")

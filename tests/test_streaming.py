@@ -251,3 +251,20 @@ def test_keep_outputs_false_hands_outputs_to_on_chunk_only():
     full = stream_vggt(model, images, chunk_size=2)
     assert set(out) == {"pose_enc"} and torch.equal(out["pose_enc"], full["pose_enc"])
     assert torch.equal(torch.cat([p["depth"] for p in seen], dim=1), full["depth"])
+
+
+def test_earlier_chunks_layer_outputs_are_freed():
+    """Only the memory (and a copy of the camera tokens) outlives a chunk, not its layer outputs."""
+    import gc
+    import weakref
+
+    model = make_model(depth=2)
+    refs, alive = [], []
+    model.aggregator.register_forward_hook(lambda m, a, out: refs.append([weakref.ref(t) for t in out[0] if t is not None]))
+
+    def check(index, predictions):
+        gc.collect()
+        alive.append(sum(r() is not None for chunk in refs[:index] for r in chunk))
+
+    stream_vggt(model, make_images(1, 6), chunk_size=2, on_chunk=check)
+    assert alive == [0, 0, 0]
