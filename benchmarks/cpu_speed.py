@@ -137,13 +137,19 @@ def aggregator_flops(cfg: dict, S: int, image: int, ratio: int) -> tuple[int, in
     return dense, count_flops(model.aggregator, x)[0]
 
 
-def bench_layer(args, S: int) -> dict:
+def layer_setup(args, S: int):
+    """One global layer (dense Attention and the DescriptorAttention wrapping it) and its inputs."""
     g = args.image // 14
     torch.manual_seed(0)
     attn, desc = make_layer(args.dim, args.heads, g, args.ratio)
     layout = FrameLayout(S, g, g, PSI)
     x = torch.randn(1, S * layout.tokens_per_frame, args.dim)
     pos = positions(S, g, g)
+    return attn, desc, layout, x, pos
+
+
+def bench_layer(args, S: int) -> dict:
+    attn, desc, layout, x, pos = layer_setup(args, S)
     with torch.no_grad():
         kv, kv_pos = desc.kv_tokens(x, pos, layout, None)
         fns = dict(
@@ -154,7 +160,7 @@ def bench_layer(args, S: int) -> dict:
             kv_tokens=lambda: desc.kv_tokens(x, pos, layout, None),
         )
         t = interleaved(fns, args.repeats, args.min_time)
-    fd, fp = layer_flops(args.dim, args.heads, S, g, args.ratio)
+    fd, fp = layer_flops(args.dim, args.heads, S, layout.height, args.ratio)
     ms = {k: v["median"] * 1e3 for k, v in t.items()}
     bare = ms["bare"]
     return dict(
@@ -195,12 +201,7 @@ def profile_layer(args, S: int) -> None:
     """torch.profiler table of DescriptorAttention.forward, with its stages labelled."""
     from torch.profiler import ProfilerActivity, profile, record_function
 
-    g = args.image // 14
-    torch.manual_seed(0)
-    attn, desc = make_layer(args.dim, args.heads, g, args.ratio)
-    layout = FrameLayout(S, g, g, PSI)
-    x = torch.randn(1, S * layout.tokens_per_frame, args.dim)
-    pos = positions(S, g, g)
+    attn, desc, layout, x, pos = layer_setup(args, S)
 
     def label(obj, name, tag):
         fn = getattr(obj, name, None)
