@@ -338,10 +338,7 @@ def stream_vggt(
         total = images.shape[-4] if isinstance(images, Tensor) and images.dim() in (4, 5) else None  # S
         with torch.no_grad():
             for index, chunk in enumerate(_as_chunks(images, chunk_size)):
-                if first is None:
-                    first = chunk.shape
-                elif chunk.shape[0] != first[0] or chunk.shape[2:] != first[2:]:
-                    raise ValueError(f"every chunk must have the first chunk's (B, 3, H, W) = {(first[0], *first[2:])}, got {(chunk.shape[0], *chunk.shape[2:])}")
+                first = chunk.shape if first is None else first  # _as_chunks checked that all chunks match
                 device = output_device if output_device is not None else chunk.device
                 if index == 1:
                     handle = first_block.register_forward_pre_hook(state.other_frames_slot, with_kwargs=True)
@@ -351,7 +348,8 @@ def stream_vggt(
                 for name, keys in (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf"))):
                     head = getattr(model, name, None)
                     if head is not None:
-                        pred, conf = head(tokens, chunk, psi)
+                        with torch.autocast(chunk.device.type, enabled=False):  # as VGGT.forward runs its heads
+                            pred, conf = head(tokens, chunk, psi)
                         predictions[keys[0]], predictions[keys[1]] = pred.to(device), conf.to(device)
                 del tokens
                 predictions.cache_bytes = sum(c.nbytes for c in state.caches)
@@ -370,7 +368,8 @@ def stream_vggt(
             result = StreamOutput()
             if getattr(model, "camera_head", None) is not None:
                 cam_tokens = torch.cat(cams, dim=1)  # (B, S, 1, 2C)
-                pose = model.camera_head([None] * (len(blocks) - 1) + [cam_tokens])
+                with torch.autocast(cam_tokens.device.type, enabled=False):
+                    pose = model.camera_head([None] * (len(blocks) - 1) + [cam_tokens])
                 result["pose_enc"] = (pose[-1] if isinstance(pose, (list, tuple)) else pose).to(device)
             for key, values in outputs.items():
                 result[key] = values if total is not None else torch.cat(values, dim=1)
