@@ -9,6 +9,10 @@ gathered from the attention's input *before* the key/value projection:
   (b) anchor frames at full resolution (patch tokens only): frame 0, which defines the world
       frame, and k-means keyframes (one every `keyframe_every` frames).
 
+For chunk-recursive streaming (sec. 3.3) a `DescriptorCache` per layer keeps earlier chunks'
+descriptors (M_t = [M_{t-1}, D_t[::p]], frame 0's patches first); the `chunk_size`/`retain_every`
+options give one whole-sequence forward exactly the key/value sets that streaming gives each frame.
+
 Queries use the first C rows of `qkv`, keys/values the last 2C rows, so the module has exactly the
 parameters (and state-dict keys) of VGGT's `Attention` and loads its checkpoints unchanged. With
 ratio=1 the key/value set is the dense token set and the output equals dense attention.

@@ -4,6 +4,7 @@
     model = patch_vggt(VGGT.from_pretrained("facebook/VGGT-1B"))   # ratio=4, keyframe every 200
     predictions = model(images)                                    # same outputs, keys, parameters
     model = unpatch_vggt(model)                                    # back to dense, bit for bit
+    out = stream_vggt(model, images, chunk_size=10, retain_every=5)  # chunk-recursive streaming
 
 Only the model you pass is changed: each `aggregator.global_blocks[i].attn` is replaced by a
 `DescriptorAttention` that shares the original's submodules (the same Parameter objects), so
