@@ -463,7 +463,6 @@ class DescriptorAttention(nn.Module):
         if cache.frames == 0 and self.first_frame and self.ratio > 1:
             new.append(self._frame0(x, pos, layout))
         cur = (flat(units, C), flat(upos, 2))
-        kept = (flat(units[:, ::p], C), flat(None if upos is None else upos[:, ::p], 2))
         if cache.store == "kv":
             projected = [self.project_kv(*t) for t in (*new, cur)]
             k = torch.cat([*cache.tensors[:1], *(kv[0] for kv in projected)], dim=2)
@@ -478,6 +477,7 @@ class DescriptorAttention(nn.Module):
             tokens = torch.cat([*cache.tensors[:1], *(t[0] for t in parts)], dim=1)
             tpos = None if pos is None else torch.cat([*cache.tensors[1:], *(t[1] for t in parts)], dim=1)
             out = self.attend(q, *self.project_kv(tokens, tpos))
+            kept = (flat(units[:, ::p], C), flat(None if upos is None else upos[:, ::p], 2))  # frames 0, p, 2p, ...
             cache.append([*(t[0] for t in new), kept[0]], None if pos is None else [*(t[1] for t in new), kept[1]])
         cache.frames += s
         return out

@@ -335,11 +335,10 @@ def stream_vggt(
     handle = None
     try:
         state.caches = [DescriptorCache(retain_every, store) for _ in blocks]
-        cams, outputs, first, done = [], {}, None, 0
+        cams, outputs, done = [], {}, 0  # done: frames streamed so far
         total = images.shape[-4] if isinstance(images, Tensor) and images.dim() in (4, 5) else None  # S
         with torch.no_grad():
             for index, chunk in enumerate(_as_chunks(images, chunk_size)):
-                first = chunk.shape if first is None else first  # _as_chunks checked that all chunks match
                 device = output_device if output_device is not None else chunk.device
                 if index == 1:
                     handle = first_block.register_forward_pre_hook(state.other_frames_slot, with_kwargs=True)
@@ -364,7 +363,7 @@ def stream_vggt(
                 done += chunk.shape[1]
                 if on_chunk is not None:
                     on_chunk(index, predictions)
-            if first is None:
+            if done == 0:
                 raise ValueError("images held no frames")
             result = StreamOutput()
             if getattr(model, "camera_head", None) is not None:
