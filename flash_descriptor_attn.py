@@ -5,13 +5,19 @@ Descriptor attention keeps every token as a query but lets it attend to a compac
 gathered from the attention's input *before* the key/value projection:
 
   (a) per frame: its special tokens (camera + registers) unchanged, and its h x w patch grid
-      resized bilinearly to (max(1, h // r), max(1, w // r)) -- the "descriptors";
+      resized to (max(1, h // r), max(1, w // r)) -- the "descriptors" (bilinear as in the paper,
+      nearest as in the official release, or area = average pooling);
   (b) anchor frames at full resolution (patch tokens only): frame 0, which defines the world
       frame, and k-means keyframes (one every `keyframe_every` frames).
+
+A layer can also run as plain dense global attention (mode="dense") or attend within each frame
+only (mode="frame", as the official release does in 13 of its 24 global layers).
 
 For chunk-recursive streaming (sec. 3.3) a `DescriptorCache` per layer keeps earlier chunks'
 descriptors (M_t = [M_{t-1}, D_t[::p]], frame 0's patches first); the `chunk_size`/`retain_every`
 options give one whole-sequence forward exactly the key/value sets that streaming gives each frame.
+For sequence parallelism a `SequenceShard` says which contiguous slice of the frames this process
+holds: the key/value units are all-gathered (differentiably) from every process of the group.
 
 Queries use the first C rows of `qkv`, keys/values the last 2C rows, so the module has exactly the
 parameters (and state-dict keys) of VGGT's `Attention` and loads its checkpoints unchanged. With
@@ -31,14 +37,23 @@ from torch import Tensor, nn
 
 __all__ = [
     "FrameLayout",
+    "SequenceShard",
     "DescriptorAttention",
     "DescriptorCache",
     "select_keyframes",
+    "choose_keyframes",
     "num_keyframes",
+    "gather_frames",
     "KMEANS_ITERS",
+    "TIE_TOLERANCE",
+    "MODES",
+    "RESIZE_MODES",
 ]
 
 KMEANS_ITERS = 20  # fixed Lloyd iteration count: no data-dependent stopping, no host sync
+TIE_TOLERANCE = 1e-5  # k-means: distances this close (relative to the features' RMS norm) are ties
+MODES = ("descriptor", "dense", "frame")
+RESIZE_MODES = ("bilinear", "nearest", "area")
 
 
 def _check_int(name: str, value, minimum: int) -> int:
@@ -49,12 +64,23 @@ def _check_int(name: str, value, minimum: int) -> int:
     return value
 
 
+def _check_choice(name: str, value, choices: tuple) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+    return value
+
+
+def _shape(t) -> object:
+    return tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
+
+
 @dataclass(frozen=True)
 class FrameLayout:
     """How a global-attention sequence (B, S*P, C) splits into frames.
 
-    frames: S. height, width: the patch grid h x w. patch_start_idx: special tokens per frame
-    (camera + registers, 5 in VGGT), stored before the h*w patch tokens of each frame.
+    frames: S (under sequence parallelism: the frames this process holds). height, width: the
+    patch grid h x w. patch_start_idx: special tokens per frame (camera + registers, 5 in VGGT),
+    stored before the h*w patch tokens of each frame.
     """
 
     frames: int
@@ -74,9 +100,35 @@ class FrameLayout:
         return self.patch_start_idx + self.height * self.width
 
 
-def num_keyframes(frames: int, keyframe_every: int) -> int:
-    """k = min(S // keyframe_every, S - 1): one keyframe per `keyframe_every` frames, never frame 0."""
-    return min(frames // keyframe_every, frames - 1)
+def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> int:
+    """k = min(S // keyframe_every, S - 1), or 0 when S // keyframe_every < min_keyframes.
+
+    min_keyframes=1 (the paper): one keyframe per `keyframe_every` frames, never frame 0.
+    min_keyframes=2 (the official release): no keyframes at all until there are two of them.
+    """
+    k = frames // keyframe_every
+    return 0 if k < min_keyframes else min(k, frames - 1)
+
+
+# -- keyframes: deterministic, tie-tolerant k-means ---------------------------------------------------
+
+
+def _first(mask: Tensor, dim: int) -> Tensor:
+    """Index of the first True along `dim` (the length of `dim` where there is none)."""
+    n = mask.shape[dim]
+    shape = [1] * mask.dim()
+    shape[dim] = n
+    index = torch.arange(n, device=mask.device).view(shape)
+    return torch.where(mask, index, torch.full_like(index, n)).amin(dim)
+
+
+def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
+    """The first index whose value is within `tol` of the minimum: near ties go to the lower index."""
+    return _first(d <= d.amin(dim, keepdim=True) + tol, dim)
+
+
+def _argmax(d: Tensor, dim: int, tol: float) -> Tensor:
+    return _first(d >= d.amax(dim, keepdim=True) - tol, dim)
 
 
 def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) -> Tensor:
@@ -86,12 +138,15 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     Returns (B, k) long, sorted ascending: k distinct frames in 1..S-1 (frame 0 is an anchor
     already, so it is left out of the clustering). Each cluster is represented by its member
     nearest the centre; a cluster left empty takes the unchosen frame farthest from its own centre.
-    Deterministic (farthest-point initialisation, `iters` Lloyd steps, first index on ties), no
-    global RNG, no host synchronisation; computed in float32 on centred data, without gradient.
+
+    Decided by the data, not by rounding: the features are centred and scaled to unit RMS norm
+    (so a positive rescaling changes nothing), Euclidean distances are computed in float64
+    (float32 on MPS), and every comparison treats distances within TIE_TOLERANCE of the best as
+    tied, resolving them by the lower index (cluster or frame). Deterministic (farthest-point
+    initialisation, `iters` Lloyd steps), no global RNG, no host synchronisation, no gradient.
     """
     if not isinstance(frame_features, Tensor) or frame_features.dim() != 3:
-        got = tuple(frame_features.shape) if isinstance(frame_features, Tensor) else type(frame_features).__name__
-        raise ValueError(f"frame_features must be a (B, S, C) tensor, got {got}")
+        raise ValueError(f"frame_features must be a (B, S, C) tensor, got {_shape(frame_features)}")
     if not frame_features.is_floating_point():
         raise TypeError(f"frame_features must be floating point, got {frame_features.dtype}")
     B, S, _ = frame_features.shape
@@ -103,46 +158,199 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     if k == 0:
         return torch.zeros(B, 0, dtype=torch.long, device=device)
 
-    x = frame_features.detach()[:, 1:].float()  # (B, M, C) candidates: frames 1..S-1
-    x = x - x.mean(dim=1, keepdim=True)  # centred: the |x|^2 - 2xc + |c|^2 form stays accurate
-    M = x.shape[1]
+    work = torch.float32 if device.type == "mps" else torch.float64
+    x = frame_features.detach()[:, 1:].to(work)  # (B, M, C) candidates: frames 1..S-1
+    x = x - x.mean(dim=1, keepdim=True)
+    spread = (x * x).sum(-1).mean(dim=1)  # (B,) mean squared norm
+    x = x / spread.sqrt().clamp_min(torch.finfo(work).tiny)[:, None, None]  # unit mean squared norm: scale-free
     x2 = (x * x).sum(-1)  # (B, M)
+    M, tol = x.shape[1], TIE_TOLERANCE
 
-    def sq_dist(c: Tensor) -> Tensor:  # (B, k', C) -> (B, M, k')
-        return (x2[:, :, None] - 2 * x @ c.transpose(1, 2) + (c * c).sum(-1)[:, None, :]).clamp_min(0)
+    def dist(c: Tensor) -> Tensor:  # (B, k', C) -> (B, M, k') Euclidean distances
+        return (x2[:, :, None] - 2 * x @ c.transpose(1, 2) + (c * c).sum(-1)[:, None, :]).clamp_min(0).sqrt()
+
+    def pick(index: Tensor) -> Tensor:  # (B,) -> (B, 1, C)
+        return x.gather(1, index[:, None, None].expand(-1, 1, x.shape[2]))
 
     # farthest-point initialisation: the point farthest from the mean, then repeatedly the point
     # farthest from every centre chosen so far
-    first = x2.argmax(dim=1)  # (B,)
-    centres = x.gather(1, first[:, None, None].expand(-1, 1, x.shape[2]))  # (B, 1, C)
-    nearest = sq_dist(centres)[:, :, 0]  # (B, M)
+    centres = pick(_argmax(x2.sqrt(), 1, tol))  # (B, 1, C)
+    nearest = dist(centres)[:, :, 0]  # (B, M)
     for _ in range(k - 1):
-        nxt = nearest.argmax(dim=1)
-        c = x.gather(1, nxt[:, None, None].expand(-1, 1, x.shape[2]))
+        c = pick(_argmax(nearest, 1, tol))
         centres = torch.cat([centres, c], dim=1)
-        nearest = torch.minimum(nearest, sq_dist(c)[:, :, 0])
+        nearest = torch.minimum(nearest, dist(c)[:, :, 0])
 
     for _ in range(iters):  # Lloyd; an empty cluster keeps its centre
-        assign = sq_dist(centres).argmin(dim=2)  # (B, M)
-        onehot = F.one_hot(assign, k).to(x.dtype)  # (B, M, k)
+        onehot = F.one_hot(_argmin(dist(centres), 2, tol), k).to(x.dtype)  # (B, M, k)
         counts = onehot.sum(dim=1)  # (B, k)
         sums = onehot.transpose(1, 2) @ x  # (B, k, C)
         centres = torch.where(counts[..., None] > 0, sums / counts.clamp_min(1)[..., None], centres)
 
-    d = sq_dist(centres)  # (B, M, k)
-    assign = d.argmin(dim=2)  # (B, M)
+    d = dist(centres)  # (B, M, k)
+    assign = _argmin(d, 2, tol)  # (B, M)
     member = assign[:, :, None] == torch.arange(k, device=device)  # (B, M, k)
     nonempty = member.any(dim=1)  # (B, k)
-    rep = torch.where(member, d, torch.full_like(d, math.inf)).argmin(dim=1)  # (B, k) nearest member
-    # clusters are disjoint, so non-empty clusters have distinct representatives; empty ones take
-    # the unchosen frames worst served by their own centre, in order
-    chosen = torch.zeros(B, M, device=device).scatter_add(1, rep, nonempty.float()) > 0  # (B, M)
+    rep = _argmin(torch.where(member, d, torch.full_like(d, math.inf)), 1, tol)  # (B, k) nearest member
+    # clusters are disjoint, so non-empty clusters have distinct representatives; an empty one
+    # takes the unchosen frame worst served by its own centre (first index on ties), in order
+    chosen = (F.one_hot(rep.clamp_max(M - 1), M) * nonempty[..., None]).sum(1) > 0  # (B, M)
     own = d.gather(2, assign[:, :, None])[:, :, 0]  # (B, M)
-    order = torch.where(chosen, torch.full_like(own, -1.0), own).argsort(dim=1, descending=True, stable=True)
-    slot = (~nonempty).long().cumsum(dim=1) - 1  # (B, k): rank among empty clusters
-    filler = order.gather(1, slot.clamp_min(0))
-    rep = torch.where(nonempty, rep, filler)
-    return rep.sort(dim=1).values + 1  # back to frame indices 1..S-1
+    columns = []
+    for j in range(k):
+        filler = _argmax(torch.where(chosen, torch.full_like(own, -math.inf), own), 1, tol)  # (B,)
+        empty = ~nonempty[:, j]
+        columns.append(torch.where(empty, filler, rep[:, j]))
+        chosen = chosen | (F.one_hot(filler, M).bool() & empty[:, None])
+    return torch.stack(columns, dim=1).sort(dim=1).values + 1  # back to frame indices 1..S-1
+
+
+def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False) -> Tensor:
+    """Shape and dtype always; values (range; with anchors=True also no frame 0 and distinct)
+    where that costs no device sync: CPU tensors in eager mode. Elsewhere a bad index fails in
+    the per-batch-item gather (an index error), never reading another batch item's frames."""
+    if not isinstance(keyframes, Tensor) or keyframes.dim() != 2 or keyframes.shape[0] != batch:
+        raise ValueError(f"{name} must be a (B, k) = ({batch}, k) long tensor, got {_shape(keyframes)}")
+    if keyframes.dtype not in (torch.long, torch.int32):
+        raise ValueError(f"{name} must be an integer (long) tensor, got {keyframes.dtype}")
+    if keyframes.device.type == "cpu" and keyframes.numel() and not torch.compiler.is_compiling():
+        lo, hi = int(keyframes.min()), int(keyframes.max())
+        first = 1 if anchors else 0
+        if lo < first or hi >= frames:
+            raise ValueError(f"{name} must lie in [{first}, S) = [{first}, {frames}), got values in [{lo}, {hi}]")
+        if anchors and bool((keyframes.sort(dim=1).values.diff(dim=1) == 0).any()):
+            raise ValueError(f"{name} must be distinct within each batch item, got {keyframes.tolist()}")
+    return keyframes.long()
+
+
+def choose_keyframes(frame_features: Tensor, k: int, selector=None) -> Tensor | None:
+    """(B, k) keyframes for per-frame features (B, S, C) of the whole sequence, or None when k = 0.
+
+    selector: None (k-means, `select_keyframes`) or callable(frame_features, k) -> (B, k) long,
+    whose output is checked (shape, dtype; range 1..S-1 and distinct where that costs no sync)."""
+    B, S, _ = frame_features.shape
+    if k == 0:
+        return None
+    if selector is None:
+        return select_keyframes(frame_features, k)
+    with torch.no_grad():
+        picks = selector(frame_features.detach(), k)
+    picks = _check_keyframes(picks, B, S, name="keyframe_selector output", anchors=True)
+    if picks.shape[1] != k:
+        raise ValueError(f"keyframe_selector must return (B, k) = ({B}, {k}) frame indices, got {tuple(picks.shape)}")
+    return picks.to(frame_features.device)
+
+
+# -- sequence parallelism: the processes of a group hold contiguous slices of the frames -------------
+
+
+@dataclass(frozen=True, eq=False)
+class SequenceShard:
+    """This process's contiguous slice of a sequence split across a torch.distributed group.
+
+    group: the process group; ranks hold the frames in rank order. rank: this process's rank in
+    the group. counts: frames held by each rank (Python ints, >= 1, any sizes).
+    """
+
+    group: object
+    rank: int
+    counts: tuple
+
+    @property
+    def offset(self) -> int:
+        return sum(self.counts[: self.rank])
+
+    @property
+    def frames(self) -> int:
+        return self.counts[self.rank]
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts)
+
+
+def _all_gather(x: Tensor, shard: SequenceShard) -> Tensor:
+    """(n, ...) on every rank -> (S, ...): each rank's rows in rank order (padded to equal sizes)."""
+    import torch.distributed as dist
+
+    most = max(shard.counts)
+    x = x.contiguous()
+    if x.shape[0] < most:
+        x = torch.cat([x, x.new_zeros(most - x.shape[0], *x.shape[1:])])
+    out = x.new_empty(len(shard.counts) * most, *x.shape[1:])
+    dist.all_gather_into_tensor(out, x, group=shard.group)
+    return torch.cat([out[i * most:i * most + n] for i, n in enumerate(shard.counts)])
+
+
+class _GatherFrames(torch.autograd.Function):
+    """All-gather along the frame axis; backward: reduce-scatter (each rank gets the sum over
+    ranks of the gradient of its own frames)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, shard: SequenceShard) -> Tensor:
+        ctx.shard = shard
+        return _all_gather(x, shard)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        import torch.distributed as dist
+
+        shard = ctx.shard
+        most = max(shard.counts)
+        parts = []
+        for part in grad.split(list(shard.counts)):
+            parts.append(part)
+            if part.shape[0] < most:
+                parts.append(part.new_zeros(most - part.shape[0], *part.shape[1:]))
+        out = grad.new_empty(most, *grad.shape[1:])
+        dist.reduce_scatter_tensor(out, torch.cat(parts).contiguous(), group=shard.group)
+        return out[: shard.frames], None
+
+
+class _AllReduceSum(torch.autograd.Function):
+    """Sum over the ranks of a group; backward: the sum over ranks of the gradient."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, group) -> Tensor:
+        import torch.distributed as dist
+
+        ctx.group = group
+        out = x.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(out, group=group)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        import torch.distributed as dist
+
+        grad = grad.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(grad, group=ctx.group)
+        return grad, None
+
+
+def gather_frames(x: Tensor, shard: SequenceShard | None, dim: int = 1) -> Tensor:
+    """Every rank's frames along `dim`, in rank order: (.., n, ..) -> (.., S, ..). Differentiable
+    for floating-point tensors (backward: reduce-scatter). The identity when shard is None."""
+    if shard is None:
+        return x
+    moved = x.movedim(dim, 0)
+    out = _GatherFrames.apply(moved, shard) if x.is_floating_point() else _all_gather(moved, shard)
+    return out.movedim(0, dim)
+
+
+def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
+    """t (B, a, ...) valid where `mine` (B, a): every rank's valid rows, summed over the group."""
+    t = t * mine.view(*mine.shape, *([1] * (t.dim() - 2))).to(t.dtype)
+    if t.is_floating_point():
+        return _AllReduceSum.apply(t, shard.group)
+    import torch.distributed as dist
+
+    t = t.contiguous()
+    dist.all_reduce(t, group=shard.group)
+    return t
+
+
+# -- the attention ------------------------------------------------------------------------------------
 
 
 class DescriptorAttention(nn.Module):
@@ -151,9 +359,17 @@ class DescriptorAttention(nn.Module):
     Constructor arguments mirror VGGT's Attention (and its submodule names: qkv, q_norm, k_norm,
     attn_drop, proj, proj_drop, rope), so state dicts are interchangeable. Keyword-only options:
 
+    mode: "descriptor" (default), "dense" (plain global attention over every token), or "frame"
+        (attention within each frame only, as VGGT's frame blocks do, with this layer's weights).
     ratio: r >= 1; each frame's h x w patch grid becomes (max(1, h//r), max(1, w//r)) descriptors.
         ratio=1 is exactly dense attention (the anchor flags then add nothing).
-    keyframe_every: one k-means keyframe per this many frames: k = min(S // keyframe_every, S - 1).
+    resize: "bilinear" (the paper; align_corners=False, in float32), "nearest" (the tokens that
+        F.interpolate(mode="nearest") selects: the official release), "area" (average pooling).
+        Descriptor positions are always the nearest tokens' positions.
+    keyframe_every, min_keyframes: k = min(S // keyframe_every, S - 1) k-means keyframes, none
+        when S // keyframe_every < min_keyframes (1: the paper; 2: the official release).
+    keyframe_selector: None (k-means, `select_keyframes`) or callable(frame_features (B, S, C),
+        k) -> (B, k) long, distinct frames in 1..S-1 (checked).
     special_tokens: keep every frame's camera + register tokens in the key/value set.
     first_frame: keep frame 0's patch tokens at full resolution.
     keyframes: keep the keyframes' patch tokens at full resolution.
@@ -161,7 +377,18 @@ class DescriptorAttention(nn.Module):
         query frame then sees exactly what chunk-recursive inference (`DescriptorCache`) gives it:
         frame 0's patches, the units of frames 0, p, 2p, ... of every earlier chunk of c frames,
         and all units of its own chunk; no keyframes. c = p = 1 is the paper's causal stage.
+        A dense layer in this mode (and in streaming) keeps every earlier token (r = p = 1).
     """
+
+    OPTIONS = (
+        "mode", "ratio", "resize", "keyframe_every", "min_keyframes", "keyframe_selector",
+        "special_tokens", "first_frame", "keyframes", "chunk_size", "retain_every",
+    )
+    DEFAULTS = dict(
+        mode="descriptor", ratio=4, resize="bilinear", keyframe_every=200, min_keyframes=1, keyframe_selector=None,
+        special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5,
+    )
+    preset: str | None = None  # the patch_vggt preset these options came from (shown by extra_repr)
 
     def __init__(
         self,
@@ -176,8 +403,12 @@ class DescriptorAttention(nn.Module):
         fused_attn: bool = True,
         rope: nn.Module | None = None,
         *,
+        mode: str = "descriptor",
         ratio: int = 4,
+        resize: str = "bilinear",
         keyframe_every: int = 200,
+        min_keyframes: int = 1,
+        keyframe_selector=None,
         special_tokens: bool = True,
         first_frame: bool = True,
         keyframes: bool = True,
@@ -189,6 +420,11 @@ class DescriptorAttention(nn.Module):
         _check_int("num_heads", num_heads, 1)
         if dim % num_heads:
             raise ValueError(f"dim must be divisible by num_heads, got dim={dim}, num_heads={num_heads}")
+        opts = self.check_options(
+            mode=mode, ratio=ratio, resize=resize, keyframe_every=keyframe_every, min_keyframes=min_keyframes,
+            keyframe_selector=keyframe_selector, special_tokens=special_tokens, first_frame=first_frame,
+            keyframes=keyframes, chunk_size=chunk_size, retain_every=retain_every,
+        )
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
         self.scale = self.head_dim**-0.5
@@ -200,30 +436,24 @@ class DescriptorAttention(nn.Module):
         self.proj = nn.Linear(dim, dim, bias=proj_bias)
         self.proj_drop = nn.Dropout(proj_drop)
         self.rope = rope
-        self.configure(
-            ratio=ratio,
-            keyframe_every=keyframe_every,
-            special_tokens=special_tokens,
-            first_frame=first_frame,
-            keyframes=keyframes,
-            chunk_size=chunk_size,
-            retain_every=retain_every,
-        )
+        self.configure(**opts)
 
     # -- construction -------------------------------------------------------------------------
 
-    OPTIONS = ("ratio", "keyframe_every", "special_tokens", "first_frame", "keyframes", "chunk_size", "retain_every")
-
-    @staticmethod
-    def check_options(**options) -> dict:
+    @classmethod
+    def check_options(cls, **options) -> dict:
         """Validate descriptor options; returns them with defaults filled in. Raises before any change."""
-        unknown = sorted(set(options) - set(DescriptorAttention.OPTIONS))
+        unknown = sorted(set(options) - set(cls.OPTIONS))
         if unknown:
-            raise TypeError(f"unknown DescriptorAttention option(s) {unknown}; expected a subset of {list(DescriptorAttention.OPTIONS)}")
-        opts = dict(ratio=4, keyframe_every=200, special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5)
-        opts.update(options)
+            raise TypeError(f"unknown DescriptorAttention option(s) {unknown}; expected a subset of {list(cls.OPTIONS)}")
+        opts = {**cls.DEFAULTS, **options}
+        _check_choice("mode", opts["mode"], MODES)
         _check_int("ratio", opts["ratio"], 1)
+        _check_choice("resize", opts["resize"], RESIZE_MODES)
         _check_int("keyframe_every", opts["keyframe_every"], 1)
+        _check_int("min_keyframes", opts["min_keyframes"], 1)
+        if opts["keyframe_selector"] is not None and not callable(opts["keyframe_selector"]):
+            raise TypeError(f"keyframe_selector must be None or a callable (frame_features, k) -> (B, k), got {opts['keyframe_selector']!r}")
         if opts["chunk_size"] is not None:
             _check_int("chunk_size", opts["chunk_size"], 1)
         _check_int("retain_every", opts["retain_every"], 1)
@@ -238,7 +468,12 @@ class DescriptorAttention(nn.Module):
         opts = self.check_options(**{**current, **options})
         for name, value in opts.items():
             setattr(self, name, value)
+        self.preset = None  # changed by hand: no longer a preset's options (patch_vggt sets it again)
         return self
+
+    @property
+    def options(self) -> dict:
+        return {name: getattr(self, name) for name in self.OPTIONS}
 
     @classmethod
     def from_attention(cls, attn: nn.Module, **options) -> DescriptorAttention:
@@ -277,28 +512,42 @@ class DescriptorAttention(nn.Module):
         return self
 
     def extra_repr(self) -> str:
-        text = (
-            f"heads={self.num_heads}, head_dim={self.head_dim}, ratio={self.ratio}, "
-            f"keyframe_every={self.keyframe_every}, special_tokens={self.special_tokens}, "
-            f"first_frame={self.first_frame}, keyframes={self.keyframes}, fused_attn={self.fused_attn}"
-        )
-        if self.chunk_size is not None:
+        text = f"preset={self.preset!r}, " if self.preset is not None else ""
+        text += f"mode={self.mode!r}, heads={self.num_heads}, head_dim={self.head_dim}"
+        if self.mode == "descriptor":
+            text += (
+                f", ratio={self.ratio}, resize={self.resize!r}, keyframe_every={self.keyframe_every}, "
+                f"min_keyframes={self.min_keyframes}, special_tokens={self.special_tokens}, "
+                f"first_frame={self.first_frame}, keyframes={self.keyframes}"
+            )
+            if self.keyframe_selector is not None:
+                text += f", keyframe_selector={getattr(self.keyframe_selector, '__name__', repr(self.keyframe_selector))}"
+        if self.chunk_size is not None and self.mode != "frame":
             text += f", chunk_size={self.chunk_size}, retain_every={self.retain_every}"
-        return text
+        return text + f", fused_attn={self.fused_attn}"
 
     # -- the key/value set ----------------------------------------------------------------------
+
+    @property
+    def effective_ratio(self) -> int:
+        """r, or 1 for a dense layer (its key/value unit is the whole frame)."""
+        return 1 if self.mode == "dense" else self.ratio
 
     def descriptor_size(self, layout: FrameLayout) -> tuple[int, int]:
         """(h', w') = (max(1, h // r), max(1, w // r))."""
         return max(1, layout.height // self.ratio), max(1, layout.width // self.ratio)
 
-    def kv_length(self, layout: FrameLayout) -> int:
-        """Number of key/value tokens for one sequence with this layout (k from keyframe_every)."""
-        S, psi, hw = layout.frames, layout.patch_start_idx, layout.height * layout.width
-        if self.ratio == 1:
+    def kv_length(self, layout: FrameLayout, total_frames: int | None = None) -> int:
+        """Number of key/value tokens a query sees in one forward (chunk_size=None), for `layout`
+        (or `total_frames` frames when the sequence is split across processes)."""
+        S = layout.frames if total_frames is None else total_frames
+        psi, hw = layout.patch_start_idx, layout.height * layout.width
+        if self.mode == "frame":
+            return psi + hw
+        if self.effective_ratio == 1:
             return S * (psi + hw)
         hd, wd = self.descriptor_size(layout)
-        k = num_keyframes(S, self.keyframe_every) if self.keyframes else 0
+        k = num_keyframes(S, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
         return S * ((psi if self.special_tokens else 0) + hd * wd) + (int(self.first_frame) + k) * hw
 
     def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> tuple[Tensor, Tensor | None]:
@@ -311,64 +560,101 @@ class DescriptorAttention(nn.Module):
         S, h, w, psi = layout.frames, layout.height, layout.width, layout.patch_start_idx
         frames = x.reshape(B, S, psi + h * w, C)
         fpos = None if pos is None else pos.reshape(B, S, psi + h * w, 2)
-        if self.ratio == 1:
+        if self.effective_ratio == 1:
             return frames, fpos
         hd, wd = self.descriptor_size(layout)
-        grid = frames[:, :, psi:].reshape(B * S, h, w, C).permute(0, 3, 1, 2)  # (B*S, C, h, w)
-        work = torch.promote_types(x.dtype, torch.float32)  # bf16/fp16 -> float32; float64 stays
-        desc = F.interpolate(grid.to(work), size=(hd, wd), mode="bilinear", align_corners=False, antialias=False)
-        desc = desc.to(x.dtype).permute(0, 2, 3, 1).reshape(B, S, hd * wd, C)  # (B, S, h'*w', C)
+        nearest = self._nearest_tokens(layout, x.device)  # (h'*w',)
+        desc = self.descriptors(frames[:, :, psi:], layout, nearest)  # (B, S, h'*w', C)
         units = torch.cat([frames[:, :, :psi], desc], dim=2) if self.special_tokens else desc
         if fpos is None:
             return units, None
-        gpos = fpos[:, :, psi:].reshape(B * S, h, w, 2).permute(0, 3, 1, 2)  # (B*S, 2, h, w)
-        dpos = F.interpolate(gpos.float(), size=(hd, wd), mode="nearest").to(pos.dtype)
-        dpos = dpos.permute(0, 2, 3, 1).reshape(B, S, hd * wd, 2)
-        upos = torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos
-        return units, upos
+        dpos = fpos[:, :, psi:].index_select(2, nearest)  # positions: always the nearest tokens'
+        return units, (torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos)
 
-    @staticmethod
-    def anchor_tokens(x: Tensor, pos: Tensor | None, layout: FrameLayout, frames: Tensor) -> tuple[Tensor, Tensor | None]:
-        """Full-resolution patch tokens of the frames `frames` (B, a): (B, a*h*w, C), (B, a*h*w, 2)."""
-        B, _, C = x.shape
-        S, psi, hw = layout.frames, layout.patch_start_idx, layout.height * layout.width
-        a = frames.shape[1]
-        flat = (frames + S * torch.arange(B, device=x.device)[:, None]).reshape(-1)  # (B*a,)
-        tokens = x.reshape(B * S, psi + hw, C)[:, psi:].index_select(0, flat).reshape(B, a * hw, C)
-        if pos is None:
-            return tokens, None
-        return tokens, pos.reshape(B * S, psi + hw, 2)[:, psi:].index_select(0, flat).reshape(B, a * hw, 2)
+    def _nearest_tokens(self, layout: FrameLayout, device) -> Tensor:
+        """Indices (h'*w',) of the patch tokens that F.interpolate(mode="nearest") selects."""
+        h, w = layout.height, layout.width
+        grid = torch.arange(h * w, device=device, dtype=torch.float32).view(1, 1, h, w)  # exact below 2**24
+        return F.interpolate(grid, size=self.descriptor_size(layout), mode="nearest").view(-1).long()
 
-    def kv_tokens(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, keyframes: Tensor | None):
-        """The whole-sequence key/value tokens, before projection, and their positions.
+    def descriptors(self, patches: Tensor, layout: FrameLayout, nearest: Tensor) -> Tensor:
+        """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C).
 
-        x: (B, S*P, C), pos: (B, S*P, 2) integer or None, keyframes: (B, k) long or None (then
-        chosen from x). Returns (B, L, C) and (B, L, 2) or None.
-        Order: every frame's unit [special tokens, descriptors], then frame 0's patches, then the
-        keyframes' patches.
+        bilinear (align_corners=False) and area (average pooling) are computed in float32 for
+        bf16/fp16 inputs (float64 stays float64) and cast back; nearest selects tokens."""
+        if self.resize == "nearest":
+            return patches.index_select(2, nearest)
+        B, S, _, C = patches.shape
+        hd, wd = self.descriptor_size(layout)
+        grid = patches.reshape(B * S, layout.height, layout.width, C).permute(0, 3, 1, 2)  # (B*S, C, h, w)
+        grid = grid.to(torch.promote_types(patches.dtype, torch.float32))
+        if self.resize == "bilinear":
+            desc = F.interpolate(grid, size=(hd, wd), mode="bilinear", align_corners=False, antialias=False)
+        else:
+            desc = F.adaptive_avg_pool2d(grid, (hd, wd))
+        return desc.to(patches.dtype).permute(0, 2, 3, 1).reshape(B, S, hd * wd, C)
+
+    def anchor_tokens(
+        self, x: Tensor, pos: Tensor | None, layout: FrameLayout, frames: Tensor, shard: SequenceShard | None = None
+    ) -> tuple[Tensor, Tensor | None]:
+        """Full-resolution patch tokens of the frames `frames` (B, a): (B, a*h*w, C), (B, a*h*w, 2).
+
+        Indexed within each batch item, so a bad index fails instead of reading another item's
+        frames. With a shard, `frames` are sequence indices and each comes from the rank holding it.
         """
         B, _, C = x.shape
-        S, psi = layout.frames, layout.patch_start_idx
-        units, upos = self.frame_units(x, pos, layout)
-        kv, kv_pos = units.reshape(B, -1, C), None if upos is None else upos.reshape(B, -1, 2)
-        if self.ratio == 1:
-            return kv, kv_pos
-        anchors = []  # (B, a) frame indices kept at full resolution
+        n, psi, hw = layout.frames, layout.patch_start_idx, layout.height * layout.width
+        a = frames.shape[1]
+        index, mine = frames, None
+        if shard is not None:  # the owner's local index; a bad value stays out of range everywhere
+            local = frames - shard.offset
+            mine = (local >= 0) & (local < n)
+            valid = (frames >= 0) & (frames < shard.total)
+            index = torch.where(mine, local, torch.where(valid, torch.zeros_like(frames), frames))
+
+        def take(t: Tensor) -> Tensor:  # (B, n*P, c) -> (B, a*h*w, c)
+            patches = t.reshape(B, n, psi + hw, t.shape[-1])[:, :, psi:]
+            out = patches.gather(1, index[:, :, None, None].expand(B, a, hw, t.shape[-1]))
+            return (out if mine is None else _from_owner(out, mine, shard)).reshape(B, a * hw, t.shape[-1])
+
+        return take(x), (None if pos is None else take(pos))
+
+    def anchor_frames(self, x: Tensor, layout: FrameLayout, keyframes: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
+        """(B, a) sequence indices of the full-resolution anchors: frame 0, then the keyframes."""
+        if self.effective_ratio == 1:
+            return None
+        B, _, C = x.shape
+        anchors = []
         if self.first_frame:
             anchors.append(torch.zeros(B, 1, dtype=torch.long, device=x.device))
         if self.keyframes:
             if keyframes is None:
-                k = num_keyframes(S, self.keyframe_every)
-                if k > 0:
-                    keyframes = select_keyframes(x.reshape(B, S, -1, C)[:, :, psi:].mean(dim=2), k)
+                means = x.reshape(B, layout.frames, -1, C)[:, :, layout.patch_start_idx:].mean(dim=2).detach()
+                k = num_keyframes(layout.frames if shard is None else shard.total, self.keyframe_every, self.min_keyframes)
+                keyframes = choose_keyframes(gather_frames(means, shard), k, self.keyframe_selector)
             if keyframes is not None and keyframes.shape[1] > 0:
                 anchors.append(keyframes.to(device=x.device, dtype=torch.long))
-        if not anchors:
+        return torch.cat(anchors, dim=1) if anchors else None
+
+    def kv_tokens(
+        self, x: Tensor, pos: Tensor | None, layout: FrameLayout, keyframes: Tensor | None, shard: SequenceShard | None = None
+    ):
+        """The whole-sequence key/value tokens, before projection, and their positions.
+
+        x: (B, n*P, C) (n = S, or this process's frames with a shard), pos: (B, n*P, 2) integer or
+        None, keyframes: (B, k) long or None (then chosen from x). Returns (B, L, C) and (B, L, 2)
+        or None. Order: every frame's unit [special tokens, descriptors] (gathered from every rank
+        with a shard), then frame 0's patches, then the keyframes' patches.
+        """
+        B, _, C = x.shape
+        units, upos = self.frame_units(x, pos, layout)
+        units, upos = gather_frames(units, shard), (None if upos is None else gather_frames(upos, shard))
+        kv, kv_pos = units.reshape(B, -1, C), None if upos is None else upos.reshape(B, -1, 2)
+        anchors = self.anchor_frames(x, layout, keyframes, shard)
+        if anchors is None:
             return kv, kv_pos
-        tokens, tpos = self.anchor_tokens(x, pos, layout, torch.cat(anchors, dim=1))
-        kv = torch.cat([kv, tokens], dim=1)
-        kv_pos = None if pos is None else torch.cat([kv_pos, tpos], dim=1)
-        return kv, kv_pos
+        tokens, tpos = self.anchor_tokens(x, pos, layout, anchors, shard)
+        return torch.cat([kv, tokens], dim=1), (None if pos is None else torch.cat([kv_pos, tpos], dim=1))
 
     # -- projections and attention ----------------------------------------------------------------
 
@@ -396,6 +682,28 @@ class DescriptorAttention(nn.Module):
         attn = (q * self.scale) @ k.transpose(-2, -1)  # (B, heads, N, L)
         return self.attn_drop(attn.softmax(dim=-1)) @ v
 
+    def output(self, out: Tensor) -> Tensor:
+        """(B, heads, N, D) -> proj -> (B, N, C)."""
+        B, _, N, _ = out.shape
+        return self.proj_drop(self.proj(out.transpose(1, 2).reshape(B, N, -1)))
+
+    def full_attention(self, x: Tensor, pos: Tensor | None) -> Tensor:
+        """Plain self-attention over x (B, N, C), computed as VGGT's Attention computes it."""
+        B, N, C = x.shape
+        qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)  # (B, heads, N, D)
+        q, k = self.q_norm(q), self.k_norm(k)
+        if self.rope is not None:
+            q, k = self.rope(q, pos), self.rope(k, pos)
+        return self.output(self.attend(q, k, v))
+
+    def frame_attention(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> Tensor:
+        """Each frame's tokens attend to their own frame only: (B, S*P, C) viewed as (B*S, P, C)."""
+        B, N, C = x.shape
+        S, P = layout.frames, layout.tokens_per_frame
+        fpos = None if pos is None else pos.reshape(B * S, P, 2)
+        return self.full_attention(x.reshape(B * S, P, C), fpos).reshape(B, N, C)
+
     # -- forward -----------------------------------------------------------------------------
 
     def forward(
@@ -406,46 +714,49 @@ class DescriptorAttention(nn.Module):
         layout: FrameLayout | None = None,
         keyframes: Tensor | None = None,
         cache: DescriptorCache | None = None,
+        shard: SequenceShard | None = None,
     ) -> Tensor:
         """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer
         (y, x) or None; layout: the FrameLayout of x; keyframes: (B, k) frame indices, or None to
         choose them from x (per-frame mean of patch tokens); cache: a DescriptorCache to run x as
-        the next chunk of chunk-recursive inference (it is updated). Returns (B, S*P, C)."""
-        self._check_inputs(x, pos, layout, keyframes, cache)
-        B, N, C = x.shape
-        q = self.project_q(x, pos)  # (B, H, N, D)
+        the next chunk of chunk-recursive inference (it is updated); shard: x holds this process's
+        frames of a sequence split across a process group. Returns (B, S*P, C)."""
+        self._check_inputs(x, pos, layout, keyframes, cache, shard)
+        if self.mode == "frame":  # local: no memory, no communication
+            return self.frame_attention(x, pos, layout)
         if cache is not None:
-            out = self._attend_streaming(q, x, pos, layout, cache)
-        elif self.chunk_size is not None:
-            out = self._attend_chunked(q, x, pos, layout)
-        else:
-            out = self.attend(q, *self.project_kv(*self.kv_tokens(x, pos, layout, keyframes)))
-        out = out.transpose(1, 2).reshape(B, N, C)  # (B, N, C)
-        return self.proj_drop(self.proj(out))
+            return self.output(self._attend_streaming(self.project_q(x, pos), x, pos, layout, cache))
+        if self.chunk_size is not None:
+            return self.output(self._attend_chunked(self.project_q(x, pos), x, pos, layout, shard))
+        if self.mode == "dense" and shard is None:
+            return self.full_attention(x, pos)
+        q = self.project_q(x, pos)  # (B, H, N, D)
+        return self.output(self.attend(q, *self.project_kv(*self.kv_tokens(x, pos, layout, keyframes, shard))))
 
-    def _frame0(self, x: Tensor, pos: Tensor | None, layout: FrameLayout):
-        frame0 = torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device)
-        return self.anchor_tokens(x, pos, layout, frame0)
-
-    def _attend_chunked(self, q: Tensor, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> Tensor:
+    def _attend_chunked(self, q: Tensor, x: Tensor, pos: Tensor | None, layout: FrameLayout, shard: SequenceShard | None) -> Tensor:
         """Streaming-equivalent training: one attention call per chunk of c frames over
         [frame 0's patches, retained units of earlier chunks, this chunk's units]."""
-        S, P = layout.frames, layout.tokens_per_frame
-        c, p = self.chunk_size, self.retain_every
-        units, upos = self.frame_units(x, pos, layout)  # (B, S, U, C)
+        n, P = layout.frames, layout.tokens_per_frame
+        first, S = (0, n) if shard is None else (shard.offset, shard.total)  # this process's frames
+        c, p = self.chunk_size, (1 if self.mode == "dense" else self.retain_every)
+        units, upos = self.frame_units(x, pos, layout)  # (B, n, U, C)
+        units, upos = gather_frames(units, shard), (None if upos is None else gather_frames(upos, shard))
         B, _, U, C = units.shape
         k, v = self.project_kv(units.reshape(B, S * U, C), None if upos is None else upos.reshape(B, S * U, 2))
         k, v = k.unflatten(2, (S, U)), v.unflatten(2, (S, U))  # (B, H, S, U, D)
         keys, values = [], []  # the memory: anchor first, then retained units in frame order
-        if self.first_frame and self.ratio > 1:
-            ka, va = self.project_kv(*self._frame0(x, pos, layout))
+        if self.first_frame and self.effective_ratio > 1:
+            frame0 = torch.zeros(B, 1, dtype=torch.long, device=x.device)
+            ka, va = self.project_kv(*self.anchor_tokens(x, pos, layout, frame0, shard))
             keys.append(ka), values.append(va)
         outs = []
         for start in range(0, S, c):
             stop = min(start + c, S)
-            kt = torch.cat([*keys, k[:, :, start:stop].flatten(2, 3)], dim=2)
-            vt = torch.cat([*values, v[:, :, start:stop].flatten(2, 3)], dim=2)
-            outs.append(self.attend(q[:, :, start * P:stop * P], kt, vt))
+            lo, hi = max(start, first), min(stop, first + n)  # this process's query frames in the chunk
+            if lo < hi:
+                kt = torch.cat([*keys, k[:, :, start:stop].flatten(2, 3)], dim=2)
+                vt = torch.cat([*values, v[:, :, start:stop].flatten(2, 3)], dim=2)
+                outs.append(self.attend(q[:, :, (lo - first) * P:(hi - first) * P], kt, vt))
             keys.append(k[:, :, start:stop:p].flatten(2, 3))
             values.append(v[:, :, start:stop:p].flatten(2, 3))
         return torch.cat(outs, dim=2)
@@ -460,8 +771,8 @@ class DescriptorAttention(nn.Module):
         U = units.shape[2]
         flat = lambda t, last: None if t is None else t.reshape(B, -1, last)  # noqa: E731
         new = []  # what joins the memory before this chunk's units: frame 0's patches
-        if cache.frames == 0 and self.first_frame and self.ratio > 1:
-            new.append(self._frame0(x, pos, layout))
+        if cache.frames == 0 and self.first_frame and self.effective_ratio > 1:
+            new.append(self.anchor_tokens(x, pos, layout, torch.zeros(B, 1, dtype=torch.long, device=x.device)))
         cur = (flat(units, C), flat(upos, 2))
         if cache.store == "kv":
             projected = [self.project_kv(*t) for t in (*new, cur)]
@@ -484,10 +795,9 @@ class DescriptorAttention(nn.Module):
 
     # -- input validation ---------------------------------------------------------------------------
 
-    def _check_inputs(self, x, pos, layout, keyframes, cache) -> None:
+    def _check_inputs(self, x, pos, layout, keyframes, cache, shard) -> None:
         if not isinstance(x, Tensor) or x.dim() != 3:
-            got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
-            raise ValueError(f"x must be a (B, S*P, C) tensor, got {got}")
+            raise ValueError(f"x must be a (B, S*P, C) tensor, got {_shape(x)}")
         B, N, C = x.shape
         if C != self.qkv.in_features:
             raise ValueError(f"x must have C={self.qkv.in_features} channels, got {C}")
@@ -508,25 +818,24 @@ class DescriptorAttention(nn.Module):
                 raise ValueError("pos must be given (B, S*P, 2) integer positions when rope is set, got None")
         else:
             if not isinstance(pos, Tensor) or tuple(pos.shape) != (B, N, 2):
-                got = tuple(pos.shape) if isinstance(pos, Tensor) else type(pos).__name__
-                raise ValueError(f"pos must have shape (B, S*P, 2) = {(B, N, 2)}, got {got}")
-            if pos.is_floating_point() or pos.is_complex() or pos.dtype == torch.bool:
+                raise ValueError(f"pos must have shape (B, S*P, 2) = {(B, N, 2)}, got {_shape(pos)}")
+            if pos.dtype.is_floating_point or pos.dtype.is_complex or pos.dtype == torch.bool:
                 raise ValueError(f"pos must have an integer dtype (positions index the RoPE table), got {pos.dtype}")
+        if shard is not None:
+            if not isinstance(shard, SequenceShard):
+                raise TypeError(f"shard must be a SequenceShard, got {type(shard).__name__}")
+            if shard.frames != layout.frames:
+                raise ValueError(f"shard holds {shard.frames} frames on this rank but layout has {layout.frames}")
         if cache is not None:
             if not isinstance(cache, DescriptorCache):
                 raise TypeError(f"cache must be a DescriptorCache, got {type(cache).__name__}")
+            if self.mode == "frame":
+                raise ValueError("a frame-local layer (mode='frame') keeps no streaming memory: pass cache=None")
+            if shard is not None:
+                raise ValueError("streaming (cache=) and sequence parallelism (shard=) do not combine")
             cache.check(B, layout)
         if keyframes is not None:
-            if not isinstance(keyframes, Tensor) or keyframes.dim() != 2 or keyframes.shape[0] != B:
-                got = tuple(keyframes.shape) if isinstance(keyframes, Tensor) else type(keyframes).__name__
-                raise ValueError(f"keyframes must be a (B, k) = ({B}, k) long tensor, got {got}")
-            if keyframes.dtype not in (torch.long, torch.int32):
-                raise ValueError(f"keyframes must be an integer (long) tensor, got {keyframes.dtype}")
-            if keyframes.device.type == "cpu" and keyframes.numel() and not torch.compiler.is_compiling():
-                # value check only where it costs no device sync; elsewhere index_select asserts
-                lo, hi = int(keyframes.min()), int(keyframes.max())
-                if lo < 0 or hi >= layout.frames:
-                    raise ValueError(f"keyframes must lie in [0, S) = [0, {layout.frames}), got values in [{lo}, {hi}]")
+            _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total)
 
 
 class DescriptorCache:
@@ -547,8 +856,7 @@ class DescriptorCache:
 
     def __init__(self, retain_every: int = 5, store: str = "tokens") -> None:
         _check_int("retain_every", retain_every, 1)
-        if store not in self.STORES:
-            raise ValueError(f"store must be one of {self.STORES}, got {store!r}")
+        _check_choice("store", store, self.STORES)
         self.retain_every = retain_every
         self.store = store
         self.frames = 0  # frames seen so far

@@ -1,49 +1,166 @@
 """Patch an existing VGGT model so that its global blocks use descriptor attention.
 
-    from patch_vggt import patch_vggt, unpatch_vggt
-    model = patch_vggt(VGGT.from_pretrained("facebook/VGGT-1B"))   # ratio=4, keyframe every 200
+    from patch_vggt import patch_vggt, unpatch_vggt, stream_vggt, load_checkpoint
+    model = patch_vggt(VGGT.from_pretrained("facebook/VGGT-1B"))   # the paper: r=4, bilinear, every layer
+    model = patch_vggt(model, preset="release")                    # the official flashvggt.pt semantics
     predictions = model(images)                                    # same outputs, keys, parameters
     model = unpatch_vggt(model)                                    # back to dense, bit for bit
     out = stream_vggt(model, images, chunk_size=10, retain_every=5)  # chunk-recursive streaming
 
 Only the model you pass is changed: each `aggregator.global_blocks[i].attn` is replaced by a
 `DescriptorAttention` that shares the original's submodules (the same Parameter objects), so
-state-dict keys, order and tensors stay as they were. VGGT's code is not edited; forward hooks tell
-the attention the frame layout (S from the images, h = H // patch_size, w = W // patch_size,
-patch_start_idx from the aggregator) and the keyframes, chosen once per forward by k-means over the
-per-frame mean of the encoder's patch tokens and shared by every global layer.
+state-dict keys, order and tensors stay as they were. VGGT's code is not edited; hooks installed
+once, at patch time, tell each attention the frame layout (S from the images, h = H // patch_size,
+w = W // patch_size, patch_start_idx from the aggregator) and the keyframes, chosen once per
+forward by k-means over the per-frame mean of the encoder's patch tokens.
 
-Per-forward state is bound to the global blocks' input tensors, so checkpoint recomputation in
-the backward pass (training mode) sees exactly the layout and keyframes of its own forward.
+Per-call state lives in the call, never on the model: each aggregator forward opens its own
+context (a `contextvars` value: every thread, and every call nested inside another, has its own),
+and the context is bound to the global blocks' input tensors, so checkpoint recomputation in the
+backward pass (any thread) finds the layout and keyframes of its own forward. `stream_vggt` runs
+on a private, patched shallow view of the aggregator that shares every parameter and leaves the
+model itself untouched. With `process_group`, each process holds a contiguous slice of the frames
+and the key/value units are all-gathered across the group (sequence parallelism).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import contextvars
+import copy
+import functools
+import os
+from collections.abc import Mapping
 
 import torch
 from torch import Tensor, nn
 
-from flash_descriptor_attn import DescriptorAttention, DescriptorCache, FrameLayout, _check_int, num_keyframes, select_keyframes
+try:  # inside a package: the sibling module; at a project's top level: the top-level module
+    from .flash_descriptor_attn import (
+        DescriptorAttention, DescriptorCache, FrameLayout, SequenceShard, _check_int, choose_keyframes,
+        gather_frames, num_keyframes,
+    )
+except ImportError:
+    from flash_descriptor_attn import (  # type: ignore[no-redef]
+        DescriptorAttention, DescriptorCache, FrameLayout, SequenceShard, _check_int, choose_keyframes,
+        gather_frames, num_keyframes,
+    )
 
-__all__ = ["patch_vggt", "unpatch_vggt", "stream_vggt", "StreamOutput", "is_patched", "get_aggregator"]
+__all__ = [
+    "PRESETS",
+    "patch_vggt",
+    "unpatch_vggt",
+    "stream_vggt",
+    "load_checkpoint",
+    "resolve_options",
+    "StreamOutput",
+    "is_patched",
+    "get_aggregator",
+]
 
-_STATE = "_flash_descriptor_state"  # attribute on the aggregator (plain object: not in the state dict)
-_CTX = "_flash_descriptor_ctx"  # attribute on each global block's input tensor
+# -- presets ---------------------------------------------------------------------------------------
+
+_RELEASE_LAYERS = tuple(range(9, 20))  # global blocks 9..19 (0-based) of VGGT's 24
+
+PRESETS = {
+    # the paper (and the first official commit): every global layer, bilinear, r = 4
+    "paper": dict(ratio=4, resize="bilinear", layers=None, other_layers="dense", keyframe_every=200, min_keyframes=1,
+                  special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5),
+    # the official release, flashvggt.pt: r = 3, nearest, blocks 9..19, the other 13 frame-local,
+    # no keyframes below 400 frames (S // 200 clusters, none when that is <= 1)
+    "release": dict(ratio=3, resize="nearest", layers=_RELEASE_LAYERS, other_layers="frame", keyframe_every=200,
+                    min_keyframes=2, special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5),
+    # the official release, flashvggt_stream.pt: the same, with a memory in blocks 9..19 that
+    # keeps every frame; chunks of 10 as in its demo; no keyframes
+    "release-stream": dict(ratio=3, resize="nearest", layers=_RELEASE_LAYERS, other_layers="frame", keyframe_every=200,
+                           min_keyframes=2, special_tokens=True, first_frame=True, keyframes=False, chunk_size=10,
+                           retain_every=1),
+}
+_PRESET_DEPTH = {"release": 24, "release-stream": 24}  # the depth a preset's `layers` are for
+
+_MODEL_OPTIONS = tuple(o for o in DescriptorAttention.OPTIONS if o != "mode") + ("layers", "other_layers")
+_OTHER_LAYERS = ("dense", "frame")
+
+
+def _check_layers(layers, depth: int):
+    if layers is None:
+        return None
+    if isinstance(layers, (str, bytes)) or not hasattr(layers, "__iter__"):
+        raise TypeError(f"layers must be None or an iterable of global-block indices, got {layers!r}")
+    out = []
+    for i in layers:
+        if isinstance(i, bool) or not isinstance(i, int):
+            raise TypeError(f"layers must hold ints (global-block indices), got {i!r}")
+        if not 0 <= i < depth:
+            raise ValueError(f"layers must lie in [0, {depth}) for a model with {depth} global blocks, got {i}")
+        out.append(i)
+    if len(set(out)) != len(out):
+        raise ValueError(f"layers must be distinct, got {sorted(out)}")
+    return tuple(sorted(out))
+
+
+def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict, list[str]]:
+    """A preset's options overridden by explicit ones, validated for a model with `depth` global
+    blocks; returns (options, the mode of each global block). Raises before anything changes."""
+    name = "paper" if preset is None else preset
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
+    unknown = sorted(set(options) - set(_MODEL_OPTIONS))
+    if unknown:
+        raise TypeError(f"unknown option(s) {unknown}; expected a subset of {list(_MODEL_OPTIONS)}")
+    defaults = {k: v for k, v in DescriptorAttention.DEFAULTS.items() if k != "mode"}
+    opts = {**defaults, "layers": None, "other_layers": "dense", **PRESETS[name], **options}
+    if "layers" not in options and name in _PRESET_DEPTH and depth != _PRESET_DEPTH[name]:
+        raise ValueError(
+            f"preset {name!r} selects global blocks {list(PRESETS[name]['layers'])} of a {_PRESET_DEPTH[name]}-layer VGGT, "
+            f"but this model has {depth} global blocks; pass layers=... to choose its descriptor layers"
+        )
+    opts["layers"] = _check_layers(opts["layers"], depth)
+    if opts["other_layers"] not in _OTHER_LAYERS:
+        raise ValueError(f"other_layers must be one of {_OTHER_LAYERS}, got {opts['other_layers']!r}")
+    opts.update(DescriptorAttention.check_options(**_module_options(opts)))
+    opts.pop("mode")
+    layers = opts["layers"]
+    modes = ["descriptor" if layers is None or i in layers else opts["other_layers"] for i in range(depth)]
+    return opts, modes
+
+
+def _module_options(opts: dict) -> dict:
+    return {k: v for k, v in opts.items() if k in DescriptorAttention.OPTIONS}
+
+
+# -- finding the model -------------------------------------------------------------------------------
+
+
+def _unwrap(model: nn.Module) -> nn.Module:
+    """The VGGT (or Aggregator) inside DataParallel / DistributedDataParallel / any `.module` wrapper."""
+    if not isinstance(model, nn.Module):
+        raise TypeError(f"expected a VGGT model or its Aggregator (an nn.Module), got {type(model).__name__}")
+    if hasattr(model, "_orig_mod"):
+        raise TypeError(
+            f"got a torch.compile'd module ({type(model).__name__}); patch the model before compiling it: "
+            "patch_vggt(model); model = torch.compile(model)  (its uncompiled model is ._orig_mod)"
+        )
+    inner = model
+    while not hasattr(inner, "aggregator") and not hasattr(inner, "global_blocks") and isinstance(getattr(inner, "module", None), nn.Module):
+        inner = inner.module  # DataParallel, DistributedDataParallel and the like
+    return inner
 
 
 def get_aggregator(model: nn.Module) -> nn.Module:
-    """The VGGT aggregator: `model.aggregator`, or `model` itself if it has `global_blocks`."""
-    if not isinstance(model, nn.Module):
-        raise TypeError(f"expected a VGGT model or its Aggregator (an nn.Module), got {type(model).__name__}")
-    agg = getattr(model, "aggregator", None)
+    """The VGGT aggregator: `model.aggregator`, or `model` itself if it has `global_blocks`
+    (wrappers with `.module`, such as DistributedDataParallel, are looked through)."""
+    inner = _unwrap(model)
+    agg = getattr(inner, "aggregator", None)
     if isinstance(agg, nn.Module):
         return agg
-    if hasattr(model, "global_blocks"):
-        return model
+    if hasattr(inner, "global_blocks"):
+        return inner
     raise ValueError(
         f"expected a VGGT model (with .aggregator) or an Aggregator (with .global_blocks), got {type(model).__name__} with neither"
     )
+
+
+_STATE = "_flash_descriptor_state"  # attribute on the aggregator (plain object: not in the state dict)
 
 
 def is_patched(model: nn.Module) -> bool:
@@ -62,109 +179,6 @@ def _patch_size(agg: nn.Module) -> int:
     return p
 
 
-@dataclass
-class _Context:
-    """What one aggregator forward tells its global attentions."""
-
-    layout: FrameLayout
-    keyframes: Tensor | None = None
-
-
-class _PatchState:
-    """Hooks and bookkeeping of one patched aggregator. Hooks are bound methods of this object, so
-    a deep copy of the model copies a consistent state along with it."""
-
-    def __init__(self, agg: nn.Module, originals: list[nn.Module], options: dict):
-        self.aggregator = agg
-        self.originals = originals  # the Attention modules to put back
-        self.options = options
-        self.patch_size = _patch_size(agg)
-        self.current: _Context | None = None  # set during an aggregator forward
-        self.active: _Context | None = None  # the context of the global block being run
-        self.caches: list[DescriptorCache] | None = None  # per global layer, while streaming
-        self.layer = 0  # index of the global block being run
-        self.handles = []
-
-    # -- hooks ------------------------------------------------------------------------------
-
-    def install(self) -> None:
-        agg = self.aggregator
-        self.handles.append(agg.register_forward_pre_hook(self.on_aggregator, with_kwargs=True))
-        self.handles.append(agg.register_forward_hook(self.on_aggregator_done, always_call=True))
-        self.handles.append(agg.patch_embed.register_forward_hook(self.on_patch_embed))
-        for block in agg.global_blocks:
-            self.handles.append(block.register_forward_pre_hook(self.on_global_block, with_kwargs=True))
-            self.handles.append(block.attn.register_forward_pre_hook(self.on_attention, with_kwargs=True))
-
-    def remove(self) -> None:
-        for handle in self.handles:
-            handle.remove()
-        self.handles.clear()
-
-    def on_aggregator(self, agg, args, kwargs):
-        images = args[0] if args else kwargs.get("images")
-        if not isinstance(images, Tensor) or images.dim() != 5:
-            got = tuple(images.shape) if isinstance(images, Tensor) else type(images).__name__
-            raise ValueError(f"the aggregator expects images of shape (B, S, 3, H, W), got {got}")
-        B, S, _, H, W = images.shape
-        p = self.patch_size
-        if H % p or W % p:
-            raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={H}, W={W}")
-        layout = FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
-        self.current = _Context(layout)
-        self.active = None
-
-    def on_aggregator_done(self, agg, args, output):
-        self.current = None
-        self.active = None
-
-    def on_patch_embed(self, module, args, output):
-        ctx = self.current
-        opts = self.options
-        if ctx is None or opts["ratio"] == 1 or not opts["keyframes"] or opts["chunk_size"] is not None or self.caches is not None:
-            return
-        k = num_keyframes(ctx.layout.frames, opts["keyframe_every"])
-        if k == 0:
-            return
-        tokens = output["x_norm_patchtokens"] if isinstance(output, dict) else output
-        S = ctx.layout.frames
-        if not isinstance(tokens, Tensor) or tokens.dim() != 3 or tokens.shape[0] % S:
-            got = tuple(tokens.shape) if isinstance(tokens, Tensor) else type(tokens).__name__
-            raise ValueError(f"expected patch_embed to give patch tokens (B*S, h*w, C) with S={S}, got {got}")
-        frame_means = tokens.detach().reshape(tokens.shape[0] // S, S, -1, tokens.shape[-1]).mean(dim=2)  # (B, S, C)
-        ctx.keyframes = select_keyframes(frame_means, k)  # (B, k), shared by all global layers
-
-    def on_global_block(self, block, args, kwargs):
-        tokens = args[0] if args else kwargs.get("x")
-        ctx = getattr(tokens, _CTX, None)  # set: this is a checkpoint recomputation
-        if ctx is None and self.current is not None and isinstance(tokens, Tensor):
-            ctx = self.current
-            setattr(tokens, _CTX, ctx)
-        self.active = ctx
-        if self.caches is not None:
-            self.layer = next(i for i, b in enumerate(self.aggregator.global_blocks) if b is block)
-
-    def on_attention(self, attn, args, kwargs):
-        ctx = self.active
-        if ctx is not None:
-            kwargs.setdefault("layout", ctx.layout)
-            kwargs.setdefault("keyframes", ctx.keyframes)
-            if self.caches is not None:
-                kwargs.setdefault("cache", self.caches[self.layer])
-        return args, kwargs
-
-    def other_frames_slot(self, block, args, kwargs):
-        """First block of a later chunk: its first frame gets the "other frames" camera/register
-        slot, as it would in one forward over the whole sequence (the aggregator gave it slot 0)."""
-        tokens = args[0] if args else kwargs["x"]
-        agg, layout = self.aggregator, self.current.layout
-        special = torch.cat([agg.camera_token[0, 1], agg.register_token[0, 1]], dim=0)  # (psi, C)
-        tokens = tokens.clone()  # (B*S, P, C) or (B, S*P, C)
-        view = tokens.view(-1, layout.frames, layout.tokens_per_frame, tokens.shape[-1])  # (B, S, P, C)
-        view[:, 0, : layout.patch_start_idx] = special.to(tokens.dtype)
-        return ((tokens, *args[1:]), kwargs) if args else (args, {**kwargs, "x": tokens})
-
-
 def _targets(agg: nn.Module) -> list[nn.Module]:
     blocks = getattr(agg, "global_blocks", None)
     if not isinstance(blocks, (nn.ModuleList, list, tuple)) or len(blocks) == 0:
@@ -175,30 +189,325 @@ def _targets(agg: nn.Module) -> list[nn.Module]:
     return list(blocks)
 
 
-def patch_vggt(model: nn.Module, *, ratio: int = 4, keyframe_every: int = 200, **options) -> nn.Module:
-    """Use descriptor attention in every global block of `model` (a VGGT or its Aggregator).
+def _first_block(agg: nn.Module) -> nn.Module:
+    """The block that first sees the tokens (frame_blocks[0] in VGGT's ["frame", "global"] order)."""
+    first_kind = agg.aa_order[0] if getattr(agg, "aa_order", None) else "frame"
+    blocks = getattr(agg, "frame_blocks" if first_kind == "frame" else "global_blocks", None)
+    return blocks[0] if isinstance(blocks, (nn.ModuleList, list, tuple)) and len(blocks) else agg.global_blocks[0]
 
-    ratio: descriptor compression r (each frame's h x w grid -> max(1, h//r) x max(1, w//r)).
-    keyframe_every: one k-means keyframe per this many frames (k = min(S // keyframe_every, S - 1)).
-    options: special_tokens, first_frame, keyframes (bools, default True) -- see DescriptorAttention;
-        chunk_size=c, retain_every=p (default None, 5): the streaming-equivalent training mode, in
-        which every query frame sees exactly the keys/values that `stream_vggt` with the same c
-        and p gives it (no keyframes). chunk_size=1, retain_every=1 is the paper's causal stage.
 
-    Returns `model`, changed in place. Patching a patched model reconfigures it. Everything is
-    validated before anything changes.
+def _check_group(group):
+    if group is None:
+        return None
+    import torch.distributed as dist
+
+    if not dist.is_available() or not dist.is_initialized():
+        raise ValueError("process_group was given but torch.distributed is not initialised (call torch.distributed.init_process_group first)")
+    if not isinstance(group, dist.ProcessGroup):
+        raise TypeError(
+            f"process_group must be a torch.distributed.ProcessGroup (torch.distributed.group.WORLD or one from "
+            f"torch.distributed.new_group), got {type(group).__name__}"
+        )
+    return group
+
+
+# -- per-call state ------------------------------------------------------------------------------------
+
+_CALL = contextvars.ContextVar("flash_descriptor_call", default=None)  # the aggregator forward running here
+_BLOCK = contextvars.ContextVar("flash_descriptor_block", default=None)  # (call, layer) of the global block running here
+_STREAM = contextvars.ContextVar("flash_descriptor_stream", default=None)  # the stream whose chunk runs here
+_TAG = "_flash_descriptor_call"  # attribute on a call's tensors: the call they belong to
+
+
+class _Call:
+    """What one aggregator forward tells its global attentions. Reachable only from the call's own
+    context variable and its own tensors, so threads and nested calls never share one."""
+
+    def __init__(self, state, layout: FrameLayout, shard: SequenceShard | None):
+        self.state = state
+        self.layout = layout
+        self.shard = shard
+        self.keyframes: Tensor | None = None
+        self.keyframes_done = False
+        self.caches: list | None = None  # per global layer, while streaming
+        self.special: Tensor | None = None  # slot-1 camera + register tokens for the first frame
+        self.tokens: tuple | None = None  # context-variable tokens while the forward runs
+
+
+class _Stream:
+    def __init__(self, state, caches: list, index: int):
+        self.state, self.caches, self.index, self.used = state, caches, index, False
+
+
+def _tag(t, call) -> None:
+    if isinstance(t, Tensor):
+        setattr(t, _TAG, call)
+
+
+def _replace(args: tuple, kwargs: dict, name: str, value, position: int = 0):
+    if len(args) > position:
+        return (*args[:position], value, *args[position + 1:]), kwargs
+    return args, {**kwargs, name: value}
+
+
+def _arg(args: tuple, kwargs: dict, name: str, position: int = 0):
+    return args[position] if len(args) > position else kwargs.get(name)
+
+
+class _PatchState:
+    """Configuration and hooks of one patched aggregator. Hooks are bound methods of this object
+    and read modules only from their arguments (so DataParallel replicas use their own weights);
+    a deep copy of the model copies a consistent state along with it. It holds no per-call state."""
+
+    def __init__(self, originals: list[nn.Module], options: dict, modes: list[str], preset: str | None, group=None):
+        self.originals = originals  # the Attention modules to put back
+        self.options = options
+        self.modes = modes
+        self.preset = preset
+        self.group = group
+        self.handles = []
+
+    @property
+    def wants_keyframes(self) -> bool:
+        o = self.options
+        return o["keyframes"] and o["ratio"] > 1 and o["chunk_size"] is None and "descriptor" in self.modes
+
+    # -- hooks ------------------------------------------------------------------------------
+
+    def install(self, agg: nn.Module, model: nn.Module | None) -> None:
+        add = self.handles.append
+        add(agg.register_forward_pre_hook(self.on_aggregator, with_kwargs=True))
+        add(agg.register_forward_hook(self.on_aggregator_done, with_kwargs=True, always_call=True))
+        add(agg.patch_embed.register_forward_hook(self.on_patch_embed))
+        for i, block in enumerate(agg.global_blocks):
+            add(block.register_forward_pre_hook(functools.partial(self.on_global_block, i), with_kwargs=True, prepend=True))
+            add(block.attn.register_forward_pre_hook(self.on_attention, with_kwargs=True))
+        add(_first_block(agg).register_forward_pre_hook(self.other_frames_slot, with_kwargs=True, prepend=True))
+        if self.group is not None and model is not None and model is not agg:
+            add(model.register_forward_pre_hook(self.on_model, with_kwargs=True))
+            head = getattr(model, "camera_head", None)
+            if isinstance(head, nn.Module):
+                add(head.register_forward_pre_hook(self.on_camera_head, with_kwargs=True))
+                add(head.register_forward_hook(self.on_camera_head_done, with_kwargs=True))
+
+    def remove(self) -> None:
+        for handle in self.handles:
+            handle.remove()
+        self.handles.clear()
+
+    def hook_ids(self) -> set:
+        return {handle.id for handle in self.handles}
+
+    def on_aggregator(self, agg, args, kwargs):
+        images = _arg(args, kwargs, "images")
+        shard = self.exchange(images) if self.group is not None else None
+        layout = self.layout(agg, images, shard)
+        call = _Call(self, layout, shard)
+        stream = _STREAM.get()
+        if stream is not None and stream.state is self and not stream.used:
+            stream.used = True
+            call.caches = stream.caches
+        if (stream is not None and call.caches is not None and stream.index > 0) or (shard is not None and shard.offset > 0):
+            call.special = torch.cat([agg.camera_token[0, 1], agg.register_token[0, 1]], dim=0)  # (psi, C)
+        view = images.view(images.shape)  # a new tensor object that carries this call to the post-hook
+        _tag(view, call)
+        call.tokens = (_CALL.set(call), _BLOCK.set(None))
+        return _replace(args, kwargs, "images", view)
+
+    def on_aggregator_done(self, agg, args, kwargs, output):
+        call = getattr(_arg(args, kwargs, "images"), _TAG, None)
+        if call is None or call.state is not self or call.tokens is None:
+            return  # this call's pre-hook did not run (an earlier pre-hook raised)
+        _BLOCK.reset(call.tokens[1])
+        _CALL.reset(call.tokens[0])
+        call.tokens = None
+        if call.shard is not None and isinstance(output, tuple) and output and isinstance(output[0], (list, tuple)) and output[0]:
+            _tag(output[0][-1], call)  # for the camera head, which needs every frame
+
+    def layout(self, agg, images, shard) -> FrameLayout:
+        if not isinstance(images, Tensor) or images.dim() != 5:
+            raise ValueError(f"the aggregator expects images of shape (B, S, 3, H, W), got {_shape(images)}")
+        B, S, _, H, W = images.shape
+        if B == 0 or S == 0:
+            raise ValueError(f"images must hold at least one sequence and one frame, got shape {tuple(images.shape)}")
+        p = _patch_size(agg)
+        if H % p or W % p:
+            raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={H}, W={W}")
+        return FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
+
+    def exchange(self, images) -> SequenceShard:
+        """Every rank's (B, S, H, W), exchanged before anything else, so that inconsistent slices
+        raise the same error on every rank instead of hanging a collective."""
+        import torch.distributed as dist
+
+        group = self.group
+        world, rank = dist.get_world_size(group), dist.get_rank(group)
+        ok = isinstance(images, Tensor) and images.dim() == 5
+        if ok:
+            device = images.device
+        elif "nccl" in str(dist.get_backend(group)):
+            device = torch.device("cuda", torch.cuda.current_device())
+        else:
+            device = torch.device("cpu")
+        mine = [1, *images.shape[:2], *images.shape[3:]] if ok else [0, 0, 0, 0, 0]
+        table = torch.empty(world * 5, dtype=torch.long, device=device)
+        dist.all_gather_into_tensor(table, torch.tensor(mine, dtype=torch.long, device=device), group=group)
+        rows = table.view(world, 5).tolist()  # the one host sync: slice sizes are needed on the host
+        bad = [r for r, row in enumerate(rows) if not row[0]]
+        if bad:
+            raise ValueError(f"ranks {bad} of the sequence-parallel group passed no (B, S, 3, H, W) images tensor")
+        empty = [r for r, row in enumerate(rows) if row[2] == 0]
+        if empty:
+            raise ValueError(f"every rank of the sequence-parallel group needs at least one frame; ranks {empty} have none")
+        shapes = {tuple(row[i] for i in (1, 3, 4)) for row in rows}
+        if len(shapes) > 1:
+            raise ValueError(
+                "the ranks' slices must agree in batch size and resolution; got (B, H, W) per rank "
+                f"{[tuple(row[i] for i in (1, 3, 4)) for row in rows]}"
+            )
+        return SequenceShard(group, rank, tuple(row[2] for row in rows))
+
+    def on_patch_embed(self, module, args, output):
+        call = _CALL.get()
+        if call is None or call.state is not self or call.tokens is None or call.keyframes_done:
+            return
+        call.keyframes_done = True  # once per forward: later calls of the encoder are not the sequence's
+        if not self.wants_keyframes or call.caches is not None:
+            return
+        o, layout = self.options, call.layout
+        total = layout.frames if call.shard is None else call.shard.total
+        k = num_keyframes(total, o["keyframe_every"], o["min_keyframes"])
+        if k == 0:
+            return
+        tokens = output["x_norm_patchtokens"] if isinstance(output, dict) else output
+        n = layout.frames
+        if not isinstance(tokens, Tensor) or tokens.dim() != 3 or tokens.shape[0] % n:
+            raise ValueError(f"expected patch_embed to give patch tokens (B*S, h*w, C) with S={n}, got {_shape(tokens)}")
+        means = tokens.detach().reshape(tokens.shape[0] // n, n, -1, tokens.shape[-1]).mean(dim=2)  # (B, S, C)
+        keyframes = choose_keyframes(gather_frames(means, call.shard), k, o["keyframe_selector"])  # (B, k)
+        if call.shard is not None:  # one decision for the whole group, whatever the selector
+            import torch.distributed as dist
+
+            keyframes = keyframes.contiguous()
+            dist.broadcast(keyframes, src=dist.get_global_rank(call.shard.group, 0), group=call.shard.group)
+        call.keyframes = keyframes  # shared by all global layers
+
+    def call_for(self, tokens, pos):
+        """The call a block's input belongs to: the one bound to the tensor (checkpoint
+        recomputation, any thread), else the forward running in this context (and bind it)."""
+        for t in (tokens, pos):
+            call = getattr(t, _TAG, None) if isinstance(t, Tensor) else None
+            if call is not None and call.state is self:
+                return call
+        call = _CALL.get()
+        if call is None or call.state is not self or call.tokens is None:
+            return None
+        _tag(tokens, call)
+        _tag(pos, call)
+        return call
+
+    def on_global_block(self, index, block, args, kwargs):
+        call = self.call_for(_arg(args, kwargs, "x"), _arg(args, kwargs, "pos", 1))
+        _BLOCK.set(None if call is None else (call, index))
+
+    def on_attention(self, attn, args, kwargs):
+        active = _BLOCK.get()
+        if active is None or active[0].state is not self:
+            return None
+        call, index = active
+        kwargs.setdefault("layout", call.layout)
+        kwargs.setdefault("keyframes", call.keyframes)
+        if call.caches is not None and call.caches[index] is not None:
+            kwargs.setdefault("cache", call.caches[index])
+        if call.shard is not None:
+            kwargs.setdefault("shard", call.shard)
+        return args, kwargs
+
+    def other_frames_slot(self, block, args, kwargs):
+        """First block of a later chunk (streaming) or of rank > 0 (sequence parallelism): the
+        call's first frame gets the "other frames" camera/register slot, as in one forward over
+        the whole sequence (the aggregator gave it slot 0). Also in checkpoint recomputation."""
+        tokens = _arg(args, kwargs, "x")
+        call = self.call_for(tokens, _arg(args, kwargs, "pos", 1))
+        if call is None or call.special is None:
+            return None
+        layout = call.layout
+        fixed = tokens.clone()  # (B*S, P, C) or (B, S*P, C)
+        view = fixed.view(-1, layout.frames, layout.tokens_per_frame, fixed.shape[-1])  # (B, S, P, C)
+        view[:, 0, : layout.patch_start_idx] = call.special.to(fixed.dtype)
+        _tag(fixed, call)
+        return _replace(args, kwargs, "x", fixed)
+
+    # sequence parallelism: the heads
+
+    def on_model(self, model, args, kwargs):
+        if _arg(args, kwargs, "query_points", 1) is not None:
+            raise ValueError("the tracking head needs every frame: query_points is not supported under a process_group")
+
+    def on_camera_head(self, head, args, kwargs):
+        tokens_list = _arg(args, kwargs, "aggregated_tokens_list")
+        last = tokens_list[-1] if isinstance(tokens_list, (list, tuple)) and tokens_list else None
+        call = getattr(last, _TAG, None)
+        if call is None or call.state is not self or call.shard is None:
+            return None
+        every = gather_frames(last[:, :, :1], call.shard)  # (B, S, 1, 2C): every frame's camera token
+        _tag(every, call)
+        return _replace(args, kwargs, "aggregated_tokens_list", [*tokens_list[:-1], every])
+
+    def on_camera_head_done(self, head, args, kwargs, output):
+        tokens_list = _arg(args, kwargs, "aggregated_tokens_list")
+        call = getattr(tokens_list[-1], _TAG, None) if isinstance(tokens_list, (list, tuple)) and tokens_list else None
+        if call is None or call.state is not self or call.shard is None:
+            return None
+        first, n = call.shard.offset, call.shard.frames
+        own = lambda t: t[:, first:first + n] if isinstance(t, Tensor) else t  # noqa: E731  this rank's frames
+        return type(output)(own(t) for t in output) if isinstance(output, (list, tuple)) else own(output)
+
+
+def _shape(t) -> object:
+    return tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
+
+
+# -- patch / unpatch ---------------------------------------------------------------------------------
+
+
+def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=None, **options) -> nn.Module:
+    """Use descriptor attention in the global blocks of `model` (a VGGT or its Aggregator; also
+    through DataParallel / DistributedDataParallel).
+
+    preset: "paper" (default), "release" (the official flashvggt.pt) or "release-stream" (the
+        official flashvggt_stream.pt, here as the streaming-equivalent training mode); see PRESETS.
+        Explicit options override the preset's values.
+    options (DescriptorAttention's, and): ratio, resize ("bilinear" | "nearest" | "area"),
+        keyframe_every, min_keyframes, keyframe_selector, special_tokens, first_frame, keyframes,
+        chunk_size, retain_every (the streaming-equivalent training mode), layers (None = every
+        global block, or the indices that use descriptor attention) and other_layers ("dense":
+        plain global attention, or "frame": attention within each frame).
+    process_group: a torch.distributed group over which one sequence is split: each rank's
+        forward takes its contiguous slice of the frames (ranks in frame order, any sizes >= 1)
+        and returns its own frames' outputs, equal to the single-process forward's.
+
+    Returns `model`, changed in place. Patching a patched model reconfigures it (as if patched
+    fresh with these arguments). Everything is validated before anything changes.
     """
-    agg = get_aggregator(model)
-    opts = DescriptorAttention.check_options(ratio=ratio, keyframe_every=keyframe_every, **options)
+    inner = _unwrap(model)
+    agg = get_aggregator(inner)
     blocks = _targets(agg)
+    opts, modes = resolve_options(preset, options, len(blocks))
+    group = _check_group(process_group)
+    name = "paper" if preset is None else preset
     state = getattr(agg, _STATE, None)
     if state is not None:  # already patched: reconfigure, never stack
         for block in blocks:
             if not isinstance(block.attn, DescriptorAttention):
                 raise ValueError("the model is marked as patched but a global block's attention is not a DescriptorAttention")
-        for block in blocks:
-            block.attn.configure(**opts)
-        state.options = opts
+        state.remove()
+        for block, mode in zip(blocks, modes):
+            block.attn.configure(mode=mode, **_module_options(opts))
+            block.attn.preset = name
+        fresh = _PatchState(state.originals, opts, modes, name, group)
+        setattr(agg, _STATE, fresh)
+        fresh.install(agg, inner)
         return model
 
     if not isinstance(getattr(agg, "patch_embed", None), nn.Module):
@@ -209,14 +518,23 @@ def patch_vggt(model: nn.Module, *, ratio: int = 4, keyframe_every: int = 200, *
     for i, block in enumerate(blocks):
         if isinstance(block.attn, DescriptorAttention):
             raise ValueError(f"global_blocks[{i}].attn is already a DescriptorAttention but the model has no patch state")
-    wrappers = [DescriptorAttention.from_attention(block.attn, **opts) for block in blocks]  # validates all first
-
-    state = _PatchState(agg, [block.attn for block in blocks], opts)
+    if group is not None:
+        _check_slots(agg)
+    wrappers = [DescriptorAttention.from_attention(b.attn, mode=m, **_module_options(opts)) for b, m in zip(blocks, modes)]
+    state = _PatchState([block.attn for block in blocks], opts, modes, name, group)
     for block, wrapper in zip(blocks, wrappers):
+        wrapper.preset = name
         block.attn = wrapper
     setattr(agg, _STATE, state)
-    state.install()
+    state.install(agg, inner)
     return model
+
+
+def _check_slots(agg: nn.Module) -> None:
+    camera, register = getattr(agg, "camera_token", None), getattr(agg, "register_token", None)
+    if not (isinstance(camera, Tensor) and isinstance(register, Tensor) and camera.dim() == 4 == register.dim()
+            and camera.shape[1] == 2 == register.shape[1] and camera.shape[2] + register.shape[2] == agg.patch_start_idx):
+        raise ValueError("expected aggregator.camera_token (1, 2, 1, C) and register_token (1, 2, R, C) with 1 + R = patch_start_idx")
 
 
 def unpatch_vggt(model: nn.Module) -> nn.Module:
@@ -230,6 +548,59 @@ def unpatch_vggt(model: nn.Module) -> nn.Module:
         block.attn = original
     delattr(agg, _STATE)
     return model
+
+
+# -- loading the official checkpoints ------------------------------------------------------------------
+
+
+def load_checkpoint(model: nn.Module, checkpoint) -> list[str]:
+    """Load a checkpoint (a path or a state dict) into `model`, as the official FlashVGGT loader does.
+
+    Unwraps {"state_dict": ...} or {"model": ...}, then loads with strict=False. Raises ValueError,
+    before loading anything, on keys the model does not have or on shape mismatches (a
+    checkpoint that does not fit). Returns the names of the model's modules that kept their
+    previous weights (for the official checkpoints: the point head and, where the model has one,
+    the track head), and any single parameters left out. Files are read with weights_only=True.
+    """
+    inner = _unwrap(model)
+    if isinstance(checkpoint, (str, os.PathLike)):
+        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    elif isinstance(checkpoint, Mapping):
+        state = checkpoint
+    else:
+        raise TypeError(f"checkpoint must be a path or a state dict, got {type(checkpoint).__name__}")
+    for key in ("state_dict", "model"):
+        if isinstance(state, Mapping) and isinstance(state.get(key), Mapping):
+            state = state[key]
+            break
+    if not isinstance(state, Mapping) or not all(isinstance(v, Tensor) for v in state.values()):
+        raise ValueError("the checkpoint holds no state dict (a mapping of parameter names to tensors)")
+    expected = inner.state_dict()
+    unexpected = sorted(set(state) - set(expected))
+    if unexpected:
+        raise ValueError(f"the checkpoint does not fit this model: {len(unexpected)} unexpected key(s), e.g. {unexpected[:5]}")
+    wrong = [(k, tuple(v.shape), tuple(expected[k].shape)) for k, v in state.items() if v.shape != expected[k].shape]
+    if wrong:
+        raise ValueError(f"the checkpoint does not fit this model: shape mismatch (key, checkpoint, model) {wrong[:5]}")
+    inner.load_state_dict(state, strict=False)
+    missing = set(expected) - set(state)
+    return _kept(inner, "", sorted(expected), missing)
+
+
+def _kept(module: nn.Module, prefix: str, keys: list[str], missing: set) -> list[str]:
+    """The largest submodules all of whose state keys are missing, and any lone missing keys."""
+    out = []
+    for name, child in module.named_children():
+        sub = prefix + name + "."
+        mine = [k for k in keys if k.startswith(sub)]
+        if not mine or not any(k in missing for k in mine):
+            continue
+        if all(k in missing for k in mine):
+            out.append(prefix + name)
+        else:
+            out += _kept(child, sub, mine, missing)
+    out += [k for k in keys if k in missing and k.startswith(prefix) and "." not in k[len(prefix):]]
+    return out
 
 
 # -- chunk-recursive streaming ---------------------------------------------------------------------
@@ -256,8 +627,7 @@ def _as_chunks(images, chunk_size: int):
     pending, count, first = [], 0, None
     for chunk in images:
         if not isinstance(chunk, Tensor) or chunk.dim() not in (4, 5):
-            got = tuple(chunk.shape) if isinstance(chunk, Tensor) else type(chunk).__name__
-            raise ValueError(f"each chunk must be a (B, s, 3, H, W) tensor, got {got}")
+            raise ValueError(f"each chunk must be a (B, s, 3, H, W) tensor, got {_shape(chunk)}")
         chunk = chunk[None] if chunk.dim() == 4 else chunk
         if first is None:
             first = (chunk.shape[0], *chunk.shape[2:])
@@ -273,13 +643,52 @@ def _as_chunks(images, chunk_size: int):
         yield torch.cat(pending, dim=1)
 
 
+def _shallow(module: nn.Module, drop: set) -> nn.Module:
+    """A shallow copy sharing parameters, buffers and submodules, with its own submodule and hook
+    dicts (so changing it leaves `module` alone), without the hooks whose ids are in `drop`."""
+    clone = copy.copy(module)
+    for name, value in list(clone.__dict__.items()):
+        if isinstance(value, (dict, set)):
+            value = copy.copy(value)
+            if "hook" in name:
+                for hook_id in drop & set(value):
+                    value.discard(hook_id) if isinstance(value, set) else value.pop(hook_id)
+            clone.__dict__[name] = value
+    clone.__dict__.pop(_STATE, None)
+    return clone
+
+
+def _stream_view(agg: nn.Module, opts: dict, modes: list[str], preset: str) -> tuple[nn.Module, _PatchState]:
+    """The aggregator as a private, patched shallow copy: same parameters, the model untouched."""
+    original = getattr(agg, _STATE, None)
+    drop = original.hook_ids() if original is not None else set()
+    view = _shallow(agg, drop)
+    view.patch_embed = _shallow(agg.patch_embed, drop)
+    first = _first_block(agg)
+    for name in ("frame_blocks", "global_blocks"):
+        blocks = getattr(agg, name, None)
+        if isinstance(blocks, nn.ModuleList) and (name == "global_blocks" or any(b is first for b in blocks)):
+            copies = _shallow(blocks, drop)
+            for i, block in enumerate(blocks):
+                if name == "global_blocks" or block is first:
+                    copies[i] = _shallow(block, drop)
+            setattr(view, name, copies)
+    attns = [DescriptorAttention.from_attention(b.attn, mode=m, **_module_options(opts)) for b, m in zip(agg.global_blocks, modes)]
+    for block, attn in zip(view.global_blocks, attns):
+        attn.preset = preset
+        block.attn = attn
+    state = _PatchState([b.attn for b in agg.global_blocks], opts, modes, preset)
+    state.install(view, None)
+    return view, state
+
+
 def stream_vggt(
     model: nn.Module,
     images,
     *,
-    chunk_size: int = 10,
-    retain_every: int = 5,
-    ratio: int = 4,
+    preset: str | None = None,
+    chunk_size: int | None = None,
+    retain_every: int | None = None,
     output_device: torch.device | str | None = None,
     on_chunk=None,
     query_points: Tensor | None = None,
@@ -290,13 +699,18 @@ def stream_vggt(
     """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global
     attention reading a per-layer memory of earlier chunks' descriptors.
 
-    model: a VGGT (patched or not; if not, it is patched for the call and restored after, even on
-        error; if so, its options are restored after). images: (S, 3, H, W), (B, S, 3, H, W), or an
-        iterable of chunks (B, s, 3, H, W) of any sizes, regrouped into chunks of `chunk_size`.
-    Per chunk and global layer, keys/values = [memory, the chunk's special tokens + descriptors].
-    The memory starts with frame 0's full-resolution patches and gains the units of each chunk's
-    frames 0, p, 2p, ... (p = retain_every). No keyframes. Later chunks' frames get the
-    "other frames" camera/register slot, exactly as in one full forward.
+    model: a VGGT, patched or not: it is neither changed nor reconfigured (the stream runs on a
+        private view of its aggregator that shares every parameter), so other threads keep using
+        it as it is. images: (S, 3, H, W), (B, S, 3, H, W), or an iterable of chunks
+        (B, s, 3, H, W) of any sizes, regrouped into chunks of `chunk_size`.
+    preset: "paper" (default) or "release-stream" (the official flashvggt_stream.pt); explicit
+        options override it. chunk_size and retain_every default to the preset's (10 and 5 for
+        the paper, 10 and 1 for release-stream).
+    Per chunk and descriptor layer, keys/values = [memory, the chunk's special tokens +
+    descriptors]. The memory starts with frame 0's full-resolution patches and gains the units of
+    each chunk's frames 0, p, 2p, ... (p = retain_every). No keyframes. Frame-local layers keep no
+    memory; dense layers keep every token. Later chunks' frames get the "other frames"
+    camera/register slot, exactly as in one full forward.
     The depth and point heads run per chunk; their outputs go to `output_device` (default: the
     images' device) and to `on_chunk(index, predictions)` as soon as they exist. The camera head
     runs once at the end over all frames' camera tokens.
@@ -304,83 +718,73 @@ def stream_vggt(
         every chunk), "kv" keeps projected, normed, rotated keys/values (no recompute).
     keep_outputs: False hands the per-frame outputs to `on_chunk` only (nothing accumulates: for
         unbounded online streams); the result then holds pose_enc alone.
-    options: special_tokens, first_frame (see DescriptorAttention).
+    options: ratio, resize, layers, other_layers, special_tokens, first_frame (see patch_vggt).
     Returns a StreamOutput with pose_enc, depth, depth_conf, world_points, world_points_conf over
     all S frames (those whose heads the model has) and cache_bytes.
     """
-    _check_int("chunk_size", chunk_size, 1)
-    _check_int("retain_every", retain_every, 1)
     if query_points is not None:
         raise ValueError("stream_vggt does not support the tracking head: query_points must be None")
     if store not in DescriptorCache.STORES:
         raise ValueError(f"store must be one of {DescriptorCache.STORES}, got {store!r}")
-    if "keyframes" in options or "chunk_size" in options:
-        raise TypeError("stream_vggt uses no keyframes and takes chunk_size itself; got " + ", ".join(sorted(options)))
-    agg = get_aggregator(model)
-    if agg is model:
+    no_keyframes = sorted(set(options) & {"keyframes", "keyframe_every", "min_keyframes", "keyframe_selector"})
+    if no_keyframes:
+        raise TypeError(f"stream_vggt uses no keyframes (future frames are unknown); got {no_keyframes}")
+    inner = _unwrap(model)
+    agg = get_aggregator(inner)
+    if agg is inner:
         raise ValueError("stream_vggt needs the whole VGGT model (its heads), got its Aggregator")
-    opts = DescriptorAttention.check_options(ratio=ratio, keyframes=False, **options)
     blocks = _targets(agg)
-    first_kind = agg.aa_order[0] if getattr(agg, "aa_order", None) else "frame"
-    first_block = (agg.frame_blocks if first_kind == "frame" else agg.global_blocks)[0]
-    camera, register = getattr(agg, "camera_token", None), getattr(agg, "register_token", None)
-    if not (isinstance(camera, Tensor) and isinstance(register, Tensor) and camera.shape[1] == 2 == register.shape[1]
-            and camera.shape[2] + register.shape[2] == agg.patch_start_idx):
-        raise ValueError("expected aggregator.camera_token (1, 2, 1, C) and register_token (1, 2, R, C) with 1 + R = patch_start_idx")
-
-    saved = getattr(agg, _STATE, None)
-    saved = None if saved is None else dict(saved.options)
-    patch_vggt(model, **opts)
-    state = getattr(agg, _STATE)
-    handle = None
-    try:
-        state.caches = [DescriptorCache(retain_every, store) for _ in blocks]
-        cams, outputs, done = [], {}, 0  # done: frames streamed so far
-        total = images.shape[-4] if isinstance(images, Tensor) and images.dim() in (4, 5) else None  # S
-        with torch.no_grad():
-            for index, chunk in enumerate(_as_chunks(images, chunk_size)):
-                device = output_device if output_device is not None else chunk.device
-                if index == 1:
-                    handle = first_block.register_forward_pre_hook(state.other_frames_slot, with_kwargs=True)
-                tokens, psi = agg(chunk)
-                cams.append(tokens[-1][:, :, :1].clone())  # (B, s, 1, 2C): what the camera head reads; a copy, not a view of the layer
-                predictions = StreamOutput()
-                for name, keys in (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf"))):
-                    head = getattr(model, name, None)
-                    if head is not None:
-                        with torch.autocast(chunk.device.type, enabled=False):  # as VGGT.forward runs its heads
-                            pred, conf = head(tokens, chunk, psi)
-                        predictions[keys[0]], predictions[keys[1]] = pred.to(device), conf.to(device)
-                del tokens
-                predictions.cache_bytes = sum(c.nbytes for c in state.caches)
-                for key, value in (predictions.items() if keep_outputs else ()):
-                    if total is None:  # frames of unknown number: concatenate at the end
-                        outputs.setdefault(key, []).append(value)
-                        continue
-                    if key not in outputs:  # known number: write in place, no second copy
-                        outputs[key] = value.new_empty((value.shape[0], total, *value.shape[2:]))
-                    outputs[key][:, done:done + value.shape[1]] = value
-                done += chunk.shape[1]
-                if on_chunk is not None:
-                    on_chunk(index, predictions)
-            if done == 0:
-                raise ValueError("images held no frames")
-            result = StreamOutput()
-            if getattr(model, "camera_head", None) is not None:
-                cam_tokens = torch.cat(cams, dim=1)  # (B, S, 1, 2C)
-                with torch.autocast(cam_tokens.device.type, enabled=False):
-                    pose = model.camera_head([None] * (len(blocks) - 1) + [cam_tokens])
-                result["pose_enc"] = (pose[-1] if isinstance(pose, (list, tuple)) else pose).to(device)
-            for key, values in outputs.items():
-                result[key] = values if total is not None else torch.cat(values, dim=1)
-            result.cache_bytes = sum(c.nbytes for c in state.caches)
-        return result
-    finally:
-        if handle is not None:
-            handle.remove()
-        state.caches = None
-        state.current = state.active = None
-        if saved is None:
-            unpatch_vggt(model)
-        else:
-            patch_vggt(model, **saved)
+    base = PRESETS.get("paper" if preset is None else preset, {})
+    chunk_size = chunk_size if chunk_size is not None else (base.get("chunk_size") or 10)
+    retain_every = retain_every if retain_every is not None else base.get("retain_every", 5)
+    _check_int("chunk_size", chunk_size, 1)
+    _check_int("retain_every", retain_every, 1)
+    opts, modes = resolve_options(preset, {**options, "keyframes": False, "chunk_size": None, "retain_every": retain_every}, len(blocks))
+    _check_slots(agg)
+    name = "paper" if preset is None else preset
+    view, state = _stream_view(agg, opts, modes, name)
+    caches = [None if m == "frame" else DescriptorCache(1 if m == "dense" else retain_every, store) for m in modes]
+    cams, outputs, done = [], {}, 0  # done: frames streamed so far
+    total = images.shape[-4] if isinstance(images, Tensor) and images.dim() in (4, 5) else None  # S
+    cache_bytes = lambda: sum(c.nbytes for c in caches if c is not None)  # noqa: E731
+    device = output_device
+    with torch.no_grad():
+        for index, chunk in enumerate(_as_chunks(images, chunk_size)):
+            device = output_device if output_device is not None else chunk.device
+            token = _STREAM.set(_Stream(state, caches, index))
+            try:
+                tokens, psi = view(chunk)
+            finally:
+                _STREAM.reset(token)
+            cams.append(tokens[-1][:, :, :1].clone())  # (B, s, 1, 2C): what the camera head reads; a copy, not a view of the layer
+            predictions = StreamOutput()
+            for head_name, keys in (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf"))):
+                head = getattr(inner, head_name, None)
+                if head is not None:
+                    with torch.autocast(chunk.device.type, enabled=False):  # as VGGT.forward runs its heads
+                        pred, conf = head(tokens, chunk, psi)
+                    predictions[keys[0]], predictions[keys[1]] = pred.to(device), conf.to(device)
+            del tokens
+            predictions.cache_bytes = cache_bytes()
+            for key, value in (predictions.items() if keep_outputs else ()):
+                if total is None:  # frames of unknown number: concatenate at the end
+                    outputs.setdefault(key, []).append(value)
+                    continue
+                if key not in outputs:  # known number: write in place, no second copy
+                    outputs[key] = value.new_empty((value.shape[0], total, *value.shape[2:]))
+                outputs[key][:, done:done + value.shape[1]] = value
+            done += chunk.shape[1]
+            if on_chunk is not None:
+                on_chunk(index, predictions)
+        if done == 0:
+            raise ValueError("images held no frames")
+        result = StreamOutput()
+        if getattr(inner, "camera_head", None) is not None:
+            cam_tokens = torch.cat(cams, dim=1)  # (B, S, 1, 2C)
+            with torch.autocast(cam_tokens.device.type, enabled=False):
+                pose = inner.camera_head([None] * (len(blocks) - 1) + [cam_tokens])
+            result["pose_enc"] = (pose[-1] if isinstance(pose, (list, tuple)) else pose).to(device)
+        for key, values in outputs.items():
+            result[key] = values if total is not None else torch.cat(values, dim=1)
+        result.cache_bytes = cache_bytes()
+    return result

@@ -49,15 +49,19 @@ _RESNET_STD = (0.229, 0.224, 0.225)
 class RotaryPositionEmbedding2D(nn.Module):
     """2D RoPE: first half of head_dim rotates with y (row), second half with x (col).
 
-    No parameters, no buffers. The cos/sin table has `table_size` rows and is
-    rebuilt on every call with plain torch ops (meta / compile friendly); the
-    owner (Aggregator) sets `table_size` from the patch grid before use.
+    No parameters, no buffers, no state written by a forward (so one module can
+    serve several threads). With `table_size` set, cos/sin come from a table of
+    that many rows, looked up with F.embedding as upstream does; left None (as
+    the Aggregator leaves it), the angles are computed from the positions
+    directly, which equals an unbounded table and needs neither
+    `int(positions.max())` (a host sync, upstream's way of sizing the table) nor
+    a table size written per call. Plain torch ops: meta / compile friendly.
     """
 
     def __init__(self, frequency: float = 100.0, table_size: int | None = None):
         super().__init__()
         self.base_frequency = float(frequency)
-        self.table_size = table_size  # python int, set by the Aggregator
+        self.table_size = table_size  # python int or None (angles from the positions)
 
     def _table(self, dim: int, device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """cos, sin tables of shape (table_size, dim) for a 1-D rope of width `dim`."""
@@ -76,10 +80,19 @@ class RotaryPositionEmbedding2D(nn.Module):
         x1, x2 = x.chunk(2, dim=-1)
         return torch.cat((-x2, x1), dim=-1)
 
-    def _apply_1d(self, x: torch.Tensor, pos: torch.Tensor, cos_t: torch.Tensor, sin_t: torch.Tensor) -> torch.Tensor:
+    def _apply_1d(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         # x (B, heads, N, d), pos (B, N) integer
-        cos = F.embedding(pos, cos_t)[:, None]  # (B, 1, N, d)
-        sin = F.embedding(pos, sin_t)[:, None]  # (B, 1, N, d)
+        d = x.shape[-1]
+        if self.table_size is not None:
+            cos_t, sin_t = self._table(d, x.device, x.dtype)
+            cos = F.embedding(pos, cos_t)[:, None]  # (B, 1, N, d)
+            sin = F.embedding(pos, sin_t)[:, None]  # (B, 1, N, d)
+        else:
+            cdtype = torch.float64 if x.dtype == torch.float64 else torch.float32
+            inv_freq = 1.0 / (self.base_frequency ** (torch.arange(0, d, 2, device=x.device, dtype=cdtype) / d))
+            angles = pos.to(cdtype)[..., None] * inv_freq  # (B, N, d/2)
+            angles = torch.cat((angles, angles), dim=-1)[:, None]  # (B, 1, N, d)
+            cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
         return x * cos + self._rotate_half(x) * sin
 
     def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
@@ -94,10 +107,9 @@ class RotaryPositionEmbedding2D(nn.Module):
         if positions.dtype not in (torch.int32, torch.int64):
             positions = positions.long()
         half = D // 2
-        cos_t, sin_t = self._table(half, tokens.device, tokens.dtype)
         y, x = tokens[..., :half], tokens[..., half:]  # (B, heads, N, D/2) each
-        y = self._apply_1d(y, positions[..., 0], cos_t, sin_t)
-        x = self._apply_1d(x, positions[..., 1], cos_t, sin_t)
+        y = self._apply_1d(y, positions[..., 0])
+        x = self._apply_1d(x, positions[..., 1])
         return torch.cat((y, x), dim=-1)  # (B, heads, N, D)
 
     def extra_repr(self) -> str:
@@ -461,7 +473,6 @@ class Aggregator(nn.Module):
 
         pos = None
         if self.rope is not None:
-            self.rope.table_size = max(h, w) + 1
             pos = self.position_getter(B * S, h, w, images.device) + 1  # (B*S, h*w, 2)
             pos_special = torch.zeros(B * S, self.patch_start_idx, 2, device=images.device, dtype=torch.long)
             pos = torch.cat([pos_special, pos], dim=1)  # (B*S, P, 2)
