@@ -62,7 +62,9 @@ GIB = 2**30
 
 def count_flops(model: torch.nn.Module, images: torch.Tensor) -> tuple[int, dict]:
     """Total FLOPs of one forward and FlopCounterMode's per-module {op: flops} table."""
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+    # torch < 2.4 attributes FLOPs to modules only when it is given them; later versions always do
+    old = tuple(int(v) for v in torch.__version__.split("+")[0].split(".")[:2]) < (2, 4)
+    with torch.no_grad(), (FlopCounterMode(model, display=False) if old else FlopCounterMode(display=False)) as counter:
         model(images)
     return counter.get_total_flops(), counter.get_flop_counts()
 

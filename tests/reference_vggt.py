@@ -71,8 +71,7 @@ class RotaryPositionEmbedding2D(nn.Module):
         exponents = torch.arange(0, dim, 2, device=device, dtype=cdtype) / dim  # (dim/2,)
         inv_freq = 1.0 / (self.base_frequency ** exponents)  # (dim/2,)
         t = torch.arange(int(self.table_size), device=device, dtype=cdtype)  # (T,)
-        angles = torch.outer(t, inv_freq)  # (T, dim/2)
-        angles = torch.cat((angles, angles), dim=-1)  # (T, dim)
+        angles = t[:, None] * torch.cat((inv_freq, inv_freq))[None, :]  # (T, dim); cat first: torch 2.3.1's inductor mis-compiles cat(outer, outer)
         return angles.cos().to(dtype), angles.sin().to(dtype)
 
     @staticmethod
@@ -90,8 +89,7 @@ class RotaryPositionEmbedding2D(nn.Module):
         else:
             cdtype = torch.float64 if x.dtype == torch.float64 else torch.float32
             inv_freq = 1.0 / (self.base_frequency ** (torch.arange(0, d, 2, device=x.device, dtype=cdtype) / d))
-            angles = pos.to(cdtype)[..., None] * inv_freq  # (B, N, d/2)
-            angles = torch.cat((angles, angles), dim=-1)[:, None]  # (B, 1, N, d)
+            angles = (pos.to(cdtype)[..., None] * torch.cat((inv_freq, inv_freq)))[:, None]  # (B, 1, N, d)
             cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
         return x * cos + self._rotate_half(x) * sin
 

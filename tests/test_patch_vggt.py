@@ -10,6 +10,7 @@ import torch.nn.functional as F
 
 from flash_descriptor_attn import DescriptorAttention, num_keyframes, select_keyframes
 from patch_vggt import get_aggregator, is_patched, patch_vggt, unpatch_vggt
+from compat import CHECKPOINT_ON_META
 from reference_vggt import Attention, tiny_vggt
 
 KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
@@ -294,11 +295,15 @@ def test_checkpoint_recomputation_sees_its_own_forward(monkeypatch):
 # -- meta device -----------------------------------------------------------------------------------
 
 
-def test_meta_device_forward():
+@pytest.mark.parametrize("mode", ["eval", "train"])
+def test_meta_device_forward(mode):
+    """Train mode checkpoints every block where torch can checkpoint on meta (not 2.3.1: there the
+    train-mode forward runs without gradients, so without checkpointing)."""
     with torch.device("meta"):
-        model = tiny_vggt(depth=2)
+        model = tiny_vggt(depth=2).train(mode == "train")
     patch_vggt(model, ratio=4, keyframe_every=2)
-    out = model(torch.empty(2, 6, 3, 70, 98, device="meta"))
+    with torch.set_grad_enabled(mode == "train" and CHECKPOINT_ON_META):
+        out = model(torch.empty(2, 6, 3, 70, 98, device="meta"))
     assert out["depth"].device.type == "meta" and out["depth"].shape == (2, 6, 70, 98, 1)
     assert out["pose_enc"].shape == (2, 6, 9)
 

@@ -157,10 +157,16 @@ def test_rope_identity_and_norm():
     assert len(list(rope.parameters())) == 0 and len(list(rope.buffers())) == 0
 
 
-def test_meta_device_forward():
+@pytest.mark.parametrize("mode", ["eval", "train"])
+def test_meta_device_forward(mode):
+    """Train mode checkpoints every block where torch can checkpoint on meta (not 2.3.1: there the
+    train-mode forward runs without gradients, so without checkpointing)."""
+    from compat import CHECKPOINT_ON_META
+
     with torch.device("meta"):
-        m = VGGT()
-        out = m(torch.empty(1, 2, 3, 56, 56, device="meta"))
+        m = VGGT().train(mode == "train")
+        with torch.set_grad_enabled(mode == "train" and CHECKPOINT_ON_META):
+            out = m(torch.empty(1, 2, 3, 56, 56, device="meta"))
     assert out["depth"].is_meta and out["pose_enc"].shape == (1, 2, 9)
     assert out["world_points"].shape == (1, 2, 56, 56, 3)
 

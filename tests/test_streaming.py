@@ -224,12 +224,16 @@ def test_training_mode_uses_one_attention_call_per_chunk(monkeypatch):
 
 
 def test_meta_device_training_mode():
-    with torch.device("meta"):
-        from reference_vggt import tiny_vggt
+    """In train mode with checkpointing where torch can checkpoint on meta (not 2.3.1: there
+    without gradients, so without checkpointing)."""
+    from compat import CHECKPOINT_ON_META
+    from reference_vggt import tiny_vggt
 
-        model = tiny_vggt()
+    with torch.device("meta"):
+        model = tiny_vggt().train()
     patch_vggt(model, chunk_size=2, retain_every=1)
-    out = model(torch.empty(1, 5, 3, 56, 70, device="meta"))
+    with torch.set_grad_enabled(CHECKPOINT_ON_META):
+        out = model(torch.empty(1, 5, 3, 56, 70, device="meta"))
     assert out["depth"].shape == (1, 5, 56, 70, 1)
 
 
