@@ -611,6 +611,7 @@ class DescriptorAttention(nn.Module):
             mine = (local >= 0) & (local < n)
             valid = (frames >= 0) & (frames < shard.total)
             index = torch.where(mine, local, torch.where(valid, torch.zeros_like(frames), frames))
+        index = torch.where(index < 0, torch.full_like(index, n), index)  # negatives must fail, not wrap (inductor wraps)
 
         def take(t: Tensor) -> Tensor:  # (B, n*P, c) -> (B, a*h*w, c)
             patches = t.reshape(B, n, psi + hw, t.shape[-1])[:, :, psi:]

@@ -360,3 +360,55 @@ def test_compile_fullgraph_inductor():
     compiled = torch.compile(da, fullgraph=True)
     with torch.no_grad():
         torch.testing.assert_close(compiled(x, pos, layout=layout), da(x, pos, layout=layout), rtol=1e-5, atol=1e-5)
+
+
+# -- keyframes decided by the data, not by rounding ---------------------------------------------------
+
+
+def tie_inputs(seed, B=2):
+    """S = 4 frames: frame 0 and three candidates, two of them mirror images about a point, so
+    that a 2-member cluster's centre is exactly equidistant from both (an exact tie)."""
+    g = torch.Generator().manual_seed(seed)
+    centre, offset, far = torch.randn(B, 1, 16, generator=g), torch.randn(B, 1, 16, generator=g), 10 * torch.randn(B, 1, 16, generator=g)
+    return torch.cat([torch.randn(B, 1, 16, generator=g), centre + offset, centre - offset, centre + far], dim=1)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_keyframe_ties_resolve_by_frame_index(seed):
+    feats = tie_inputs(seed)
+    picks = select_keyframes(feats, 2)
+    for variant in (feats * (1 + 1e-7), feats * 1e3, feats * 1e-3, feats.double(), feats.double() * (1 + 1e-9), feats + 5.0):
+        assert torch.equal(select_keyframes(variant, 2), picks)
+    # the mirrored pair (frames 1 and 2) forms one cluster; its tie goes to the lower frame, 1
+    assert picks.tolist() == [[1, 3]] * feats.shape[0]
+
+
+def test_keyframes_scale_and_precision_invariant_on_random_inputs():
+    g = torch.Generator().manual_seed(0)
+    for i in range(50):
+        S, k = [(4, 2), (9, 3), (30, 4), (64, 7)][i % 4]
+        feats = torch.randn(2, S, 24, generator=g)
+        picks = select_keyframes(feats, k)
+        for variant in (feats * (1 + 1e-7), feats * 37.0, feats.double()):
+            assert torch.equal(select_keyframes(variant, k), picks), i
+
+
+def test_keyframes_compiled_equal_eager():
+    compiled = torch.compile(select_keyframes, fullgraph=True)
+    g = torch.Generator().manual_seed(1)
+    for i in range(6):
+        feats = tie_inputs(i) if i % 2 else torch.randn(2, 12, 8, generator=g)
+        k = 2 if i % 2 else 4
+        assert torch.equal(compiled(feats, k), select_keyframes(feats, k))
+
+
+@pytest.mark.parametrize("backend", ["eager", "inductor"])
+def test_out_of_range_keyframes_fail_under_compile(backend):
+    """Under torch.compile values are not checked (that would sync): the per-batch-item gather fails instead."""
+    x, pos, layout = make_inputs(2, 3, 4, 4)
+    da = DescriptorAttention.from_attention(make_attention(4, 4), ratio=2)
+    compiled = torch.compile(da, fullgraph=True, backend=backend)
+    for bad in ([[3], [1]], [[-1], [1]], [[1], [5]]):
+        with pytest.raises((RuntimeError, IndexError)):
+            with torch.no_grad():
+                compiled(x, pos, layout=layout, keyframes=torch.tensor(bad))

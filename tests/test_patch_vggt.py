@@ -356,3 +356,41 @@ def test_bad_images():
     with pytest.raises(ValueError):
         model.aggregator(torch.rand(2, 3, 42, 56))
     run(model, make_images(1, 2))  # still works afterwards
+
+
+def test_wrapped_models_are_looked_through():
+    images = make_images(1, 4)
+    expect = run(patch_vggt(make_model(), ratio=2, keyframe_every=2), images)
+
+    class Wrapper(torch.nn.Module):  # any wrapper holding the model as .module, as DDP does
+        def __init__(self, module):
+            super().__init__()
+            self.module = module
+
+        def forward(self, *args, **kwargs):
+            return self.module(*args, **kwargs)
+
+    for wrap in (torch.nn.DataParallel, Wrapper):
+        wrapped = wrap(make_model())
+        assert patch_vggt(wrapped, ratio=2, keyframe_every=2) is wrapped
+        assert is_patched(wrapped) and is_patched(wrapped.module)
+        out = run(wrapped, images)
+        for key in KEYS:
+            assert torch.equal(out[key], expect[key])
+        unpatch_vggt(wrapped)
+        assert not is_patched(wrapped.module)
+
+
+def test_compiled_model_is_rejected_with_what_to_pass():
+    compiled = torch.compile(make_model())
+    with pytest.raises(TypeError, match="before compiling"):
+        patch_vggt(compiled)
+    assert not is_patched(compiled._orig_mod)
+
+
+@pytest.mark.parametrize("shape", [(0, 2, 3, 42, 56), (1, 0, 3, 42, 56)])
+def test_empty_batch_or_sequence_is_a_value_error(shape):
+    model = patch_vggt(make_model())
+    with pytest.raises(ValueError, match="at least one"):
+        model.aggregator(torch.rand(*shape))
+    run(model, make_images(1, 2))  # still works afterwards
