@@ -2,15 +2,19 @@
 
 Default (no arguments): builds the small reference VGGT from tests/ (random weights) and synthetic
 frames, runs the dense model and the patched one, and prints the output difference at r=1 (~0) and
-r=4, the key/value sizes, and the measured speed ratio. Under a minute on 2 CPU cores.
+with the chosen preset (the paper's by default: r=4), the key/value sizes, and the measured speed
+ratio. Under a minute on 2 CPU cores.
 
     python examples/quickstart.py
     python examples/quickstart.py --frames 64 --ratio 4
+    python examples/quickstart.py --preset release   # needs 24 global layers: --depth 24
 
 With upstream VGGT installed (`import vggt` works) and its weights on disk, it patches the real
 model and runs it on your images instead:
 
     python examples/quickstart.py --vggt-checkpoint model.pt --images path/to/frames/
+    python examples/quickstart.py --vggt-checkpoint model.pt --flashvggt-checkpoint flashvggt.pt \
+        --preset release --images path/to/frames/
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
 
 from flash_descriptor_attn import FrameLayout  # noqa: E402
-from patch_vggt import patch_vggt, unpatch_vggt  # noqa: E402
+from patch_vggt import PRESETS, load_checkpoint, patch_vggt, unpatch_vggt  # noqa: E402
 
 KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
@@ -58,12 +62,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=48, help="number of synthetic frames (default 48)")
     ap.add_argument("--size", type=int, default=224, help="synthetic image size in pixels (default 224: 16x16 patches)")
-    ap.add_argument("--ratio", type=int, default=4, help="descriptor compression r (default 4)")
-    ap.add_argument("--keyframe-every", type=int, default=200)
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="patch_vggt preset (default paper)")
+    ap.add_argument("--ratio", type=int, default=None, help="descriptor compression r (default: the preset's, 4 for the paper)")
+    ap.add_argument("--keyframe-every", type=int, default=None)
+    ap.add_argument("--depth", type=int, default=4, help="layers of the reference model (default 4)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per model, interleaved (default 3)")
     ap.add_argument("--vggt-checkpoint", help="path to an upstream VGGT state dict (needs `import vggt`)")
+    ap.add_argument("--flashvggt-checkpoint", help="an official FlashVGGT checkpoint to load into it (load_checkpoint)")
     ap.add_argument("--images", help="folder of images for the upstream model")
     args = ap.parse_args()
+    options = {k: v for k, v in (("ratio", args.ratio), ("keyframe_every", args.keyframe_every)) if v is not None}
 
     torch.manual_seed(0)
     if args.vggt_checkpoint or args.images:
@@ -71,12 +79,17 @@ def main() -> None:
             ap.error("--vggt-checkpoint and --images go together")
         model, images = load_upstream(args.vggt_checkpoint, args.images)
         print(f"upstream VGGT from {args.vggt_checkpoint}; {images.shape[1]} frames from {args.images}")
+        if args.flashvggt_checkpoint:
+            kept = load_checkpoint(model, args.flashvggt_checkpoint)
+            print(f"loaded {args.flashvggt_checkpoint}; modules that kept VGGT's weights: {kept}")
     else:
+        if args.flashvggt_checkpoint:
+            ap.error("--flashvggt-checkpoint goes with --vggt-checkpoint (upstream VGGT)")
         from reference_vggt import VGGT
 
-        model = VGGT(img_size=args.size, embed_dim=128, depth=4, num_heads=4, init_values=1.0).eval()
+        model = VGGT(img_size=args.size, embed_dim=128, depth=args.depth, num_heads=4, init_values=1.0).eval()
         images = synthetic_frames(args.frames, args.size)  # (1, S, 3, H, W)
-        print(f"reference VGGT (C=128, 4 layers, random weights); {args.frames} synthetic frames at {args.size}x{args.size}")
+        print(f"reference VGGT (C=128, {args.depth} layers, random weights); {args.frames} synthetic frames at {args.size}x{args.size}")
 
     agg = model.aggregator
     S, H, W = images.shape[1], images.shape[-2], images.shape[-1]
@@ -87,13 +100,13 @@ def main() -> None:
         dense = run()
         patch_vggt(model, ratio=1)
         exact = run()
-        patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every)
+        patch_vggt(model, preset=args.preset, **options)
         patched = run()
-        attn = agg.global_blocks[0].attn
+        attn = next(b.attn for b in agg.global_blocks if b.attn.mode == "descriptor")  # a descriptor layer
         dense_kv, kv = S * layout.tokens_per_frame, attn.kv_length(layout)
 
         print(f"\nr=1 vs dense, relative difference per output: {fmt(rel_diff(exact, dense))}")
-        print(f"r={args.ratio} vs dense, relative difference per output: {fmt(rel_diff(patched, dense))}")
+        print(f"{args.preset} (r={attn.ratio}) vs dense, relative difference per output: {fmt(rel_diff(patched, dense))}")
         print(f"\nkeys/values per global layer: dense {dense_kv}, descriptor {kv} ({dense_kv / kv:.1f}x fewer);"
               f" queries {S * layout.tokens_per_frame}")
 
@@ -101,11 +114,12 @@ def main() -> None:
         for _ in range(args.repeats):  # interleaved, so both see the same machine load
             unpatch_vggt(model)
             times["dense"] += timed(run, 1)
-            patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every)
+            patch_vggt(model, preset=args.preset, **options)
             times["patched"] += timed(run, 1)
     td, tp = statistics.median(times["dense"]), statistics.median(times["patched"])
+    verdict = f"{td / tp:.2f}x faster" if tp <= td else f"{tp / td:.2f}x slower"
     print(f"\nforward time (median of {args.repeats}, {torch.get_num_threads()} threads):"
-          f" dense {td:.3f} s, patched {tp:.3f} s -> {td / tp:.2f}x faster")
+          f" dense {td:.3f} s, patched {tp:.3f} s -> {verdict}")
 
 
 def fmt(d: dict) -> str:
@@ -120,7 +134,7 @@ def load_upstream(checkpoint: str, folder: str):
     except ImportError as e:  # pragma: no cover - needs upstream installed
         raise SystemExit(f"--vggt-checkpoint needs upstream VGGT importable (pip install it from its repository): {e}")
     model = VGGT()
-    model.load_state_dict(torch.load(checkpoint, map_location="cpu"), strict=True)
+    model.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=True), strict=True)
     paths = sorted(os.path.join(folder, f) for f in os.listdir(folder) if f.lower().endswith((".png", ".jpg", ".jpeg")))
     if not paths:
         raise SystemExit(f"no .png/.jpg images in {folder}")

@@ -17,8 +17,10 @@ def test_quickstart_default_path():
     exact = re.search(r"r=1 vs dense.*?: (.*)", out.stdout).group(1)
     values = [float(v) for v in re.findall(r"[-+0-9.]+e[-+]\d+", exact)]
     assert len(values) == 5 and max(values) <= 1e-5
-    compressed = re.search(r"r=4 vs dense.*?: (.*)", out.stdout).group(1)
+    compressed = re.search(r"paper \(r=4\) vs dense.*?: (.*)", out.stdout).group(1)
     assert max(float(v) for v in re.findall(r"[-+0-9.]+e[-+]\d+", compressed)) > 1e-6
     kv = re.search(r"dense (\d+), descriptor (\d+)", out.stdout)
     assert int(kv.group(2)) < int(kv.group(1))
-    assert "faster" in out.stdout
+    timing = re.search(r"dense ([0-9.]+) s, patched ([0-9.]+) s -> ([0-9.]+)x (faster|slower)", out.stdout)
+    dense, patched = float(timing.group(1)), float(timing.group(2))
+    assert timing.group(4) == ("faster" if patched <= dense else "slower")  # says which, as measured
