@@ -81,6 +81,7 @@ import csv
 import math
 import os
 import sys
+import tempfile
 import time
 import zlib
 from contextlib import nullcontext
@@ -96,7 +97,7 @@ for _p in (_ROOT, os.path.join(_ROOT, "tests")):  # patch_vggt.py; tests/referen
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
-from patch_vggt import get_aggregator, patch_vggt  # noqa: E402
+from patch_vggt import PRESETS, get_aggregator, patch_vggt  # noqa: E402
 
 # reference-model presets (tests/reference_vggt.py); all use patch_size 14
 MODELS = {
@@ -112,10 +113,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--init-values", type=float, default=1.0, help="LayerScale init of the reference model (VGGT's is 0.01; see the docstring)")
     p.add_argument("--vggt-checkpoint", default=None, help="state dict of upstream VGGT (needs `vggt` importable)")
     p.add_argument("--stage", default="global", choices=["global", "causal"], help="global: descriptor attention; causal: streaming-equivalent mode")
-    p.add_argument("--ratio", type=int, default=4, help="descriptor compression r")
-    p.add_argument("--keyframe-every", type=int, default=200, help="one k-means keyframe per this many frames (the paper's 200: none for <= 24 frames)")
-    p.add_argument("--chunk-size", type=int, default=1, help="frames per chunk (--stage causal; 1 with --retain-every 1: the paper's causal stage)")
-    p.add_argument("--retain-every", type=int, default=1, help="keep every p-th frame's descriptors in the memory (--stage causal)")
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="patch_vggt preset: paper, release (flashvggt.pt), release-stream")
+    p.add_argument("--ratio", type=int, default=None, help="descriptor compression r (default: the preset's; the paper's 4)")
+    p.add_argument("--keyframe-every", type=int, default=None, help="one k-means keyframe per this many frames (default: the preset's 200: none for <= 24 frames)")
+    p.add_argument("--chunk-size", type=int, default=None, help="frames per chunk (--stage causal; default the preset's, else 1: with --retain-every 1 the paper's causal stage)")
+    p.add_argument("--retain-every", type=int, default=None, help="keep every p-th frame's descriptors in the memory (--stage causal; default the preset's, else 1)")
     p.add_argument("--init-student", default=None, help="plain state dict to start the student from (e.g. the global stage's --out before --stage causal)")
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--lr", type=float, default=3e-4, help="peak lr (paper: 4e-6 for VGGT-1B)")
@@ -133,7 +135,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--eval-every", type=int, default=25, help="held-out distillation loss every N steps on rank 0 (0: never)")
     p.add_argument("--max-seconds", type=float, default=None, help="stop early after this many seconds of training")
-    p.add_argument("--out", default="finetuned_vggt.pt", help="where rank 0 saves the plain state dict")
+    p.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "finetuned_vggt.pt"),
+                   help="where rank 0 saves the plain state dict (default: outside the repository, in the system's temp dir)")
     p.add_argument("--curve", default=None, help="CSV of the per-step loss curve (rank 0)")
     args = p.parse_args(argv)
     if args.image_size % 14 or args.image_size < 14:
@@ -141,7 +144,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if not 1 <= args.min_frames <= args.max_frames:
         p.error(f"need 1 <= --min-frames <= --max-frames, got {args.min_frames}, {args.max_frames}")
     for name in ("steps", "ratio", "keyframe_every", "chunk_size", "retain_every", "batch_size", "log_every"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.eval_every < 0:
         p.error(f"--eval-every must be >= 0, got {args.eval_every}")
@@ -217,10 +220,15 @@ def set_train(model: nn.Module) -> nn.Module:
 
 
 def make_student(model: nn.Module, args: argparse.Namespace) -> nn.Module:
+    given = {k: v for k, v in (("ratio", args.ratio), ("keyframe_every", args.keyframe_every)) if v is not None}
     if args.stage == "global":
-        return patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every)
+        return patch_vggt(model, preset=args.preset, **{**given, "chunk_size": None})
+    preset = PRESETS[args.preset]
+    streaming = preset["chunk_size"] is not None  # a streaming preset brings its chunk size and retention
+    chunk = args.chunk_size or (preset["chunk_size"] if streaming else 1)
+    retain = args.retain_every or (preset["retain_every"] if streaming else 1)
     try:
-        return patch_vggt(model, ratio=args.ratio, chunk_size=args.chunk_size, retain_every=args.retain_every)
+        return patch_vggt(model, preset=args.preset, **given, chunk_size=chunk, retain_every=retain)
     except TypeError as e:
         raise SystemExit(
             "error: --stage causal needs a patch_vggt with the streaming-equivalent mode "
@@ -467,7 +475,7 @@ def main(argv: list[str] | None = None) -> dict:
     n_train = sum(p.numel() for p in params)
     n_all = sum(p.numel() for p in student.parameters())
     name = "upstream VGGT" if args.vggt_checkpoint else f"reference VGGT '{args.model}' (init_values={args.init_values})"
-    log(f"{name}: {n_train:,} of {n_all:,} parameters train (the aggregator); stage={args.stage} ratio={args.ratio}"
+    log(f"{name}: {n_train:,} of {n_all:,} parameters train (the aggregator); stage={args.stage} preset={args.preset} ratio={get_aggregator(student).global_blocks[-1].attn.ratio}"
         f" world_size={world} device={device} amp={'bf16' if device.type == 'cuda' else 'none'}")
 
     curve, start = [], time.time()

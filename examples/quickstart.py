@@ -107,7 +107,7 @@ def main() -> None:
 
         print(f"\nr=1 vs dense, relative difference per output: {fmt(rel_diff(exact, dense))}")
         print(f"{args.preset} (r={attn.ratio}) vs dense, relative difference per output: {fmt(rel_diff(patched, dense))}")
-        print(f"\nkeys/values per global layer: dense {dense_kv}, descriptor {kv} ({dense_kv / kv:.1f}x fewer);"
+        print(f"\nkeys/values per descriptor layer: dense {dense_kv}, descriptor {kv} ({dense_kv / kv:.1f}x fewer);"
               f" queries {S * layout.tokens_per_frame}")
 
         times = {"dense": [], "patched": []}
