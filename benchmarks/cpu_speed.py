@@ -6,8 +6,13 @@ block pairs; the speed-up of a pair does not depend on how many there are); imag
 patch grid, P = 5 + 256 tokens a frame); eval mode, no_grad, float32.
 
 (a) layer: one global attention layer, the reference `Attention` vs
-    `DescriptorAttention.from_attention(attn, ratio=4)` (same weights), x of shape (1, S*P, C).
-(b) aggregator: `VGGT(...).aggregator`, dense vs a deep copy patched with `patch_vggt(m, ratio=4)`.
+    `DescriptorAttention.from_attention(attn, ratio=4)` (same weights), x of shape (1, S*P, C);
+    and the release's descriptor layer (r = 3, nearest) two ways: ours (select the kept tokens,
+    then project only them) and the release's order (project q/k/v for every token, k-norm and
+    RoPE at full resolution, then subsample k and v with F.interpolate(nearest)); and a
+    frame-local layer (the release's 13 other global layers).
+(b) aggregator: `VGGT(...).aggregator`, dense vs a deep copy patched with `patch_vggt(m, ratio=4)`;
+    with --depth 24 also `patch_vggt(m, preset="release")`.
 (c) overhead: DescriptorAttention vs the irreducible work of the same attention, on the same
     Q/K/V sizes, built from the same weights:
       bare           = q projection (N tokens) + k/v projection (L pre-gathered tokens)
@@ -22,8 +27,9 @@ median over >= --repeats rounds (more for cheap calls, up to --min-time seconds 
 ratios come from the same process and the same rounds. S < keyframe_every (200), so no keyframes:
 the anchors are frame 0 only. Respects --threads (torch.set_num_threads); prints what it used.
 
-    python benchmarks/cpu_speed.py                      # S = 8 16 32 64 128, writes benchmarks/cpu_speed.csv
-    python benchmarks/cpu_speed.py --threads 1 --depth 4  # what RESULTS.md reports
+    python benchmarks/cpu_speed.py                      # S = 8 16 32 64 128, prints the tables
+    python benchmarks/cpu_speed.py --threads 1 --depth 4 --out benchmarks  # RESULTS.md; rewrites cpu_speed.csv
+    python benchmarks/cpu_speed.py --threads 1 --depth 24 --frames 8 16 32 --only aggregator  # the release row
     python benchmarks/cpu_speed.py --threads 1 --frames 16 64 --repeats 7
     python benchmarks/cpu_speed.py --profile --frames 64 --only layer   # op/stage profile of DescriptorAttention
 """
@@ -111,6 +117,27 @@ def bare_attention(attn: Attention, x: torch.Tensor, kv: torch.Tensor, pos=None,
     return attn.proj(out.transpose(1, 2).reshape(B, N, C))
 
 
+def release_order(attn: Attention, x: torch.Tensor, pos: torch.Tensor, layout: FrameLayout, ratio: int = 3):
+    """The official release's descriptor layer, in its order: q/k/v for every token, qk-norm and
+    RoPE at full resolution, then each frame's k and v grid subsampled with F.interpolate(nearest)
+    (a float32 round trip), frame 0's patches as the anchor, one SDPA call."""
+    B, N, C = x.shape
+    H, D = attn.num_heads, attn.head_dim
+    S, h, w, psi = layout.frames, layout.height, layout.width, layout.patch_start_idx
+    q, k, v = attn.qkv(x).view(B, N, 3, H, D).permute(2, 0, 3, 1, 4).unbind(0)  # (B, H, N, D)
+    q, k = attn.rope(attn.q_norm(q), pos), attn.rope(attn.k_norm(k), pos)
+
+    def units(t):  # (B, H, N, D) -> anchor + per-frame [special, subsampled grid]
+        f = t.view(B, H, S, psi + h * w, D)
+        grid = f[:, :, :, psi:].permute(0, 2, 1, 4, 3).reshape(B * S, H * D, h, w)
+        sub = F.interpolate(grid.float(), size=(h // ratio, w // ratio), mode="nearest").to(t.dtype)
+        sub = sub.view(B, S, H, D, -1).permute(0, 2, 1, 4, 3)  # (B, H, S, h'w', D)
+        return torch.cat([f[:, :, 0, psi:], torch.cat([f[:, :, :, :psi], sub], dim=3).flatten(2, 3)], dim=2)
+
+    out = F.scaled_dot_product_attention(q, units(k), units(v))
+    return attn.proj(out.transpose(1, 2).reshape(B, N, C))
+
+
 def layer_flops(C: int, heads: int, S: int, grid: int, ratio: int) -> tuple[int, int]:
     """FlopCounterMode counts of one dense and one descriptor layer, on meta."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -127,13 +154,13 @@ def layer_flops(C: int, heads: int, S: int, grid: int, ratio: int) -> tuple[int,
     return out[0], out[1]
 
 
-def aggregator_flops(cfg: dict, S: int, image: int, ratio: int) -> tuple[int, int]:
+def aggregator_flops(cfg: dict, S: int, image: int, ratio: int, preset: str | None = None) -> tuple[int, int]:
     from flops import count_flops
 
     model = _common.build_vggt(cfg, "meta")
     x = torch.empty(1, S, 3, image, image, device="meta")
     dense = count_flops(model.aggregator, x)[0]
-    patch_vggt(model, ratio=ratio)
+    patch_vggt(model, preset=preset) if preset else patch_vggt(model, ratio=ratio)
     return dense, count_flops(model.aggregator, x)[0]
 
 
@@ -150,14 +177,20 @@ def layer_setup(args, S: int):
 
 def bench_layer(args, S: int) -> dict:
     attn, desc, layout, x, pos = layer_setup(args, S)
+    release = DescriptorAttention.from_attention(attn, ratio=3, resize="nearest", keyframe_every=200, min_keyframes=2).eval()
+    frame = DescriptorAttention.from_attention(attn, mode="frame").eval()
     with torch.no_grad():
         kv, kv_pos = desc.kv_tokens(x, pos, layout, None)
+        torch.testing.assert_close(release_order(attn, x, pos, layout), release(x, pos, layout=layout), rtol=1e-4, atol=1e-5)
         fns = dict(
             dense=lambda: attn(x, pos),
             descriptor=lambda: desc(x, pos, layout=layout),
             bare=lambda: bare_attention(attn, x, kv),
             bare_norm_rope=lambda: bare_attention(attn, x, kv, pos, kv_pos, norm_rope=True),
             kv_tokens=lambda: desc.kv_tokens(x, pos, layout, None),
+            release=lambda: release(x, pos, layout=layout),
+            release_order=lambda: release_order(attn, x, pos, layout),
+            frame=lambda: frame(x, pos, layout=layout),
         )
         t = interleaved(fns, args.repeats, args.min_time)
     fd, fp = layer_flops(args.dim, args.heads, S, layout.height, args.ratio)
@@ -174,20 +207,25 @@ def bench_layer(args, S: int) -> dict:
         dense_min_ms=t["dense"]["min"] * 1e3, patched_min_ms=t["descriptor"]["min"] * 1e3,
         bare_min_ms=t["bare"]["min"] * 1e3,
         overhead_min_pct=100 * (t["descriptor"]["min"] / t["bare"]["min"] - 1),  # fastest runs: least disturbed
+        release_ms=ms["release"], release_order_ms=ms["release_order"], frame_ms=ms["frame"],
+        release_kv_len=release.kv_length(layout), release_vs_release_order=ms["release_order"] / ms["release"],
     )
 
 
 def bench_aggregator(args, S: int, model) -> dict:
     dense = model
     patched = patch_vggt(copy.deepcopy(model), ratio=args.ratio)
+    fns = dict(dense=lambda: dense.aggregator(images), patched=lambda: patched.aggregator(images))
+    if args.depth == 24:  # the release preset's layers are those of a 24-layer VGGT
+        released = patch_vggt(copy.deepcopy(model), preset="release")
+        fns["release"] = lambda: released.aggregator(images)
     torch.manual_seed(1)
     images = torch.rand(1, S, 3, args.image, args.image)
     with torch.no_grad():
-        t = interleaved(dict(dense=lambda: dense.aggregator(images), patched=lambda: patched.aggregator(images)),
-                        args.repeats, args.min_time)
+        t = interleaved(fns, args.repeats, args.min_time)
     fd, fp = aggregator_flops(args.cfg, S, args.image, args.ratio)
     g = args.image // 14
-    return dict(
+    row = dict(
         bench="aggregator", frames=S, tokens=S * (PSI + g * g),
         kv_len=patched.aggregator.global_blocks[0].attn.kv_length(FrameLayout(S, g, g, PSI)),
         threads=torch.get_num_threads(), repeats=t["dense"]["repeats"],
@@ -195,6 +233,11 @@ def bench_aggregator(args, S: int, model) -> dict:
         speedup=t["dense"]["median"] / t["patched"]["median"], flop_ratio=fd / fp,
         dense_min_ms=t["dense"]["min"] * 1e3, patched_min_ms=t["patched"]["min"] * 1e3,
     )
+    if "release" in t:
+        fr = aggregator_flops(args.cfg, S, args.image, args.ratio, preset="release")[1]
+        row.update(release_ms=t["release"]["median"] * 1e3, release_speedup=t["dense"]["median"] / t["release"]["median"],
+                   release_flop_ratio=fd / fr)
+    return row
 
 
 def profile_layer(args, S: int) -> None:
@@ -241,6 +284,12 @@ def table(rows: list[dict]) -> str:
                 "| S | N | L | dense | descriptor | speed-up | FLOP ratio |", "|---|---|---|---|---|---|---|"]
         out += [f"| {r['frames']} | {r['tokens']} | {r['kv_len']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | "
                 f"{r['speedup']:.2f}x | {r['flop_ratio']:.2f}x |" for r in layer]
+        out += ["", "(a') the release's layers, ms (median): its descriptor layer (r = 3, nearest) ours vs in the release's "
+                "order (project every token, then subsample k/v), and a frame-local layer:", "",
+                "| S | L | dense | release layer, ours | release layer, release's order | ours faster by | frame-local layer |",
+                "|---|---|---|---|---|---|---|"]
+        out += [f"| {r['frames']} | {r['release_kv_len']} | {r['dense_ms']:.1f} | {r['release_ms']:.1f} | {r['release_order_ms']:.1f} | "
+                f"{r['release_vs_release_order']:.2f}x | {r['frame_ms']:.1f} |" for r in layer]
         out += ["", "(c) DescriptorAttention vs the irreducible work (bare = q/kv/out projections + SDPA on N x L), ms:", "",
                 "| S | descriptor | bare | bare+qk-norm+RoPE | kv_tokens | overhead vs bare | qk-norm+RoPE | kv_tokens | rest "
                 "| overhead, min-based |",
@@ -255,6 +304,12 @@ def table(rows: list[dict]) -> str:
                 "| S | N | L | dense | patched | speed-up | FLOP ratio |", "|---|---|---|---|---|---|---|"]
         out += [f"| {r['frames']} | {r['tokens']} | {r['kv_len']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | "
                 f"{r['speedup']:.2f}x | {r['flop_ratio']:.2f}x |" for r in agg]
+        if any("release_ms" in r for r in agg):
+            out += ["", "(b') whole aggregator, the release preset (depth 24), ms (median):", "",
+                    "| S | dense | paper preset | release preset | paper speed-up | release speed-up | release FLOP ratio |",
+                    "|---|---|---|---|---|---|---|"]
+            out += [f"| {r['frames']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | {r['release_ms']:.1f} | {r['speedup']:.2f}x | "
+                    f"{r['release_speedup']:.2f}x | {r['release_flop_ratio']:.2f}x |" for r in agg if "release_ms" in r]
     return "\n".join(out)
 
 
@@ -282,7 +337,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ratio", type=int, default=4)
     ap.add_argument("--only", choices=("layer", "aggregator"), default=None)
     ap.add_argument("--profile", action="store_true", help="also profile DescriptorAttention at the largest S")
-    ap.add_argument("--csv", default=os.path.join(_common.BENCH_DIR, "cpu_speed.csv"), help="'' for none")
+    ap.add_argument("--csv", default=None, help="CSV output (default: none, or OUT/cpu_speed.csv with --out)")
+    ap.add_argument("--out", default=None, help="write cpu_speed.csv into this folder (e.g. benchmarks: the committed results)")
     args = ap.parse_args(argv)
     if args.repeats < 1 or any(s < 1 for s in args.frames) or args.image % 14 or args.dim % args.heads:
         ap.error("need --repeats >= 1, --frames >= 1, --image a multiple of 14, --dim divisible by --heads")
@@ -316,9 +372,10 @@ def main(argv=None) -> int:
         r.update(dim=args.dim, heads=args.heads, depth=args.depth if r["bench"] == "aggregator" else 1, image=args.image,
                  ratio=args.ratio, cpu=info["cpu"])
     print(table(rows))
-    if args.csv:
-        write_csv(rows, args.csv)
-        print(f"\nwrote {args.csv}")
+    csv_path = args.csv or (os.path.join(args.out, "cpu_speed.csv") if args.out else None)
+    if csv_path:
+        write_csv(rows, csv_path)
+        print(f"\nwrote {csv_path}")
     if args.profile:
         profile_layer(args, max(args.frames))
     return 0

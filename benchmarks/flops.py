@@ -4,7 +4,10 @@ Counts every matmul/conv FLOP of the VGGT-1B-sized reference model (tests/refere
 random weights: C=1024, 24 frame + 24 global blocks, 16 heads, patch 14, a ViT-L-sized encoder,
 the reference's camera/depth/point heads) at 392x518 with torch.utils.flop_counter.FlopCounterMode,
 on the meta device: nothing is computed or allocated, one count takes seconds. "patched" is
-`patch_vggt(model, ratio=4, keyframe_every=200)`.
+`patch_vggt(model, ratio=4, keyframe_every=200)` (the paper), "release" is
+`patch_vggt(model, preset="release")` (the official flashvggt.pt: r = 3, nearest, descriptor
+attention in global blocks 9..19, the other 13 global blocks attending within each frame, no
+keyframes below 400 frames).
 
 FlopCounterMode convention: a multiply-add is 2 FLOPs; matmuls, convolutions and attention are
 counted, elementwise work (norms, RoPE, softmax, GELU, interpolation) is not. On meta,
@@ -18,7 +21,8 @@ eager program: what torch.cuda.max_memory_allocated would report up to allocator
 CUDA context and cuBLAS/cuDNN workspaces. It has not been checked against a GPU here
 (benchmarks/gpu.py --meta-estimate prints it beside the measured peak).
 
-    python benchmarks/flops.py                       # S = 200 ... 1200, writes benchmarks/flops.csv
+    python benchmarks/flops.py                       # S = 200 ... 1200, prints the tables
+    python benchmarks/flops.py --out benchmarks      # ... and rewrites benchmarks/flops.csv
     python benchmarks/flops.py --frames 200 1000 --plot flops.png
     python benchmarks/flops.py --tiny --frames 8 --csv /tmp/f.csv   # tiny model, for tests
     python benchmarks/flops.py --from-csv benchmarks/flops.csv       # reprint the tables, count nothing
@@ -101,14 +105,17 @@ def breakdown(counts: dict, model: torch.nn.Module) -> dict:
     return out
 
 
-def analytic(cfg: dict, S: int, H: int, W: int, *, patched: bool, ratio: int, keyframe_every: int, psi: int = 5) -> dict:
+def analytic(cfg: dict, S: int, H: int, W: int, *, modes=None, ratio: int = 4, keyframe_every: int = 200,
+             min_keyframes: int = 1, psi: int = 5) -> dict:
     """Closed-form matmul/conv FLOPs of encoder, frame blocks and global blocks (heads excluded).
 
+    modes: each global block's mode ("dense", "frame" or "descriptor"; None: all dense).
     Per block and token: qkv 6C^2, proj 2C^2, MLP 16C^2 (mlp_ratio 4) -> 24C^2; attention 4 n C
-    per query over n keys. Descriptor attention: q and proj on N = S*P queries, k/v (4C^2) on the
-    L key/value tokens, attention 4 N L C; L = S*(psi + h'w') + (1 + k)*hw.
+    per query over n keys. Dense: n = N = S*P keys; frame-local: n = P (own frame); descriptor: q
+    and proj on N queries, k/v (4C^2) on the L key/value tokens, n = L = S*(psi + h'w') + (1 + k)*hw.
     """
     C, depth, p = cfg["embed_dim"], cfg["depth"], cfg["patch_size"]
+    modes = modes or ["dense"] * depth
     m = 2 * cfg.get("mlp_ratio", 4.0)  # fc1 + fc2: 2 m C^2 FLOPs per token
     block = (6 + 2 + 2 * m) * C * C  # per token
     h, w = H // p, W // p
@@ -118,16 +125,17 @@ def analytic(cfg: dict, S: int, H: int, W: int, *, patched: bool, ratio: int, ke
     if cfg.get("patch_embed", "conv") == "vit":
         enc += cfg.get("encoder_depth", 1) * S * (hw * block + 4 * hw * hw * C)
     frame = depth * S * (P * block + 4 * P * P * C)
-    if patched and ratio > 1:
-        hd, wd = max(1, h // ratio), max(1, w // ratio)
-        L = S * (psi + hd * wd) + (1 + num_keyframes(S, keyframe_every)) * hw
-    else:
-        L = N
-    proj = depth * (N * 4 * C * C + L * 4 * C * C)  # q + out on N, k + v on L
-    attn = depth * 4 * N * L * C
+    hd, wd = max(1, h // ratio), max(1, w // ratio)
+    L = S * (psi + hd * wd) + (1 + num_keyframes(S, keyframe_every, min_keyframes)) * hw if ratio > 1 else N
+    proj = attn = 0
+    for mode in modes:
+        keys = {"dense": N, "frame": P, "descriptor": L}[mode]
+        kv_tokens = L if mode == "descriptor" else N  # k/v projected on these
+        proj += N * 4 * C * C + kv_tokens * 4 * C * C  # q + out on N, k + v
+        attn += 4 * N * keys * C
     mlp = depth * N * 2 * m * C * C
-    return dict(encoder=enc, frame_blocks=frame, global_proj=proj, global_attn=attn, global_mlp=mlp, kv_len=L,
-                total=enc + frame + proj + attn + mlp)
+    return dict(encoder=enc, frame_blocks=frame, global_proj=proj, global_attn=attn, global_mlp=mlp,
+                kv_len=L if "descriptor" in modes else N, total=enc + frame + proj + attn + mlp)
 
 
 def paper_style(cfg: dict, S: int, H: int, W: int, *, patched: bool, ratio: int) -> float:
@@ -238,7 +246,22 @@ def peak_memory(module: torch.nn.Module, images: torch.Tensor, watch=()) -> dict
 # -- the sweep ----------------------------------------------------------------------------------
 
 
-def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 200, memory: bool = True, log=print) -> list[dict]:
+VARIANTS = ("dense", "patched", "release")
+
+
+def patch_variant(model, name: str, ratio: int, keyframe_every: int):
+    """dense: unpatched; patched: the paper's semantics (ratio, keyframe_every); release: the preset."""
+    unpatch_vggt(model)
+    if name == "patched":
+        patch_vggt(model, ratio=ratio, keyframe_every=keyframe_every)
+    elif name == "release":
+        depth = len(model.aggregator.global_blocks)  # another depth (the tiny smoke test): the same fraction of layers
+        patch_vggt(model, preset="release", **({} if depth == 24 else dict(layers=range(round(9 * depth / 24), round(20 * depth / 24)))))
+    return model
+
+
+def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 200, memory: bool = True,
+          variants=VARIANTS, log=print) -> list[dict]:
     cfg = _common.TINY if tiny else _common.VGGT_1B
     H, W = _common.TINY_IMAGE if tiny else _common.VGGT_1B_IMAGE
     t0 = time.perf_counter()
@@ -249,37 +272,45 @@ def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 2
     for S in frames:
         images = torch.empty(1, S, 3, H, W, device="meta")
         row = dict(frames=S, height=H, width=W, ratio=ratio, keyframe_every=keyframe_every)
-        for name in ("dense", "patched"):
-            if name == "patched":
-                patch_vggt(model, ratio=ratio, keyframe_every=keyframe_every)
+        for name in variants:
+            patch_variant(model, name, ratio, keyframe_every)
             t = time.perf_counter()
             total, counts = count_flops(model, images)
             row[f"{name}_count_s"] = round(time.perf_counter() - t, 2)
             row[f"{name}_flops"] = total
             for part, v in breakdown(counts, model).items():
                 row[f"{name}_{part}"] = v
-            ana = analytic(cfg, S, H, W, patched=name == "patched", ratio=ratio, keyframe_every=keyframe_every)
+            attns = [b.attn for b in model.aggregator.global_blocks]
+            modes = [getattr(a, "mode", "dense") for a in attns]
+            for mode in ("dense", "frame", "descriptor"):  # attention matmuls of the global blocks, by mode
+                row[f"{name}_global_attn_{mode}"] = sum(
+                    v for i, m in enumerate(modes) if m == mode
+                    for op, v in counts.get(f"{type(model).__name__}.aggregator.global_blocks.{i}.attn", {}).items() if _is_attention_op(op))
+            first = next((a for a in attns if getattr(a, "mode", None) == "descriptor"), None)
+            opts = dict(ratio=first.ratio, keyframe_every=first.keyframe_every, min_keyframes=first.min_keyframes) if first else {}
+            ana = analytic(cfg, S, H, W, modes=modes, **opts)
             row[f"{name}_analytic"] = ana["total"]
             row[f"{name}_kv_len"] = ana["kv_len"]
-            row[f"{name}_paper_style"] = paper_style(cfg, S, H, W, patched=name == "patched", ratio=ratio)
-            if name == "patched":
-                unpatch_vggt(model)
+            if name != "release":
+                row[f"{name}_paper_style"] = paper_style(cfg, S, H, W, patched=name == "patched", ratio=ratio)
+        unpatch_vggt(model)
         row["ratio_dense_patched"] = row["dense_flops"] / row["patched_flops"]
+        if "release" in variants:
+            row["ratio_dense_release"] = row["dense_flops"] / row["release_flops"]
         row["paper_vggt_pflops"] = PAPER_PFLOPS_VGGT.get(S)
         row["paper_flash_pflops"] = PAPER_PFLOPS_FLASH.get(S)
         row["paper_mem_vggt_gb"] = PAPER_MEM_VGGT.get(S)
         row["paper_mem_flash_gb"] = PAPER_MEM_FLASH.get(S)
         rows.append(row)
-        log(f"S={S}: dense {row['dense_flops'] / PF:.3f} PFLOPs, patched {row['patched_flops'] / PF:.3f} PFLOPs "
-            f"({row['dense_count_s'] + row['patched_count_s']:.1f} s)")
+        log(f"S={S}: " + ", ".join(f"{n} {row[f'{n}_flops'] / PF:.3f} PFLOPs" for n in variants)
+            + f" ({sum(row[f'{n}_count_s'] for n in variants):.1f} s)")
 
     if memory:  # bf16 weights and activations
         model = model.to(torch.bfloat16)
         for row in rows:
             images = torch.empty(1, row["frames"], 3, H, W, device="meta", dtype=torch.bfloat16)
-            for name in ("dense", "patched"):
-                if name == "patched":
-                    patch_vggt(model, ratio=ratio, keyframe_every=keyframe_every)
+            for name in variants:
+                patch_variant(model, name, ratio, keyframe_every)
                 t = time.perf_counter()
                 attns = [block.attn for block in model.aggregator.global_blocks]
                 full = peak_memory(model, images, watch=attns)
@@ -290,10 +321,8 @@ def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 2
                 row[f"{name}_aggregator_peak_bytes"] = agg["total"]
                 row[f"{name}_global_attn_working_set_bytes"] = full["working_set"]
                 row[f"{name}_mem_s"] = round(time.perf_counter() - t, 2)
-                if name == "patched":
-                    unpatch_vggt(model)
-            log(f"S={row['frames']}: est. peak bf16 dense {row['dense_peak_bytes'] / GIB:.2f} GiB, "
-                f"patched {row['patched_peak_bytes'] / GIB:.2f} GiB")
+            unpatch_vggt(model)
+            log(f"S={row['frames']}: est. peak bf16 " + ", ".join(f"{n} {row[f'{n}_peak_bytes'] / GIB:.2f} GiB" for n in variants))
     return rows
 
 
@@ -340,12 +369,25 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
             line += f" {_f(pv)} | {_f(pf)} | {_f(pv / pf if pv and pf else None, '.1f')}{'x' if pv and pf else ''} |"
         lines.append(line)
 
+    variants = [v for v in VARIANTS if f"{v}_flops" in rows[0]]
+    if "release" in variants:
+        lines += ["", f"The release preset (flashvggt.pt: r = 3, nearest, descriptor layers 9..19, 13 frame-local layers, "
+                  f"keyframes from 400 frames) beside the paper's (r = 4, every layer), {u}:", ""]
+        lines += ["| S | dense | paper preset | release preset | dense/release | release/paper | L (release) | global attn: "
+                  "release, descriptor layers | release, frame-local layers | paper, descriptor layers |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in rows:
+            lines.append(f"| {r['frames']} | {r['dense_flops'] / U:.2f} | {r['patched_flops'] / U:.2f} | {r['release_flops'] / U:.2f} | "
+                         f"{r['ratio_dense_release']:.1f}x | {r['release_flops'] / r['patched_flops']:.2f} | {r['release_kv_len']} | "
+                         f"{r['release_global_attn_descriptor'] / U:.3f} | {r['release_global_attn_frame'] / U:.3f} | "
+                         f"{r['patched_global_attn_descriptor'] / U:.3f} |")
+
     lines += ["", f"Breakdown ({u}; 'global attn' = Q K^T + A V matmuls, 'global proj' = q, k/v, out projections):", ""]
     parts = ("encoder", "frame_blocks", "global_proj", "global_attn", "global_mlp", "heads", "aggregator_other")
     lines.append("| S | model | " + " | ".join(p.replace("_", " ") for p in parts) + " | counted | analytic (no heads) | diff |")
     lines.append("|---|---|" + "---|" * len(parts) + "---|---|---|")
     for r in rows:
-        for name in ("dense", "patched"):
+        for name in variants:
             vals = " | ".join(f"{r[f'{name}_{p}'] / U:.4f}" for p in parts)
             ana = r[f"{name}_analytic"]
             diff = (r[f"{name}_flops"] - r[f"{name}_heads"] - r[f"{name}_aggregator_other"] - r[f"{name}_other"]) / ana - 1
@@ -372,6 +414,9 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
                              f"{g['encoder_attn'] / PF:.3f} | {g['frame_attn'] / PF:.3f} | {g['global_attn'] / PF:.3f} | "
                              f"{g['paper_global'] / PF:.3f} | {g['paper_frame'] / PF:.3f} | {_f(paper_value)} |")
 
+    if "release_peak_bytes" in rows[0]:
+        lines += ["", f"Estimated peak memory of the release preset, bf16, {mu}: whole model "
+                  + ", ".join(f"S={r['frames']}: {r['release_peak_bytes'] / M:.2f}" for r in rows)]
     if "dense_peak_bytes" in rows[0]:
         lines += ["", f"Estimated peak memory, bf16 (weights + live tensors on meta, fused attention), {mu}:", ""]
         head = ("| S | weights + input | dense: aggregator | dense: whole model | patched: aggregator | patched: whole model "
@@ -444,7 +489,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tiny", action="store_true", help="a tiny model (C=64, depth 2, 112x112) instead of the VGGT-1B-sized one")
     ap.add_argument("--ratio", type=int, default=4)
     ap.add_argument("--keyframe-every", type=int, default=200)
-    ap.add_argument("--csv", default=None, help="CSV output (default: benchmarks/flops.csv; none with --tiny)")
+    ap.add_argument("--csv", default=None, help="CSV output (default: none, or OUT/flops.csv with --out)")
+    ap.add_argument("--out", default=None, help="write flops.csv into this folder (e.g. benchmarks: the committed results)")
     ap.add_argument("--plot", default=None, help="PNG of PFLOPs vs frames (needs matplotlib)")
     ap.add_argument("--no-memory", dest="memory", action="store_false", help="skip the peak-memory estimate")
     ap.add_argument("--from-csv", default=None, help="print the tables (and --plot) from a CSV of an earlier run; count nothing")
@@ -467,7 +513,7 @@ def main(argv=None) -> int:
     rows = sweep(args.frames, tiny=args.tiny, ratio=args.ratio, keyframe_every=args.keyframe_every, memory=args.memory)
     print()
     print(tables(rows, paper=not args.tiny, cfg=_common.TINY if args.tiny else _common.VGGT_1B))
-    csv_path = args.csv if args.csv is not None else (None if args.tiny else os.path.join(_common.BENCH_DIR, "flops.csv"))
+    csv_path = args.csv if args.csv is not None else (os.path.join(args.out, "flops.csv") if args.out else None)
     if csv_path:
         write_csv(rows, csv_path)
         print(f"\nwrote {csv_path}")

@@ -105,7 +105,7 @@ def test_flops_script_counts_patched_below_dense(scripts):
     dense, patched = int(row["dense_flops"]), int(row["patched_flops"])
     assert 0 < patched < dense
     assert float(row["ratio_dense_patched"]) == pytest.approx(dense / patched)
-    for name in ("dense", "patched"):
+    for name in ("dense", "patched", "release"):
         # the counted encoder + frame + global blocks equal the closed form, and the parts add up
         parts = ("encoder", "frame_blocks", "global_proj", "global_attn", "global_mlp")
         counted = sum(int(row[f"{name}_{p}"]) for p in parts)
@@ -114,6 +114,9 @@ def test_flops_script_counts_patched_below_dense(scripts):
         assert total == int(row[f"{name}_flops"])
         assert int(row[f"{name}_peak_bytes"]) > int(row[f"{name}_weights_bytes"]) > 0
     assert int(row["patched_global_attn"]) < int(row["dense_global_attn"])
+    # the release's global attention: its descriptor layers plus its frame-local layers, nothing dense
+    assert int(row["release_global_attn"]) == int(row["release_global_attn_descriptor"]) + int(row["release_global_attn_frame"])
+    assert int(row["release_global_attn_frame"]) > 0 and int(row["release_global_attn_dense"]) == 0
     assert int(row["patched_kv_len"]) < int(row["dense_kv_len"])
     assert int(row["patched_global_attn_working_set_bytes"]) < int(row["dense_global_attn_working_set_bytes"])
 
