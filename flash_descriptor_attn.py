@@ -629,9 +629,9 @@ class DescriptorAttention(nn.Module):
         if self.first_frame:
             anchors.append(torch.zeros(B, 1, dtype=torch.long, device=x.device))
         if self.keyframes:
-            if keyframes is None:
+            k = num_keyframes(layout.frames if shard is None else shard.total, self.keyframe_every, self.min_keyframes)
+            if keyframes is None and k > 0:
                 means = x.reshape(B, layout.frames, -1, C)[:, :, layout.patch_start_idx:].mean(dim=2).detach()
-                k = num_keyframes(layout.frames if shard is None else shard.total, self.keyframe_every, self.min_keyframes)
                 keyframes = choose_keyframes(gather_frames(means, shard), k, self.keyframe_selector)
             if keyframes is not None and keyframes.shape[1] > 0:
                 anchors.append(keyframes.to(device=x.device, dtype=torch.long))

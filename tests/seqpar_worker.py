@@ -1,0 +1,222 @@
+"""One rank of the sequence-parallel tests (tests/test_sequence_parallel.py starts every rank).
+
+Each rank builds the same reference VGGT (same seed) and the same whole sequence, computes the
+single-process patched forward itself, then runs its own contiguous slice under the process
+group and compares. Results go to stdout as one JSON object; a case that fails records its error
+instead of stopping the others (every rank runs the same cases in the same order, so a failing
+case cannot leave the ranks out of step unless it hangs, which the gloo timeout turns into an
+error).
+
+    python tests/seqpar_worker.py RANK WORLD PORT
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import sys
+import traceback
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [HERE, os.path.dirname(HERE)]
+
+import torch  # noqa: E402
+import torch.distributed as dist  # noqa: E402
+
+from patch_vggt import is_patched, patch_vggt, unpatch_vggt  # noqa: E402
+from reference_vggt import tiny_vggt  # noqa: E402
+
+KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+
+
+def model_and_images(B, S, dtype=torch.float32, depth=2, h=3, w=4, seed=0):
+    torch.manual_seed(seed)
+    model = tiny_vggt(depth=depth, init_values=1.0).to(dtype).eval()
+    g = torch.Generator().manual_seed(seed + 1)
+    images = torch.rand(B, S, 3, 14 * h, 14 * w, generator=g, dtype=dtype)
+    return model, images
+
+
+def slices(counts):
+    starts = [sum(counts[:i]) for i in range(len(counts))]
+    return [slice(a, a + n) for a, n in zip(starts, counts)]
+
+
+def rel(a, b):
+    return ((a - b).norm() / b.norm().clamp_min(1e-30)).item()
+
+
+def grad_error(grads, expect, params, group) -> float:
+    """The sum over ranks of each parameter's gradient against the single-process gradient: the
+    worst per-parameter error, relative to that gradient's norm or, for gradients that are zero up
+    to rounding (the key biases: softmax ignores them), to 1e-6 of the whole gradient's norm."""
+    expect = [torch.zeros_like(p) if e is None else e for e, p in zip(expect, params)]
+    total = torch.cat([e.flatten() for e in expect]).norm()
+    worst = 0.0
+    for g, e in zip(grads, expect):
+        g = torch.zeros_like(e) if g is None else g.clone()
+        dist.all_reduce(g, group=group)  # the sum over ranks
+        worst = max(worst, ((g - e).norm() / torch.maximum(e.norm(), 1e-6 * total)).item())
+    return worst
+
+
+def forward_case(rank, group, counts, B, dtype, options, train=False):
+    """Outputs of this rank's slice vs the single-process forward's; with train=True also the
+    summed gradients of the summed loss (checkpointing: the reference VGGT's train mode)."""
+    S = sum(counts)
+    model, images = model_and_images(B, S, dtype, depth=options.pop("depth", 2))
+    mine = slices(counts)[rank]
+    single = patch_vggt(model, **options)
+    if train:
+        model.train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    with torch.set_grad_enabled(train):
+        full = {k: v for k, v in single(images).items() if k in KEYS}
+        loss = sum(v.sum() for v in full.values())
+        expect = torch.autograd.grad(loss, params, allow_unused=True) if train else None
+    patch_vggt(model, process_group=group, **options)
+    with torch.set_grad_enabled(train):
+        out = {k: v for k, v in model(images[:, mine]).items() if k in KEYS}
+        result = {f"out_{k}": rel(out[k], full[k][:, mine]) for k in KEYS}
+        result["shapes_ok"] = all(out[k].shape == full[k][:, mine].shape for k in KEYS)
+        if train:
+            grads = torch.autograd.grad(sum(v.sum() for v in out.values()), params, allow_unused=True)
+            result["grad"] = grad_error(grads, expect, params, group)
+    unpatch_vggt(model)
+    return result
+
+
+def count_collectives(fn):
+    """Calls of each collective (and their bytes) while fn() runs."""
+    names = ("all_gather_into_tensor", "reduce_scatter_tensor", "all_reduce", "broadcast")
+    calls = {n: 0 for n in names}
+    originals = {n: getattr(dist, n) for n in names}
+
+    def counting(name):
+        def wrapper(*args, **kwargs):
+            calls[name] += 1
+            return originals[name](*args, **kwargs)
+        return wrapper
+
+    for n in names:
+        setattr(dist, n, counting(n))
+    try:
+        fn()
+    finally:
+        for n in names:
+            setattr(dist, n, originals[n])
+    return calls
+
+
+def expect_error(fn):
+    try:
+        fn()
+    except (ValueError, TypeError) as err:
+        return f"{type(err).__name__}: {err}"
+    except Exception as err:  # noqa: BLE001  (a hang turned into an error by the timeout lands here)
+        return f"UNEXPECTED {type(err).__name__}: {err}"
+    return "NO ERROR"
+
+
+def main(rank: int, world: int, port: int) -> dict:
+    os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
+    os.environ["MASTER_PORT"] = str(port)
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=60))
+    group = dist.group.WORLD
+    uneven = {2: [3, 4], 3: [2, 1, 4]}[world]
+    results = {}
+
+    def case(name, fn):
+        try:
+            results[name] = fn()
+        except Exception:  # noqa: BLE001
+            results[name] = {"error": traceback.format_exc()}
+
+    # outputs equal the single-process patched forward: uneven slices, B in {1, 2}, keyframes on
+    for B in (1, 2):
+        case(f"forward_B{B}", lambda B=B: forward_case(rank, group, uneven, B, torch.float32, dict(ratio=2, keyframe_every=2)))
+    case("forward_f64_flags", lambda: forward_case(rank, group, uneven, 2, torch.float64,
+                                                   dict(ratio=2, keyframe_every=3, special_tokens=False, resize="area")))
+    case("forward_release_layers", lambda: forward_case(rank, group, uneven, 1, torch.float64,
+                                                        dict(preset="release", keyframe_every=2, layers=[1], depth=3)))
+    case("forward_dense_layers", lambda: forward_case(rank, group, uneven, 1, torch.float64,
+                                                      dict(ratio=2, keyframe_every=2, layers=[0], other_layers="dense")))
+    case("forward_chunked", lambda: forward_case(rank, group, uneven, 2, torch.float64, dict(ratio=2, chunk_size=2, retain_every=2)))
+    # training: gradients with checkpointing (train mode) and without (eval mode, grad enabled)
+    case("train_checkpointing", lambda: forward_case(rank, group, uneven, 1, torch.float64, dict(ratio=2, keyframe_every=2), train=True))
+    case("train_chunked", lambda: forward_case(rank, group, uneven, 2, torch.float64, dict(ratio=2, chunk_size=3, retain_every=1), train=True))
+
+    def train_without_checkpointing():
+        model, images = model_and_images(1, sum(uneven), torch.float64)
+        params = list(model.parameters())
+        patch_vggt(model, ratio=2, keyframe_every=2)
+        expect = torch.autograd.grad(sum(v.sum() for k, v in model(images).items() if k in KEYS), params, allow_unused=True)
+        patch_vggt(model, ratio=2, keyframe_every=2, process_group=group)
+        out = model(images[:, slices(uneven)[rank]])
+        grads = torch.autograd.grad(sum(v.sum() for k, v in out.items() if k in KEYS), params, allow_unused=True)
+        return {"grad": grad_error(grads, expect, params, group)}
+
+    case("train_no_checkpointing", train_without_checkpointing)
+
+    # a group of size 1 equals the plain patch
+    def size_one():
+        singles = [dist.new_group([r]) for r in range(world)]  # every rank creates every group, in order
+        model, images = model_and_images(2, 5)
+        with torch.no_grad():
+            plain = patch_vggt(model, ratio=2, keyframe_every=2)(images)
+            grouped = patch_vggt(model, ratio=2, keyframe_every=2, process_group=singles[rank])(images)
+        return {f"out_{k}": rel(grouped[k], plain[k]) for k in KEYS}
+
+    case("size_one", size_one)
+
+    # frame-local layers communicate nothing: only the size exchange and the camera head remain
+    def frame_local_collectives():
+        model, images = model_and_images(1, sum(uneven))
+        patch_vggt(model, layers=(), other_layers="frame", process_group=group)
+        with torch.no_grad():
+            frame_only = count_collectives(lambda: model(images[:, slices(uneven)[rank]]))
+        patch_vggt(model, ratio=2, keyframe_every=100, process_group=group)  # descriptor layers, no keyframes
+        with torch.no_grad():
+            descriptor = count_collectives(lambda: model(images[:, slices(uneven)[rank]]))
+        return {"frame_only": frame_only, "descriptor": descriptor}
+
+    case("collectives", frame_local_collectives)
+
+    # DistributedDataParallel is looked through
+    def ddp():
+        model, images = model_and_images(1, sum(uneven))
+        wrapped = torch.nn.parallel.DistributedDataParallel(model)
+        patch_vggt(wrapped, ratio=2, keyframe_every=2)
+        ok = is_patched(wrapped) and is_patched(model)
+        with torch.no_grad():
+            out = wrapped(images)["depth"]
+            ref = model(images)["depth"]
+        return {"patched": ok, "same": bool(torch.equal(out, ref))}
+
+    case("ddp", ddp)
+
+    # bad input: a clear error on every rank, never a hang
+    model, images = model_and_images(2, 8)
+    patch_vggt(model, ratio=2, process_group=group)
+    bad = {
+        "no_frames": images[:, :0] if rank == world - 1 else images[:, :2],
+        "batch": images[:1, :2] if rank == 0 else images[:, :2],
+        "resolution": images[:, :2, :, :28] if rank == 0 else images[:, :2],
+        "not_a_tensor": "frames" if rank == 1 else images[:, :2],
+    }
+    with torch.no_grad():
+        for name, x in bad.items():
+            results[f"bad_{name}"] = expect_error(lambda x=x: model.aggregator(x))
+        results["bad_query_points"] = expect_error(lambda: model(images[:, :2], query_points=torch.zeros(2, 3, 2)))
+        results["bad_group"] = expect_error(lambda: patch_vggt(model, process_group="world"))
+        out = model(images[:, slices([4, 4] if world == 2 else [3, 3, 2])[rank]])  # the ranks are still in step
+        results["after_errors"] = tuple(out["depth"].shape)
+    dist.destroy_process_group()
+    return results
+
+
+if __name__ == "__main__":
+    rank, world, port = (int(a) for a in sys.argv[1:4])
+    print(json.dumps(main(rank, world, port)))
