@@ -176,3 +176,14 @@ def test_gpu_rejects_bad_arguments(argv):
 def test_gpu_rejects_unknown_devices():
     rc, records = _run_gpu_main(["--device", "nonsense", "--tiny"])
     assert rc == 2 and records[0]["status"] == "error" and "nonsense" in records[0]["error"]
+
+
+def test_seqpar_counts_equal_the_closed_form():
+    """benchmarks/seqpar.py: the bytes counted on the collectives (gloo, 2 and 3 processes) equal
+    the closed form used for the VGGT-1B-size table; it exits non-zero otherwise."""
+    cmd = [sys.executable, os.path.join(BENCH, "seqpar.py"), "--only", "bytes", "--no-memory", "--frames", "200", "--ranks", "2"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "counted == closed form in 20 of 20 cases" in out.stdout
+    row = next(line for line in out.stdout.splitlines() if line.startswith("| 200 | 2 |"))
+    assert float(row.split("|")[6].strip().rstrip("x")) > 10  # the dense baseline moves far more

@@ -24,3 +24,22 @@ def test_quickstart_default_path():
     timing = re.search(r"dense ([0-9.]+) s, patched ([0-9.]+) s -> ([0-9.]+)x (faster|slower)", out.stdout)
     dense, patched = float(timing.group(1)), float(timing.group(2))
     assert timing.group(4) == ("faster" if patched <= dense else "slower")  # says which, as measured
+
+
+def test_multi_gpu_example_under_torchrun_on_cpu(tmp_path):
+    """torchrun --nproc_per_node=2 examples/multi_gpu.py (gloo): rank 0 saves every frame's outputs,
+    equal to one process on the whole sequence."""
+    out = tmp_path / "outputs.pt"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           os.path.join(ROOT, "examples", "multi_gpu.py"), "--frames", "7", "--size", "56", "--dim", "32", "--depth", "2",
+           "--check", "--out", str(out)]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "frames 0..3 of 7" in run.stdout and "frames 4..6 of 7" in run.stdout
+    diffs = re.search(r"relative difference per output: (.*)", run.stdout).group(1)
+    assert max(float(v) for v in re.findall(r"[-+0-9.]+e[-+]\d+", diffs)) <= 1e-5
+    import torch
+
+    saved = torch.load(out, weights_only=True)
+    assert saved["depth"].shape == (1, 7, 56, 56, 1) and saved["pose_enc"].shape == (1, 7, 9)
