@@ -452,7 +452,9 @@ def write_csv(rows: list[dict], path: str) -> None:
 def plot_flops(ax, rows: list[dict], paper: bool = True) -> None:
     S = [r["frames"] for r in rows]
     ax.plot(S, [r["dense_flops"] / PF for r in rows], "o-", color="tab:red", label="dense VGGT (counted)")
-    ax.plot(S, [r["patched_flops"] / PF for r in rows], "o-", color="tab:blue", label="patched, r=4 (counted)")
+    ax.plot(S, [r["patched_flops"] / PF for r in rows], "o-", color="tab:blue", label="paper preset, r=4 (counted)")
+    if all(r.get("release_flops") for r in rows):
+        ax.plot(S, [r["release_flops"] / PF for r in rows], "o-", color="tab:green", label="release preset (counted)")
     if paper:
         ps = [s for s in PAPER_FRAMES if PAPER_PFLOPS_VGGT[s] is not None]
         ax.plot(ps, [PAPER_PFLOPS_VGGT[s] for s in ps], "x", color="tab:red", markersize=9, mew=2, label="paper: VGGT")

@@ -3,7 +3,7 @@
 Left: PFLOPs vs frames, dense vs patched (counted), the paper's tab:resources figures as crosses.
 Right: CPU wall time of the whole reference aggregator vs frames, dense vs patched.
 
-    python benchmarks/plot.py                     # benchmarks/{flops,cpu_speed}.csv -> benchmarks/figure.png
+    python benchmarks/plot.py --out benchmarks/figure.png   # from benchmarks/{flops,cpu_speed}.csv
     python benchmarks/plot.py --out /tmp/fig.png
 """
 
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--flops-csv", default=os.path.join(_common.BENCH_DIR, "flops.csv"))
     ap.add_argument("--cpu-csv", default=os.path.join(_common.BENCH_DIR, "cpu_speed.csv"))
-    ap.add_argument("--out", default=os.path.join(_common.BENCH_DIR, "figure.png"))
+    ap.add_argument("--out", required=True, help="the PNG to write (benchmarks/figure.png is the committed one)")
     args = ap.parse_args(argv)
     try:
         import matplotlib

@@ -12,6 +12,7 @@ measured stream with r = 1, p = 1 at N = --check-frames. It also times the two c
 side in one process.
 
     python benchmarks/stream_memory.py                 # the README's table, about 3 minutes on 2 cores
+    python benchmarks/stream_memory.py --out benchmarks  # ... and rewrite stream_memory.csv / .png there
     python benchmarks/stream_memory.py --frames 100 200 --csv /tmp/mem.csv
 """
 
@@ -141,19 +142,28 @@ def main() -> None:
     ap.add_argument("--check-frames", type=int, default=100, help="N for the measured r=1, p=1 stream (0: skip)")
     ap.add_argument("--store-frames", type=int, default=200, help="N for timing kv vs tokens stores (0: skip)")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--csv", default=os.path.join(ROOT, "benchmarks", "stream_memory.csv"))
-    ap.add_argument("--plot", default=os.path.join(ROOT, "benchmarks", "stream_memory.png"), help="PNG (needs matplotlib)")
+    ap.add_argument("--out", default=None, help="write stream_memory.csv and stream_memory.png into this folder (e.g. benchmarks)")
+    ap.add_argument("--csv", default=None, help="CSV output (default: none, or OUT/stream_memory.csv)")
+    ap.add_argument("--plot", default=None, help="PNG, needs matplotlib (default: none, or OUT/stream_memory.png)")
     ap.add_argument("--from-csv", action="store_true", help="only redraw the plot from --csv")
     ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.out:
+        args.csv = args.csv or os.path.join(args.out, "stream_memory.csv")
+        args.plot = args.plot or os.path.join(args.out, "stream_memory.png")
     if args.child:
         n, ratio, retain, store = args.child
         print(json.dumps(child(int(n), int(ratio), int(retain), store)))
         return
 
     if args.from_csv:
+        if not (args.csv and args.plot):
+            ap.error("--from-csv needs --csv and --plot (or --out)")
         with open(args.csv) as f:
-            print("plot:", plot(list(csv.DictReader(f)), args.plot) and args.plot)
+            if not plot(list(csv.DictReader(f)), args.plot):
+                print("matplotlib is not installed (pip install matplotlib): no plot", file=sys.stderr)
+                return
+            print(f"wrote {args.plot}")
         return
 
     import torch
@@ -172,12 +182,17 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row))
         assert row["cache_bytes"] == row["streamvggt_bytes"], "the r=1, p=1 stream should keep every token"
-    with open(args.csv, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    if plot(rows, args.plot):
-        print(f"wrote {args.plot}")
+    if args.csv:
+        with open(args.csv, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        print(f"wrote {args.csv}")
+    if args.plot:
+        if plot(rows, args.plot):
+            print(f"wrote {args.plot}")
+        else:
+            print("matplotlib is not installed (pip install matplotlib): no plot", file=sys.stderr)
 
     print("\n| frames | cache, kv store | cache, tokens store | StreamVGGT-style cache (r=1, p=1) | kv / StreamVGGT | peak RSS kv / tokens | time kv / tokens |")
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
