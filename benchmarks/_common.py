@@ -86,3 +86,12 @@ def describe_machine() -> dict:
         python=platform.python_version(),
         **code_version(),
     )
+
+
+def preset_options(preset: str, depth: int) -> dict:
+    """patch_vggt options for a preset on a model with `depth` global blocks: the release presets'
+    layers 9..19 are those of a 24-layer VGGT, so another depth (the tiny smoke tests) gets the
+    same fraction of its layers."""
+    if preset == "paper" or depth == 24:
+        return dict(preset=preset)
+    return dict(preset=preset, layers=range(round(9 * depth / 24), round(20 * depth / 24)))

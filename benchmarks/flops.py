@@ -255,8 +255,7 @@ def patch_variant(model, name: str, ratio: int, keyframe_every: int):
     if name == "patched":
         patch_vggt(model, ratio=ratio, keyframe_every=keyframe_every)
     elif name == "release":
-        depth = len(model.aggregator.global_blocks)  # another depth (the tiny smoke test): the same fraction of layers
-        patch_vggt(model, preset="release", **({} if depth == 24 else dict(layers=range(round(9 * depth / 24), round(20 * depth / 24)))))
+        patch_vggt(model, **_common.preset_options("release", len(model.aggregator.global_blocks)))
     return model
 
 

@@ -1,7 +1,10 @@
 """GPU benchmark: dense vs descriptor attention on the VGGT-1B-sized reference model, in bf16.
 
-For S = 100, 200, 400 frames at 392x518 and each variant (dense; patched = patch_vggt(model,
-ratio=4, keyframe_every=200) on the same model, undone with unpatch_vggt) it times full forwards
+For S = 100, 200, 400 frames at 392x518 and each variant -- dense; patched = the paper's preset,
+patch_vggt(model, ratio=4, keyframe_every=200); release = patch_vggt(model, preset="release") (the
+official flashvggt.pt); release-stream = stream_vggt(model, images, preset="release-stream") (the
+official flashvggt_stream.pt: chunks of 10, a memory in layers 9..19) -- on the same model (undone
+with unpatch_vggt; the stream leaves the model as it is) it times full forwards
 (no_grad, eval, random weights) with CUDA events after a warm-up and records
 torch.cuda.max_memory_allocated (peak stats reset per measurement, after the warm-up; the peak
 includes the weights and the input). One JSON line per measurement on stdout, progress on stderr.
@@ -41,9 +44,9 @@ import _common  # noqa: E402  (sets up import paths)
 import torch  # noqa: E402
 
 from flash_descriptor_attn import FrameLayout  # noqa: E402
-from patch_vggt import patch_vggt, unpatch_vggt  # noqa: E402
+from patch_vggt import patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
 
-VARIANTS = ("dense", "patched")
+VARIANTS = ("dense", "patched", "release", "release-stream")
 
 
 def log(msg: str) -> None:
@@ -91,8 +94,8 @@ def parse_args(argv=None):
     ap.add_argument("--frames", type=int, nargs="+", default=None, help="default 100 200 400 (tiny: 2 4)")
     ap.add_argument("--height", type=int, default=None, help="default 392 (tiny: 112)")
     ap.add_argument("--width", type=int, default=None, help="default 518 (tiny: 112)")
-    ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=["patched", "dense"],
-                    help="measured in this order at each S (default: patched first, so a long dense run cannot starve it)")
+    ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=["patched", "release", "release-stream", "dense"],
+                    help="measured in this order at each S (default: dense last, so a long dense run cannot starve the others)")
     ap.add_argument("--precision", choices=("bf16", "autocast", "fp32"), default="bf16",
                     help="bf16: model.to(bfloat16) (default); autocast: fp32 weights + torch.autocast(bfloat16); fp32")
     ap.add_argument("--ratio", type=int, default=4)
@@ -155,10 +158,31 @@ def meta_estimate(cfg: dict, variant: str, S: int, H: int, W: int, args) -> int:
     model = _common.build_vggt(cfg, "meta")
     if args.precision == "bf16":
         model = model.to(torch.bfloat16)
-    if variant == "patched":
-        patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every)
+    apply_variant(model, variant, args)
+    if variant == "release-stream":
+        raise ValueError("no meta estimate for streaming")
     dtype = torch.bfloat16 if args.precision == "bf16" else torch.float32
     return peak_memory(model, torch.empty(1, S, 3, H, W, device="meta", dtype=dtype))["total"]
+
+
+def apply_variant(model, variant: str, args) -> None:
+    """dense: unpatched; patched: the paper (--ratio, --keyframe-every); release: the preset;
+    release-stream: unpatched (the stream runs on a view of the model)."""
+    unpatch_vggt(model)
+    if variant == "patched":
+        patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every)
+    elif variant == "release":
+        patch_vggt(model, **_common.preset_options("release", len(model.aggregator.global_blocks)))
+
+
+def kv_length(model, variant: str, layout: FrameLayout, args) -> int:
+    """Keys/values a descriptor layer's query sees (one forward; a stream's last chunk for release-stream)."""
+    if variant == "dense":
+        return layout.frames * layout.tokens_per_frame
+    if variant == "release-stream":
+        units = layout.patch_start_idx + (layout.height // 3) * (layout.width // 3)
+        return layout.height * layout.width + layout.frames * units  # frame 0's patches + every frame's unit
+    return next(b.attn for b in model.aggregator.global_blocks if b.attn.mode == "descriptor").kv_length(layout)
 
 
 def main(argv=None) -> int:
@@ -199,20 +223,18 @@ def main(argv=None) -> int:
     timer = Timer(device)
     use_amp = args.precision == "autocast"
 
+    current = {"variant": "dense"}
+
     def forward(images):
-        with torch.no_grad():
-            if use_amp:
-                with torch.autocast(device.type, dtype=torch.bfloat16):
-                    out = model(images)
-            else:
-                out = model(images)
+        stream = current["variant"] == "release-stream"
+        options = _common.preset_options("release-stream", len(model.aggregator.global_blocks))
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
+            out = stream_vggt(model, images, **options) if stream else model(images)
         del out
 
     def set_variant(variant):
-        if variant == "patched":
-            patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every)
-        else:
-            unpatch_vggt(model)
+        apply_variant(model, variant, args)
+        current["variant"] = variant
 
     # one tiny forward per variant: CUDA context, cuBLAS handles, lazily loaded kernels
     try:
@@ -236,8 +258,9 @@ def main(argv=None) -> int:
                        kv_len=None, time_ms=None, time_ms_all=[], repeats=0, warmup=0, weights_bytes=weights,
                        max_memory_allocated_bytes=None, max_memory_reserved_bytes=None)
             layout = FrameLayout(S, g[0], g[1], model.aggregator.patch_start_idx)
-            attn = model.aggregator.global_blocks[0].attn
-            rec["kv_len"] = attn.kv_length(layout) if variant == "patched" else rec["tokens"]
+            rec["kv_len"] = kv_length(model, variant, layout, args)
+            rec["preset"] = {"patched": "paper", "release": "release", "release-stream": "release-stream"}.get(variant)
+            rec["ratio"] = {"dense": None, "patched": args.ratio}.get(variant, 3)
             if args.meta_estimate and args.precision != "autocast":
                 try:
                     rec["est_peak_bytes"] = meta_estimate(cfg, variant, S, H, W, args)

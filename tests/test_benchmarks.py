@@ -76,8 +76,8 @@ def test_gpu_smoke_mode_prints_one_json_line_per_measurement(scripts):
     assert rc == 0, err
     lines = [line for line in out.splitlines() if line.strip()]
     records = [json.loads(line) for line in lines]  # every stdout line is JSON
-    assert len(records) == 4
-    assert {(r["variant"], r["frames"]) for r in records} == {(v, s) for v in ("dense", "patched") for s in (2, 4)}
+    assert len(records) == 8
+    assert {(r["variant"], r["frames"]) for r in records} == {(v, s) for v in ("dense", "patched", "release", "release-stream") for s in (2, 4)}
     for r in records:
         assert EXPECTED_KEYS <= r.keys(), EXPECTED_KEYS - r.keys()
         assert r["status"] == "ok"
@@ -126,7 +126,8 @@ def test_gpu_reports_out_of_memory_and_skips_that_variant_at_larger_frames():
                                  "--warmup", "0", "--repeats", "1", "--fail-at", "dense:2"])
     assert rc == 0
     status = {(r["variant"], r["frames"]): r["status"] for r in records}
-    assert status == {("dense", 2): "oom", ("patched", 2): "ok", ("dense", 4): "skipped", ("patched", 4): "ok"}
+    assert status == {("dense", 2): "oom", ("dense", 4): "skipped",
+                      **{(v, s): "ok" for v in ("patched", "release", "release-stream") for s in (2, 4)}}
     oom = next(r for r in records if r["status"] == "oom")
     assert "out of memory" in oom["error"] and oom["time_ms"] is None
     for r in records:
@@ -146,7 +147,7 @@ def test_gpu_meta_estimate_of_peak_memory():
 def test_gpu_skips_measurements_beyond_the_time_budget():
     rc, records = _run_gpu_main(["--device", "cpu", "--tiny", "--threads", "1", "--budget", "0"])
     assert rc == 0
-    assert len(records) == 4 and all(r["status"] == "skipped" and "budget" in r["reason"] for r in records)
+    assert len(records) == 8 and all(r["status"] == "skipped" and "budget" in r["reason"] for r in records)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message given when CUDA is missing")
