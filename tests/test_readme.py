@@ -1,0 +1,99 @@
+"""The README's claims about the API, checked against the code."""
+
+from __future__ import annotations
+
+import inspect
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+
+from flash_descriptor_attn import DescriptorAttention
+from patch_vggt import PRESETS, load_checkpoint, patch_vggt, resolve_options, stream_vggt
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+README = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+
+
+def rendered(fn, name=None) -> str:
+    """`name(a, b=1, *, c="x", **options)`: the signature without annotations, as the README writes it."""
+    parts, star = [], False
+    for p in inspect.signature(fn).parameters.values():
+        if p.name == "self":
+            continue
+        if p.kind is p.KEYWORD_ONLY and not star:
+            parts.append("*")
+            star = True
+        if p.kind is p.VAR_KEYWORD:
+            parts.append(f"**{p.name}")
+        elif p.default is p.empty:
+            parts.append(p.name)
+        else:
+            default = p.default
+            text = getattr(default, "__module__", "") == "torch.nn.modules.normalization" and f"nn.{default.__name__}" or repr(default)
+            parts.append(f"{p.name}={text}".replace("'", '"'))
+    return f"{name or fn.__name__}({', '.join(parts)})"
+
+
+@pytest.mark.parametrize("fn,name", [(patch_vggt, None), (stream_vggt, None), (load_checkpoint, None),
+                                     (DescriptorAttention.__init__, "DescriptorAttention")])
+def test_signatures_in_the_readme_are_the_code(fn, name):
+    signature = rendered(fn, name)
+    if fn is load_checkpoint:
+        assert "load_checkpoint(model, path_or_state_dict)" in README and signature == "load_checkpoint(model, checkpoint)"
+        return
+    assert f"`{signature}" in README, signature
+
+
+def test_options_table_lists_every_option_with_its_default():
+    paper, _ = resolve_options(None, {}, 24)
+    rows = dict(re.findall(r"^\| `(\w+)` \| ([^|]+) \|", README, flags=re.M))
+    assert set(rows) >= set(paper), set(paper) - set(rows)
+    for name, value in paper.items():
+        shown = rows[name].strip()
+        expected = f'"{value}"' if isinstance(value, str) else str(value)
+        assert shown.strip("`") == expected.strip("`") or shown == f"`{expected}`", (name, shown, expected)
+
+
+def test_presets_table_matches_the_presets():
+    for name, preset in PRESETS.items():
+        row = next(line for line in README.splitlines() if line.startswith(f'| `"{name}"`'))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert cells[2] == str(preset["ratio"]) and cells[3] == preset["resize"], row
+        layers = preset["layers"]
+        assert cells[4] == ("all 24" if layers is None else f"{layers[0]}..{layers[-1]}"), row
+
+
+def test_numpy_is_for_tests_and_examples_only():
+    for name in ("flash_descriptor_attn.py", "patch_vggt.py"):
+        source = open(os.path.join(ROOT, name)).read()
+        assert not re.search(r"^\s*(import numpy|from numpy)", source, flags=re.M), name
+    pyproject = open(os.path.join(ROOT, "pyproject.toml")).read()
+    assert 'dependencies = ["torch>=2.3"]' in pyproject
+    assert "numpy is needed by the tests and the examples only" in README
+
+
+def test_the_versions_tested_are_what_ci_runs():
+    ci = open(os.path.join(ROOT, ".ci", "run")).read()
+    assert '"torch==2.3.1"' in ci and "python3 -m pytest -q" in ci
+    assert "torch 2.3.1" in README and "newest torch" in README
+
+
+def test_scripts_write_no_committed_file_unless_asked(tmp_path):
+    bench = os.path.join(ROOT, "benchmarks")
+    before = {f: os.path.getmtime(os.path.join(bench, f)) for f in os.listdir(bench)}
+    out = subprocess.run([sys.executable, os.path.join(bench, "flops.py"), "--tiny", "--frames", "2", "--no-memory"],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "wrote" not in out.stdout
+    assert {f: os.path.getmtime(os.path.join(bench, f)) for f in os.listdir(bench)} == before
+    sys.path.insert(0, os.path.join(ROOT, "examples"))
+    try:
+        import finetune
+
+        default = os.path.abspath(finetune.parse_args([]).out)
+    finally:
+        sys.path.remove(os.path.join(ROOT, "examples"))
+    assert not default.startswith(ROOT + os.sep)
