@@ -35,7 +35,7 @@ def test_multi_gpu_example_under_torchrun_on_cpu(tmp_path):
            "--check", "--out", str(out)]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
-    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.returncode == 0, (run.stdout[-2000:], run.stderr[-3000:])
     assert "frames 0..3 of 7" in run.stdout and "frames 4..6 of 7" in run.stdout
     diffs = re.search(r"relative difference per output: (.*)", run.stdout).group(1)
     assert max(float(v) for v in re.findall(r"[-+0-9.]+e[-+]\d+", diffs)) <= 1e-5
