@@ -207,8 +207,9 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
 
 def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False) -> Tensor:
     """Shape and dtype always; values (range; with anchors=True also no frame 0 and distinct)
-    where that costs no device sync: CPU tensors in eager mode. Elsewhere a bad index fails in
-    the per-batch-item gather (an index error), never reading another batch item's frames."""
+    with a ValueError where that costs no device sync (CPU tensors in eager mode), with an
+    asynchronous device-side assertion on accelerators (eager mode). Under torch.compile a bad
+    index fails in the per-batch-item gather, never reading another batch item's frames."""
     if not isinstance(keyframes, Tensor) or keyframes.dim() != 2 or keyframes.shape[0] != batch:
         raise ValueError(f"{name} must be a (B, k) = ({batch}, k) long tensor, got {_shape(keyframes)}")
     if keyframes.dtype not in (torch.long, torch.int32):
@@ -220,6 +221,11 @@ def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyfram
             raise ValueError(f"{name} must lie in [{first}, S) = [{first}, {frames}), got values in [{lo}, {hi}]")
         if anchors and bool((keyframes.sort(dim=1).values.diff(dim=1) == 0).any()):
             raise ValueError(f"{name} must be distinct within each batch item, got {keyframes.tolist()}")
+    elif keyframes.device.type != "meta" and keyframes.numel() and not torch.compiler.is_compiling():
+        ok = ((keyframes >= (1 if anchors else 0)) & (keyframes < frames)).all()
+        if anchors:
+            ok = ok & (keyframes.sort(dim=1).values.diff(dim=1) != 0).all()
+        torch._assert_async(ok, f"{name} out of range or repeated")  # no host sync: fails on the device
     return keyframes.long()
 
 
