@@ -153,8 +153,7 @@ def count_worker(rank, world, port):
                                     min_keyframes=attn.min_keyframes, batch=B, element=4, modes=modes, rank=rank)
         rows.append(dict(S=S, batch=B, grid=g, ratio=attn.ratio, preset=preset or "paper", world=world, rank=rank,
                          counted=counter.bytes, formula=formula, calls=counter.calls))
-    dist.destroy_process_group()
-    return rows
+    return rows  # the process group stays up: the worker leaves with os._exit
 
 
 # -- time and memory on CPU ---------------------------------------------------------------------------------
@@ -193,8 +192,6 @@ def time_worker(rank, world, port, S, repeats):
                 dist.barrier()  # the slowest rank decides
             times.append(time.perf_counter() - t)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    if group is not None:
-        dist.destroy_process_group()
     return dict(rank=rank, world=world, frames=S, local_frames=counts[rank], seconds=statistics.median(times),
                 activations_mib=live.peak / 2**20, peak_rss_mib=max(peak, peak_before))
 
@@ -288,8 +285,10 @@ def main(argv=None) -> int:
     if args.worker:
         rank, world, port, *rest = (int(a) for a in args.worker)
         out = count_worker(rank, world, port) if not rest else time_worker(rank, world, port, *rest)
-        print(json.dumps(out))
-        return 0
+        print(json.dumps(out), flush=True)
+        # torch 2.3.1's gloo can deadlock while a process group is torn down (its worker thread
+        # waits for the GIL, which the group's destructor holds while joining it): skip teardown
+        os._exit(0)
 
     info = _common.describe_machine()
     print("machine: " + ", ".join(f"{k}={v}" for k, v in info.items()), flush=True)

@@ -128,9 +128,16 @@ def main(argv=None) -> int:
             print("one process vs", world, "ranks, relative difference per output: "
                   + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()), flush=True)
     dist.barrier()
-    dist.destroy_process_group()
+    if tuple(int(v) for v in torch.__version__.split("+")[0].split(".")[:2]) >= (2, 4):
+        dist.destroy_process_group()  # (torch 2.3.1 can deadlock here: there the group stays up until os._exit)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # torch 2.3.1's gloo can deadlock while a process group is torn down at exit (its worker thread
+    # waits for the GIL, which the group's destructor holds while joining it): the work is done and
+    # saved, so leave without the interpreter's teardown
+    os._exit(code)

@@ -213,10 +213,12 @@ def main(rank: int, world: int, port: int) -> dict:
         results["bad_group"] = expect_error(lambda: patch_vggt(model, process_group="world"))
         out = model(images[:, slices([4, 4] if world == 2 else [3, 3, 2])[rank]])  # the ranks are still in step
         results["after_errors"] = tuple(out["depth"].shape)
-    dist.destroy_process_group()
-    return results
+    return results  # the process group stays up: the process leaves with os._exit (see below)
 
 
 if __name__ == "__main__":
     rank, world, port = (int(a) for a in sys.argv[1:4])
-    print(json.dumps(main(rank, world, port)))
+    print(json.dumps(main(rank, world, port)), flush=True)
+    # torch 2.3.1's gloo can deadlock while a process group is torn down (its worker thread waits
+    # for the GIL, which the group's destructor holds while joining it): the report is out, skip teardown
+    os._exit(0)
