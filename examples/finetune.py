@@ -550,9 +550,17 @@ def main(argv: list[str] | None = None) -> dict:
         result.update(first=first, last=last, verified=True)
     if world > 1:
         dist.barrier()
-        dist.destroy_process_group()
+        if tuple(int(v) for v in torch.__version__.split("+")[0].split(".")[:2]) >= (2, 4):
+            dist.destroy_process_group()  # (torch 2.3.1's gloo can deadlock tearing a group down: see below)
     return result
 
 
 if __name__ == "__main__":
     main()
+    if dist.is_initialized():
+        # torch 2.3.1's gloo can deadlock while a process group is torn down at exit (its worker
+        # thread waits for the GIL, which the group's destructor holds while joining it): the
+        # checkpoint is saved, so leave without the interpreter's teardown
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
