@@ -36,12 +36,12 @@ from torch import Tensor, nn
 
 try:  # inside a package: the sibling module; at a project's top level: the top-level module
     from .flash_descriptor_attn import (
-        DescriptorAttention, DescriptorCache, FrameLayout, SequenceShard, _check_int, choose_keyframes,
+        DescriptorAttention, DescriptorCache, FrameLayout, SequenceShard, _check_int, _shape, choose_keyframes,
         gather_frames, num_keyframes,
     )
 except ImportError:
     from flash_descriptor_attn import (  # type: ignore[no-redef]
-        DescriptorAttention, DescriptorCache, FrameLayout, SequenceShard, _check_int, choose_keyframes,
+        DescriptorAttention, DescriptorCache, FrameLayout, SequenceShard, _check_int, _shape, choose_keyframes,
         gather_frames, num_keyframes,
     )
 
@@ -259,11 +259,10 @@ class _PatchState:
     and read modules only from their arguments (so DataParallel replicas use their own weights);
     a deep copy of the model copies a consistent state along with it. It holds no per-call state."""
 
-    def __init__(self, originals: list[nn.Module], options: dict, modes: list[str], preset: str | None, group=None):
+    def __init__(self, originals: list[nn.Module], options: dict, modes: list[str], group=None):
         self.originals = originals  # the Attention modules to put back
         self.options = options
         self.modes = modes
-        self.preset = preset
         self.group = group
         self.handles = []
 
@@ -464,10 +463,6 @@ class _PatchState:
         return type(output)(own(t) for t in output) if isinstance(output, (list, tuple)) else own(output)
 
 
-def _shape(t) -> object:
-    return tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
-
-
 # -- patch / unpatch ---------------------------------------------------------------------------------
 
 
@@ -505,7 +500,7 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=Non
         for block, mode in zip(blocks, modes):
             block.attn.configure(mode=mode, **_module_options(opts))
             block.attn.preset = name
-        fresh = _PatchState(state.originals, opts, modes, name, group)
+        fresh = _PatchState(state.originals, opts, modes, group)
         setattr(agg, _STATE, fresh)
         fresh.install(agg, inner)
         return model
@@ -521,7 +516,7 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=Non
     if group is not None:
         _check_slots(agg)
     wrappers = [DescriptorAttention.from_attention(b.attn, mode=m, **_module_options(opts)) for b, m in zip(blocks, modes)]
-    state = _PatchState([block.attn for block in blocks], opts, modes, name, group)
+    state = _PatchState([block.attn for block in blocks], opts, modes, group)
     for block, wrapper in zip(blocks, wrappers):
         wrapper.preset = name
         block.attn = wrapper
@@ -677,7 +672,7 @@ def _stream_view(agg: nn.Module, opts: dict, modes: list[str], preset: str) -> t
     for block, attn in zip(view.global_blocks, attns):
         attn.preset = preset
         block.attn = attn
-    state = _PatchState([b.attn for b in agg.global_blocks], opts, modes, preset)
+    state = _PatchState([b.attn for b in agg.global_blocks], opts, modes)
     state.install(view, None)
     return view, state
 
