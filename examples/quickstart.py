@@ -117,9 +117,17 @@ def main() -> None:
             patch_vggt(model, preset=args.preset, **options)
             times["patched"] += timed(run, 1)
     td, tp = statistics.median(times["dense"]), statistics.median(times["patched"])
-    verdict = f"{td / tp:.2f}x faster" if tp <= td else f"{tp / td:.2f}x slower"
     print(f"\nforward time (median of {args.repeats}, {torch.get_num_threads()} threads):"
-          f" dense {td:.3f} s, patched {tp:.3f} s -> {verdict}")
+          f" dense {td:.3f} s, patched {tp:.3f} s -> {verdict(td, tp)}")
+
+
+def verdict(dense: float, patched: float) -> str:
+    """"speed-up 1.23 (1.23x faster)" or "speed-up 0.81 (1.23x slower)": decided on the printed
+    speed-up (dense / patched, rounded), so the words never disagree with the number shown."""
+    speedup = round(dense / patched, 2)
+    if speedup >= 1:
+        return f"speed-up {speedup:.2f} ({speedup:.2f}x faster)"
+    return f"speed-up {speedup:.2f} ({patched / dense:.2f}x slower)"
 
 
 def fmt(d: dict) -> str:

@@ -7,7 +7,9 @@ instead of stopping the others (every rank runs the same cases in the same order
 case cannot leave the ranks out of step unless it hangs, which the gloo timeout turns into an
 error).
 
-    python tests/seqpar_worker.py RANK WORLD PORT
+    python tests/seqpar_worker.py RANK WORLD RENDEZVOUS_FILE
+
+The ranks meet through a file (no TCP port to pick, so no race for a free one).
 """
 
 from __future__ import annotations
@@ -119,11 +121,11 @@ def expect_error(fn):
     return "NO ERROR"
 
 
-def main(rank: int, world: int, port: int) -> dict:
-    os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
-    os.environ["MASTER_PORT"] = str(port)
+def main(rank: int, world: int, rendezvous: str) -> dict:
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=60))
+    # the timeout only turns a hang into an error; generous, so a loaded machine is never mistaken for one
+    dist.init_process_group("gloo", init_method=f"file://{rendezvous}", rank=rank, world_size=world,
+                            timeout=datetime.timedelta(seconds=300))
     group = dist.group.WORLD
     uneven = {2: [3, 4], 3: [2, 1, 4]}[world]
     results = {}
@@ -217,8 +219,8 @@ def main(rank: int, world: int, port: int) -> dict:
 
 
 if __name__ == "__main__":
-    rank, world, port = (int(a) for a in sys.argv[1:4])
-    print(json.dumps(main(rank, world, port)), flush=True)
+    rank, world = (int(a) for a in sys.argv[1:3])
+    print(json.dumps(main(rank, world, sys.argv[3])), flush=True)
     # torch 2.3.1's gloo can deadlock while a process group is torn down (its worker thread waits
     # for the GIL, which the group's destructor holds while joining it): the report is out, skip teardown
     os._exit(0)

@@ -10,7 +10,9 @@ import csv
 import importlib.util
 import io
 import json
+import math
 import os
+import statistics
 import subprocess
 import sys
 
@@ -41,7 +43,7 @@ def scripts(tmp_path_factory):
     results = {}
     try:
         for k, p in procs.items():
-            out, err = p.communicate(timeout=120)
+            out, err = p.communicate(timeout=900)
             results[k] = (p.returncode, out, err)
     finally:
         for p in procs.values():
@@ -83,10 +85,10 @@ def test_gpu_smoke_mode_prints_one_json_line_per_measurement(scripts):
         assert r["status"] == "ok"
         assert r["bench"] == "vggt_forward" and r["model"] == "tiny" and r["device"] == "cpu"
         assert r["dtype"] == "bfloat16" and r["precision"] == "bf16" and r["threads"] == 1
-        assert r["time_ms"] > 0
+        # the format of the timings, never their size (a duration depends on the machine's load)
         assert r["repeats"] == len(r["time_ms_all"]) >= 1
-        assert all(t > 0 for t in r["time_ms_all"])
-        assert min(r["time_ms_all"]) <= r["time_ms"] <= max(r["time_ms_all"])
+        assert all(isinstance(t, float) and math.isfinite(t) for t in r["time_ms_all"])
+        assert r["time_ms"] == pytest.approx(statistics.median(r["time_ms_all"]), rel=1e-9)
         assert r["max_memory_allocated_bytes"] is None  # no CUDA allocator on CPU
         assert r["weights_bytes"] > 0
         if r["variant"] == "dense":
@@ -183,7 +185,7 @@ def test_seqpar_counts_equal_the_closed_form():
     """benchmarks/seqpar.py: the bytes counted on the collectives (gloo, 2 and 3 processes) equal
     the closed form used for the VGGT-1B-size table; it exits non-zero otherwise."""
     cmd = [sys.executable, os.path.join(BENCH, "seqpar.py"), "--only", "bytes", "--no-memory", "--frames", "200", "--ranks", "2"]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert out.returncode == 0, out.stderr[-3000:]
     assert "counted == closed form in 20 of 20 cases" in out.stdout
     row = next(line for line in out.stdout.splitlines() if line.startswith("| 200 | 2 |"))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import importlib.util
 import os
-import socket
 import subprocess
 import sys
 import zlib
@@ -39,12 +38,6 @@ def plain_model_loads(path: str) -> int:
     model.load_state_dict(state, strict=True)
     assert set(state) == set(model.state_dict())
     return len(state)
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_loss_falls_and_checkpoint_loads_into_plain_vggt(tmp_path, monkeypatch, capsys):
@@ -145,10 +138,10 @@ def test_torchrun_two_processes_gloo(tmp_path):
     out = tmp_path / "ddp.pt"
     env = {k: v for k, v in os.environ.items() if k not in DIST_ENV}
     env["OMP_NUM_THREADS"] = "1"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--nnodes=1",
-           "--master_addr=127.0.0.1", f"--master_port={free_port()}", SCRIPT,
+    # --standalone: torchrun binds its own rendezvous port (no free port picked here and raced for)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", SCRIPT,
            *FAST, "--steps", "6", "--out", str(out), "--curve", str(tmp_path / "curve.csv")]
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-4000:]
     assert "world_size=2" in proc.stdout and proc.stdout.count("world_size=") == 1  # rank 0 logs alone

@@ -34,7 +34,7 @@ print("ok", DescriptorAttention.__module__)
 def run_in(tmp_path, imports):
     code = SCRIPT.format(tests=TESTS, imports=imports)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr
     return out.stdout.split()[-1]
 

@@ -56,7 +56,7 @@ def concurrently(jobs, iterations: int):
     def worker(j):
         try:
             for it in range(iterations):
-                barrier.wait(timeout=120)
+                barrier.wait(timeout=600)
                 results[j][it] = jobs[j](it)
         except BaseException as err:  # noqa: BLE001
             errors.append(err)
@@ -125,14 +125,14 @@ def test_stream_in_one_thread_forwards_in_another(patched):
     plain_out = []
 
     def on_chunk(index, predictions):  # interleave: a plain forward runs while each chunk is done
-        barrier.wait(timeout=120)
-        barrier.wait(timeout=120)
+        barrier.wait(timeout=600)
+        barrier.wait(timeout=600)
 
     def plain_forwards():
         for _ in range(4):  # 7 frames in chunks of 2: 4 chunks
-            barrier.wait(timeout=120)
+            barrier.wait(timeout=600)
             plain_out.append(run(model, plain_images))
-            barrier.wait(timeout=120)
+            barrier.wait(timeout=600)
 
     thread = threading.Thread(target=plain_forwards)
     thread.start()

@@ -85,7 +85,7 @@ def test_scripts_write_no_committed_file_unless_asked(tmp_path):
     bench = os.path.join(ROOT, "benchmarks")
     before = {f: os.path.getmtime(os.path.join(bench, f)) for f in os.listdir(bench)}
     out = subprocess.run([sys.executable, os.path.join(bench, "flops.py"), "--tiny", "--frames", "2", "--no-memory"],
-                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+                         capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert "wrote" not in out.stdout
     assert {f: os.path.getmtime(os.path.join(bench, f)) for f in os.listdir(bench)} == before

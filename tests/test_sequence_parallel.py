@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 
@@ -21,27 +20,21 @@ KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 WORLDS = (2, 3)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
-def reports():
+def reports(tmp_path_factory):
     """{world: [rank 0's report, rank 1's, ...]}; both groups run at the same time."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
     procs = {}
     for world in WORLDS:
-        port = free_port()
-        procs[world] = [subprocess.Popen([sys.executable, os.path.join(HERE, "seqpar_worker.py"), str(r), str(world), str(port)],
+        rendezvous = str(tmp_path_factory.mktemp(f"world{world}") / "rendezvous")  # file rendezvous: no port to race for
+        procs[world] = [subprocess.Popen([sys.executable, os.path.join(HERE, "seqpar_worker.py"), str(r), str(world), rendezvous],
                                          env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for r in range(world)]
     out = {}
     try:
         for world, ranks in procs.items():
             out[world] = []
             for p in ranks:
-                stdout, stderr = p.communicate(timeout=300)
+                stdout, stderr = p.communicate(timeout=900)
                 assert p.returncode == 0, stderr[-3000:]
                 out[world].append(json.loads(stdout.strip().splitlines()[-1]))
     finally:
