@@ -19,15 +19,19 @@ options give one whole-sequence forward exactly the key/value sets that streamin
 For sequence parallelism a `SequenceShard` says which contiguous slice of the frames this process
 holds: the key/value units are all-gathered (differentiably) from every process of the group.
 
-Queries use the first C rows of `qkv`, keys/values the last 2C rows, so the module has exactly the
-parameters (and state-dict keys) of VGGT's `Attention` and loads its checkpoints unchanged. With
-ratio=1 the key/value set is the dense token set and the output equals dense attention.
+Queries are the first C output channels of `qkv`, keys/values the last 2C, so the module has
+exactly the parameters (and state-dict keys) of VGGT's `Attention` and loads its checkpoints
+unchanged. `qkv` and `proj` are called as modules: a LoRA adapter, a quantised or FP8 Linear or any
+instrumented layer in their place takes part as it does in dense attention (only a plain
+`nn.Linear` qkv is sliced by weight, to project just the rows a token needs). With ratio=1 the
+key/value set is the dense token set and the output equals dense attention.
 
 This file depends on torch only and imports nothing from VGGT: copy it into your project.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -72,6 +76,24 @@ def _check_choice(name: str, value, choices: tuple) -> str:
 
 def _shape(t) -> object:
     return tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
+
+
+def _projection_width(qkv) -> int:
+    """C for a qkv projection from C to 3C channels: an nn.Linear, or any module that says its
+    in_features/out_features (PEFT, quantised and FP8 layers do) or holds a (3C, C) weight."""
+    if not isinstance(qkv, nn.Module):
+        raise TypeError(f"expected attn.qkv to be a module mapping C to 3C channels, got {type(qkv).__name__}")
+    c_in, c_out = getattr(qkv, "in_features", None), getattr(qkv, "out_features", None)
+    if not (isinstance(c_in, int) and isinstance(c_out, int)):
+        weight = getattr(qkv, "weight", None)
+        if isinstance(weight, Tensor) and weight.dim() == 2:
+            c_out, c_in = weight.shape
+    if not (isinstance(c_in, int) and isinstance(c_out, int)) or c_in < 1 or c_out != 3 * c_in:
+        raise TypeError(
+            f"expected attn.qkv to map C to 3C channels (in_features/out_features or a (3C, C) weight), got "
+            f"{type(qkv).__name__} with in={c_in}, out={c_out}"
+        )
+    return c_in
 
 
 @dataclass(frozen=True)
@@ -139,7 +161,8 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     already, so it is left out of the clustering). Each cluster is represented by its member
     nearest the centre; a cluster left empty takes the unchosen frame farthest from its own centre.
 
-    Decided by the data, not by rounding: the features are centred and scaled to unit RMS norm
+    Frames whose features hold NaN or Inf are placed at the mean of the others (still k distinct
+    frames, deterministic). Decided by the data, not by rounding: the features are centred and scaled to unit RMS norm
     (so a positive rescaling changes nothing), Euclidean distances are computed in float64
     (float32 on MPS), and every comparison treats distances within TIE_TOLERANCE of the best as
     tied, resolving them by the lower index (cluster or frame). Deterministic (farthest-point
@@ -160,7 +183,12 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
 
     work = torch.float32 if device.type == "mps" else torch.float64
     x = frame_features.detach()[:, 1:].to(work)  # (B, M, C) candidates: frames 1..S-1
-    x = x - x.mean(dim=1, keepdim=True)
+    # total on any input: a frame with a NaN/Inf feature sits at the mean of the finite frames
+    # (the clustering is then decided by the others; every comparison below stays well defined)
+    finite = torch.isfinite(x).all(-1, keepdim=True)  # (B, M, 1)
+    x = torch.where(finite, x, torch.zeros_like(x))
+    mean = x.sum(dim=1, keepdim=True) / finite.sum(dim=1, keepdim=True).clamp_min(1)
+    x = torch.where(finite, x - mean, torch.zeros_like(x))
     spread = (x * x).sum(-1).mean(dim=1)  # (B,) mean squared norm
     x = x / spread.sqrt().clamp_min(torch.finfo(work).tiny)[:, None, None]  # unit mean squared norm: scale-free
     x2 = (x * x).sum(-1)  # (B, M)
@@ -435,6 +463,7 @@ class DescriptorAttention(nn.Module):
         self.head_dim = dim // num_heads
         self.scale = self.head_dim**-0.5
         self.fused_attn = fused_attn
+        self.dim = dim
         self.qkv = nn.Linear(dim, dim * 3, bias=qkv_bias)
         self.q_norm = norm_layer(self.head_dim) if qk_norm else nn.Identity()
         self.k_norm = norm_layer(self.head_dim) if qk_norm else nn.Identity()
@@ -481,40 +510,53 @@ class DescriptorAttention(nn.Module):
     def options(self) -> dict:
         return {name: getattr(self, name) for name in self.OPTIONS}
 
-    @classmethod
-    def from_attention(cls, attn: nn.Module, **options) -> DescriptorAttention:
-        """Wrap an existing VGGT Attention, sharing its submodules (the very same Parameters).
+    # the dicts a wrapper made with share=True has in common with the module it wraps
+    _SHARED = (
+        "_modules", "_parameters", "_buffers", "_non_persistent_buffers_set",
+        "_forward_pre_hooks", "_forward_pre_hooks_with_kwargs", "_forward_hooks", "_forward_hooks_with_kwargs",
+        "_forward_hooks_always_called", "_backward_pre_hooks", "_backward_hooks",
+    )
 
-        The wrapper registers the original's submodules under the same names in the same order,
-        so `state_dict()` keys, order and tensors are identical.
+    @classmethod
+    def from_attention(cls, attn: nn.Module, *, share: bool = False, **options) -> DescriptorAttention:
+        """Wrap an existing VGGT Attention, sharing its submodules (the very same modules and
+        Parameters, under the same names in the same order: `state_dict()` keys, order and tensors
+        are identical).
+
+        attn.qkv may be any module mapping C to 3C channels (nn.Linear, a PEFT LoRA layer, a
+        quantised or FP8 Linear, ...): it is called, never bypassed. share=True makes the wrapper
+        and `attn` one module in two guises: they share the submodule, parameter and buffer dicts
+        (a submodule swapped in on either, as PEFT does, is seen by both) and the forward and
+        backward hook dicts (hooks registered on `attn` fire on the wrapper, with the same
+        (input, output), and stay on `attn` when it is put back). share=False copies the
+        submodule dicts only (the wrapper starts without hooks).
         """
         missing = [n for n in ("num_heads", "qkv", "proj") if not hasattr(attn, n)]
         if not isinstance(attn, nn.Module) or missing:
             raise TypeError(f"expected a VGGT-style Attention module with num_heads, qkv, proj; got {type(attn).__name__} (missing {missing})")
-        qkv = attn.qkv
-        if not isinstance(qkv, nn.Linear) or qkv.out_features != 3 * qkv.in_features:
-            raise TypeError(f"expected attn.qkv to be nn.Linear(C, 3C), got {qkv!r}")
+        dim = _projection_width(attn.qkv)
         opts = cls.check_options(**options)
         self = cls.__new__(cls)
         nn.Module.__init__(self)
-        dim = qkv.in_features
         self.num_heads = attn.num_heads
         self.head_dim = getattr(attn, "head_dim", dim // attn.num_heads)
         self.scale = getattr(attn, "scale", self.head_dim**-0.5)
         self.fused_attn = getattr(attn, "fused_attn", True)
-        for name, module in attn._modules.items():  # same names, same order -> same state dict
-            self._modules[name] = module
-        for name, p in attn._parameters.items():
-            self._parameters[name] = p
-        for name, b in attn._buffers.items():
-            self._buffers[name] = b
-        self._non_persistent_buffers_set = set(attn._non_persistent_buffers_set)
-        defaults = dict(q_norm=nn.Identity(), k_norm=nn.Identity(), attn_drop=nn.Dropout(0.0), proj_drop=nn.Dropout(0.0), rope=None)
+        self.dim = dim
+        if self.num_heads * self.head_dim != dim:
+            raise TypeError(f"expected num_heads * head_dim = C = {dim}, got {self.num_heads} * {self.head_dim}")
+        for name in cls._SHARED if share else cls._SHARED[:4]:
+            theirs = getattr(attn, name, None)
+            if theirs is not None:  # same names, same order -> same state dict
+                self.__dict__[name] = theirs if share else copy.copy(theirs)
+        defaults = dict(q_norm=nn.Identity, k_norm=nn.Identity, attn_drop=lambda: nn.Dropout(0.0), proj_drop=lambda: nn.Dropout(0.0))
         for name, default in defaults.items():
-            if name not in self._modules:
-                setattr(self, name, default)
+            if name not in self._modules:  # stateless stand-ins, kept out of the (possibly shared) submodule dict
+                object.__setattr__(self, name, default())
+        if "rope" not in self._modules:
+            object.__setattr__(self, "rope", getattr(attn, "rope", None))
         self.configure(**opts)
-        self.train(attn.training)
+        self.training = attn.training
         return self
 
     def extra_repr(self) -> str:
@@ -665,19 +707,26 @@ class DescriptorAttention(nn.Module):
 
     # -- projections and attention ----------------------------------------------------------------
 
+    def _project(self, x: Tensor, rows: slice) -> Tensor:
+        """qkv(x)'s output channels `rows`. A plain nn.Linear (exactly that type) projects only
+        those rows of its weight; any other module (LoRA, quantised, FP8, a subclass) is called on
+        the whole of x and its output sliced, so it takes part exactly as in dense attention."""
+        qkv = self.qkv
+        if type(qkv) is nn.Linear:
+            return F.linear(x, qkv.weight[rows], None if qkv.bias is None else qkv.bias[rows])
+        return qkv(x)[..., rows]
+
     def project_q(self, x: Tensor, pos: Tensor | None) -> Tensor:
-        """Queries from the first C rows of qkv, q_norm, rope: (B, N, C) -> (B, heads, N, D)."""
+        """Queries from the first C output channels of qkv, q_norm, rope: (B, N, C) -> (B, heads, N, D)."""
         B, N, C = x.shape
-        bias = None if self.qkv.bias is None else self.qkv.bias[:C]
-        q = F.linear(x, self.qkv.weight[:C], bias).view(B, N, self.num_heads, self.head_dim).transpose(1, 2)
+        q = self._project(x, slice(0, C)).reshape(B, N, self.num_heads, self.head_dim).transpose(1, 2)
         q = self.q_norm(q)
         return q if self.rope is None else self.rope(q, pos)
 
     def project_kv(self, tokens: Tensor, pos: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Keys/values from the last 2C rows of qkv, k_norm, rope: (B, L, C) -> 2 x (B, heads, L, D)."""
+        """Keys/values from the last 2C output channels of qkv, k_norm, rope: (B, L, C) -> 2 x (B, heads, L, D)."""
         B, L, C = tokens.shape
-        bias = None if self.qkv.bias is None else self.qkv.bias[C:]
-        kv = F.linear(tokens, self.qkv.weight[C:], bias).view(B, L, 2, self.num_heads, self.head_dim)
+        kv = self._project(tokens, slice(C, 3 * C)).reshape(B, L, 2, self.num_heads, self.head_dim)
         k, v = kv.permute(2, 0, 3, 1, 4).unbind(0)  # (B, heads, L, D)
         k = self.k_norm(k)
         return (k if self.rope is None else self.rope(k, pos)), v
@@ -806,8 +855,8 @@ class DescriptorAttention(nn.Module):
         if not isinstance(x, Tensor) or x.dim() != 3:
             raise ValueError(f"x must be a (B, S*P, C) tensor, got {_shape(x)}")
         B, N, C = x.shape
-        if C != self.qkv.in_features:
-            raise ValueError(f"x must have C={self.qkv.in_features} channels, got {C}")
+        if C != self.dim:
+            raise ValueError(f"x must have C={self.dim} channels, got {C}")
         if layout is None:
             raise ValueError(
                 "DescriptorAttention needs layout=FrameLayout(frames, height, width, patch_start_idx) "
@@ -841,8 +890,8 @@ class DescriptorAttention(nn.Module):
             if shard is not None:
                 raise ValueError("streaming (cache=) and sequence parallelism (shard=) do not combine")
             cache.check(B, layout)
-        if keyframes is not None:
-            _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total)
+        if keyframes is not None:  # the checks a keyframe_selector's output gets
+            _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total, anchors=True)
 
 
 class DescriptorCache:

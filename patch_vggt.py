@@ -29,6 +29,8 @@ import contextvars
 import copy
 import functools
 import os
+import warnings
+import weakref
 from collections.abc import Mapping
 
 import torch
@@ -131,29 +133,48 @@ def _module_options(opts: dict) -> dict:
 # -- finding the model -------------------------------------------------------------------------------
 
 
-def _unwrap(model: nn.Module) -> nn.Module:
-    """The VGGT (or Aggregator) inside DataParallel / DistributedDataParallel / any `.module` wrapper."""
+_WRAPPED = ("_checkpoint_wrapped_module", "_fsdp_wrapped_module", "module")  # where wrappers keep the module they wrap
+
+
+def _inside(module: nn.Module, *names: str) -> nn.Module:
+    """The module inside wrappers (torch's CheckpointWrapper / OffloadWrapper, FSDP1, DataParallel,
+    DistributedDataParallel, any `.module` wrapper) that has one of `names` as its own submodule.
+    Wrappers forward attribute reads to what they wrap, so membership in `_modules` is what counts."""
+    inner = module
+    while not any(n in inner._modules for n in names):
+        nxt = next((inner._modules[w] for w in _WRAPPED if isinstance(inner._modules.get(w), nn.Module)), None)
+        if nxt is None:
+            return inner
+        inner = nxt
+    return inner
+
+
+def _unwrap(model: nn.Module, compiled: str = "reject") -> nn.Module:
+    """The VGGT (or Aggregator) inside its wrappers. compiled="reject" (patching) refuses a
+    torch.compile'd module; "look through" reads its `._orig_mod` (inspecting, unpatching, streaming, loading)."""
     if not isinstance(model, nn.Module):
         raise TypeError(f"expected a VGGT model or its Aggregator (an nn.Module), got {type(model).__name__}")
-    if hasattr(model, "_orig_mod"):
-        raise TypeError(
-            f"got a torch.compile'd module ({type(model).__name__}); patch the model before compiling it: "
-            "patch_vggt(model); model = torch.compile(model)  (its uncompiled model is ._orig_mod)"
-        )
     inner = model
-    while not hasattr(inner, "aggregator") and not hasattr(inner, "global_blocks") and isinstance(getattr(inner, "module", None), nn.Module):
-        inner = inner.module  # DataParallel, DistributedDataParallel and the like
-    return inner
+    while isinstance(getattr(inner, "_orig_mod", None), nn.Module):
+        if compiled == "reject":
+            raise TypeError(
+                f"got a torch.compile'd module ({type(model).__name__}); patch the model before compiling it: "
+                "patch_vggt(model); model = torch.compile(model)  (its uncompiled model is ._orig_mod; to re-patch, "
+                "patch ._orig_mod and compile again)"
+            )
+        inner = inner._orig_mod
+    return _inside(inner, "aggregator", "global_blocks")
 
 
 def get_aggregator(model: nn.Module) -> nn.Module:
     """The VGGT aggregator: `model.aggregator`, or `model` itself if it has `global_blocks`
-    (wrappers with `.module`, such as DistributedDataParallel, are looked through)."""
-    inner = _unwrap(model)
-    agg = getattr(inner, "aggregator", None)
+    (wrappers such as DistributedDataParallel or torch's checkpoint wrappers, and torch.compile,
+    are looked through)."""
+    inner = _unwrap(model, "look through")
+    agg = inner._modules.get("aggregator")
     if isinstance(agg, nn.Module):
-        return agg
-    if hasattr(inner, "global_blocks"):
+        return _inside(agg, "global_blocks")
+    if "global_blocks" in inner._modules:
         return inner
     raise ValueError(
         f"expected a VGGT model (with .aggregator) or an Aggregator (with .global_blocks), got {type(model).__name__} with neither"
@@ -179,26 +200,38 @@ def _patch_size(agg: nn.Module) -> int:
     return p
 
 
+def _block(block: nn.Module) -> nn.Module:
+    """The block itself inside any wrappers (apply_activation_checkpointing's CheckpointWrapper, ...)."""
+    return _inside(block, "attn") if isinstance(block, nn.Module) else block
+
+
 def _targets(agg: nn.Module) -> list[nn.Module]:
+    """The global blocks (inside their wrappers): the modules whose .attn is patched and whose hooks run."""
     blocks = getattr(agg, "global_blocks", None)
     if not isinstance(blocks, (nn.ModuleList, list, tuple)) or len(blocks) == 0:
         raise ValueError(f"expected aggregator.global_blocks to be a non-empty ModuleList of blocks with .attn, got {blocks!r}")
-    for i, block in enumerate(blocks):
-        if not isinstance(getattr(block, "attn", None), nn.Module):
+    inner = [_block(b) for b in blocks]
+    for i, block in enumerate(inner):
+        if not isinstance(block._modules.get("attn"), nn.Module):
             raise ValueError(f"expected aggregator.global_blocks[{i}] to have an .attn module, got {type(block).__name__} without one")
-    return list(blocks)
+    return inner
 
 
 def _first_block(agg: nn.Module) -> nn.Module:
     """The block that first sees the tokens (frame_blocks[0] in VGGT's ["frame", "global"] order)."""
     first_kind = agg.aa_order[0] if getattr(agg, "aa_order", None) else "frame"
     blocks = getattr(agg, "frame_blocks" if first_kind == "frame" else "global_blocks", None)
-    return blocks[0] if isinstance(blocks, (nn.ModuleList, list, tuple)) and len(blocks) else agg.global_blocks[0]
+    return _block(blocks[0] if isinstance(blocks, (nn.ModuleList, list, tuple)) and len(blocks) else agg.global_blocks[0])
 
 
 def _check_group(group):
-    if group is None:
+    if group is _NO_GROUP:
         return None
+    if group is None:
+        raise ValueError(
+            "process_group=None: that is what torch.distributed.group.WORLD is before init_process_group; call "
+            "torch.distributed.init_process_group first, or leave process_group out for a single process"
+        )
     import torch.distributed as dist
 
     if not dist.is_available() or not dist.is_initialized():
@@ -214,9 +247,10 @@ def _check_group(group):
 # -- per-call state ------------------------------------------------------------------------------------
 
 _CALL = contextvars.ContextVar("flash_descriptor_call", default=None)  # the aggregator forward running here
-_BLOCK = contextvars.ContextVar("flash_descriptor_block", default=None)  # (call, layer) of the global block running here
+_BLOCK = contextvars.ContextVar("flash_descriptor_block", default=None)  # (call, layer, pos) of the global block whose attention is next
 _STREAM = contextvars.ContextVar("flash_descriptor_stream", default=None)  # the stream whose chunk runs here
 _TAG = "_flash_descriptor_call"  # attribute on a call's tensors: the call they belong to
+_BOUND: dict = {}  # storage address -> weak reference to a tensor of that storage tagged with its call
 
 
 class _Call:
@@ -244,6 +278,47 @@ def _tag(t, call) -> None:
         setattr(t, _TAG, call)
 
 
+def _storage_key(t: Tensor):
+    try:
+        return t.untyped_storage()._cdata  # the StorageImpl's address: shared by views and detach()
+    except Exception:  # noqa: BLE001  (tensor subclasses and fake tensors without a plain storage)
+        return None
+
+
+def _bind(t, call) -> None:
+    """Tag a block input with its call, and remember the tag by storage: re-entrant checkpointing
+    recomputes on detach()ed copies, which share the storage but not the tensor object's attributes."""
+    if not isinstance(t, Tensor):
+        return
+    _tag(t, call)
+    if torch.compiler.is_compiling():
+        return
+    key = _storage_key(t)
+    if key is None:
+        return
+
+    def forget(ref, key=key):
+        if _BOUND.get(key) is ref:
+            _BOUND.pop(key, None)
+
+    _BOUND[key] = weakref.ref(t, forget)  # the tagged tensor keeps its storage (and so the address) alive
+
+
+def _bound_call(t):
+    """The call bound to tensor t: its own tag, else the tag of a live tensor sharing its storage."""
+    if not isinstance(t, Tensor):
+        return None
+    call = getattr(t, _TAG, None)
+    if call is not None or torch.compiler.is_compiling():
+        return call
+    key = _storage_key(t)
+    ref = _BOUND.get(key) if key is not None else None
+    owner = ref() if ref is not None else None
+    if owner is None or _storage_key(owner) != key:
+        return None
+    return getattr(owner, _TAG, None)
+
+
 def _replace(args: tuple, kwargs: dict, name: str, value, position: int = 0):
     if len(args) > position:
         return (*args[:position], value, *args[position + 1:]), kwargs
@@ -265,6 +340,20 @@ class _PatchState:
         self.modes = modes
         self.group = group
         self.handles = []
+        self.successor = None  # the state that replaced this one (re-patch), or self once unpatched
+
+    def __getstate__(self):
+        """A ProcessGroup cannot be copied or saved: a copy of a process-group-patched model is
+        patched without it (single process; patch the copy with process_group=... to split it again)."""
+        state = dict(self.__dict__)
+        if state["group"] is not None:
+            warnings.warn(
+                "copying a model patched with process_group: the copy runs single-process (a ProcessGroup "
+                "cannot be copied or saved); patch_vggt(copy, process_group=...) splits it again",
+                stacklevel=2,
+            )
+            state["group"] = None
+        return state
 
     @property
     def wants_keyframes(self) -> bool:
@@ -278,8 +367,9 @@ class _PatchState:
         add(agg.register_forward_pre_hook(self.on_aggregator, with_kwargs=True))
         add(agg.register_forward_hook(self.on_aggregator_done, with_kwargs=True, always_call=True))
         add(agg.patch_embed.register_forward_hook(self.on_patch_embed))
-        for i, block in enumerate(agg.global_blocks):
+        for i, block in enumerate(_targets(agg)):
             add(block.register_forward_pre_hook(functools.partial(self.on_global_block, i), with_kwargs=True, prepend=True))
+            add(block.register_forward_hook(self.on_global_block_done, always_call=True))
             add(block.attn.register_forward_pre_hook(self.on_attention, with_kwargs=True))
         add(_first_block(agg).register_forward_pre_hook(self.other_frames_slot, with_kwargs=True, prepend=True))
         if self.group is not None and model is not None and model is not agg:
@@ -383,37 +473,56 @@ class _PatchState:
         if not isinstance(tokens, Tensor) or tokens.dim() != 3 or tokens.shape[0] % n:
             raise ValueError(f"expected patch_embed to give patch tokens (B*S, h*w, C) with S={n}, got {_shape(tokens)}")
         means = tokens.detach().reshape(tokens.shape[0] // n, n, -1, tokens.shape[-1]).mean(dim=2)  # (B, S, C)
-        keyframes = choose_keyframes(gather_frames(means, call.shard), k, o["keyframe_selector"])  # (B, k)
-        if call.shard is not None:  # one decision for the whole group, whatever the selector
-            import torch.distributed as dist
-
-            keyframes = keyframes.contiguous()
-            dist.broadcast(keyframes, src=dist.get_global_rank(call.shard.group, 0), group=call.shard.group)
-        call.keyframes = keyframes  # shared by all global layers
+        means = gather_frames(means, call.shard)
+        if call.shard is None:
+            call.keyframes = choose_keyframes(means, k, o["keyframe_selector"])  # (B, k), shared by all global layers
+        else:
+            call.keyframes = _agreed_keyframes(means, k, o["keyframe_selector"], call.shard)
 
     def call_for(self, tokens, pos):
-        """The call a block's input belongs to: the one bound to the tensor (checkpoint
-        recomputation, any thread), else the forward running in this context (and bind it)."""
+        """The call a block's input belongs to: the one bound to the tensor or to its storage
+        (checkpoint recomputation, re-entrant or not, any thread), else the forward running in
+        this context (and bind it)."""
         for t in (tokens, pos):
-            call = getattr(t, _TAG, None) if isinstance(t, Tensor) else None
-            if call is not None and call.state is self:
-                return call
+            call = _bound_call(t)
+            if call is not None:
+                if call.state is self:
+                    return call
+                self.check_current(call)
         call = _CALL.get()
+        if call is not None and call.state is not self:
+            self.check_current(call)
         if call is None or call.state is not self or call.tokens is None:
             return None
-        _tag(tokens, call)
-        _tag(pos, call)
+        _bind(tokens, call)
+        _bind(pos, call)
         return call
 
+    def check_current(self, call) -> None:
+        """A call of the configuration this state replaced is still running: say so, never mix two."""
+        if call.state.successor is self:
+            raise RuntimeError(
+                "patch_vggt reconfigured this model while one of its forwards was running (another thread, or a "
+                "backward of a forward from before the change): re-patching during forwards is not supported; "
+                "finish them (and their backward passes) first"
+            )
+
     def on_global_block(self, index, block, args, kwargs):
-        call = self.call_for(_arg(args, kwargs, "x"), _arg(args, kwargs, "pos", 1))
-        _BLOCK.set(None if call is None else (call, index))
+        pos = _arg(args, kwargs, "pos", 1)
+        call = self.call_for(_arg(args, kwargs, "x"), pos)
+        _BLOCK.set(None if call is None else (call, index, pos))
+
+    def on_global_block_done(self, block, args, output):
+        _BLOCK.set(None)  # also when the block raised (always_call); a BaseException is caught by on_attention's checks
 
     def on_attention(self, attn, args, kwargs):
         active = _BLOCK.get()
-        if active is None or active[0].state is not self:
+        if active is None or active[0].state is not self or not isinstance(attn, DescriptorAttention):
             return None
-        call, index = active
+        call, index, pos = active
+        if _arg(args, kwargs, "pos", 1) is not pos:  # not the block's own call of its attention
+            return None
+        _BLOCK.set(None)  # one attention call per block call: nothing is left for a later direct call
         kwargs.setdefault("layout", call.layout)
         kwargs.setdefault("keyframes", call.keyframes)
         if call.caches is not None and call.caches[index] is not None:
@@ -434,7 +543,7 @@ class _PatchState:
         fixed = tokens.clone()  # (B*S, P, C) or (B, S*P, C)
         view = fixed.view(-1, layout.frames, layout.tokens_per_frame, fixed.shape[-1])  # (B, S, P, C)
         view[:, 0, : layout.patch_start_idx] = call.special.to(fixed.dtype)
-        _tag(fixed, call)
+        _bind(fixed, call)
         return _replace(args, kwargs, "x", fixed)
 
     # sequence parallelism: the heads
@@ -463,10 +572,43 @@ class _PatchState:
         return type(output)(own(t) for t in output) if isinstance(output, (list, tuple)) else own(output)
 
 
+def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> Tensor:
+    """Keyframes for a sequence split across a group: every rank runs the selection (on the same
+    gathered features), the ranks agree on whether it worked (a failure on one rank raises the
+    same ValueError on every rank instead of leaving the others waiting in a collective), then
+    rank 0's choice is broadcast, so the group takes one decision whatever the selector. (The vote
+    costs one small all-gather, and only with a keyframe_selector.)"""
+    import torch.distributed as dist
+
+    group = shard.group
+    if selector is None:  # the built-in k-means is total (any features give k valid frames): no vote needed
+        picks = choose_keyframes(means, k).contiguous()
+        dist.broadcast(picks, src=dist.get_global_rank(group, 0), group=group)
+        return picks
+    try:
+        picks, error = choose_keyframes(means, k, selector).contiguous(), None
+    except Exception as err:  # noqa: BLE001  (reported on every rank below)
+        picks, error = None, f"{type(err).__name__}: {err}"
+    device = means.device
+    status = torch.tensor([0 if error is None else 1], dtype=torch.long, device=device)
+    every = torch.empty(len(shard.counts), dtype=torch.long, device=device)
+    dist.all_gather_into_tensor(every, status, group=group)
+    failed = [r for r, bad in enumerate(every.tolist()) if bad]  # a host sync, only with a process group
+    if failed:
+        messages = [None] * len(shard.counts)
+        dist.all_gather_object(messages, error, group=group)
+        raise ValueError(f"keyframe selection failed on rank(s) {failed} of the sequence-parallel group: {messages[failed[0]]}")
+    dist.broadcast(picks, src=dist.get_global_rank(group, 0), group=group)
+    return picks
+
+
 # -- patch / unpatch ---------------------------------------------------------------------------------
 
 
-def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=None, **options) -> nn.Module:
+_NO_GROUP = object()  # process_group not given (None is refused: it is what torch.distributed.group.WORLD is before init)
+
+
+def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO_GROUP, **options) -> nn.Module:
     """Use descriptor attention in the global blocks of `model` (a VGGT or its Aggregator; also
     through DataParallel / DistributedDataParallel).
 
@@ -501,6 +643,7 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=Non
             block.attn.configure(mode=mode, **_module_options(opts))
             block.attn.preset = name
         fresh = _PatchState(state.originals, opts, modes, group)
+        state.successor = fresh  # a forward still running under the old configuration raises, never mixes the two
         setattr(agg, _STATE, fresh)
         fresh.install(agg, inner)
         return model
@@ -515,7 +658,9 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=Non
             raise ValueError(f"global_blocks[{i}].attn is already a DescriptorAttention but the model has no patch state")
     if group is not None:
         _check_slots(agg)
-    wrappers = [DescriptorAttention.from_attention(b.attn, mode=m, **_module_options(opts)) for b, m in zip(blocks, modes)]
+    # share=True: the wrapper and the original are one module in two guises (submodules swapped in
+    # while patched, e.g. by PEFT, and hooks registered on either are kept by both)
+    wrappers = [DescriptorAttention.from_attention(b.attn, share=True, mode=m, **_module_options(opts)) for b, m in zip(blocks, modes)]
     state = _PatchState([block.attn for block in blocks], opts, modes, group)
     for block, wrapper in zip(blocks, wrappers):
         wrapper.preset = name
@@ -533,14 +678,20 @@ def _check_slots(agg: nn.Module) -> None:
 
 
 def unpatch_vggt(model: nn.Module) -> nn.Module:
-    """Put the original Attention modules back and remove every hook. A no-op on an unpatched model."""
+    """Put the original Attention modules back and remove every hook. A no-op on an unpatched model.
+
+    The originals share their submodules and hooks with the patched modules, so a submodule
+    swapped in while patched (a PEFT adapter) stays; they take the patched modules' train/eval
+    mode. Looks through wrappers and torch.compile (a compiled model recompiles on its next call)."""
     agg = get_aggregator(model)
     state = getattr(agg, _STATE, None)
     if state is None:
         return model
     state.remove()
-    for block, original in zip(agg.global_blocks, state.originals):
+    for block, original in zip(_targets(agg), state.originals):
+        original.train(block.attn.training)
         block.attn = original
+    state.successor = state
     delattr(agg, _STATE)
     return model
 
@@ -548,38 +699,111 @@ def unpatch_vggt(model: nn.Module) -> nn.Module:
 # -- loading the official checkpoints ------------------------------------------------------------------
 
 
-def load_checkpoint(model: nn.Module, checkpoint) -> list[str]:
+def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) -> list[str]:
     """Load a checkpoint (a path or a state dict) into `model`, as the official FlashVGGT loader does.
 
-    Unwraps {"state_dict": ...} or {"model": ...}, then loads with strict=False. Raises ValueError,
-    before loading anything, on keys the model does not have or on shape mismatches (a
-    checkpoint that does not fit). Returns the names of the model's modules that kept their
-    previous weights (for the official checkpoints: the point head and, where the model has one,
-    the track head), and any single parameters left out. Files are read with weights_only=True.
+    Unwraps {"state_dict": ...} / {"model": ...} to any depth, and strips a prefix that every key
+    carries and the model lacks ("module." from DistributedDataParallel, "_orig_mod." from
+    torch.compile, "model."; warned about), then loads with strict=False. Everything is checked
+    before anything is written: keys the model does not have, shapes, dtype kinds (floating,
+    integer, bool, complex), tensors that cannot be copied (meta, sparse, quantised) raise a
+    ValueError and leave the model as it was. Returns the names of the model's modules that kept
+    their previous weights (for the official checkpoints: the point head and, where the model has
+    one, the track head), and any single parameters left out.
+
+    Files are read with weights_only=True (tensors only, never code); weights_only=False unpickles
+    arbitrary objects and is for files you trust. Empty or non-checkpoint files raise ValueError.
     """
-    inner = _unwrap(model)
+    inner = _unwrap(model, "look through")
+    if not isinstance(weights_only, bool):
+        raise TypeError(f"weights_only must be a bool, got {type(weights_only).__name__}")
     if isinstance(checkpoint, (str, os.PathLike)):
-        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        state = _read_checkpoint(checkpoint, weights_only)
     elif isinstance(checkpoint, Mapping):
         state = checkpoint
     else:
         raise TypeError(f"checkpoint must be a path or a state dict, got {type(checkpoint).__name__}")
-    for key in ("state_dict", "model"):
-        if isinstance(state, Mapping) and isinstance(state.get(key), Mapping):
-            state = state[key]
+    while isinstance(state, Mapping) and not _is_state_dict(state):
+        nested = [key for key in ("state_dict", "model") if isinstance(state.get(key), Mapping)]
+        if not nested:
             break
-    if not isinstance(state, Mapping) or not all(isinstance(v, Tensor) for v in state.values()):
-        raise ValueError("the checkpoint holds no state dict (a mapping of parameter names to tensors)")
+        state = state[nested[0]]
+    if not isinstance(state, Mapping) or not state or not _is_state_dict(state):
+        found = type(state).__name__ if not isinstance(state, Mapping) else f"a mapping with keys {sorted(map(str, state))[:5]}"
+        raise ValueError(
+            f"the checkpoint holds no state dict (a mapping of parameter names to tensors, possibly under "
+            f'"state_dict" or "model"); found {found}'
+        )
     expected = inner.state_dict()
+    state, prefix = _strip_prefix(dict(state), expected)
+    if prefix:
+        warnings.warn(f"load_checkpoint: every key of the checkpoint began with {prefix!r}, which the model lacks; stripped it", stacklevel=2)
     unexpected = sorted(set(state) - set(expected))
     if unexpected:
         raise ValueError(f"the checkpoint does not fit this model: {len(unexpected)} unexpected key(s), e.g. {unexpected[:5]}")
     wrong = [(k, tuple(v.shape), tuple(expected[k].shape)) for k, v in state.items() if v.shape != expected[k].shape]
     if wrong:
         raise ValueError(f"the checkpoint does not fit this model: shape mismatch (key, checkpoint, model) {wrong[:5]}")
+    bad = [(k, why) for k, v in state.items() for why in [_uncopyable(v, expected[k])] if why]
+    if bad:
+        raise ValueError(f"the checkpoint does not fit this model: {len(bad)} tensor(s) cannot be copied into it, e.g. {bad[:5]}")
     inner.load_state_dict(state, strict=False)
     missing = set(expected) - set(state)
     return _kept(inner, "", sorted(expected), missing)
+
+
+def _read_checkpoint(path, weights_only: bool):
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint file {os.fspath(path)!r} does not exist (or is not a file)")
+    if os.path.getsize(path) == 0:
+        raise ValueError(f"checkpoint file {os.fspath(path)!r} is empty")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=weights_only)
+    except Exception as err:  # noqa: BLE001  (torch raises many kinds for a file that is not a checkpoint)
+        hint = ("; if it holds objects besides tensors and you trust it, pass weights_only=False"
+                if weights_only and "weights_only" in str(err).lower() else "")
+        raise ValueError(f"cannot read {os.fspath(path)!r} as a torch checkpoint: {type(err).__name__}: {str(err)[:300]}{hint}") from err
+
+
+def _is_state_dict(state: Mapping) -> bool:
+    return bool(state) and all(isinstance(k, str) and isinstance(v, Tensor) for k, v in state.items())
+
+
+_PREFIXES = ("module.", "_orig_mod.", "model.")  # DDP / DataParallel, torch.compile, trainers' wrappers
+
+
+def _strip_prefix(state: dict, expected: Mapping) -> tuple[dict, str]:
+    """Strip, as often as they repeat, prefixes shared by every key when the model has none of the
+    prefixed keys (e.g. "module._orig_mod."). Returns the state and what was stripped."""
+    stripped = ""
+    while not set(state) & set(expected):
+        prefix = next((p for p in _PREFIXES if all(k.startswith(p) for k in state)), None)
+        if prefix is None:
+            break
+        state = {k[len(prefix):]: v for k, v in state.items()}
+        stripped += prefix
+    return state, stripped
+
+
+def _kind(dtype: torch.dtype) -> str:
+    if dtype == torch.bool:
+        return "bool"
+    if dtype.is_complex:
+        return "complex"
+    return "floating" if dtype.is_floating_point else "integer"
+
+
+def _uncopyable(value: Tensor, target: Tensor) -> str | None:
+    """Why `value` cannot be copied into `target` by load_state_dict, or None."""
+    if value.layout != torch.strided:
+        return f"layout {value.layout}"
+    if value.is_quantized:
+        return "a quantised tensor"
+    if value.device.type == "meta" and target.device.type != "meta":
+        return "a meta tensor (no data)"
+    if _kind(value.dtype) != _kind(target.dtype):
+        return f"{value.dtype} into {target.dtype}"
+    return None
 
 
 def _kept(module: nn.Module, prefix: str, keys: list[str], missing: set) -> list[str]:
@@ -653,6 +877,17 @@ def _shallow(module: nn.Module, drop: set) -> nn.Module:
     return clone
 
 
+def _shallow_chain(block: nn.Module, drop: set) -> nn.Module:
+    """_shallow of a block and of every wrapper around it (a checkpoint wrapper's copy calls the block's copy)."""
+    clone = _shallow(block, drop)
+    if "attn" not in block._modules:
+        for name in _WRAPPED:
+            if isinstance(block._modules.get(name), nn.Module):
+                clone._modules[name] = _shallow_chain(block._modules[name], drop)
+                break
+    return clone
+
+
 def _stream_view(agg: nn.Module, opts: dict, modes: list[str], preset: str) -> tuple[nn.Module, _PatchState]:
     """The aggregator as a private, patched shallow copy: same parameters, the model untouched."""
     original = getattr(agg, _STATE, None)
@@ -662,17 +897,18 @@ def _stream_view(agg: nn.Module, opts: dict, modes: list[str], preset: str) -> t
     first = _first_block(agg)
     for name in ("frame_blocks", "global_blocks"):
         blocks = getattr(agg, name, None)
-        if isinstance(blocks, nn.ModuleList) and (name == "global_blocks" or any(b is first for b in blocks)):
+        if isinstance(blocks, nn.ModuleList) and (name == "global_blocks" or any(_block(b) is first for b in blocks)):
             copies = _shallow(blocks, drop)
             for i, block in enumerate(blocks):
-                if name == "global_blocks" or block is first:
-                    copies[i] = _shallow(block, drop)
+                if name == "global_blocks" or _block(block) is first:
+                    copies[i] = _shallow_chain(block, drop)
             setattr(view, name, copies)
-    attns = [DescriptorAttention.from_attention(b.attn, mode=m, **_module_options(opts)) for b, m in zip(agg.global_blocks, modes)]
-    for block, attn in zip(view.global_blocks, attns):
+    targets = _targets(agg)
+    attns = [DescriptorAttention.from_attention(b.attn, mode=m, **_module_options(opts)) for b, m in zip(targets, modes)]
+    for block, attn in zip(_targets(view), attns):
         attn.preset = preset
         block.attn = attn
-    state = _PatchState([b.attn for b in agg.global_blocks], opts, modes)
+    state = _PatchState([b.attn for b in targets], opts, modes)
     state.install(view, None)
     return view, state
 
@@ -724,7 +960,7 @@ def stream_vggt(
     no_keyframes = sorted(set(options) & {"keyframes", "keyframe_every", "min_keyframes", "keyframe_selector"})
     if no_keyframes:
         raise TypeError(f"stream_vggt uses no keyframes (future frames are unknown); got {no_keyframes}")
-    inner = _unwrap(model)
+    inner = _unwrap(model, "look through")
     agg = get_aggregator(inner)
     if agg is inner:
         raise ValueError("stream_vggt needs the whole VGGT model (its heads), got its Aggregator")

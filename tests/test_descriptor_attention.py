@@ -333,10 +333,12 @@ def test_bad_positions_and_keyframes():
         da(x, pos.float(), layout=layout)
     with pytest.raises(ValueError, match="pos must be given"):
         da(x, None, layout=layout)
-    with pytest.raises(ValueError, match=r"\[0, 3\)"):
+    with pytest.raises(ValueError, match=r"\[1, 3\)"):  # frame 0 is an anchor already: never a keyframe
         da(x, pos, layout=layout, keyframes=torch.tensor([[1], [3]]))
-    with pytest.raises(ValueError, match=r"\[0, 3\)"):
+    with pytest.raises(ValueError, match=r"\[1, 3\)"):
         da(x, pos, layout=layout, keyframes=torch.tensor([[-1], [1]]))
+    with pytest.raises(ValueError, match=r"\[1, 3\)"):
+        da(x, pos, layout=layout, keyframes=torch.tensor([[0], [1]]))
     with pytest.raises(ValueError, match=r"\(B, k\)"):
         da(x, pos, layout=layout, keyframes=torch.tensor([1, 2]))
     with pytest.raises(ValueError, match="long"):
