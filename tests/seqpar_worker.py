@@ -199,6 +199,54 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
 
     case("ddp", ddp)
 
+    # a copy of a process-group-patched model: warned, runs single-process, equals the plain patch
+    def copied():
+        import copy
+        import warnings
+
+        model, images = model_and_images(1, sum(uneven))
+        patch_vggt(model, ratio=2, keyframe_every=2, process_group=group)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            twin = copy.deepcopy(model)
+        with torch.no_grad():
+            alone = twin(images)
+            plain = patch_vggt(model_and_images(1, sum(uneven))[0], ratio=2, keyframe_every=2)(images)
+        return {"warned": any("single-process" in str(w.message) for w in caught), "patched": is_patched(twin),
+                **{f"out_{k}": rel(alone[k], plain[k]) for k in KEYS}}
+
+    case("copy", copied)
+
+    # FSDP2 (fully_shard on every block and the model) around a patched model: the plain patch's
+    # outputs and gradients (every rank runs the whole sequence: data parallel, same data)
+    def fsdp2():
+        fully_shard = getattr(torch.distributed.fsdp, "fully_shard", None)
+        if fully_shard is None:  # torch < 2.6: only the private, CUDA-only composable API
+            return {"skipped": f"torch {torch.__version__} has no public torch.distributed.fsdp.fully_shard"}
+        from reference_vggt import Block
+
+        model, images = model_and_images(1, 5, torch.float64)
+        ref = patch_vggt(model_and_images(1, 5, torch.float64)[0], ratio=2, keyframe_every=2).train()
+        patch_vggt(model, ratio=2, keyframe_every=2)
+        for m in model.modules():
+            if isinstance(m, Block):
+                fully_shard(m)
+        fully_shard(model)
+        model.train()
+        out, expect = model(images), ref(images)
+        sum(out[k].sum() for k in KEYS).backward()
+        sum(expect[k].sum() for k in KEYS).backward()
+        mine = dict(model.named_parameters())
+        worst = 0.0
+        for name, p in ref.named_parameters():
+            if p.grad is not None:
+                g = mine[name].grad
+                g = g.full_tensor() if hasattr(g, "full_tensor") else g
+                worst = max(worst, ((g - p.grad).norm() / p.grad.norm().clamp_min(1e-12)).item())
+        return {"grad": worst, **{f"out_{k}": rel(out[k].detach(), expect[k].detach()) for k in KEYS}}
+
+    case("fsdp2", fsdp2)
+
     # bad input: a clear error on every rank, never a hang
     model, images = model_and_images(2, 8)
     patch_vggt(model, ratio=2, process_group=group)
@@ -213,6 +261,19 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
             results[f"bad_{name}"] = expect_error(lambda x=x: model.aggregator(x))
         results["bad_query_points"] = expect_error(lambda: model(images[:, :2], query_points=torch.zeros(2, 3, 2)))
         results["bad_group"] = expect_error(lambda: patch_vggt(model, process_group="world"))
+
+        def failing_selector(features, k):  # fails on one rank only: every rank must raise, none wait
+            if rank == 1:
+                raise RuntimeError("selector broke on this rank")
+            return torch.arange(1, k + 1).expand(features.shape[0], k)
+
+        def misshapen_selector(features, k):  # a wrong shape on rank 0 only (its choice is the one broadcast)
+            return torch.arange(1, k + (2 if rank == 0 else 1)).expand(features.shape[0], -1)
+
+        for name, selector in (("failing", failing_selector), ("misshapen", misshapen_selector)):
+            patch_vggt(model, ratio=2, keyframe_every=2, keyframe_selector=selector, process_group=group)
+            results[f"bad_selector_{name}"] = expect_error(lambda: model(images[:, slices([4, 4] if world == 2 else [3, 3, 2])[rank]]))
+        patch_vggt(model, ratio=2, process_group=group)
         out = model(images[:, slices([4, 4] if world == 2 else [3, 3, 2])[rank]])  # the ranks are still in step
         results["after_errors"] = tuple(out["depth"].shape)
     return results  # the process group stays up: the process leaves with os._exit (see below)

@@ -40,10 +40,8 @@ def rendered(fn, name=None) -> str:
 @pytest.mark.parametrize("fn,name", [(patch_vggt, None), (stream_vggt, None), (load_checkpoint, None),
                                      (DescriptorAttention.__init__, "DescriptorAttention")])
 def test_signatures_in_the_readme_are_the_code(fn, name):
-    signature = rendered(fn, name)
-    if fn is load_checkpoint:
-        assert "load_checkpoint(model, path_or_state_dict)" in README and signature == "load_checkpoint(model, checkpoint)"
-        return
+    signature = rendered(fn, name).replace("process_group=<object object>", "process_group=<not given>")
+    signature = re.sub(r"=<object object at 0x[0-9a-f]+>", "=<not given>", signature)
     assert f"`{signature}" in README, signature
 
 

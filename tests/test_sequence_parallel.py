@@ -97,6 +97,8 @@ def test_distributed_data_parallel_is_looked_through(reports):
     ("bad_not_a_tensor", "passed no"),
     ("bad_query_points", "query_points"),
     ("bad_group", "ProcessGroup"),
+    ("bad_selector_failing", "keyframe selection failed on rank(s) [1]"),
+    ("bad_selector_misshapen", "keyframe selection failed on rank(s) [0]"),
 ])
 def test_bad_input_raises_the_same_error_on_every_rank(reports, name, match):
     for world, ranks in reports.items():
@@ -104,6 +106,23 @@ def test_bad_input_raises_the_same_error_on_every_rank(reports, name, match):
         assert all(m.startswith(("ValueError", "TypeError")) and match in m for m in messages), messages
         assert len(set(messages)) == 1, messages  # the same words on every rank
         assert all(report["after_errors"] for report in ranks)  # and the ranks are still in step afterwards
+
+
+def test_a_copy_runs_single_process_and_says_so(reports):
+    for world, rank, result in cases(reports, "copy"):
+        assert result["warned"] and result["patched"], result
+        assert all(result[f"out_{k}"] == 0.0 for k in KEYS), result
+
+
+def test_fsdp2_fully_shard_around_a_patched_model(reports):
+    """fully_shard on every block and on the model (gloo, CPU): the plain patch's outputs and
+    gradients. torch < 2.6 has no public fully_shard (its composable FSDP2 needs CUDA): skipped."""
+    results = list(cases(reports, "fsdp2"))
+    if "skipped" in results[0][2]:
+        pytest.skip(results[0][2]["skipped"])
+    for world, rank, result in results:
+        assert result["grad"] <= 1e-10, result
+        assert all(result[f"out_{k}"] <= 1e-12 for k in KEYS), result
 
 
 def test_bad_group_type_outside_distributed():
