@@ -266,6 +266,10 @@ class _Call:
         self.caches: list | None = None  # per global layer, while streaming
         self.special: Tensor | None = None  # slot-1 camera + register tokens for the first frame
         self.tokens: tuple | None = None  # context-variable tokens while the forward runs
+        self.running = None  # weak reference to the images view the forward's frames hold
+
+    def is_running(self) -> bool:
+        return self.tokens is not None and self.running is not None and self.running() is not None
 
 
 class _Stream:
@@ -400,6 +404,9 @@ class _PatchState:
             call.special = torch.cat([agg.camera_token[0, 1], agg.register_token[0, 1]], dim=0)  # (psi, C)
         view = images.view(images.shape)  # a new tensor object that carries this call to the post-hook
         _tag(view, call)
+        # the view lives exactly as long as the forward's frames: a forward left by an exception the
+        # post-hook never saw (KeyboardInterrupt) is recognised as over once its frames are gone
+        call.running = weakref.ref(view)
         call.tokens = (_CALL.set(call), _BLOCK.set(None))
         return _replace(args, kwargs, "images", view)
 
@@ -410,6 +417,9 @@ class _PatchState:
         _BLOCK.reset(call.tokens[1])
         _CALL.reset(call.tokens[0])
         call.tokens = None
+        outer = _CALL.get()
+        if outer is not None and not outer.is_running():  # an interrupted forward's context: not restored
+            _CALL.set(None)
         if call.shard is not None and isinstance(output, tuple) and output and isinstance(output[0], (list, tuple)) and output[0]:
             _tag(output[0][-1], call)  # for the camera head, which needs every frame
 
@@ -458,7 +468,7 @@ class _PatchState:
 
     def on_patch_embed(self, module, args, output):
         call = _CALL.get()
-        if call is None or call.state is not self or call.tokens is None or call.keyframes_done:
+        if call is None or call.state is not self or not call.is_running() or call.keyframes_done:
             return
         call.keyframes_done = True  # once per forward: later calls of the encoder are not the sequence's
         if not self.wants_keyframes or call.caches is not None:
@@ -492,8 +502,8 @@ class _PatchState:
         call = _CALL.get()
         if call is not None and call.state is not self:
             self.check_current(call)
-        if call is None or call.state is not self or call.tokens is None:
-            return None
+        if call is None or call.state is not self or not call.is_running():
+            return None  # no forward of this model runs here (a direct block call, or one after an interrupt)
         _bind(tokens, call)
         _bind(pos, call)
         return call

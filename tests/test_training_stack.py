@@ -277,6 +277,23 @@ def test_no_layout_after_an_interrupt_inside_a_forward(where, error):
     assert rel_all(run(model, images), expect) == 0  # the next forward is not disturbed
 
 
+def test_no_layout_for_a_direct_block_call_after_an_interrupt():
+    model = patch_vggt(make_model(), ratio=2).eval()
+    block = model.aggregator.global_blocks[1]
+    handle = block.mlp.register_forward_pre_hook(lambda *args: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        run(model, make_images(1, 3))
+    except KeyboardInterrupt:
+        pass  # handled: the interrupted forward's frames are gone
+    handle.remove()
+    attn, x, pos = direct_call(model)
+    with pytest.raises(ValueError, match=LAYOUT_ERROR):
+        block(x, pos)  # the interrupted forward's layout is not picked up
+    run(model, make_images(1, 2))  # a forward in between restores nothing stale either
+    with pytest.raises(ValueError, match=LAYOUT_ERROR):
+        block(x, pos)
+
+
 def test_train_and_eval_follow_the_model_across_unpatch():
     model = make_model().train()
     patch_vggt(model, ratio=2)
