@@ -202,6 +202,7 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
     # a copy of a process-group-patched model: warned, runs single-process, equals the plain patch
     def copied():
         import copy
+        import io
         import warnings
 
         model, images = model_and_images(1, sum(uneven))
@@ -209,10 +210,14 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             twin = copy.deepcopy(model)
+            saved = io.BytesIO()
+            torch.save(model, saved)  # pickles the whole module: the group is left out the same way
         with torch.no_grad():
             alone = twin(images)
             plain = patch_vggt(model_and_images(1, sum(uneven))[0], ratio=2, keyframe_every=2)(images)
-        return {"warned": any("single-process" in str(w.message) for w in caught), "patched": is_patched(twin),
+        saved.seek(0)
+        loaded = torch.load(saved, weights_only=False)  # our own bytes, just written
+        return {"warned": sum("single-process" in str(w.message) for w in caught) == 2, "patched": is_patched(twin) and is_patched(loaded),
                 **{f"out_{k}": rel(alone[k], plain[k]) for k in KEYS}}
 
     case("copy", copied)
@@ -220,7 +225,9 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
     # FSDP2 (fully_shard on every block and the model) around a patched model: the plain patch's
     # outputs and gradients (every rank runs the whole sequence: data parallel, same data)
     def fsdp2():
-        fully_shard = getattr(torch.distributed.fsdp, "fully_shard", None)
+        import torch.distributed.fsdp as fsdp
+
+        fully_shard = getattr(fsdp, "fully_shard", None)
         if fully_shard is None:  # torch < 2.6: only the private, CUDA-only composable API
             return {"skipped": f"torch {torch.__version__} has no public torch.distributed.fsdp.fully_shard"}
         from reference_vggt import Block
