@@ -29,6 +29,7 @@ import contextvars
 import copy
 import functools
 import os
+import threading
 import warnings
 import weakref
 from collections.abc import Mapping
@@ -251,6 +252,7 @@ _BLOCK = contextvars.ContextVar("flash_descriptor_block", default=None)  # (call
 _STREAM = contextvars.ContextVar("flash_descriptor_stream", default=None)  # the stream whose chunk runs here
 _TAG = "_flash_descriptor_call"  # attribute on a call's tensors: the call they belong to
 _BOUND: dict = {}  # storage address -> weak reference to a tensor of that storage tagged with its call
+_BOUND_LOCK = threading.RLock()  # re-entrant: a collection inside the lock may run `forget`
 
 
 class _Call:
@@ -302,10 +304,12 @@ def _bind(t, call) -> None:
         return
 
     def forget(ref, key=key):
-        if _BOUND.get(key) is ref:
-            _BOUND.pop(key, None)
+        with _BOUND_LOCK:
+            if _BOUND.get(key) is ref:
+                del _BOUND[key]
 
-    _BOUND[key] = weakref.ref(t, forget)  # the tagged tensor keeps its storage (and so the address) alive
+    with _BOUND_LOCK:
+        _BOUND[key] = weakref.ref(t, forget)  # the tagged tensor keeps its storage (and so the address) alive
 
 
 def _bound_call(t):
