@@ -78,6 +78,17 @@ def _shape(t) -> object:
     return tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
 
 
+def _plain_linear(m: nn.Module) -> bool:
+    """Exactly nn.Linear, and nothing would run around its forward (its own hooks or global ones)."""
+    if type(m) is not nn.Linear:
+        return False
+    if m._forward_pre_hooks or m._forward_hooks or m._backward_hooks or getattr(m, "_backward_pre_hooks", None):
+        return False
+    g = torch.nn.modules.module
+    return not (g._global_forward_pre_hooks or g._global_forward_hooks or g._global_backward_hooks
+                or getattr(g, "_global_backward_pre_hooks", None))
+
+
 def _projection_width(qkv) -> int:
     """C for a qkv projection from C to 3C channels: an nn.Linear, or any module that says its
     in_features/out_features (PEFT, quantised and FP8 layers do) or holds a (3C, C) weight."""
@@ -515,7 +526,22 @@ class DescriptorAttention(nn.Module):
         "_modules", "_parameters", "_buffers", "_non_persistent_buffers_set",
         "_forward_pre_hooks", "_forward_pre_hooks_with_kwargs", "_forward_hooks", "_forward_hooks_with_kwargs",
         "_forward_hooks_always_called", "_backward_pre_hooks", "_backward_hooks",
+        "_state_dict_hooks", "_state_dict_pre_hooks", "_load_state_dict_pre_hooks", "_load_state_dict_post_hooks",
     )
+
+    @property
+    def _is_full_backward_hook(self):
+        """nn.Module's flag for its backward hooks: one flag for a wrapper and the module it shares hooks with."""
+        peer = self.__dict__.get("_hook_peer")
+        return peer._is_full_backward_hook if peer is not None else self.__dict__.get("_full_backward_hook_flag")
+
+    @_is_full_backward_hook.setter
+    def _is_full_backward_hook(self, value) -> None:
+        peer = self.__dict__.get("_hook_peer")
+        if peer is not None:
+            peer._is_full_backward_hook = value
+        else:
+            self.__dict__["_full_backward_hook_flag"] = value
 
     @classmethod
     def from_attention(cls, attn: nn.Module, *, share: bool = False, **options) -> DescriptorAttention:
@@ -549,6 +575,8 @@ class DescriptorAttention(nn.Module):
             theirs = getattr(attn, name, None)
             if theirs is not None:  # same names, same order -> same state dict
                 self.__dict__[name] = theirs if share else copy.copy(theirs)
+        if share:
+            self.__dict__["_hook_peer"] = attn  # not a submodule: the module whose hooks (and their flag) these are
         defaults = dict(q_norm=nn.Identity, k_norm=nn.Identity, attn_drop=lambda: nn.Dropout(0.0), proj_drop=lambda: nn.Dropout(0.0))
         for name, default in defaults.items():
             if name not in self._modules:  # stateless stand-ins, kept out of the (possibly shared) submodule dict
@@ -708,11 +736,12 @@ class DescriptorAttention(nn.Module):
     # -- projections and attention ----------------------------------------------------------------
 
     def _project(self, x: Tensor, rows: slice) -> Tensor:
-        """qkv(x)'s output channels `rows`. A plain nn.Linear (exactly that type) projects only
-        those rows of its weight; any other module (LoRA, quantised, FP8, a subclass) is called on
-        the whole of x and its output sliced, so it takes part exactly as in dense attention."""
+        """qkv(x)'s output channels `rows`. A plain nn.Linear (exactly that type, with no hooks:
+        pruning and old-style weight_norm recompute its weight in a pre-hook) projects only those
+        rows of its weight; anything else (LoRA, quantised, FP8, a subclass, a hooked Linear) is
+        called on the whole of x and its output sliced, so it takes part exactly as in dense attention."""
         qkv = self.qkv
-        if type(qkv) is nn.Linear:
+        if _plain_linear(qkv):
             return F.linear(x, qkv.weight[rows], None if qkv.bias is None else qkv.bias[rows])
         return qkv(x)[..., rows]
 

@@ -135,15 +135,16 @@ def _module_options(opts: dict) -> dict:
 
 
 _WRAPPED = ("_checkpoint_wrapped_module", "_fsdp_wrapped_module", "module")  # where wrappers keep the module they wrap
+_MODEL_WRAPPED = _WRAPPED + ("base_model", "model")  # also PEFT's PeftModel -> LoraModel -> the model
 
 
-def _inside(module: nn.Module, *names: str) -> nn.Module:
+def _inside(module: nn.Module, *names: str, through: tuple = _WRAPPED) -> nn.Module:
     """The module inside wrappers (torch's CheckpointWrapper / OffloadWrapper, FSDP1, DataParallel,
     DistributedDataParallel, any `.module` wrapper) that has one of `names` as its own submodule.
     Wrappers forward attribute reads to what they wrap, so membership in `_modules` is what counts."""
     inner = module
     while not any(n in inner._modules for n in names):
-        nxt = next((inner._modules[w] for w in _WRAPPED if isinstance(inner._modules.get(w), nn.Module)), None)
+        nxt = next((inner._modules[w] for w in through if isinstance(inner._modules.get(w), nn.Module)), None)
         if nxt is None:
             return inner
         inner = nxt
@@ -164,7 +165,7 @@ def _unwrap(model: nn.Module, compiled: str = "reject") -> nn.Module:
                 "patch ._orig_mod and compile again)"
             )
         inner = inner._orig_mod
-    return _inside(inner, "aggregator", "global_blocks")
+    return _inside(inner, "aggregator", "global_blocks", through=_MODEL_WRAPPED)
 
 
 def get_aggregator(model: nn.Module) -> nn.Module:
@@ -513,8 +514,14 @@ class _PatchState:
         return call
 
     def check_current(self, call) -> None:
-        """A call of the configuration this state replaced is still running: say so, never mix two."""
-        if call.state.successor is self:
+        """A call of a configuration this state replaced is still running: say so, never mix two."""
+        older, seen = call.state, set()
+        while older.successor is not None and older.successor is not older and id(older) not in seen:
+            seen.add(id(older))
+            older = older.successor
+            if older is self:
+                break
+        if older is self:
             raise RuntimeError(
                 "patch_vggt reconfigured this model while one of its forwards was running (another thread, or a "
                 "backward of a forward from before the change): re-patching during forwards is not supported; "
@@ -534,9 +541,16 @@ class _PatchState:
         if active is None or active[0].state is not self or not isinstance(attn, DescriptorAttention):
             return None
         call, index, pos = active
-        if _arg(args, kwargs, "pos", 1) is not pos:  # not the block's own call of its attention
-            return None
         _BLOCK.set(None)  # one attention call per block call: nothing is left for a later direct call
+        if _arg(args, kwargs, "pos", 1) is not pos:  # not the block's own call of its attention
+            if kwargs.get("layout") is None:
+                raise ValueError(
+                    f"DescriptorAttention needs layout: the attention of global block {index} did not receive its block's "
+                    "positions tensor. Either a hook replaced `pos` before the attention (a pre-hook on the original "
+                    "attention, or one registered with prepend=True: not supported; modify it in place or after the "
+                    "patch's hook), or this is a direct call after an interrupted forward (pass layout=...)"
+                )
+            return None
         kwargs.setdefault("layout", call.layout)
         kwargs.setdefault("keyframes", call.keyframes)
         if call.caches is not None and call.caches[index] is not None:
@@ -737,7 +751,7 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
         state = checkpoint
     else:
         raise TypeError(f"checkpoint must be a path or a state dict, got {type(checkpoint).__name__}")
-    while isinstance(state, Mapping) and not _is_state_dict(state):
+    while isinstance(state, Mapping):  # {"model": {"state_dict": ...}, "epoch": ...} and the like
         nested = [key for key in ("state_dict", "model") if isinstance(state.get(key), Mapping)]
         if not nested:
             break
@@ -749,7 +763,12 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
             f'"state_dict" or "model"); found {found}'
         )
     expected = inner.state_dict()
-    state, prefix = _strip_prefix(dict(state), expected)
+    state = dict(state)
+    extra = sorted(k for k, v in state.items() if not isinstance(v, Tensor)) + sorted(k for k in state if k.endswith("n_averaged") and k not in expected)
+    if extra:  # plain entries beside the tensors, and torch.optim.swa_utils.AveragedModel's counter
+        warnings.warn(f"load_checkpoint: left out entries that are no parameters of the model: {extra}", stacklevel=2)
+        state = {k: v for k, v in state.items() if k not in extra}
+    state, prefix = _strip_prefix(state, expected)
     if prefix:
         warnings.warn(f"load_checkpoint: every key of the checkpoint began with {prefix!r}, which the model lacks; stripped it", stacklevel=2)
     unexpected = sorted(set(state) - set(expected))
@@ -780,7 +799,9 @@ def _read_checkpoint(path, weights_only: bool):
 
 
 def _is_state_dict(state: Mapping) -> bool:
-    return bool(state) and all(isinstance(k, str) and isinstance(v, Tensor) for k, v in state.items())
+    """String keys, and tensors as values (besides a few plain entries, e.g. a "version" number)."""
+    tensors = sum(isinstance(v, Tensor) for v in state.values())
+    return bool(state) and all(isinstance(k, str) for k in state) and tensors > 0 and tensors >= len(state) - 4
 
 
 _PREFIXES = ("module.", "_orig_mod.", "model.")  # DDP / DataParallel, torch.compile, trainers' wrappers

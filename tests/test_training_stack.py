@@ -126,6 +126,70 @@ def test_a_qkv_that_is_not_c_to_3c_is_refused_and_the_model_left_alone():
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
 
 
+def test_a_hooked_or_pruned_linear_qkv_is_called_not_sliced():
+    """An nn.Linear with hooks (pruning, old-style weight_norm, a user's hook) is called as a module."""
+    import torch.nn.utils.prune as prune
+
+    images = make_images(1, 3)
+    dense = make_model()
+    calls = []
+    for block in dense.aggregator.global_blocks:
+        prune.l1_unstructured(block.attn.qkv, "weight", amount=0.5)
+        block.attn.qkv.register_forward_hook(lambda m, args, out: calls.append(out.shape))
+    expect = run(dense, images)
+    dense_calls, calls[:] = len(calls), []
+    model = patch_vggt(copy.deepcopy(dense), ratio=1)
+    with torch.no_grad():
+        for block in model.aggregator.global_blocks:
+            block.attn.qkv.weight_orig.mul_(1.1)  # the weight is recomputed from this by the pre-hook
+    for block in dense.aggregator.global_blocks:
+        with torch.no_grad():
+            block.attn.qkv.weight_orig.mul_(1.1)
+    assert rel_all(run(model, images), run(dense, images)) <= 1e-6
+    assert rel_all(run(dense, images), expect) > 1e-4  # the change mattered
+    assert calls and dense_calls
+
+
+def test_backward_and_state_dict_hooks_on_the_original_attention_are_kept():
+    model = make_model().train()
+    images = make_images(1, 3)
+    original = model.aggregator.global_blocks[0].attn
+    fired = []
+    original.register_full_backward_hook(lambda m, gin, gout: fired.append("backward"))
+    original._register_state_dict_hook(lambda m, state, prefix, local: state.__setitem__(prefix + "extra", torch.zeros(1)))
+    keys = set(model.state_dict())
+    patch_vggt(model, ratio=2)
+    assert set(model.state_dict()) == keys
+    model(images)["depth"].sum().backward()
+    assert "backward" in fired
+    fired.clear()
+    wrapper = model.aggregator.global_blocks[1].attn
+    wrapper.register_full_backward_hook(lambda m, gin, gout: fired.append("later"))
+    unpatch_vggt(model)
+    model(images)["depth"].sum().backward()
+    assert fired.count("later") == 1 and "backward" in fired  # both stay on the originals
+
+
+def test_a_hook_replacing_pos_before_the_attention_is_named_in_the_error():
+    model = patch_vggt(make_model(), ratio=2)
+    attn = model.aggregator.global_blocks[0].attn
+    attn.register_forward_pre_hook(lambda m, args, kwargs: (args, {**kwargs, "pos": kwargs["pos"].clone()}),
+                                   with_kwargs=True, prepend=True)
+    with pytest.raises(ValueError, match="did not receive its block's positions tensor"):
+        run(model, make_images(1, 2))
+
+
+def test_a_peft_model_is_looked_through():
+    peft = pytest.importorskip("peft")
+    images = make_images(1, 3)
+    expect = run(patch_vggt(make_model(), ratio=2), images)
+    wrapped = peft.PeftModel(make_model(), peft.LoraConfig(target_modules=["qkv"], r=4))  # adapters start at zero
+    patch_vggt(wrapped, ratio=2)
+    assert is_patched(wrapped) and rel_all(run(wrapped, images), expect) <= 1e-6
+    unpatch_vggt(wrapped)
+    assert not is_patched(wrapped)
+
+
 def test_hooks_on_the_original_attention_fire_while_patched_and_stay_after():
     model = make_model()
     images = make_images(1, 3)
@@ -316,6 +380,13 @@ def test_repatching_while_a_forward_runs_raises_clearly():
     handle.remove()
     run(model, images)  # the new configuration works from the next forward on
     assert model.aggregator.global_blocks[0].attn.ratio == 3
+    # twice over (A -> B -> C) between a forward and its backward: the same clear error
+    model.train()
+    out = model(images)
+    patch_vggt(model, ratio=2)
+    patch_vggt(model, ratio=4)
+    with pytest.raises(RuntimeError, match="while one of its forwards was running"):
+        out["depth"].sum().backward()
 
 
 # -- keyframes are total ------------------------------------------------------------------------------
@@ -370,6 +441,16 @@ def test_load_checkpoint_strips_a_wrappers_prefix_and_says_so(prefix, tmp_path):
     with pytest.warns(UserWarning, match=repr(prefix)):
         kept = load_checkpoint(target, path)
     assert kept == []
+    for k, v in source.state_dict().items():
+        assert torch.equal(target.state_dict()[k], v)
+
+
+def test_load_checkpoint_reads_averaged_models_and_plain_entries():
+    source, target = make_model(seed=5), make_model(seed=6)
+    averaged = torch.optim.swa_utils.AveragedModel(source)
+    state = {"state_dict": {**averaged.state_dict(), "version": 2}}  # module.* + n_averaged, and a plain entry
+    with pytest.warns(UserWarning, match="n_averaged"):
+        assert load_checkpoint(target, state) == []
     for k, v in source.state_dict().items():
         assert torch.equal(target.state_dict()[k], v)
 
