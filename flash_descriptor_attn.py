@@ -79,14 +79,12 @@ def _shape(t) -> object:
 
 
 def _plain_linear(m: nn.Module) -> bool:
-    """Exactly nn.Linear, and nothing would run around its forward (its own hooks or global ones)."""
+    """Exactly nn.Linear with no hooks of its own (pruning and old-style weight_norm are pre-hooks
+    that recompute the weight). Global module hooks (profilers, FLOP counters) only observe, and
+    keep the fast path."""
     if type(m) is not nn.Linear:
         return False
-    if m._forward_pre_hooks or m._forward_hooks or m._backward_hooks or getattr(m, "_backward_pre_hooks", None):
-        return False
-    g = torch.nn.modules.module
-    return not (g._global_forward_pre_hooks or g._global_forward_hooks or g._global_backward_hooks
-                or getattr(g, "_global_backward_pre_hooks", None))
+    return not (m._forward_pre_hooks or m._forward_hooks or m._backward_hooks or getattr(m, "_backward_pre_hooks", None))
 
 
 def _projection_width(qkv) -> int:
