@@ -69,8 +69,21 @@ def count_flops(model: torch.nn.Module, images: torch.Tensor) -> tuple[int, dict
     # torch < 2.4 attributes FLOPs to modules only when it is given them; later versions always do
     old = tuple(int(v) for v in torch.__version__.split("+")[0].split(".")[:2]) < (2, 4)
     with torch.no_grad(), (FlopCounterMode(model, display=False) if old else FlopCounterMode(display=False)) as counter:
+        if old:  # it hooks every submodule: off the global attentions' qkv, whose FLOPs count towards the attention anyway
+            _unhook_qkv(model, counter)
         model(images)
     return counter.get_total_flops(), counter.get_flop_counts()
+
+
+def _unhook_qkv(model: torch.nn.Module, counter) -> None:
+    """torch < 2.4's FlopCounterMode(model) puts module hooks on every submodule. A hooked qkv is
+    called as a module by DescriptorAttention (hooks may change its weight, as pruning does), not
+    sliced by rows as a plain nn.Linear is: the counter would count a projection the library does
+    not run. Remove the counter's hooks from the global attentions' qkv (nobody else hooks them here)."""
+    for block in model.aggregator.global_blocks:
+        qkv = block.attn.qkv
+        for hooks in (qkv._forward_pre_hooks, qkv._forward_hooks):
+            hooks.clear()
 
 
 def _is_attention_op(op) -> bool:
