@@ -171,8 +171,8 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     nearest the centre; a cluster left empty takes the unchosen frame farthest from its own centre.
 
     Frames whose features hold NaN or Inf are placed at the mean of the others (still k distinct
-    frames, deterministic). Decided by the data, not by rounding: the features are centred and scaled to unit RMS norm
-    (so a positive rescaling changes nothing), Euclidean distances are computed in float64
+    frames, deterministic). Decided by the data, not by rounding: the features are centred and
+    scaled to unit RMS norm (so a positive rescaling changes nothing), Euclidean distances are computed in float64
     (float32 on MPS), and every comparison treats distances within TIE_TOLERANCE of the best as
     tied, resolving them by the lower index (cluster or frame). Deterministic (farthest-point
     initialisation, `iters` Lloyd steps), no global RNG, no host synchronisation, no gradient.
@@ -519,9 +519,10 @@ class DescriptorAttention(nn.Module):
     def options(self) -> dict:
         return {name: getattr(self, name) for name in self.OPTIONS}
 
-    # the dicts a wrapper made with share=True has in common with the module it wraps
-    _SHARED = (
-        "_modules", "_parameters", "_buffers", "_non_persistent_buffers_set",
+    # what a wrapper holds of the module it wraps: copies of these dicts, or with share=True the
+    # dicts themselves, and then also the hook dicts
+    _MEMBER_DICTS = ("_modules", "_parameters", "_buffers", "_non_persistent_buffers_set")
+    _HOOK_DICTS = (
         "_forward_pre_hooks", "_forward_pre_hooks_with_kwargs", "_forward_hooks", "_forward_hooks_with_kwargs",
         "_forward_hooks_always_called", "_backward_pre_hooks", "_backward_hooks",
         "_state_dict_hooks", "_state_dict_pre_hooks", "_load_state_dict_pre_hooks", "_load_state_dict_post_hooks",
@@ -550,9 +551,9 @@ class DescriptorAttention(nn.Module):
         attn.qkv may be any module mapping C to 3C channels (nn.Linear, a PEFT LoRA layer, a
         quantised or FP8 Linear, ...): it is called, never bypassed. share=True makes the wrapper
         and `attn` one module in two guises: they share the submodule, parameter and buffer dicts
-        (a submodule swapped in on either, as PEFT does, is seen by both) and the forward and
-        backward hook dicts (hooks registered on `attn` fire on the wrapper, with the same
-        (input, output), and stay on `attn` when it is put back). share=False copies the
+        (a submodule swapped in on either, as PEFT does, is seen by both) and the forward,
+        backward and state-dict hook dicts (hooks registered on `attn` fire on the wrapper, with
+        the same (input, output), and stay on `attn` when it is put back). share=False copies the
         submodule dicts only (the wrapper starts without hooks).
         """
         missing = [n for n in ("num_heads", "qkv", "proj") if not hasattr(attn, n)]
@@ -569,7 +570,7 @@ class DescriptorAttention(nn.Module):
         self.dim = dim
         if self.num_heads * self.head_dim != dim:
             raise TypeError(f"expected num_heads * head_dim = C = {dim}, got {self.num_heads} * {self.head_dim}")
-        for name in cls._SHARED if share else cls._SHARED[:4]:
+        for name in cls._MEMBER_DICTS + (cls._HOOK_DICTS if share else ()):
             theirs = getattr(attn, name, None)
             if theirs is not None:  # same names, same order -> same state dict
                 self.__dict__[name] = theirs if share else copy.copy(theirs)

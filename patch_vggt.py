@@ -144,11 +144,16 @@ def _inside(module: nn.Module, *names: str, through: tuple = _WRAPPED) -> nn.Mod
     Wrappers forward attribute reads to what they wrap, so membership in `_modules` is what counts."""
     inner = module
     while not any(n in inner._modules for n in names):
-        nxt = next((inner._modules[w] for w in through if isinstance(inner._modules.get(w), nn.Module)), None)
-        if nxt is None:
+        name = _wrapped(inner, through)
+        if name is None:
             return inner
-        inner = nxt
+        inner = inner._modules[name]
     return inner
+
+
+def _wrapped(module: nn.Module, through: tuple = _WRAPPED) -> str | None:
+    """The name under which a wrapper holds the module it wraps, or None."""
+    return next((w for w in through if isinstance(module._modules.get(w), nn.Module)), None)
 
 
 def _unwrap(model: nn.Module, compiled: str = "reject") -> nn.Module:
@@ -515,13 +520,11 @@ class _PatchState:
 
     def check_current(self, call) -> None:
         """A call of a configuration this state replaced is still running: say so, never mix two."""
-        older, seen = call.state, set()
-        while older.successor is not None and older.successor is not older and id(older) not in seen:
-            seen.add(id(older))
+        older = call.state
+        while older.successor is not None and older.successor is not older:  # unpatched: its own successor
             older = older.successor
-            if older is self:
-                break
-        if older is self:
+            if older is not self:
+                continue
             raise RuntimeError(
                 "patch_vggt reconfigured this model while one of its forwards was running (another thread, or a "
                 "backward of a forward from before the change): re-patching during forwards is not supported; "
@@ -609,15 +612,22 @@ def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> 
     import torch.distributed as dist
 
     group = shard.group
-    if selector is None:  # the built-in k-means is total (any features give k valid frames): no vote needed
-        picks = choose_keyframes(means, k).contiguous()
-        dist.broadcast(picks, src=dist.get_global_rank(group, 0), group=group)
-        return picks
+    # the built-in k-means is total (any features give k valid frames): only a selector is voted on
+    picks = choose_keyframes(means, k) if selector is None else _voted(lambda: choose_keyframes(means, k, selector), shard, means.device)
+    picks = picks.contiguous()
+    dist.broadcast(picks, src=dist.get_global_rank(group, 0), group=group)
+    return picks
+
+
+def _voted(select, shard: SequenceShard, device: torch.device) -> Tensor:
+    """select() on every rank; if it raised on any, the same ValueError on every rank."""
+    import torch.distributed as dist
+
+    group = shard.group
     try:
-        picks, error = choose_keyframes(means, k, selector).contiguous(), None
+        picks, error = select(), None
     except Exception as err:  # noqa: BLE001  (reported on every rank below)
         picks, error = None, f"{type(err).__name__}: {err}"
-    device = means.device
     status = torch.tensor([0 if error is None else 1], dtype=torch.long, device=device)
     every = torch.empty(len(shard.counts), dtype=torch.long, device=device)
     dist.all_gather_into_tensor(every, status, group=group)
@@ -626,7 +636,6 @@ def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> 
         messages = [None] * len(shard.counts)
         dist.all_gather_object(messages, error, group=group)
         raise ValueError(f"keyframe selection failed on rank(s) {failed} of the sequence-parallel group: {messages[failed[0]]}")
-    dist.broadcast(picks, src=dist.get_global_rank(group, 0), group=group)
     return picks
 
 
@@ -756,7 +765,7 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
         if not nested:
             break
         state = state[nested[0]]
-    if not isinstance(state, Mapping) or not state or not _is_state_dict(state):
+    if not isinstance(state, Mapping) or not _is_state_dict(state):
         found = type(state).__name__ if not isinstance(state, Mapping) else f"a mapping with keys {sorted(map(str, state))[:5]}"
         raise ValueError(
             f"the checkpoint holds no state dict (a mapping of parameter names to tensors, possibly under "
@@ -799,9 +808,8 @@ def _read_checkpoint(path, weights_only: bool):
 
 
 def _is_state_dict(state: Mapping) -> bool:
-    """String keys, and tensors as values (besides a few plain entries, e.g. a "version" number)."""
-    tensors = sum(isinstance(v, Tensor) for v in state.values())
-    return bool(state) and all(isinstance(k, str) for k in state) and tensors > 0 and tensors >= len(state) - 4
+    """String keys and tensors among the values (plain entries beside them, e.g. a "version", are left out later)."""
+    return all(isinstance(k, str) for k in state) and any(isinstance(v, Tensor) for v in state.values())
 
 
 _PREFIXES = ("module.", "_orig_mod.", "model.")  # DDP / DataParallel, torch.compile, trainers' wrappers
@@ -915,11 +923,9 @@ def _shallow(module: nn.Module, drop: set) -> nn.Module:
 def _shallow_chain(block: nn.Module, drop: set) -> nn.Module:
     """_shallow of a block and of every wrapper around it (a checkpoint wrapper's copy calls the block's copy)."""
     clone = _shallow(block, drop)
-    if "attn" not in block._modules:
-        for name in _WRAPPED:
-            if isinstance(block._modules.get(name), nn.Module):
-                clone._modules[name] = _shallow_chain(block._modules[name], drop)
-                break
+    name = None if "attn" in block._modules else _wrapped(block)
+    if name is not None:
+        clone._modules[name] = _shallow_chain(block._modules[name], drop)
     return clone
 
 
