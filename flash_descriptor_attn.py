@@ -44,6 +44,7 @@ __all__ = [
     "SequenceShard",
     "DescriptorAttention",
     "DescriptorCache",
+    "KeyValues",
     "select_keyframes",
     "choose_keyframes",
     "num_keyframes",
@@ -393,6 +394,35 @@ def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
     return t
 
 
+# -- a layer's key/value set, built once per forward and attended a chunk of queries at a time --------
+
+
+@dataclass(frozen=True, eq=False)
+class KeyValues:
+    """One global layer's key/value set for one forward (`DescriptorAttention.key_values`), which
+    the queries of any frames of the sequence attend to, a chunk of frames at a time.
+
+    tokens, pos: the set before the key/value projection, (B, L, C) and (B, L, 2) or None; k, v:
+    projected, normed and rotated, (B, heads, L, D) each (None until `project_key_values`).
+    frames, unit: S and U, the sequence's frames and the tokens of each frame's unit.
+    anchor: None for one-forward attention (the set is [every frame's unit, frame 0's patches,
+    the keyframes' patches]); in the streaming-equivalent mode (chunk_size set) the number of
+    anchor tokens (frame 0's patches) that come first, followed by the S units in frame order.
+    """
+
+    tokens: Tensor | None
+    pos: Tensor | None
+    k: Tensor | None
+    v: Tensor | None
+    frames: int
+    unit: int
+    anchor: int | None = None
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.tokens, self.pos, self.k, self.v) if t is not None)
+
+
 # -- the attention ------------------------------------------------------------------------------------
 
 
@@ -700,17 +730,12 @@ class DescriptorAttention(nn.Module):
         if self.effective_ratio == 1:
             return None
         B, _, C = x.shape
-        anchors = []
-        if self.first_frame:
-            anchors.append(torch.zeros(B, 1, dtype=torch.long, device=x.device))
-        if self.keyframes:
+        if self.keyframes and keyframes is None:
             k = num_keyframes(layout.frames if shard is None else shard.total, self.keyframe_every, self.min_keyframes)
-            if keyframes is None and k > 0:
+            if k > 0:
                 means = x.reshape(B, layout.frames, -1, C)[:, :, layout.patch_start_idx:].mean(dim=2).detach()
                 keyframes = choose_keyframes(gather_frames(means, shard), k, self.keyframe_selector)
-            if keyframes is not None and keyframes.shape[1] > 0:
-                anchors.append(keyframes.to(device=x.device, dtype=torch.long))
-        return torch.cat(anchors, dim=1) if anchors else None
+        return self._anchor_list(B, x.device, keyframes)
 
     def kv_tokens(
         self, x: Tensor, pos: Tensor | None, layout: FrameLayout, keyframes: Tensor | None, shard: SequenceShard | None = None
@@ -731,6 +756,115 @@ class DescriptorAttention(nn.Module):
             return kv, kv_pos
         tokens, tpos = self.anchor_tokens(x, pos, layout, anchors, shard)
         return torch.cat([kv, tokens], dim=1), (None if pos is None else torch.cat([kv_pos, tpos], dim=1))
+
+    def key_values(
+        self,
+        x: Tensor,
+        pos: Tensor | None,
+        layout: FrameLayout,
+        *,
+        keyframes: Tensor | None = None,
+        shard: SequenceShard | None = None,
+        norm=None,
+        frames_per_chunk: int | None = None,
+        project: bool = True,
+    ) -> KeyValues:
+        """This layer's whole key/value set, built `frames_per_chunk` frames at a time.
+
+        x: (B, n*P, C), the input of the layer's block (with `norm`, the block's norm1, applied
+        here chunk by chunk: the attention's input is norm(x)), or the attention's input itself
+        (norm=None); pos, layout, keyframes and shard as in `forward`. The set is exactly the one
+        `forward` attends to: every frame's unit (gathered from every rank with a shard), frame
+        0's patches and the keyframes' (chosen from norm(x) when keyframes is None and there are
+        any), or in the streaming-equivalent mode frame 0's patches first and then the units.
+        Nothing of the size of x is allocated beyond one chunk, except for a dense layer, whose
+        units are whole frames. project=False leaves k, v None (see `project_key_values`).
+        """
+        if self.mode == "frame":
+            raise ValueError("a frame-local layer (mode='frame') has no global key/value set")
+        if not isinstance(layout, FrameLayout):
+            raise TypeError(f"layout must be a FrameLayout, got {type(layout).__name__}")
+        B, N, C = x.shape
+        n, P, psi = layout.frames, layout.tokens_per_frame, layout.patch_start_idx
+        if N != n * P:
+            raise ValueError(f"x has N={N} tokens but layout {layout} expects S*P = {n * P}")
+        step = n if frames_per_chunk is None else _check_int("frames_per_chunk", frames_per_chunk, 1)
+        total = n if shard is None else shard.total
+        streaming = self.chunk_size is not None
+        k_count = num_keyframes(total, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
+        choose = not streaming and self.effective_ratio > 1 and keyframes is None and k_count > 0
+        frames = x.reshape(B, n, P, C)
+        fpos = None if pos is None else pos.reshape(B, n, P, 2)
+        units = upos = None
+        means = []
+        for start in range(0, n, step):
+            stop = min(start + step, n)
+            part = frames[:, start:stop].reshape(B, (stop - start) * P, C)
+            part = part if norm is None else norm(part)
+            ppos = None if fpos is None else fpos[:, start:stop].reshape(B, (stop - start) * P, 2)
+            u, up = self.frame_units(part, ppos, FrameLayout(stop - start, layout.height, layout.width, psi))
+            if choose:  # keyframe features: the per-frame mean of the attention input's patch tokens
+                means.append(part.reshape(B, stop - start, P, C)[:, :, psi:].mean(dim=2).detach())
+            if step >= n:
+                units, upos = u, up
+                continue
+            if units is None:  # one buffer for the whole sequence's units, filled chunk by chunk
+                units = u.new_empty((B, n, *u.shape[2:]))
+                upos = None if up is None else up.new_empty((B, n, *up.shape[2:]))
+            units[:, start:stop] = u
+            if up is not None:
+                upos[:, start:stop] = up
+        U = units.shape[2]
+        units, upos = gather_frames(units, shard), (None if upos is None else gather_frames(upos, shard))
+        tokens, tpos = units.reshape(B, total * U, C), None if upos is None else upos.reshape(B, total * U, 2)
+        if streaming:
+            anchors = torch.zeros(B, 1, dtype=torch.long, device=x.device) if self.first_frame and self.effective_ratio > 1 else None
+        else:
+            if choose:
+                means = torch.cat(means, dim=1) if len(means) > 1 else means[0]
+                keyframes = choose_keyframes(gather_frames(means, shard), k_count, self.keyframe_selector)
+            anchors = self._anchor_list(B, x.device, keyframes)
+        count = 0
+        if anchors is not None:
+            a_tok, a_pos = self.anchor_tokens(x, pos, layout, anchors, shard)
+            a_tok = a_tok if norm is None else norm(a_tok)
+            count = a_tok.shape[1]
+            first, second = ((a_tok, tokens), (a_pos, tpos)) if streaming else ((tokens, a_tok), (tpos, a_pos))
+            tokens = torch.cat(first, dim=1)
+            tpos = None if pos is None else torch.cat(second, dim=1)
+        kv = KeyValues(tokens, tpos, None, None, total, U, count if streaming else None)
+        return self.project_key_values(kv, step * P) if project else kv
+
+    def project_key_values(self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False) -> KeyValues:
+        """kv with its keys and values projected (qkv's last 2C channels, k_norm, rope), `piece`
+        tokens at a time (None: all at once); keep_tokens=False drops the pre-projection tokens."""
+        tokens, tpos = kv.tokens, kv.pos
+        if tokens is None:
+            raise ValueError("KeyValues without tokens: it is projected already (k, v) or empty")
+        L = tokens.shape[1]
+        piece = L if piece is None or piece >= L else piece
+        if piece == L:
+            k, v = self.project_kv(tokens, tpos)
+        else:
+            k = v = None
+            for start in range(0, L, piece):
+                stop = min(start + piece, L)
+                kc, vc = self.project_kv(tokens[:, start:stop], None if tpos is None else tpos[:, start:stop])
+                if k is None:
+                    k, v = kc.new_empty((*kc.shape[:2], L, kc.shape[3])), vc.new_empty((*vc.shape[:2], L, vc.shape[3]))
+                k[:, :, start:stop], v[:, :, start:stop] = kc, vc
+        return KeyValues(tokens if keep_tokens else None, tpos if keep_tokens else None, k, v, kv.frames, kv.unit, kv.anchor)
+
+    def _anchor_list(self, batch: int, device, keyframes: Tensor | None) -> Tensor | None:
+        """(B, a): frame 0 (first_frame), then the keyframes, or None (also at ratio 1)."""
+        if self.effective_ratio == 1:
+            return None
+        anchors = []
+        if self.first_frame:
+            anchors.append(torch.zeros(batch, 1, dtype=torch.long, device=device))
+        if self.keyframes and keyframes is not None and keyframes.shape[1] > 0:
+            anchors.append(keyframes.to(device=device, dtype=torch.long))
+        return torch.cat(anchors, dim=1) if anchors else None
 
     # -- projections and attention ----------------------------------------------------------------
 
@@ -771,6 +905,34 @@ class DescriptorAttention(nn.Module):
         B, _, N, _ = out.shape
         return self.proj_drop(self.proj(out.transpose(1, 2).reshape(B, N, -1)))
 
+    def attend_key_values(self, q: Tensor, kv: KeyValues, frame_offset: int, layout: FrameLayout) -> Tensor:
+        """Queries (B, heads, n*P, D) of the frames frame_offset .. frame_offset + n - 1 of the
+        sequence attend to the layer's key/value set: all of it in one-forward attention; in the
+        streaming-equivalent mode, per chunk of c frames, [frame 0's patches, the retained units
+        of earlier chunks, the chunk's own units] (what chunk-recursive inference gives it)."""
+        if kv.k is None:
+            raise ValueError("KeyValues must be projected (project_key_values) before queries attend to them")
+        if kv.anchor is None:
+            return self.attend(q, kv.k, kv.v)
+        n, P, S, U = layout.frames, layout.tokens_per_frame, kv.frames, kv.unit
+        c, p = self.chunk_size, (1 if self.mode == "dense" else self.retain_every)
+        a = kv.anchor
+        ku, vu = kv.k[:, :, a:].unflatten(2, (S, U)), kv.v[:, :, a:].unflatten(2, (S, U))  # (B, H, S, U, D)
+        keys, values = ([kv.k[:, :, :a]], [kv.v[:, :, :a]]) if a else ([], [])
+        outs = []
+        for start in range(0, S, c):
+            stop = min(start + c, S)
+            lo, hi = max(start, frame_offset), min(stop, frame_offset + n)  # the query frames in this chunk
+            if lo < hi:
+                kt = torch.cat([*keys, ku[:, :, start:stop].flatten(2, 3)], dim=2)
+                vt = torch.cat([*values, vu[:, :, start:stop].flatten(2, 3)], dim=2)
+                outs.append(self.attend(q[:, :, (lo - frame_offset) * P:(hi - frame_offset) * P], kt, vt))
+            if stop >= frame_offset + n:
+                break  # later chunks hold none of these queries
+            keys.append(ku[:, :, start:stop:p].flatten(2, 3))
+            values.append(vu[:, :, start:stop:p].flatten(2, 3))
+        return outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
+
     def full_attention(self, x: Tensor, pos: Tensor | None) -> Tensor:
         """Plain self-attention over x (B, N, C), computed as VGGT's Attention computes it."""
         B, N, C = x.shape
@@ -799,51 +961,31 @@ class DescriptorAttention(nn.Module):
         keyframes: Tensor | None = None,
         cache: DescriptorCache | None = None,
         shard: SequenceShard | None = None,
+        key_values: KeyValues | None = None,
+        frame_offset: int = 0,
     ) -> Tensor:
         """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer
         (y, x) or None; layout: the FrameLayout of x; keyframes: (B, k) frame indices, or None to
         choose them from x (per-frame mean of patch tokens); cache: a DescriptorCache to run x as
         the next chunk of chunk-recursive inference (it is updated); shard: x holds this process's
-        frames of a sequence split across a process group. Returns (B, S*P, C)."""
-        self._check_inputs(x, pos, layout, keyframes, cache, shard)
+        frames of a sequence split across a process group; key_values: the layer's key/value set
+        for the whole sequence (`key_values`), x then holding the frames frame_offset ..
+        frame_offset + layout.frames - 1 of it (a chunk of queries). Returns (B, S*P, C)."""
+        self._check_inputs(x, pos, layout, keyframes, cache, shard, key_values, frame_offset)
         if self.mode == "frame":  # local: no memory, no communication
             return self.frame_attention(x, pos, layout)
+        if key_values is not None:
+            return self.output(self.attend_key_values(self.project_q(x, pos), key_values, frame_offset, layout))
         if cache is not None:
             return self.output(self._attend_streaming(self.project_q(x, pos), x, pos, layout, cache))
         if self.chunk_size is not None:
-            return self.output(self._attend_chunked(self.project_q(x, pos), x, pos, layout, shard))
+            first = 0 if shard is None else shard.offset
+            kv = self.key_values(x, pos, layout, shard=shard)
+            return self.output(self.attend_key_values(self.project_q(x, pos), kv, first, layout))
         if self.mode == "dense" and shard is None:
             return self.full_attention(x, pos)
         q = self.project_q(x, pos)  # (B, H, N, D)
         return self.output(self.attend(q, *self.project_kv(*self.kv_tokens(x, pos, layout, keyframes, shard))))
-
-    def _attend_chunked(self, q: Tensor, x: Tensor, pos: Tensor | None, layout: FrameLayout, shard: SequenceShard | None) -> Tensor:
-        """Streaming-equivalent training: one attention call per chunk of c frames over
-        [frame 0's patches, retained units of earlier chunks, this chunk's units]."""
-        n, P = layout.frames, layout.tokens_per_frame
-        first, S = (0, n) if shard is None else (shard.offset, shard.total)  # this process's frames
-        c, p = self.chunk_size, (1 if self.mode == "dense" else self.retain_every)
-        units, upos = self.frame_units(x, pos, layout)  # (B, n, U, C)
-        units, upos = gather_frames(units, shard), (None if upos is None else gather_frames(upos, shard))
-        B, _, U, C = units.shape
-        k, v = self.project_kv(units.reshape(B, S * U, C), None if upos is None else upos.reshape(B, S * U, 2))
-        k, v = k.unflatten(2, (S, U)), v.unflatten(2, (S, U))  # (B, H, S, U, D)
-        keys, values = [], []  # the memory: anchor first, then retained units in frame order
-        if self.first_frame and self.effective_ratio > 1:
-            frame0 = torch.zeros(B, 1, dtype=torch.long, device=x.device)
-            ka, va = self.project_kv(*self.anchor_tokens(x, pos, layout, frame0, shard))
-            keys.append(ka), values.append(va)
-        outs = []
-        for start in range(0, S, c):
-            stop = min(start + c, S)
-            lo, hi = max(start, first), min(stop, first + n)  # this process's query frames in the chunk
-            if lo < hi:
-                kt = torch.cat([*keys, k[:, :, start:stop].flatten(2, 3)], dim=2)
-                vt = torch.cat([*values, v[:, :, start:stop].flatten(2, 3)], dim=2)
-                outs.append(self.attend(q[:, :, (lo - first) * P:(hi - first) * P], kt, vt))
-            keys.append(k[:, :, start:stop:p].flatten(2, 3))
-            values.append(v[:, :, start:stop:p].flatten(2, 3))
-        return torch.cat(outs, dim=2)
 
     def _attend_streaming(self, q: Tensor, x: Tensor, pos: Tensor | None, layout: FrameLayout, cache: DescriptorCache) -> Tensor:
         """One chunk of chunk-recursive inference: keys/values [memory, this chunk's units]; then
@@ -879,7 +1021,7 @@ class DescriptorAttention(nn.Module):
 
     # -- input validation ---------------------------------------------------------------------------
 
-    def _check_inputs(self, x, pos, layout, keyframes, cache, shard) -> None:
+    def _check_inputs(self, x, pos, layout, keyframes, cache, shard, key_values=None, frame_offset=0) -> None:
         if not isinstance(x, Tensor) or x.dim() != 3:
             raise ValueError(f"x must be a (B, S*P, C) tensor, got {_shape(x)}")
         B, N, C = x.shape
@@ -918,6 +1060,20 @@ class DescriptorAttention(nn.Module):
             if shard is not None:
                 raise ValueError("streaming (cache=) and sequence parallelism (shard=) do not combine")
             cache.check(B, layout)
+        if key_values is not None:
+            if not isinstance(key_values, KeyValues):
+                raise TypeError(f"key_values must be a KeyValues (DescriptorAttention.key_values), got {type(key_values).__name__}")
+            if self.mode == "frame":
+                raise ValueError("a frame-local layer (mode='frame') attends within each frame: pass key_values=None")
+            if cache is not None or shard is not None or keyframes is not None:
+                raise ValueError("key_values is the layer's whole key/value set: pass no cache, shard or keyframes with it")
+            if key_values.k is None or key_values.k.shape[0] != B:
+                raise ValueError(f"key_values must be projected keys/values for batch size {B}, got {_shape(key_values.k)}")
+            if isinstance(frame_offset, bool) or not isinstance(frame_offset, int) or not 0 <= frame_offset <= key_values.frames - layout.frames:
+                raise ValueError(
+                    f"frame_offset must be an int in [0, {key_values.frames - layout.frames}] (the set covers "
+                    f"{key_values.frames} frames, x holds {layout.frames}), got {frame_offset!r}"
+                )
         if keyframes is not None:  # the checks a keyframe_selector's output gets
             _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total, anchors=True)
 

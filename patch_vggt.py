@@ -25,6 +25,7 @@ and the key/value units are all-gathered across the group (sequence parallelism)
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import copy
 import functools
@@ -39,12 +40,12 @@ from torch import Tensor, nn
 
 try:  # inside a package: the sibling module; at a project's top level: the top-level module
     from .flash_descriptor_attn import (
-        DescriptorAttention, DescriptorCache, FrameLayout, SequenceShard, _check_int, _shape, choose_keyframes,
+        DescriptorAttention, DescriptorCache, FrameLayout, KeyValues, SequenceShard, _check_int, _shape, choose_keyframes,
         gather_frames, num_keyframes,
     )
 except ImportError:
     from flash_descriptor_attn import (  # type: ignore[no-redef]
-        DescriptorAttention, DescriptorCache, FrameLayout, SequenceShard, _check_int, _shape, choose_keyframes,
+        DescriptorAttention, DescriptorCache, FrameLayout, KeyValues, SequenceShard, _check_int, _shape, choose_keyframes,
         gather_frames, num_keyframes,
     )
 
@@ -53,6 +54,8 @@ __all__ = [
     "patch_vggt",
     "unpatch_vggt",
     "stream_vggt",
+    "infer_vggt",
+    "INTERMEDIATES",
     "load_checkpoint",
     "resolve_options",
     "StreamOutput",
@@ -67,20 +70,21 @@ _RELEASE_LAYERS = tuple(range(9, 20))  # global blocks 9..19 (0-based) of VGGT's
 PRESETS = {
     # the paper (and the first official commit): every global layer, bilinear, r = 4
     "paper": dict(ratio=4, resize="bilinear", layers=None, other_layers="dense", keyframe_every=200, min_keyframes=1,
-                  special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5),
+                  special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5, frames_per_chunk=None),
     # the official release, flashvggt.pt: r = 3, nearest, blocks 9..19, the other 13 frame-local,
     # no keyframes below 400 frames (S // 200 clusters, none when that is <= 1)
     "release": dict(ratio=3, resize="nearest", layers=_RELEASE_LAYERS, other_layers="frame", keyframe_every=200,
-                    min_keyframes=2, special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5),
+                    min_keyframes=2, special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5,
+                    frames_per_chunk=None),
     # the official release, flashvggt_stream.pt: the same, with a memory in blocks 9..19 that
     # keeps every frame; chunks of 10 as in its demo; no keyframes
     "release-stream": dict(ratio=3, resize="nearest", layers=_RELEASE_LAYERS, other_layers="frame", keyframe_every=200,
                            min_keyframes=2, special_tokens=True, first_frame=True, keyframes=False, chunk_size=10,
-                           retain_every=1),
+                           retain_every=1, frames_per_chunk=None),
 }
 _PRESET_DEPTH = {"release": 24, "release-stream": 24}  # the depth a preset's `layers` are for
 
-_MODEL_OPTIONS = tuple(o for o in DescriptorAttention.OPTIONS if o != "mode") + ("layers", "other_layers")
+_MODEL_OPTIONS = tuple(o for o in DescriptorAttention.OPTIONS if o != "mode") + ("layers", "other_layers", "frames_per_chunk")
 _OTHER_LAYERS = ("dense", "frame")
 
 
@@ -111,13 +115,15 @@ def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict
     if unknown:
         raise TypeError(f"unknown option(s) {unknown}; expected a subset of {list(_MODEL_OPTIONS)}")
     defaults = {k: v for k, v in DescriptorAttention.DEFAULTS.items() if k != "mode"}
-    opts = {**defaults, "layers": None, "other_layers": "dense", **PRESETS[name], **options}
+    opts = {**defaults, "layers": None, "other_layers": "dense", "frames_per_chunk": None, **PRESETS[name], **options}
     if "layers" not in options and name in _PRESET_DEPTH and depth != _PRESET_DEPTH[name]:
         raise ValueError(
             f"preset {name!r} selects global blocks {list(PRESETS[name]['layers'])} of a {_PRESET_DEPTH[name]}-layer VGGT, "
             f"but this model has {depth} global blocks; pass layers=... to choose its descriptor layers"
         )
     opts["layers"] = _check_layers(opts["layers"], depth)
+    if opts["frames_per_chunk"] is not None:
+        _check_int("frames_per_chunk", opts["frames_per_chunk"], 1)
     if opts["other_layers"] not in _OTHER_LAYERS:
         raise ValueError(f"other_layers must be one of {_OTHER_LAYERS}, got {opts['other_layers']!r}")
     opts.update(DescriptorAttention.check_options(**_module_options(opts)))
@@ -343,6 +349,146 @@ def _arg(args: tuple, kwargs: dict, name: str, position: int = 0):
     return args[position] if len(args) > position else kwargs.get(name)
 
 
+# -- frames in chunks ---------------------------------------------------------------------------------
+
+_CHUNK = contextvars.ContextVar("flash_descriptor_chunk", default=None)  # (attention, pos, kwargs) of the query chunk whose attention is next
+_CALLEE = "_flash_descriptor_block"  # keyword by which a block's pre-hook hands its chunked forward the block being called
+
+
+def _chunk_kwargs(attn, args, kwargs):
+    """Pre-hook of a global attention whose block runs in chunks: the chunk's layout and the
+    layer's key/value set, for the attention call with the chunk's own positions tensor."""
+    entry = _CHUNK.get()
+    if entry is None or entry[0] is not attn:
+        return None
+    _CHUNK.set(None)  # one attention call per chunk
+    if _arg(args, kwargs, "pos", 1) is not entry[1]:
+        raise ValueError(
+            "a global block running in chunks (frames_per_chunk) called its attention with positions other than the "
+            "chunk's: a hook that replaces `pos` before the attention is not supported with frames_per_chunk"
+        )
+    return args, {**kwargs, **entry[2]}
+
+
+def _pass_block(block, args, kwargs):
+    """Pre-hook: hands a chunked forward the block it runs (a DataParallel replica: its own weights)."""
+    if isinstance(block.__dict__.get("forward"), _ChunkedForward):
+        return args, {**kwargs, _CALLEE: block}
+    return None
+
+
+def _frames_of(t: Tensor, batch: int, frames: int, start: int, stop: int) -> Tensor:
+    """(B, n*P, c) -> the frames start..stop-1: (B, (stop-start)*P, c) (a view when B = 1)."""
+    return t.reshape(batch, frames, -1, t.shape[-1])[:, start:stop].reshape(batch, -1, t.shape[-1])
+
+
+class _ChunkedForward:
+    """A block's forward, `frames` frames at a time (patch_vggt(frames_per_chunk=N)): the block's
+    own forward runs on each chunk and writes into one output. Frame blocks ((B*S, P, C)) split
+    their rows; a global block builds its layer's whole key/value set first (every frame's unit,
+    the anchors), then each chunk's queries attend to it; a frame-local global block splits its
+    frames. Installed as the block's instance `forward`; holds configuration only."""
+
+    def __init__(self, kind: str, frames: int, previous=None):
+        self.kind, self.frames, self.previous = kind, frames, previous
+
+    def run(self, block, *args, **kwargs):
+        if self.previous is not None:
+            return self.previous(*args, **kwargs)
+        return type(block).forward(block, *args, **kwargs)
+
+    def __call__(self, *args, **kwargs):
+        block = kwargs.pop(_CALLEE, None)
+        if block is None:
+            raise RuntimeError("a block patched with frames_per_chunk runs its chunks when called: use block(x, pos=pos), not block.forward(...)")
+        x, pos = _arg(args, kwargs, "x"), _arg(args, kwargs, "pos", 1)
+        if len(args) > 2 or set(kwargs) - {"x", "pos"} or not isinstance(x, Tensor) or x.dim() != 3:
+            return self.run(block, *args, **kwargs)
+        if self.kind == "frame":
+            return self.rows(block, x, pos)
+        return self.frames_of_sequence(block, x, pos)
+
+    def rows(self, block, x: Tensor, pos):
+        """A frame block on (B*S, P, C): rows in chunks."""
+        R, step = x.shape[0], self.frames
+        if R <= step:
+            return self.run(block, x, pos=pos)
+        out = None
+        for start in range(0, R, step):
+            y = self.run(block, x[start:start + step], pos=None if pos is None else pos[start:start + step])
+            if out is None:
+                out = y.new_empty((R, *y.shape[1:]))
+            out[start:start + step] = y
+        return out
+
+    def frames_of_sequence(self, block, x: Tensor, pos):
+        active = _BLOCK.get()
+        attn = block._modules.get("attn")
+        if active is None or not isinstance(attn, DescriptorAttention):
+            return self.run(block, x, pos=pos)  # not inside a forward of the model: as without chunks
+        call = active[0]
+        layout, B = call.layout, x.shape[0]
+        n, P = layout.frames, layout.tokens_per_frame
+        if n <= self.frames or call.caches is not None or x.shape[1] != n * P:
+            return self.run(block, x, pos=pos)
+        _BLOCK.set(None)  # the chunks' attention calls take their arguments from _CHUNK
+        kv = None
+        if attn.mode != "frame":
+            kv = attn.key_values(x, pos, layout, keyframes=call.keyframes, shard=call.shard, norm=block.norm1,
+                                 frames_per_chunk=self.frames)
+        offset = 0 if call.shard is None else call.shard.offset
+        out = None
+        for start in range(0, n, self.frames):
+            stop = min(start + self.frames, n)
+            xc = _frames_of(x, B, n, start, stop)
+            pc = None if pos is None else _frames_of(pos, B, n, start, stop)
+            extra = dict(layout=FrameLayout(stop - start, layout.height, layout.width, layout.patch_start_idx))
+            if kv is not None:
+                extra.update(key_values=kv, frame_offset=offset + start)
+            token = _CHUNK.set((attn, pc, extra))
+            try:
+                y = self.run(block, xc, pos=pc)
+            finally:
+                _CHUNK.reset(token)
+            if out is None:
+                out = y.new_empty((B, n * P, y.shape[-1]))
+            out.view(B, n, P, -1)[:, start:stop] = y.view(B, stop - start, P, -1)
+        return out
+
+
+class _ForwardOverride:
+    """The handle of a _ChunkedForward installed on a block: remove() puts back what was there."""
+
+    id = None  # not a hook
+
+    def __init__(self, block: nn.Module, forward: _ChunkedForward):
+        self.block, self.forward, self.previous = block, forward, block.__dict__.get("forward")
+        object.__setattr__(block, "forward", forward)
+
+    def remove(self) -> None:
+        if self.block.__dict__.get("forward") is self.forward:
+            if self.previous is None:
+                del self.block.__dict__["forward"]
+            else:
+                object.__setattr__(self.block, "forward", self.previous)
+
+
+def _frame_targets(agg: nn.Module) -> list[nn.Module]:
+    blocks = getattr(agg, "frame_blocks", None)
+    return [_block(b) for b in blocks] if isinstance(blocks, (nn.ModuleList, list, tuple)) else []
+
+
+def _check_chunkable(agg: nn.Module) -> None:
+    for i, block in enumerate(_targets(agg)):
+        if not isinstance(block._modules.get("norm1"), nn.Module):
+            raise ValueError(
+                f"frames_per_chunk needs VGGT's Block (x + ls1(attn(norm1(x)))...): global_blocks[{i}] has no norm1 module"
+            )
+    for i, block in enumerate(_frame_targets(agg)):
+        if not isinstance(block, nn.Module):
+            raise ValueError(f"expected aggregator.frame_blocks[{i}] to be a module, got {type(block).__name__}")
+
+
 class _PatchState:
     """Configuration and hooks of one patched aggregator. Hooks are bound methods of this object
     and read modules only from their arguments (so DataParallel replicas use their own weights);
@@ -386,6 +532,15 @@ class _PatchState:
             add(block.register_forward_hook(self.on_global_block_done, always_call=True))
             add(block.attn.register_forward_pre_hook(self.on_attention, with_kwargs=True))
         add(_first_block(agg).register_forward_pre_hook(self.other_frames_slot, with_kwargs=True, prepend=True))
+        chunk = self.options.get("frames_per_chunk")
+        if chunk is not None:  # each block over `chunk` frames at a time
+            for kind, blocks in (("frame", _frame_targets(agg)), ("global", _targets(agg))):
+                for block in blocks:
+                    previous = block.__dict__.get("forward")
+                    add(_ForwardOverride(block, _ChunkedForward(kind, chunk, previous)))
+                    add(block.register_forward_pre_hook(_pass_block, with_kwargs=True))
+            for block in _targets(agg):
+                add(block.attn.register_forward_pre_hook(_chunk_kwargs, with_kwargs=True))
         if self.group is not None and model is not None and model is not agg:
             add(model.register_forward_pre_hook(self.on_model, with_kwargs=True))
             head = getattr(model, "camera_head", None)
@@ -394,7 +549,7 @@ class _PatchState:
                 add(head.register_forward_hook(self.on_camera_head_done, with_kwargs=True))
 
     def remove(self) -> None:
-        for handle in self.handles:
+        for handle in reversed(self.handles):
             handle.remove()
         self.handles.clear()
 
@@ -671,6 +826,8 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO
     group = _check_group(process_group)
     name = "paper" if preset is None else preset
     state = getattr(agg, _STATE, None)
+    if opts["frames_per_chunk"] is not None:
+        _check_chunkable(agg)
     if state is not None:  # already patched: reconfigure, never stack
         for block in blocks:
             if not isinstance(block.attn, DescriptorAttention):
@@ -917,6 +1074,8 @@ def _shallow(module: nn.Module, drop: set) -> nn.Module:
                     value.discard(hook_id) if isinstance(value, set) else value.pop(hook_id)
             clone.__dict__[name] = value
     clone.__dict__.pop(_STATE, None)
+    if isinstance(clone.__dict__.get("forward"), _ChunkedForward):  # a view runs its blocks whole
+        del clone.__dict__["forward"]
     return clone
 
 
@@ -1060,3 +1219,323 @@ def stream_vggt(
             result[key] = values if total is not None else torch.cat(values, dim=1)
         result.cache_bytes = cache_bytes()
     return result
+
+
+# -- bounded-memory inference: the loop owned here, layer-major, frames in chunks -------------------------
+
+INTERMEDIATES = ("device", "cpu", "recompute")
+_DENSE_HEADS = (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf")))
+
+
+def _no_cuda_autocast(device: torch.device):
+    """VGGT.forward runs its heads with CUDA autocast off."""
+    return torch.autocast("cuda", enabled=False) if device.type == "cuda" else contextlib.nullcontext()
+
+
+def _check_loop_parts(agg: nn.Module) -> None:
+    """The pieces of the aggregator a loop of one's own needs, by upstream VGGT's names."""
+    for name in ("patch_embed",):
+        if not isinstance(getattr(agg, name, None), nn.Module):
+            raise ValueError(f"infer_vggt expects the aggregator to have a {name} module")
+    for name in ("_resnet_mean", "_resnet_std"):
+        if not isinstance(getattr(agg, name, None), Tensor):
+            raise ValueError(f"infer_vggt expects the aggregator's normalisation buffer {name}")
+    _check_slots(agg)
+    frame, glob = getattr(agg, "frame_blocks", None), getattr(agg, "global_blocks", None)
+    if not (isinstance(frame, nn.ModuleList) and isinstance(glob, nn.ModuleList) and len(frame) == len(glob) > 0):
+        raise ValueError("infer_vggt expects aggregator.frame_blocks and aggregator.global_blocks of equal depth")
+    order, size = list(getattr(agg, "aa_order", ["frame", "global"])), getattr(agg, "aa_block_size", 1)
+    if sorted(order) != ["frame", "global"] or not isinstance(size, int) or size < 1 or len(glob) % size:
+        raise ValueError(f"infer_vggt expects aa_order of 'frame' and 'global' and an aa_block_size dividing the depth, got {order}, {size!r}")
+    if getattr(agg, "rope", None) is not None and not callable(getattr(agg, "position_getter", None)):
+        raise ValueError("infer_vggt expects aggregator.position_getter beside its rope")
+    _check_chunkable(agg)
+
+
+def infer_vggt(
+    model: nn.Module,
+    images: Tensor,
+    *,
+    frames_per_chunk: int = 32,
+    intermediates: str = "device",
+    output_device: torch.device | str | None = None,
+    on_chunk=None,
+    query_points: Tensor | None = None,
+) -> dict:
+    """One full-context forward of a VGGT model in bounded memory: the predictions of `model(images)`.
+
+    model: a VGGT, patched (with whatever configuration it has) or not (dense global attention);
+        it is neither changed nor reconfigured. images: (S, 3, H, W) or (B, S, 3, H, W), on any
+        device (each chunk is moved to the model's).
+    The loop is layer-major: per layer, the frames in chunks of `frames_per_chunk`, the residual
+    stream (B, S, P, C) updated in place; a global layer first builds its whole key/value set
+    (every frame's unit and the anchors; every token for a dense layer), then each chunk's
+    queries attend to it. The encoder runs per chunk; the depth and point heads per chunk (their
+    outputs go to `output_device`, default the images' device, and to `on_chunk(index,
+    predictions)` as soon as they exist); the camera head once, over every frame.
+    intermediates: where the heads' layer outputs (the cached layers, (B, S, P, 2C) each) live:
+        "device" (where the model is), "cpu" (host memory, pinned on CUDA, moved chunk by chunk),
+        or "recompute" (kept nowhere: a first pass stores each global layer's key/value set
+        before projection, a second pass reruns each chunk through every layer against the
+        stored sets and runs the heads on it: twice the aggregator's compute).
+    Returns a dict with pose_enc, depth, depth_conf, world_points, world_points_conf (those the
+    model has heads for) and images. Runs under torch.no_grad().
+    """
+    if query_points is not None:
+        raise ValueError("infer_vggt does not support the tracking head: query_points must be None")
+    _check_int("frames_per_chunk", frames_per_chunk, 1)
+    if intermediates not in INTERMEDIATES:
+        raise ValueError(f"intermediates must be one of {INTERMEDIATES}, got {intermediates!r}")
+    if on_chunk is not None and not callable(on_chunk):
+        raise TypeError(f"on_chunk must be None or a callable (index, predictions), got {type(on_chunk).__name__}")
+    if output_device is not None:
+        try:
+            output_device = torch.device(output_device)
+        except (RuntimeError, TypeError) as err:
+            raise ValueError(f"output_device must be a torch.device or a device string, got {output_device!r}") from err
+    inner = _unwrap(model, "look through")
+    agg = get_aggregator(inner)
+    if agg is inner:
+        raise ValueError("infer_vggt needs the whole VGGT model (its heads), got its Aggregator")
+    if not isinstance(images, Tensor) or images.dim() not in (4, 5):
+        raise ValueError(f"images must be a (S, 3, H, W) or (B, S, 3, H, W) tensor, got {_shape(images)}")
+    images = images[None] if images.dim() == 4 else images
+    if images.shape[2] != 3 or images.shape[0] == 0 or images.shape[1] == 0 or not images.is_floating_point():
+        raise ValueError(f"images must be (B, S, 3, H, W) floating point with B, S >= 1, got {tuple(images.shape)} {images.dtype}")
+    p = _patch_size(agg)
+    if images.shape[3] % p or images.shape[4] % p:
+        raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={images.shape[3]}, W={images.shape[4]}")
+    _check_loop_parts(agg)
+    state = getattr(agg, _STATE, None)
+    if state is not None and state.group is not None:
+        raise ValueError("infer_vggt runs in one process: this model is patched with a process_group (patch it without one)")
+    with torch.no_grad():
+        return _Inference(inner, agg, state, images, frames_per_chunk, intermediates, output_device, on_chunk).run()
+
+
+class _Inference:
+    """One infer_vggt call: its private view of the blocks and everything it computes."""
+
+    def __init__(self, model, agg, state, images, chunk, mode, output_device, on_chunk):
+        self.model, self.agg, self.images, self.mode, self.on_chunk = model, agg, images, mode, on_chunk
+        self.device = agg.camera_token.device
+        self.out_device = output_device if output_device is not None else images.device
+        B, S, _, H, W = images.shape
+        p = _patch_size(agg)
+        self.B, self.S, self.h, self.w, self.psi = B, S, H // p, W // p, int(agg.patch_start_idx)
+        self.P = self.psi + self.h * self.w
+        self.chunks = [(start, min(start + chunk, S)) for start in range(0, S, chunk)]
+        self.chunk = chunk
+        # the blocks as private shallow copies (same parameters, the patch's hooks and chunking left out),
+        # the global ones with their own attention modules in the model's configuration
+        if state is not None:
+            opts, modes, drop = state.options, state.modes, state.hook_ids()
+        else:
+            opts, modes, drop = {}, ["dense"] * len(agg.global_blocks), set()
+        self.frame_blocks = [_shallow_chain(b, drop) for b in agg.frame_blocks]
+        self.global_blocks = [_shallow_chain(b, drop) for b in agg.global_blocks]
+        self.attns = []
+        for view, target, m in zip(self.global_blocks, _targets(agg), modes):
+            attn = DescriptorAttention.from_attention(target.attn, mode=m, **_module_options(opts))
+            attn.register_forward_pre_hook(_chunk_kwargs, with_kwargs=True)
+            _block(view).attn = attn
+            self.attns.append(attn)
+        self.wants_keyframes = state is not None and state.wants_keyframes
+        self.options = opts
+        self.depth = len(self.global_blocks)
+        cached = getattr(agg, "cached_layer_indices", None)
+        self.keep = sorted(int(i) for i in cached) if cached is not None else list(range(self.depth))
+        self.size, self.order = getattr(agg, "aa_block_size", 1), list(getattr(agg, "aa_order", ["frame", "global"]))
+        self.pos_rows = None  # (B*chunk, P, 2): every frame has the same positions
+        if getattr(agg, "rope", None) is not None:
+            grid = agg.position_getter(B * min(chunk, S), self.h, self.w, device=self.device) + 1
+            special = torch.zeros(grid.shape[0], self.psi, 2, dtype=grid.dtype, device=self.device)
+            self.pos_rows = torch.cat([special, grid], dim=1)
+
+    # -- pieces ---------------------------------------------------------------------------------
+
+    def rows(self, n: int):
+        return None if self.pos_rows is None else self.pos_rows[: self.B * n]
+
+    def embed(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
+        """The frames' tokens (B, n, P, C) entering the first block, and the keyframe features (B, n, C)."""
+        agg, B, n = self.agg, self.B, stop - start
+        x = self.images[:, start:stop].to(self.device)
+        x = (x - agg._resnet_mean) / agg._resnet_std
+        out = agg.patch_embed(x.reshape(B * n, *x.shape[2:]))
+        patches = out["x_norm_patchtokens"] if isinstance(out, dict) else out  # (B*n, h*w, C)
+        patches = patches.reshape(B, n, -1, patches.shape[-1])
+
+        def slots(token: Tensor) -> Tensor:  # (1, 2, X, C) -> (B, n, X, C): slot 0 for the sequence's frame 0
+            others = token[:, 1:2].expand(B, n, *token.shape[2:])
+            return others if start else torch.cat([token[:, 0:1].expand(B, 1, *token.shape[2:]), others[:, 1:]], dim=1)
+
+        tokens = torch.cat([slots(agg.camera_token), slots(agg.register_token), patches], dim=2)
+        return tokens, patches.detach().mean(dim=2)
+
+    def block(self, kind: str, i: int, x: Tensor, start: int, kv: KeyValues | None) -> Tensor:
+        """Block i of `kind` on the frames start.. of the sequence, x (B, n, P, C) -> (B, n, P, C')."""
+        B, n, P = x.shape[0], x.shape[1], self.P
+        pos = self.rows(n)
+        if kind == "frame":
+            return self.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
+        extra = dict(layout=FrameLayout(n, self.h, self.w, self.psi))
+        if kv is not None:
+            extra.update(key_values=kv, frame_offset=start)
+        pos = None if pos is None else pos.reshape(B, n * P, 2)
+        token = _CHUNK.set((self.attns[i], pos, extra))
+        try:
+            y = self.global_blocks[i](x.reshape(B, n * P, x.shape[-1]), pos=pos)
+        finally:
+            _CHUNK.reset(token)
+        return y.view(B, n, P, -1)
+
+    def key_values(self, i: int, x: Tensor, keyframes) -> KeyValues | None:
+        """Global layer i's key/value set over the whole residual stream x (B, S, P, C), before projection."""
+        attn = self.attns[i]
+        if attn.mode == "frame":
+            return None
+        B, S, P, C = x.shape
+        pos = None if self.pos_rows is None else self.pos_rows[:1].expand(B * S, P, 2).reshape(B, S * P, 2)
+        kv = attn.key_values(x.view(B, S * P, C), pos, FrameLayout(S, self.h, self.w, self.psi), keyframes=keyframes,
+                             norm=_block(self.global_blocks[i]).norm1, frames_per_chunk=self.chunk, project=False)
+        if _storage_key(kv.tokens) == _storage_key(x):  # never alias the stream updated in place
+            kv = KeyValues(kv.tokens.clone(), kv.pos, None, None, kv.frames, kv.unit, kv.anchor)
+        return kv
+
+    def project(self, i: int, kv: KeyValues | None) -> KeyValues | None:
+        return None if kv is None else self.attns[i].project_key_values(kv, self.chunk * self.P)
+
+    def layers(self):
+        """(kind, block index, output-list layer) in the aggregator's order."""
+        for r in range(self.depth // self.size):
+            for kind in self.order:
+                for j in range(self.size):
+                    yield kind, r * self.size + j, r * self.size + j
+
+    # -- the run --------------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        B, S, P = self.B, self.S, self.P
+        x, means = None, []
+        for start, stop in self.chunks:  # the encoder, per chunk, into the residual stream
+            tokens, m = self.embed(start, stop)
+            if x is None:
+                x = tokens.new_empty((B, S, P, tokens.shape[-1]))
+            x[:, start:stop] = tokens
+            means.append(m)
+        keyframes = self.keyframes(torch.cat(means, dim=1) if len(means) > 1 else means[0])
+        del means
+        recompute = self.mode == "recompute"
+        stores = [None] * self.depth  # recompute: each global layer's key/value set, before projection
+        kept = {}  # layer -> [frame half, global half]: (B, S, P, C) on the device, (S, B, P, C) on the host
+        cams = None  # (B, S, 1, 2C): the last layer's camera tokens, for the camera head
+        last = self.depth - 1
+        for kind, i, layer in self.layers():
+            kv = self.key_values(i, x, keyframes) if kind == "global" else None
+            if recompute:
+                stores[i] = kv
+            kv = self.project(i, kv)
+            half = 0 if kind == "frame" else 1
+            for start, stop in self.chunks:
+                y = self.block(kind, i, x[:, start:stop], start, kv)
+                if y.dtype != x.dtype:
+                    x = x.to(y.dtype)
+                x[:, start:stop] = y
+                if not recompute and layer in self.keep:
+                    self.keep_half(kept, layer, half, start, stop, y)
+                if not recompute and layer == last:
+                    cams = self.camera_tokens(cams, half, start, stop, y)
+            del kv
+        del x
+        outputs = {}
+        for index, (start, stop) in enumerate(self.chunks):
+            if recompute:
+                tokens_list, cam = self.rerun(start, stop, stores)
+                if cams is None:
+                    cams = cam.new_empty((B, S, *cam.shape[2:]))
+                cams[:, start:stop] = cam
+            else:
+                tokens_list = [None] * self.depth
+                for layer in self.keep:
+                    tokens_list[layer] = self.bring_back(kept[layer], start, stop)
+            self.dense_heads(index, start, stop, tokens_list, outputs)
+        del stores, kept
+        result = {}
+        head = getattr(self.model, "camera_head", None)
+        if head is not None:
+            with _no_cuda_autocast(self.device):
+                pose = head([None] * (self.depth - 1) + [cams])
+            result["pose_enc"] = (pose[-1] if isinstance(pose, (list, tuple)) else pose).to(self.out_device)
+        result.update(outputs)
+        result["images"] = self.images
+        return result
+
+    def keyframes(self, means: Tensor):
+        if not self.wants_keyframes:
+            return None
+        o = self.options
+        k = num_keyframes(self.S, o["keyframe_every"], o["min_keyframes"])
+        return choose_keyframes(means, k, o["keyframe_selector"]) if k else None
+
+    def keep_half(self, kept: dict, layer: int, half: int, start: int, stop: int, y: Tensor) -> None:
+        halves = kept.setdefault(layer, [None, None])
+        if self.mode == "device":
+            if halves[half] is None:
+                halves[half] = y.new_empty((self.B, self.S, *y.shape[2:]))
+            halves[half][:, start:stop] = y
+            return
+        if halves[half] is None:  # host memory, frame-major so that a chunk is one contiguous block
+            pin = self.device.type == "cuda"
+            halves[half] = torch.empty((self.S, self.B, *y.shape[2:]), dtype=y.dtype, device="cpu", pin_memory=pin)
+        halves[half][start:stop].copy_(y.transpose(0, 1), non_blocking=True)
+
+    def bring_back(self, halves: list, start: int, stop: int) -> Tensor:
+        """The chunk's layer output cat(frame, global) (B, n, P, 2C) on the device."""
+        if self.mode == "device":
+            return torch.cat([halves[0][:, start:stop], halves[1][:, start:stop]], dim=-1)
+        parts = [h[start:stop].to(self.device, non_blocking=True).transpose(0, 1) for h in halves]
+        return torch.cat(parts, dim=-1)
+
+    def camera_tokens(self, cams, half: int, start: int, stop: int, y: Tensor) -> Tensor:
+        C = y.shape[-1]
+        if cams is None:
+            cams = y.new_empty((self.B, self.S, 1, 2 * C))
+        cams[:, start:stop, :, half * C:(half + 1) * C] = y[:, :, :1]
+        return cams
+
+    def rerun(self, start: int, stop: int, stores: list) -> tuple[list, Tensor]:
+        """The frames start..stop-1 through every layer against the stored key/value sets: the
+        heads' layer outputs for the chunk and its last layer's camera tokens."""
+        x, _ = self.embed(start, stop)
+        tokens_list, halves, cam, last = [None] * self.depth, {}, None, self.depth - 1
+        for kind, i, layer in self.layers():
+            x = self.block(kind, i, x, start, self.project(i, stores[i]) if kind == "global" else None)
+            if layer not in self.keep and layer != last:
+                continue
+            pair = halves.setdefault(layer, [None, None])
+            pair[0 if kind == "frame" else 1] = x
+            if pair[0] is not None and pair[1] is not None:
+                full = torch.cat(halves.pop(layer), dim=-1)  # (B, n, P, 2C)
+                if layer in self.keep:
+                    tokens_list[layer] = full
+                if layer == last:
+                    cam = full[:, :, :1]
+        return tokens_list, cam
+
+    def dense_heads(self, index: int, start: int, stop: int, tokens_list: list, outputs: dict) -> None:
+        images = self.images[:, start:stop].to(self.device)
+        predictions = {}
+        with _no_cuda_autocast(self.device):
+            for name, keys in _DENSE_HEADS:
+                head = getattr(self.model, name, None)
+                if head is None:
+                    continue
+                pred, conf = head(tokens_list, images=images, patch_start_idx=self.psi)
+                predictions[keys[0]], predictions[keys[1]] = pred.to(self.out_device), conf.to(self.out_device)
+        for key, value in predictions.items():
+            if key not in outputs:
+                outputs[key] = value.new_empty((value.shape[0], self.S, *value.shape[2:]))
+            outputs[key][:, start:stop] = value
+        if self.on_chunk is not None:
+            self.on_chunk(index, predictions)
