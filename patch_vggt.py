@@ -1486,9 +1486,12 @@ class _Inference:
             halves[half][:, start:stop] = y
             return
         if halves[half] is None:  # host memory, frame-major so that a chunk is one contiguous block
-            pin = self.device.type == "cuda"
-            halves[half] = torch.empty((self.S, self.B, *y.shape[2:]), dtype=y.dtype, device="cpu", pin_memory=pin)
+            halves[half] = self.host_empty((self.S, self.B, *y.shape[2:]), y.dtype)
         halves[half][start:stop].copy_(y.transpose(0, 1), non_blocking=True)
+
+    def host_empty(self, shape: tuple, dtype: torch.dtype) -> Tensor:
+        """Host memory for intermediates="cpu" (pinned where CUDA copies from it)."""
+        return torch.empty(shape, dtype=dtype, device="cpu", pin_memory=self.device.type == "cuda")
 
     def bring_back(self, halves: list, start: int, stop: int) -> Tensor:
         """The chunk's layer output cat(frame, global) (B, n, P, 2C) on the device."""

@@ -35,17 +35,14 @@ import csv
 import os
 import sys
 import time
-import weakref
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402  (sets up import paths)
 
 import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-from torch.overrides import TorchFunctionMode  # noqa: E402
-from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
-from torch.utils._pytree import tree_leaves  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+from _memory import peak_memory  # noqa: E402  (the shared peak count)
 
 from flash_descriptor_attn import num_keyframes  # noqa: E402
 from patch_vggt import patch_vggt, unpatch_vggt  # noqa: E402
@@ -160,100 +157,6 @@ def paper_style(cfg: dict, S: int, H: int, W: int, *, patched: bool, ratio: int)
     n = S * hw
     nk = n / ratio**2 if patched else n
     return depth * 4 * C * n * nk + depth * 4 * C * S * hw * hw
-
-
-# -- peak memory on meta ------------------------------------------------------------------------
-
-
-class LiveBytes(TorchDispatchMode):
-    """High-water mark of the bytes held by tensors created inside the mode.
-
-    One entry per storage (views and in-place results share their base's storage and add
-    nothing); an entry is dropped by a weakref finalizer on the storage, i.e. when the last tensor
-    using it dies. Storages registered with `resident` (weights, inputs) are counted once, apart.
-    """
-
-    def __init__(self, resident=()):
-        super().__init__()
-        self.live: dict[int, int] = {}
-        self.resident_keys = set()
-        self.resident = 0
-        for t in resident:
-            st = t.untyped_storage()
-            if st._cdata not in self.resident_keys:
-                self.resident_keys.add(st._cdata)
-                self.resident += st.nbytes()
-        self.current = 0
-        self.peak = 0
-        self.peak_op = None  # the op whose output set the peak
-        self.window_peak = self.entry = self.working_set = 0
-
-    def _free(self, key: int) -> None:
-        self.current -= self.live.pop(key, 0)
-
-    def _track(self, t: torch.Tensor, func) -> None:
-        st = t.untyped_storage()
-        key = st._cdata
-        if key in self.live or key in self.resident_keys:
-            return
-        n = st.nbytes()
-        self.live[key] = n
-        self.current += n
-        self.window_peak = max(self.window_peak, self.current)
-        if self.current > self.peak:
-            self.peak = self.current
-            self.peak_op = str(func)
-        weakref.finalize(st, self._free, key)
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        out = func(*args, **(kwargs or {}))
-        for t in tree_leaves(out):
-            if isinstance(t, torch.Tensor):
-                self._track(t, func)
-        return out
-
-    def watch(self, modules) -> list:
-        """Record, over all calls of `modules`, the largest rise of live bytes above the level at
-        the call's entry (the call's working set) in `self.working_set`."""
-        def enter(module, args):
-            self.window_peak = self.entry = self.current
-
-        def leave(module, args, output):
-            self.working_set = max(self.working_set, self.window_peak - self.entry)
-
-        return [h for m in modules for h in (m.register_forward_pre_hook(enter), m.register_forward_hook(leave))]
-
-
-class FusedAttentionStandIn(TorchFunctionMode):
-    """F.scaled_dot_product_attention -> an empty output plus a transient float32 logsumexp: the
-    allocations of a fused (flash) kernel, instead of the math path's (heads, N, N) scores."""
-
-    def __torch_function__(self, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        if func is F.scaled_dot_product_attention:
-            q, _, v = args[:3]
-            out = q.new_empty((*q.shape[:-1], v.shape[-1]))
-            torch.empty(q.shape[:-1], dtype=torch.float32, device=q.device)  # the kernel's logsumexp, dropped at once
-            return out
-        return func(*args, **kwargs)
-
-
-def peak_memory(module: torch.nn.Module, images: torch.Tensor, watch=()) -> dict:
-    """Resident bytes (parameters, buffers, input), the peak of everything else, the op that set
-    it, and the largest working set of one call of any module in `watch`, for one no-grad forward
-    of `module` on meta tensors."""
-    resident = [*module.parameters(), *module.buffers(), images]
-    mode = LiveBytes(resident)
-    handles = mode.watch(watch)
-    try:
-        with torch.no_grad(), FusedAttentionStandIn(), mode:
-            out = module(images)
-            del out
-    finally:
-        for h in handles:
-            h.remove()
-    return dict(resident=mode.resident, activations=mode.peak, total=mode.resident + mode.peak,
-                peak_op=mode.peak_op, working_set=mode.working_set)
 
 
 # -- the sweep ----------------------------------------------------------------------------------

@@ -153,7 +153,7 @@ def resolve_device(name: str) -> tuple[torch.device | None, str | None]:
 
 
 def meta_estimate(cfg: dict, variant: str, S: int, H: int, W: int, args) -> int:
-    from flops import peak_memory
+    from _memory import peak_memory
 
     model = _common.build_vggt(cfg, "meta")
     if args.precision == "bf16":

@@ -14,7 +14,7 @@
 (3) Time and memory, measured: on CPU with gloo, 2 processes x 1 thread against 1 process x 1
     thread on the same whole sequence (S = 32, 64; the reference model with C = 128, 4 layers,
     224x224), median of --repeats forwards; per rank, the peak bytes of the tensors one forward
-    creates (its activations: benchmarks/flops.py's LiveBytes on real tensors) and the peak RSS.
+    creates (its activations: benchmarks/_memory.py's LiveBytes on real tensors) and the peak RSS.
 
     python benchmarks/seqpar.py                 # all three, prints tables (a few minutes)
     python benchmarks/seqpar.py --only bytes    # (1) and (2)
@@ -174,7 +174,7 @@ def time_worker(rank, world, port, S, repeats):
     first = sum(counts[:rank])
     images = torch.rand(1, S, 3, 224, 224, generator=torch.Generator().manual_seed(1))[:, first:first + counts[rank]].clone()
     patch_vggt(model, ratio=4, process_group=group)
-    from flops import LiveBytes
+    from _memory import LiveBytes
 
     with torch.no_grad():
         model(images)  # warm-up
@@ -242,7 +242,7 @@ def bytes_tables(frames, ranks) -> str:
 
 def memory_table(frames, ranks) -> str:
     """Estimated peak per rank: the single-process estimate at S/n frames + one layer's gathered set."""
-    from flops import peak_memory
+    from _memory import peak_memory
 
     h, w, C = 28, 37, 1024
     model = _common.build_vggt(_common.VGGT_1B, "meta").to(torch.bfloat16)

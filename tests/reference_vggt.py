@@ -11,6 +11,7 @@ structural description; no upstream code. Torch only.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Iterable, Sequence
 
@@ -575,6 +576,26 @@ class DenseHead(nn.Module):
         self.output_conv = nn.Conv2d(features, out_channels, kernel_size=1)
 
     def forward(
+        self,
+        aggregated_tokens_list: list[torch.Tensor | None],
+        images: torch.Tensor,
+        patch_start_idx: int,
+        frames_chunk_size: int | None = 8,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per frame; like upstream's DPT head, frames_chunk_size frames at a time (None: all at once)."""
+        S = images.shape[1]
+        if frames_chunk_size is None or S <= frames_chunk_size:
+            return self._forward(aggregated_tokens_list, images, patch_start_idx)
+        preds, confs = [], []
+        for start in range(0, S, frames_chunk_size):
+            stop = min(start + frames_chunk_size, S)
+            tokens = [None if t is None else t[:, start:stop] for t in aggregated_tokens_list]
+            pred, conf = self._forward(tokens, images[:, start:stop], patch_start_idx)
+            preds.append(pred)
+            confs.append(conf)
+        return torch.cat(preds, dim=1), torch.cat(confs, dim=1)
+
+    def _forward(
         self, aggregated_tokens_list: list[torch.Tensor | None], images: torch.Tensor, patch_start_idx: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
         B, S, _, H, W = images.shape
@@ -656,6 +677,14 @@ class VGGT(nn.Module):
         aggregated_tokens_list, patch_start_idx = self.aggregator(images)
 
         predictions: dict[str, torch.Tensor] = {}
+        # like upstream: the heads run with CUDA autocast off
+        with torch.autocast("cuda", enabled=False) if images.device.type == "cuda" else contextlib.nullcontext():
+            predictions.update(self._heads(aggregated_tokens_list, images, patch_start_idx))
+        predictions["images"] = images
+        return predictions
+
+    def _heads(self, aggregated_tokens_list, images, patch_start_idx) -> dict[str, torch.Tensor]:
+        predictions: dict[str, torch.Tensor] = {}
         if self.camera_head is not None:
             pose_enc_list = self.camera_head(aggregated_tokens_list)
             predictions["pose_enc"] = pose_enc_list[-1]  # (B, S, 9)
@@ -667,7 +696,6 @@ class VGGT(nn.Module):
             pts, pts_conf = self.point_head(aggregated_tokens_list, images, patch_start_idx)
             predictions["world_points"] = pts  # (B, S, H, W, 3)
             predictions["world_points_conf"] = pts_conf  # (B, S, H, W)
-        predictions["images"] = images
         return predictions
 
 

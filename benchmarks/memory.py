@@ -1,0 +1,196 @@
+"""Peak device memory of one full-context forward, counted on the meta device: dense VGGT,
+descriptor attention, the drop-in chunked forward and infer_vggt's three intermediates modes.
+
+The VGGT-1B-sized reference model (tests/reference_vggt.py: C = 1024, 24 + 24 blocks, a ViT-L
+encoder, heads that run 8 frames at a time as upstream's DPT heads do), bf16 weights and
+activations, 392x518 images, with the shared count of benchmarks/_memory.py (live tensor bytes;
+SDPA counted as a fused kernel). Weights and input are not counted; outputs are, as they are
+kept. On meta nothing is computed: a count takes seconds to a minute.
+
+    python benchmarks/memory.py                                   # S = 200, 1000, 2000, 3000 (+ 10000 for the chunked ones)
+    python benchmarks/memory.py --frames 200 1000 --preset release
+    python benchmarks/memory.py --out benchmarks                  # rewrite memory.csv and memory.png
+    python benchmarks/memory.py --tiny --frames 9 --chunk 4       # the tiny model (tests)
+
+Variants: dense = model(images) unpatched; patched = patch_vggt(model, preset=...); drop-in =
+patch_vggt(model, preset=..., frames_per_chunk=N), model(images); infer-device / infer-cpu /
+infer-recompute = infer_vggt(patched model, images, frames_per_chunk=N, intermediates=...). For
+infer-cpu the host buffers are not device memory and are left out of the count (reported apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common  # noqa: E402  (sets up import paths)
+import _memory  # noqa: E402
+
+import torch  # noqa: E402
+
+import patch_vggt as pv  # noqa: E402
+
+VARIANTS = ("dense", "patched", "drop-in", "infer-device", "infer-cpu", "infer-recompute")
+CHUNKED = ("drop-in", "infer-device", "infer-cpu", "infer-recompute")
+GIB = _memory.GIB
+
+
+def count(model, images, variant: str, preset: str, chunk: int, device) -> dict:
+    """One count of `variant` on `model` (patched in place as the variant needs)."""
+    depth = len(model.aggregator.global_blocks)
+    options = _common.preset_options(preset, depth)
+    pv.unpatch_vggt(model)
+    if variant != "dense":
+        pv.patch_vggt(model, **options, **(dict(frames_per_chunk=chunk) if variant == "drop-in" else {}))
+    resident = [*model.parameters(), *model.buffers(), images]
+    host = {"bytes": 0}
+    if variant.startswith("infer-"):
+        mode = variant.split("-", 1)[1]
+        fn = lambda: pv.infer_vggt(model, images, frames_per_chunk=chunk, intermediates=mode)  # noqa: E731
+    else:
+        fn = lambda: model(images)  # noqa: E731
+    original = pv._Inference.host_empty
+    live = {}
+
+    def host_empty(self, shape, dtype):  # infer-cpu: host memory, not counted as device memory
+        t = torch.empty(shape, dtype=dtype, device=device) if device.type == "meta" else original(self, shape, dtype)
+        host["bytes"] += t.numel() * t.element_size()
+        live["mode"].exclude(t)
+        return t
+
+    pv._Inference.host_empty = host_empty
+    try:
+        result = _memory.measure(fn, resident, on_mode=lambda m: live.__setitem__("mode", m))
+    finally:
+        pv._Inference.host_empty = original
+        pv.unpatch_vggt(model)
+    result["host"] = host["bytes"]
+    return result
+
+
+def sweep(frames, *, tiny=False, preset="paper", chunk=32, variants=VARIANTS, device="meta", log=print, big=10_000):
+    cfg = _common.TINY if tiny else _common.VGGT_1B
+    H, W = _common.TINY_IMAGE if tiny else _common.VGGT_1B_IMAGE
+    device = torch.device(device)
+    model = _common.build_vggt(cfg, device).to(torch.bfloat16)
+    rows = []
+    for S in frames:
+        images = torch.rand(1, S, 3, H, W, device=device).to(torch.bfloat16) if device.type != "meta" else \
+            torch.empty(1, S, 3, H, W, device=device, dtype=torch.bfloat16)
+        row = dict(frames=S, preset=preset, chunk=chunk, height=H, width=W)
+        for name in variants:
+            if S >= big and name not in CHUNKED:
+                continue  # dense and patched whole forwards at 10,000 frames: not run (far beyond any GPU)
+            t = time.perf_counter()
+            r = count(model, images, name, preset, chunk, device)
+            row[f"{name}_peak_bytes"] = r["activations"]
+            row[f"{name}_outputs_bytes"] = r["outputs"]
+            row[f"{name}_host_bytes"] = r["host"]
+            row[f"{name}_peak_op"] = r["peak_op"]
+            row[f"{name}_s"] = round(time.perf_counter() - t, 1)
+        row["weights_bytes"] = r["resident"] - images.numel() * images.element_size()
+        rows.append(row)
+        log(f"S={S}: " + ", ".join(f"{n} {row[f'{n}_peak_bytes'] / GIB:.2f} GiB" for n in variants if f"{n}_peak_bytes" in row)
+            + f" ({sum(row.get(f'{n}_s', 0) for n in variants):.0f} s)")
+    return rows
+
+
+def table(rows, unit=GIB) -> str:
+    names = [n for n in VARIANTS if any(f"{n}_peak_bytes" in r for r in rows)]
+    lines = ["| frames | " + " | ".join(names) + " | outputs (in each peak) | infer-cpu host memory |",
+             "|---|" + "---|" * (len(names) + 2)]
+    for r in rows:
+        cells = [f"{r[f'{n}_peak_bytes'] / unit:.2f}" if f"{n}_peak_bytes" in r else "-" for n in names]
+        out = r.get("infer-device_outputs_bytes", r.get("drop-in_outputs_bytes", 0))
+        host = r.get("infer-cpu_host_bytes")
+        lines.append(f"| {r['frames']} | " + " | ".join(cells) + f" | {out / unit:.2f} | {'-' if host is None else f'{host / unit:.2f}'} |")
+    return "\n".join(lines)
+
+
+def frames_that_fit(rows, variant: str, budget_gib: float) -> int | None:
+    """The most frames whose counted peak (plus weights) stays under budget_gib: linear between
+    the counted sizes, and past the largest along its last segment (memory grows linearly in S
+    for the chunked variants). None with fewer than two counts."""
+    pts = [(r["frames"], (r[f"{variant}_peak_bytes"] + r["weights_bytes"]) / GIB) for r in rows if f"{variant}_peak_bytes" in r]
+    if len(pts) < 2:
+        return None
+    for (s0, m0), (s1, m1) in zip(pts, pts[1:]):
+        if m1 > budget_gib:
+            break
+    if m1 <= m0:
+        return None
+    n = int(s0 + (budget_gib - m0) * (s1 - s0) / (m1 - m0))
+    return n if n >= pts[0][0] or m0 <= budget_gib else None
+
+
+def plot(rows, path: str) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed: no plot", file=sys.stderr)
+        return False
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name in VARIANTS:
+        pts = [(r["frames"], (r[f"{name}_peak_bytes"] + r["weights_bytes"]) / GIB) for r in rows if f"{name}_peak_bytes" in r]
+        if pts:
+            ax.plot(*zip(*pts), marker="o", label=name)
+    for gb, style in ((24, ":"), (80, "--")):
+        ax.axhline(gb * 1e9 / GIB, color="grey", linestyle=style, linewidth=1)
+        ax.text(rows[0]["frames"], gb * 1e9 / GIB, f" {gb} GB", va="bottom", color="grey")
+    ax.set_xlabel("frames (392x518)")
+    ax.set_ylabel("peak device memory, GiB (weights included)")
+    ax.set_title(f"VGGT-1B size, bf16, meta-device count ({rows[0]['preset']}, chunks of {rows[0]['chunk']})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return True
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, nargs="+", default=[200, 1000, 2000, 3000, 10000], help="sequence lengths S")
+    ap.add_argument("--preset", default="paper", choices=sorted(pv.PRESETS), help="patch_vggt preset of every variant but dense")
+    ap.add_argument("--chunk", type=int, default=32, help="frames_per_chunk of the chunked variants (default 32)")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS, help="what to count")
+    ap.add_argument("--tiny", action="store_true", help="the tiny model (tests)")
+    ap.add_argument("--device", default="meta", help="meta (default) or cpu: the same count on real tensors")
+    ap.add_argument("--out", help="folder to write memory.csv and memory.png into")
+    args = ap.parse_args(argv)
+    if min(args.frames) < 1 or args.chunk < 1:
+        ap.error("--frames and --chunk must be >= 1")
+    print(f"# peak memory (bf16, {args.device} count), {'tiny' if args.tiny else 'VGGT-1B-sized'} model, preset {args.preset}, "
+          f"chunks of {args.chunk}; machine: {_common.describe_machine()}")
+    rows = sweep(sorted(args.frames), tiny=args.tiny, preset=args.preset, chunk=args.chunk, variants=args.variants, device=args.device)
+    print()
+    unit, name = (2**20, "MiB") if args.tiny else (GIB, "GiB")
+    print(f"peak device memory minus weights and input, {name}:")
+    print(table(rows, unit))
+    for variant in [v for v in ("patched", "drop-in", "infer-device", "infer-cpu", "infer-recompute") if v in args.variants]:
+        fits = {gb: frames_that_fit(rows, variant, gb * 1e9 / GIB) for gb in (24, 48, 80)}
+        print(f"frames that fit ({variant}, weights included, linear between counted sizes): "
+              + ", ".join(f"{gb} GB: {'-' if n is None else n}" for gb, n in fits.items()))
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        path = os.path.join(args.out, "memory.csv")
+        keys = sorted({k for r in rows for k in r})
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(rows)
+        print(f"wrote {path}")
+        if plot(rows, os.path.join(args.out, "memory.png")):
+            print(f"wrote {os.path.join(args.out, 'memory.png')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
