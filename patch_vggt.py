@@ -1157,6 +1157,8 @@ def stream_vggt(
         raise ValueError("stream_vggt does not support the tracking head: query_points must be None")
     if store not in DescriptorCache.STORES:
         raise ValueError(f"store must be one of {DescriptorCache.STORES}, got {store!r}")
+    if "frames_per_chunk" in options:
+        raise TypeError("stream_vggt runs chunk by chunk already (chunk_size): frames_per_chunk is for patch_vggt and infer_vggt")
     no_keyframes = sorted(set(options) & {"keyframes", "keyframe_every", "min_keyframes", "keyframe_selector"})
     if no_keyframes:
         raise TypeError(f"stream_vggt uses no keyframes (future frames are unknown); got {no_keyframes}")

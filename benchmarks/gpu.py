@@ -3,8 +3,11 @@
 For S = 100, 200, 400 frames at 392x518 and each variant -- dense; patched = the paper's preset,
 patch_vggt(model, ratio=4, keyframe_every=200); release = patch_vggt(model, preset="release") (the
 official flashvggt.pt); release-stream = stream_vggt(model, images, preset="release-stream") (the
-official flashvggt_stream.pt: chunks of 10, a memory in layers 9..19) -- on the same model (undone
-with unpatch_vggt; the stream leaves the model as it is) it times full forwards
+official flashvggt_stream.pt: chunks of 10, a memory in layers 9..19); and in bounded memory, with
+the paper's options and frames in chunks of --chunk (32): drop-in = patch_vggt(model, ...,
+frames_per_chunk=32), model(images); infer-device / infer-cpu / infer-recompute =
+infer_vggt(model, images, frames_per_chunk=32, intermediates=...) -- on the same model (undone
+with unpatch_vggt; the stream and infer_vggt leave the model as it is) it times full forwards
 (no_grad, eval, random weights) with CUDA events after a warm-up and records
 torch.cuda.max_memory_allocated (peak stats reset per measurement, after the warm-up; the peak
 includes the weights and the input). One JSON line per measurement on stdout, progress on stderr.
@@ -23,7 +26,7 @@ says warmup=0). Repeats: as many as fit in --per-measurement seconds, at most --
 one. Out of memory: reported as status "oom"; that variant is then skipped at larger S.
 
     python benchmarks/gpu.py                         # H100, S = 100 200 400 at 392x518
-    python benchmarks/gpu.py --meta-estimate         # also the meta-device peak-memory estimate
+    python benchmarks/gpu.py --meta-estimate         # also the meta-device peak-memory count (benchmarks/_memory.py)
     python benchmarks/gpu.py --device cpu --tiny     # smoke test: tiny model, 2 and 4 frames, seconds
 """
 
@@ -44,9 +47,10 @@ import _common  # noqa: E402  (sets up import paths)
 import torch  # noqa: E402
 
 from flash_descriptor_attn import FrameLayout  # noqa: E402
-from patch_vggt import patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
+from patch_vggt import infer_vggt, patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
 
-VARIANTS = ("dense", "patched", "release", "release-stream")
+VARIANTS = ("dense", "patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu", "infer-recompute")
+CHUNKED = ("drop-in", "infer-device", "infer-cpu", "infer-recompute")  # the paper's options, frames in chunks of --chunk
 
 
 def log(msg: str) -> None:
@@ -94,8 +98,9 @@ def parse_args(argv=None):
     ap.add_argument("--frames", type=int, nargs="+", default=None, help="default 100 200 400 (tiny: 2 4)")
     ap.add_argument("--height", type=int, default=None, help="default 392 (tiny: 112)")
     ap.add_argument("--width", type=int, default=None, help="default 518 (tiny: 112)")
-    ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=["patched", "release", "release-stream", "dense"],
-                    help="measured in this order at each S (default: dense last, so a long dense run cannot starve the others)")
+    ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=["patched", "release", "release-stream", *CHUNKED, "dense"],
+                    help="measured in this order at each S (default: all, dense last, so a long dense run cannot starve the others)")
+    ap.add_argument("--chunk", type=int, default=32, help="frames_per_chunk of drop-in and infer-* (default 32)")
     ap.add_argument("--precision", choices=("bf16", "autocast", "fp32"), default="bf16",
                     help="bf16: model.to(bfloat16) (default); autocast: fp32 weights + torch.autocast(bfloat16); fp32")
     ap.add_argument("--ratio", type=int, default=4)
@@ -118,8 +123,8 @@ def parse_args(argv=None):
         ap.error(f"--frames must be >= 1, got {args.frames}")
     if args.height % 14 or args.width % 14 or args.height < 14 or args.width < 14:
         ap.error(f"--height and --width must be positive multiples of the patch size 14, got {args.height}x{args.width}")
-    if args.warmup < 0 or args.repeats < 1 or args.ratio < 1 or args.keyframe_every < 1:
-        ap.error("need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1")
+    if args.warmup < 0 or args.repeats < 1 or args.ratio < 1 or args.keyframe_every < 1 or args.chunk < 1:
+        ap.error("need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1, --chunk >= 1")
     if args.budget < 0 or args.per_measurement <= 0:
         ap.error("need --budget >= 0 and --per-measurement > 0")
     if args.threads is not None and args.threads < 1:
@@ -153,24 +158,32 @@ def resolve_device(name: str) -> tuple[torch.device | None, str | None]:
 
 
 def meta_estimate(cfg: dict, variant: str, S: int, H: int, W: int, args) -> int:
+    """The meta-device count of benchmarks/_memory.py for this variant (weights and input included)."""
     from _memory import peak_memory
 
+    if variant == "release-stream":
+        raise ValueError("no meta estimate for streaming")
     model = _common.build_vggt(cfg, "meta")
     if args.precision == "bf16":
         model = model.to(torch.bfloat16)
-    apply_variant(model, variant, args)
-    if variant == "release-stream":
-        raise ValueError("no meta estimate for streaming")
     dtype = torch.bfloat16 if args.precision == "bf16" else torch.float32
-    return peak_memory(model, torch.empty(1, S, 3, H, W, device="meta", dtype=dtype))["total"]
+    images = torch.empty(1, S, 3, H, W, device="meta", dtype=dtype)
+    if variant in CHUNKED:
+        from memory import count
+
+        return count(model, images, variant, "paper", args.chunk, torch.device("meta"))["total"]
+    apply_variant(model, variant, args)
+    return peak_memory(model, images)["total"]
 
 
 def apply_variant(model, variant: str, args) -> None:
     """dense: unpatched; patched: the paper (--ratio, --keyframe-every); release: the preset;
-    release-stream: unpatched (the stream runs on a view of the model)."""
+    release-stream: unpatched (the stream runs on a view of the model); drop-in: the paper with
+    frames_per_chunk=--chunk; infer-*: the paper (infer_vggt runs the loop)."""
     unpatch_vggt(model)
-    if variant == "patched":
-        patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every)
+    if variant in ("patched", "drop-in", "infer-device", "infer-cpu", "infer-recompute"):
+        chunk = dict(frames_per_chunk=args.chunk) if variant == "drop-in" else {}
+        patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every, **chunk)
     elif variant == "release":
         patch_vggt(model, **_common.preset_options("release", len(model.aggregator.global_blocks)))
 
@@ -226,10 +239,15 @@ def main(argv=None) -> int:
     current = {"variant": "dense"}
 
     def forward(images):
-        stream = current["variant"] == "release-stream"
+        variant = current["variant"]
         options = _common.preset_options("release-stream", len(model.aggregator.global_blocks))
         with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
-            out = stream_vggt(model, images, **options) if stream else model(images)
+            if variant == "release-stream":
+                out = stream_vggt(model, images, **options)
+            elif variant.startswith("infer-"):
+                out = infer_vggt(model, images, frames_per_chunk=args.chunk, intermediates=variant.split("-", 1)[1])
+            else:
+                out = model(images)
         del out
 
     def set_variant(variant):
@@ -259,8 +277,9 @@ def main(argv=None) -> int:
                        max_memory_allocated_bytes=None, max_memory_reserved_bytes=None)
             layout = FrameLayout(S, g[0], g[1], model.aggregator.patch_start_idx)
             rec["kv_len"] = kv_length(model, variant, layout, args)
-            rec["preset"] = {"patched": "paper", "release": "release", "release-stream": "release-stream"}.get(variant)
-            rec["ratio"] = {"dense": None, "patched": args.ratio}.get(variant, 3)
+            rec["preset"] = {"dense": None, "release": "release", "release-stream": "release-stream"}.get(variant, "paper")
+            rec["frames_per_chunk"] = args.chunk if variant in CHUNKED else None
+            rec["ratio"] = None if variant == "dense" else 3 if variant.startswith("release") else args.ratio
             if args.meta_estimate and args.precision != "autocast":
                 try:
                     rec["est_peak_bytes"] = meta_estimate(cfg, variant, S, H, W, args)

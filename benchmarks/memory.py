@@ -7,10 +7,16 @@ activations, 392x518 images, with the shared count of benchmarks/_memory.py (liv
 SDPA counted as a fused kernel). Weights and input are not counted; outputs are, as they are
 kept. On meta nothing is computed: a count takes seconds to a minute.
 
-    python benchmarks/memory.py                                   # S = 200, 1000, 2000, 3000 (+ 10000 for the chunked ones)
+    python benchmarks/memory.py                                   # S = 200, 1000, 2000, 3000 (about 30 min)
+    python benchmarks/memory.py --frames 10000 --variants infer-cpu infer-recompute   # (about 30 min)
     python benchmarks/memory.py --frames 200 1000 --preset release
     python benchmarks/memory.py --out benchmarks                  # rewrite memory.csv and memory.png
     python benchmarks/memory.py --tiny --frames 9 --chunk 4       # the tiny model (tests)
+    python benchmarks/memory.py --time --threads 1                # CPU time of the chunked calls at S = 64
+
+--time measures wall time instead, on this CPU, of the same calls on a smaller reference model
+(C = 128, 4 + 4 blocks, 224x224, float32, the paper's options), interleaved in rounds (whole,
+drop-in, infer-device, infer-cpu, infer-recompute, whole, ...), medians and ratios of one run.
 
 Variants: dense = model(images) unpatched; patched = patch_vggt(model, preset=...); drop-in =
 patch_vggt(model, preset=..., frames_per_chunk=N), model(images); infer-device / infer-cpu /
@@ -21,6 +27,7 @@ infer-cpu the host buffers are not device memory and are left out of the count (
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import os
 import sys
@@ -155,18 +162,65 @@ def plot(rows, path: str) -> bool:
     return True
 
 
+TIME_CONFIG = dict(img_size=224, patch_size=14, embed_dim=128, depth=4, num_heads=4, patch_embed="conv")
+
+
+def time_calls(S: int, chunk: int, repeats: int, min_time: float) -> dict:
+    """Median seconds of model(images) whole and in chunks, and of infer_vggt's three modes."""
+    from cpu_speed import interleaved
+
+    torch.manual_seed(0)
+    model = _common.build_vggt(TIME_CONFIG, "cpu")
+    whole = copy.deepcopy(model)
+    pv.patch_vggt(whole)
+    chunked = copy.deepcopy(model)
+    pv.patch_vggt(chunked, frames_per_chunk=chunk)
+    images = torch.rand(1, S, 3, 224, 224)
+
+    def call(fn):
+        def run():
+            with torch.no_grad():
+                fn()
+        return run
+
+    fns = {"patched": call(lambda: whole(images)), "drop-in": call(lambda: chunked(images))}
+    for mode in pv.INTERMEDIATES:
+        fns[f"infer-{mode}"] = call(lambda mode=mode: pv.infer_vggt(whole, images, frames_per_chunk=chunk, intermediates=mode))
+    return interleaved(fns, repeats, min_time)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, nargs="+", default=[200, 1000, 2000, 3000, 10000], help="sequence lengths S")
+    ap.add_argument("--frames", type=int, nargs="+", default=None,
+                    help="sequence lengths S (default 200 1000 2000 3000; with --time 64)")
     ap.add_argument("--preset", default="paper", choices=sorted(pv.PRESETS), help="patch_vggt preset of every variant but dense")
     ap.add_argument("--chunk", type=int, default=32, help="frames_per_chunk of the chunked variants (default 32)")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS, help="what to count")
     ap.add_argument("--tiny", action="store_true", help="the tiny model (tests)")
     ap.add_argument("--device", default="meta", help="meta (default) or cpu: the same count on real tensors")
     ap.add_argument("--out", help="folder to write memory.csv and memory.png into")
+    ap.add_argument("--time", action="store_true", help="time the calls on this CPU instead (S = --frames, default 64)")
+    ap.add_argument("--repeats", type=int, default=5, help="--time: at least this many rounds (default 5)")
+    ap.add_argument("--threads", type=int, default=None, help="--time: torch.set_num_threads")
     args = ap.parse_args(argv)
-    if min(args.frames) < 1 or args.chunk < 1:
-        ap.error("--frames and --chunk must be >= 1")
+    args.frames = args.frames or ([64] if args.time else [200, 1000, 2000, 3000])
+    if min(args.frames) < 1 or args.chunk < 1 or args.repeats < 1 or (args.threads is not None and args.threads < 1):
+        ap.error("--frames, --chunk, --repeats and --threads must be >= 1")
+    if args.time:
+        if args.threads is not None:
+            torch.set_num_threads(args.threads)
+        print(f"# CPU time, reference model C=128 depth 4 224x224 float32, paper options, chunks of {args.chunk}; "
+              f"machine: {_common.describe_machine()}")
+        print("| frames | patched (whole) s | drop-in s | infer-device s | infer-cpu s | infer-recompute s | drop-in / whole | "
+              "recompute / whole | rounds |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for S in args.frames:
+            t = time_calls(S, args.chunk, args.repeats, min_time=10.0)
+            m = {k: v["median"] for k, v in t.items()}
+            print(f"| {S} | {m['patched']:.3f} | {m['drop-in']:.3f} | {m['infer-device']:.3f} | {m['infer-cpu']:.3f} | "
+                  f"{m['infer-recompute']:.3f} | {m['drop-in'] / m['patched']:.3f} | {m['infer-recompute'] / m['patched']:.3f} | "
+                  f"{t['patched']['repeats']} |")
+        return 0
     print(f"# peak memory (bf16, {args.device} count), {'tiny' if args.tiny else 'VGGT-1B-sized'} model, preset {args.preset}, "
           f"chunks of {args.chunk}; machine: {_common.describe_machine()}")
     rows = sweep(sorted(args.frames), tiny=args.tiny, preset=args.preset, chunk=args.chunk, variants=args.variants, device=args.device)

@@ -78,8 +78,9 @@ def test_gpu_smoke_mode_prints_one_json_line_per_measurement(scripts):
     assert rc == 0, err
     lines = [line for line in out.splitlines() if line.strip()]
     records = [json.loads(line) for line in lines]  # every stdout line is JSON
-    assert len(records) == 8
-    assert {(r["variant"], r["frames"]) for r in records} == {(v, s) for v in ("dense", "patched", "release", "release-stream") for s in (2, 4)}
+    variants = ("dense", "patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu", "infer-recompute")
+    assert len(records) == 2 * len(variants)
+    assert {(r["variant"], r["frames"]) for r in records} == {(v, s) for v in variants for s in (2, 4)}
     for r in records:
         assert EXPECTED_KEYS <= r.keys(), EXPECTED_KEYS - r.keys()
         assert r["status"] == "ok"
@@ -129,27 +130,60 @@ def test_gpu_reports_out_of_memory_and_skips_that_variant_at_larger_frames():
     assert rc == 0
     status = {(r["variant"], r["frames"]): r["status"] for r in records}
     assert status == {("dense", 2): "oom", ("dense", 4): "skipped",
-                      **{(v, s): "ok" for v in ("patched", "release", "release-stream") for s in (2, 4)}}
+                      **{(v, s): "ok" for v in ("patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu",
+                                                "infer-recompute") for s in (2, 4)}}
     oom = next(r for r in records if r["status"] == "oom")
     assert "out of memory" in oom["error"] and oom["time_ms"] is None
     for r in records:
         assert EXPECTED_KEYS <= r.keys()
 
 
-def test_gpu_meta_estimate_of_peak_memory():
+def test_gpu_meta_estimate_is_the_shared_count():
+    """gpu.py --meta-estimate gives, per variant, benchmarks/_memory.py's count of that very call
+    (weights and input included), which on real CPU tensors is the same number of bytes."""
     gpu = _load_gpu_module()
-    args = gpu.parse_args(["--device", "cpu", "--tiny"])
+    import _memory
+    import memory
+
+    args = gpu.parse_args(["--device", "cpu", "--tiny", "--chunk", "2"])
     cfg = gpu._common.TINY
-    dense = gpu.meta_estimate(cfg, "dense", 4, 112, 112, args)
-    patched = gpu.meta_estimate(cfg, "patched", 4, 112, 112, args)
-    weights = sum(p.numel() * 2 for p in gpu._common.build_vggt(cfg, "meta").parameters())  # bf16
-    assert dense > weights and patched > weights
+    for variant in ("dense", "patched", "drop-in", "infer-recompute"):
+        estimate = gpu.meta_estimate(cfg, variant, 5, 112, 112, args)
+        torch.manual_seed(0)
+        model = gpu._common.build_vggt(cfg, "cpu").to(torch.bfloat16)
+        images = torch.rand(1, 5, 3, 112, 112).to(torch.bfloat16)
+        if variant in gpu.CHUNKED:
+            real = memory.count(model, images, variant, "paper", 2, torch.device("cpu"))["total"]
+        else:
+            gpu.apply_variant(model, variant, args)
+            real = _memory.peak_memory(model, images)["total"]
+        assert estimate == real, variant
+
+
+def test_memory_script_meta_count_equals_the_real_count_and_chunks_lower_the_peak():
+    """benchmarks/memory.py on the tiny model: meta and real CPU tensors give the same bytes for
+    every variant; with chunks of 2 at 17 frames, recompute and cpu hold less than the whole
+    forward, drop-in no more."""
+    if BENCH not in sys.path:
+        sys.path.insert(0, BENCH)
+    import memory
+
+    meta = memory.sweep([17], tiny=True, chunk=2, device="meta", log=lambda *a: None)[0]
+    real = memory.sweep([17], tiny=True, chunk=2, device="cpu", log=lambda *a: None)[0]
+    for variant in memory.VARIANTS:
+        assert meta[f"{variant}_peak_bytes"] == real[f"{variant}_peak_bytes"] > 0, variant
+        assert meta[f"{variant}_outputs_bytes"] == real[f"{variant}_outputs_bytes"] > 0, variant
+    assert meta["infer-cpu_host_bytes"] > 0 and meta["infer-device_host_bytes"] == 0
+    whole = meta["patched_peak_bytes"]
+    assert meta["drop-in_peak_bytes"] <= whole
+    assert meta["infer-recompute_peak_bytes"] < whole and meta["infer-cpu_peak_bytes"] < whole
+    assert meta["infer-cpu_peak_bytes"] < meta["infer-device_peak_bytes"]
 
 
 def test_gpu_skips_measurements_beyond_the_time_budget():
     rc, records = _run_gpu_main(["--device", "cpu", "--tiny", "--threads", "1", "--budget", "0"])
     assert rc == 0
-    assert len(records) == 8 and all(r["status"] == "skipped" and "budget" in r["reason"] for r in records)
+    assert len(records) == 16 and all(r["status"] == "skipped" and "budget" in r["reason"] for r in records)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message given when CUDA is missing")

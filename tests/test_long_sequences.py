@@ -1,6 +1,7 @@
 """Long sequences in bounded memory: patch_vggt(frames_per_chunk=N) and infer_vggt."""
 from __future__ import annotations
 
+import copy
 import threading
 
 import pytest
@@ -9,7 +10,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from compat import CHECKPOINT_ON_META
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, KeyValues
-from patch_vggt import INTERMEDIATES, get_aggregator, infer_vggt, is_patched, patch_vggt, unpatch_vggt
+from patch_vggt import INTERMEDIATES, get_aggregator, infer_vggt, is_patched, patch_vggt, stream_vggt, unpatch_vggt
 from reference_vggt import tiny_vggt
 
 KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
@@ -200,6 +201,21 @@ def test_a_block_called_outside_a_forward_runs_whole():
         assert torch.allclose(block(x, pos=pos), unpatched, atol=1e-6)  # rows in chunks of 2
     with pytest.raises(RuntimeError, match="block\\(x, pos=pos\\)"):
         block.forward(x, pos)
+
+
+def test_a_chunked_model_copies_streams_and_unpatches_like_any_patched_model():
+    model = make_model(dict(keyframe_every=3, frames_per_chunk=3))
+    images = make_images(1, 8)
+    ref = run(model, images)
+    twin = copy.deepcopy(model)
+    assert_close(run(twin, images), ref, tol=0)
+    unpatch_vggt(twin)
+    assert not any("forward" in m.__dict__ for m in twin.modules()) and any("forward" in m.__dict__ for m in model.modules())
+    streamed = stream_vggt(model, images, chunk_size=4)  # the stream's view runs its blocks whole
+    assert streamed["depth"].shape == ref["depth"].shape
+    with pytest.raises(TypeError, match="frames_per_chunk"):
+        stream_vggt(model, images, frames_per_chunk=2)
+    assert_close(run(model, images), ref, tol=0)
 
 
 # -- DescriptorAttention.key_values ------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from flash_descriptor_attn import DescriptorAttention
-from patch_vggt import PRESETS, load_checkpoint, patch_vggt, resolve_options, stream_vggt
+from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, resolve_options, stream_vggt
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
@@ -37,7 +37,7 @@ def rendered(fn, name=None) -> str:
     return f"{name or fn.__name__}({', '.join(parts)})"
 
 
-@pytest.mark.parametrize("fn,name", [(patch_vggt, None), (stream_vggt, None), (load_checkpoint, None),
+@pytest.mark.parametrize("fn,name", [(patch_vggt, None), (stream_vggt, None), (load_checkpoint, None), (infer_vggt, None),
                                      (DescriptorAttention.__init__, "DescriptorAttention")])
 def test_signatures_in_the_readme_are_the_code(fn, name):
     signature = rendered(fn, name).replace("process_group=<object object>", "process_group=<not given>")
