@@ -700,12 +700,14 @@ class DescriptorAttention(nn.Module):
         return desc.to(patches.dtype).permute(0, 2, 3, 1).reshape(B, S, hd * wd, C)
 
     def anchor_tokens(
-        self, x: Tensor, pos: Tensor | None, layout: FrameLayout, frames: Tensor, shard: SequenceShard | None = None
+        self, x: Tensor, pos: Tensor | None, layout: FrameLayout, frames: Tensor, shard: SequenceShard | None = None,
+        norm=None,
     ) -> tuple[Tensor, Tensor | None]:
         """Full-resolution patch tokens of the frames `frames` (B, a): (B, a*h*w, C), (B, a*h*w, 2).
 
         Indexed within each batch item, so a bad index fails instead of reading another item's
         frames. With a shard, `frames` are sequence indices and each comes from the rank holding it.
+        norm: applied to the tokens taken (before they are exchanged: every rank sends normed tokens).
         """
         B, _, C = x.shape
         n, psi, hw = layout.frames, layout.patch_start_idx, layout.height * layout.width
@@ -718,12 +720,14 @@ class DescriptorAttention(nn.Module):
             index = torch.where(mine, local, torch.where(valid, torch.zeros_like(frames), frames))
         index = torch.where(index < 0, torch.full_like(index, n), index)  # negatives must fail, not wrap (inductor wraps)
 
-        def take(t: Tensor) -> Tensor:  # (B, n*P, c) -> (B, a*h*w, c)
+        def take(t: Tensor, norm=None) -> Tensor:  # (B, n*P, c) -> (B, a*h*w, c)
             patches = t.reshape(B, n, psi + hw, t.shape[-1])[:, :, psi:]
             out = patches.gather(1, index[:, :, None, None].expand(B, a, hw, t.shape[-1]))
+            if norm is not None:
+                out = norm(out.reshape(B, a * hw, t.shape[-1])).reshape(out.shape)
             return (out if mine is None else _from_owner(out, mine, shard)).reshape(B, a * hw, t.shape[-1])
 
-        return take(x), (None if pos is None else take(pos))
+        return take(x, norm), (None if pos is None else take(pos))
 
     def anchor_frames(self, x: Tensor, layout: FrameLayout, keyframes: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
         """(B, a) sequence indices of the full-resolution anchors: frame 0, then the keyframes."""
@@ -826,8 +830,7 @@ class DescriptorAttention(nn.Module):
             anchors = self._anchor_list(B, x.device, keyframes)
         count = 0
         if anchors is not None:
-            a_tok, a_pos = self.anchor_tokens(x, pos, layout, anchors, shard)
-            a_tok = a_tok if norm is None else norm(a_tok)
+            a_tok, a_pos = self.anchor_tokens(x, pos, layout, anchors, shard, norm=norm)
             count = a_tok.shape[1]
             first, second = ((a_tok, tokens), (a_pos, tpos)) if streaming else ((tokens, a_tok), (tpos, a_pos))
             tokens = torch.cat(first, dim=1)

@@ -63,9 +63,10 @@ def grad_error(grads, expect, params, group) -> float:
     return worst
 
 
-def forward_case(rank, group, counts, B, dtype, options, train=False):
+def forward_case(rank, group, counts, B, dtype, options, train=False, group_options=None):
     """Outputs of this rank's slice vs the single-process forward's; with train=True also the
-    summed gradients of the summed loss (checkpointing: the reference VGGT's train mode)."""
+    summed gradients of the summed loss (checkpointing: the reference VGGT's train mode).
+    group_options: added for the split forward only (e.g. frames_per_chunk)."""
     S = sum(counts)
     model, images = model_and_images(B, S, dtype, depth=options.pop("depth", 2))
     mine = slices(counts)[rank]
@@ -77,7 +78,7 @@ def forward_case(rank, group, counts, B, dtype, options, train=False):
         full = {k: v for k, v in single(images).items() if k in KEYS}
         loss = sum(v.sum() for v in full.values())
         expect = torch.autograd.grad(loss, params, allow_unused=True) if train else None
-    patch_vggt(model, process_group=group, **options)
+    patch_vggt(model, process_group=group, **options, **(group_options or {}))
     with torch.set_grad_enabled(train):
         out = {k: v for k, v in model(images[:, mine]).items() if k in KEYS}
         result = {f"out_{k}": rel(out[k], full[k][:, mine]) for k in KEYS}
@@ -146,6 +147,11 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
     case("forward_dense_layers", lambda: forward_case(rank, group, uneven, 1, torch.float64,
                                                       dict(ratio=2, keyframe_every=2, layers=[0], other_layers="dense")))
     case("forward_chunked", lambda: forward_case(rank, group, uneven, 2, torch.float64, dict(ratio=2, chunk_size=2, retain_every=2)))
+    # each rank's blocks in chunks of frames: the same outputs and gradients
+    case("forward_frames_per_chunk", lambda: forward_case(rank, group, uneven, 2, torch.float64, dict(ratio=2, keyframe_every=2),
+                                                          group_options=dict(frames_per_chunk=1)))
+    case("train_frames_per_chunk", lambda: forward_case(rank, group, uneven, 1, torch.float64, dict(ratio=2, chunk_size=2, retain_every=2),
+                                                        train=True, group_options=dict(frames_per_chunk=1)))
     # training: gradients with checkpointing (train mode) and without (eval mode, grad enabled)
     case("train_checkpointing", lambda: forward_case(rank, group, uneven, 1, torch.float64, dict(ratio=2, keyframe_every=2), train=True))
     case("train_chunked", lambda: forward_case(rank, group, uneven, 2, torch.float64, dict(ratio=2, chunk_size=3, retain_every=1), train=True))

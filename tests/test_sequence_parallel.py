@@ -54,11 +54,12 @@ def cases(reports, name):
 
 
 @pytest.mark.parametrize("name", ["forward_B1", "forward_B2", "forward_f64_flags", "forward_release_layers",
-                                  "forward_dense_layers", "forward_chunked"])
+                                  "forward_dense_layers", "forward_chunked", "forward_frames_per_chunk"])
 def test_outputs_equal_the_single_process_forward(reports, name):
     """Concatenating the ranks' outputs gives the single-process forward: each rank's own frames
     match (float32 <= 1e-5 relative, float64 <= 1e-10), for uneven slices, B in {1, 2}, keyframes
-    on, the release preset with frame-local layers, dense layers, the streaming-equivalent mode."""
+    on, the release preset with frame-local layers, dense layers, the streaming-equivalent mode,
+    each rank's blocks one frame at a time (frames_per_chunk=1)."""
     tol = 1e-5 if name in ("forward_B1", "forward_B2") else 1e-10
     for world, rank, result in cases(reports, name):
         assert result["shapes_ok"]
@@ -66,7 +67,7 @@ def test_outputs_equal_the_single_process_forward(reports, name):
             assert result[f"out_{key}"] <= tol, (world, rank, key, result)
 
 
-@pytest.mark.parametrize("name", ["train_checkpointing", "train_no_checkpointing", "train_chunked"])
+@pytest.mark.parametrize("name", ["train_checkpointing", "train_no_checkpointing", "train_chunked", "train_frames_per_chunk"])
 def test_summed_gradients_equal_the_single_process_gradient(reports, name):
     for world, rank, result in cases(reports, name):
         assert result["grad"] <= 1e-10, (world, rank, result)
