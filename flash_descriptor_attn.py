@@ -34,6 +34,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -397,8 +398,7 @@ def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
 # -- a layer's key/value set, built once per forward and attended a chunk of queries at a time --------
 
 
-@dataclass(frozen=True, eq=False)
-class KeyValues:
+class KeyValues(NamedTuple):
     """One global layer's key/value set for one forward (`DescriptorAttention.key_values`), which
     the queries of any frames of the sequence attend to, a chunk of frames at a time.
 
@@ -408,6 +408,7 @@ class KeyValues:
     anchor: None for one-forward attention (the set is [every frame's unit, frame 0's patches,
     the keyframes' patches]); in the streaming-equivalent mode (chunk_size set) the number of
     anchor tokens (frame 0's patches) that come first, followed by the S units in frame order.
+    (A named tuple: torch.compile builds it inside a compiled region on every supported torch.)
     """
 
     tokens: Tensor | None
@@ -661,8 +662,9 @@ class DescriptorAttention(nn.Module):
         x: (B, S*P, C), pos: (B, S*P, 2) or None. Returns (B, S, U, C) and (B, S, U, 2) or None,
         U = psi + h'*w' (h'*w' with special_tokens=False). At ratio 1 a unit is the whole frame.
         """
-        B, _, C = x.shape
-        S, h, w, psi = layout.frames, layout.height, layout.width, layout.patch_start_idx
+        B, N, C = x.shape
+        h, w, psi = layout.height, layout.width, layout.patch_start_idx
+        S = N // (psi + h * w)  # layout.frames, or the frames of a chunk of the sequence
         frames = x.reshape(B, S, psi + h * w, C)
         fpos = None if pos is None else pos.reshape(B, S, psi + h * w, 2)
         if self.effective_ratio == 1:
@@ -806,7 +808,7 @@ class DescriptorAttention(nn.Module):
             part = frames[:, start:stop].reshape(B, (stop - start) * P, C)
             part = part if norm is None else norm(part)
             ppos = None if fpos is None else fpos[:, start:stop].reshape(B, (stop - start) * P, 2)
-            u, up = self.frame_units(part, ppos, FrameLayout(stop - start, layout.height, layout.width, psi))
+            u, up = self.frame_units(part, ppos, layout)  # (frame_units reads the chunk's frames off its shape)
             if choose:  # keyframe features: the per-frame mean of the attention input's patch tokens
                 means.append(part.reshape(B, stop - start, P, C)[:, :, psi:].mean(dim=2).detach())
             if step >= n:

@@ -14,6 +14,7 @@ context and cuBLAS/cuDNN workspaces. The same count on real CPU tensors gives by
 
 from __future__ import annotations
 
+import gc
 import weakref
 
 import torch
@@ -114,6 +115,8 @@ def measure(fn, resident=(), watch=(), on_mode=None) -> dict:
     peak of everything else ("activations"), the op that set it, the bytes of what fn returned
     that is still alive ("outputs", counted in the peak), and the largest working set of one
     call of a module in `watch`."""
+    gc.collect()  # earlier garbage gone, and no collection during the count: when tensors die is
+    gc.disable()  # then decided by reference counts alone, the same on every run
     mode = LiveBytes(resident)
     if on_mode is not None:
         on_mode(mode)
@@ -126,6 +129,7 @@ def measure(fn, resident=(), watch=(), on_mode=None) -> dict:
     finally:
         for h in handles:
             h.remove()
+        gc.enable()
     return dict(resident=mode.resident, activations=mode.peak, total=mode.resident + mode.peak, peak_op=mode.peak_op,
                 outputs=outputs, working_set=mode.working_set)
 
