@@ -1236,9 +1236,8 @@ def _no_cuda_autocast(device: torch.device):
 
 def _check_loop_parts(agg: nn.Module) -> None:
     """The pieces of the aggregator a loop of one's own needs, by upstream VGGT's names."""
-    for name in ("patch_embed",):
-        if not isinstance(getattr(agg, name, None), nn.Module):
-            raise ValueError(f"infer_vggt expects the aggregator to have a {name} module")
+    if not isinstance(getattr(agg, "patch_embed", None), nn.Module):
+        raise ValueError("infer_vggt expects the aggregator to have a patch_embed module (the encoder)")
     for name in ("_resnet_mean", "_resnet_std"):
         if not isinstance(getattr(agg, name, None), Tensor):
             raise ValueError(f"infer_vggt expects the aggregator's normalisation buffer {name}")

@@ -12,6 +12,7 @@ kept. On meta nothing is computed: a count takes seconds to a minute.
     python benchmarks/memory.py --frames 200 1000 --preset release
     python benchmarks/memory.py --out benchmarks                  # rewrite memory.csv and memory.png
     python benchmarks/memory.py --tiny --frames 9 --chunk 4       # the tiny model (tests)
+    python benchmarks/memory.py --from-csv benchmarks/memory.csv --out benchmarks   # replot, count nothing
     python benchmarks/memory.py --time --threads 1                # CPU time of the chunked calls at S = 64
 
 --time measures wall time instead, on this CPU, of the same calls on a smaller reference model
@@ -38,6 +39,7 @@ import _common  # noqa: E402  (sets up import paths)
 import _memory  # noqa: E402
 
 import torch  # noqa: E402
+from torch.utils._python_dispatch import _disable_current_modes  # noqa: E402
 
 import patch_vggt as pv  # noqa: E402
 
@@ -63,8 +65,9 @@ def count(model, images, variant: str, preset: str, chunk: int, device) -> dict:
     original = pv._Inference.host_empty
     live = {}
 
-    def host_empty(self, shape, dtype):  # infer-cpu: host memory, not counted as device memory
-        t = torch.empty(shape, dtype=dtype, device=device) if device.type == "meta" else original(self, shape, dtype)
+    def host_empty(self, shape, dtype):  # infer-cpu: host memory, made outside the count (not device memory)
+        with _disable_current_modes():
+            t = torch.empty(shape, dtype=dtype, device=device) if device.type == "meta" else original(self, shape, dtype)
         host["bytes"] += t.numel() * t.element_size()
         live["mode"].exclude(t)
         return t
@@ -147,7 +150,9 @@ def plot(rows, path: str) -> bool:
     for name in VARIANTS:
         pts = [(r["frames"], (r[f"{name}_peak_bytes"] + r["weights_bytes"]) / GIB) for r in rows if f"{name}_peak_bytes" in r]
         if pts:
-            ax.plot(*zip(*pts), marker="o", label=name)
+            same = name == "dense" and all(r.get("dense_peak_bytes") == r.get("patched_peak_bytes") for r in rows)
+            ax.plot(*zip(*pts), marker="o", label="dense (= patched)" if same else name, linestyle="--" if same else "-",
+                    zorder=3 if same else 2)
     for gb, style in ((24, ":"), (80, "--")):
         ax.axhline(gb * 1e9 / GIB, color="grey", linestyle=style, linewidth=1)
         ax.text(rows[0]["frames"], gb * 1e9 / GIB, f" {gb} GB", va="bottom", color="grey")
@@ -199,6 +204,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tiny", action="store_true", help="the tiny model (tests)")
     ap.add_argument("--device", default="meta", help="meta (default) or cpu: the same count on real tensors")
     ap.add_argument("--out", help="folder to write memory.csv and memory.png into")
+    ap.add_argument("--from-csv", help="reprint (and with --out replot) the counts of a memory.csv: count nothing")
     ap.add_argument("--time", action="store_true", help="time the calls on this CPU instead (S = --frames, default 64)")
     ap.add_argument("--repeats", type=int, default=5, help="--time: at least this many rounds (default 5)")
     ap.add_argument("--threads", type=int, default=None, help="--time: torch.set_num_threads")
@@ -223,7 +229,13 @@ def main(argv=None) -> int:
         return 0
     print(f"# peak memory (bf16, {args.device} count), {'tiny' if args.tiny else 'VGGT-1B-sized'} model, preset {args.preset}, "
           f"chunks of {args.chunk}; machine: {_common.describe_machine()}")
-    rows = sweep(sorted(args.frames), tiny=args.tiny, preset=args.preset, chunk=args.chunk, variants=args.variants, device=args.device)
+    if args.from_csv:
+        with open(args.from_csv, newline="") as f:
+            rows = [{k: (int(v) if v.lstrip("-").isdigit() else v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
+        args.variants = [v for v in VARIANTS if any(f"{v}_peak_bytes" in r for r in rows)]
+    else:
+        rows = sweep(sorted(args.frames), tiny=args.tiny, preset=args.preset, chunk=args.chunk, variants=args.variants,
+                     device=args.device)
     print()
     unit, name = (2**20, "MiB") if args.tiny else (GIB, "GiB")
     print(f"peak device memory minus weights and input, {name}:")
