@@ -107,8 +107,18 @@ MODELS = {
 }
 
 
+class _Help(argparse.HelpFormatter):
+    """Each option's default once: appended unless its help already says it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default in (None, argparse.SUPPRESS, False) or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=_Help)
     p.add_argument("--model", default="tiny", choices=sorted(MODELS), help="reference VGGT preset (ignored with --vggt-checkpoint)")
     p.add_argument("--init-values", type=float, default=1.0, help="LayerScale init of the reference model (VGGT's is 0.01; see the docstring)")
     p.add_argument("--vggt-checkpoint", default=None, help="state dict of upstream VGGT (needs `vggt` importable)")
@@ -119,20 +129,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--chunk-size", type=int, default=None, help="frames per chunk (--stage causal; default the preset's, else 1: with --retain-every 1 the paper's causal stage)")
     p.add_argument("--retain-every", type=int, default=None, help="keep every p-th frame's descriptors in the memory (--stage causal; default the preset's, else 1)")
     p.add_argument("--init-student", default=None, help="plain state dict to start the student from (e.g. the global stage's --out before --stage causal)")
-    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--steps", type=int, default=300, help="optimizer steps")
     p.add_argument("--lr", type=float, default=3e-4, help="peak lr (paper: 4e-6 for VGGT-1B)")
-    p.add_argument("--weight-decay", type=float, default=0.05)
+    p.add_argument("--weight-decay", type=float, default=0.05, help="AdamW weight decay")
     p.add_argument("--warmup", type=int, default=30, help="linear warm-up steps, then cosine decay to 0 at --steps")
     p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clipping threshold")
-    p.add_argument("--min-frames", type=int, default=2)
-    p.add_argument("--max-frames", type=int, default=24)
+    p.add_argument("--min-frames", type=int, default=2, help="fewest frames in a training sequence")
+    p.add_argument("--max-frames", type=int, default=24, help="most frames in a training sequence")
     p.add_argument("--batch-size", type=int, default=4, help="sequences per rank per step")
     p.add_argument("--image-size", type=int, default=56, help="square frames; a multiple of 14 (518 for VGGT-1B)")
     p.add_argument("--clips", type=int, default=0, help="cycle through this many synthetic clips per rank (0: a fresh clip every step)")
     p.add_argument("--images", default=None, help="directory of ordered frames (.png, .ppm, .pgm, .npy) instead of synthetic clips")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed (data, initialisation)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: torch's default)")
-    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--log-every", type=int, default=10, help="print the loss every N steps")
     p.add_argument("--eval-every", type=int, default=25, help="held-out distillation loss every N steps on rank 0 (0: never)")
     p.add_argument("--max-seconds", type=float, default=None, help="stop early after this many seconds of training")
     p.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "finetuned_vggt.pt"),

@@ -76,10 +76,13 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=112, help="random frames' side in pixels, a multiple of 14 (default 112)")
     ap.add_argument("--dim", type=int, default=64, help="reference model width (default 64)")
     ap.add_argument("--depth", type=int, default=4, help="reference model layers (default 4; 24 for --preset release)")
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper",
+                    help="patch_vggt preset: paper (default), release (flashvggt.pt), release-stream")
     ap.add_argument("--vggt-checkpoint", help="upstream VGGT state dict (needs `import vggt`)")
     ap.add_argument("--flashvggt-checkpoint", help="official FlashVGGT checkpoint to load on top (load_checkpoint)")
-    ap.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "multi_gpu_outputs.pt"))
+    ap.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "multi_gpu_outputs.pt"),
+                    help="where rank 0 saves every rank's outputs (default: outside the repository, in the system's temp dir: "
+                         "%(default)s)")
     ap.add_argument("--check", action="store_true", help="rank 0 also runs the whole sequence in one process and compares")
     args = ap.parse_args(argv)
 

@@ -7,14 +7,13 @@ ratio. Under a minute on 2 CPU cores.
 
     python examples/quickstart.py
     python examples/quickstart.py --frames 64 --ratio 4
-    python examples/quickstart.py --preset release   # needs 24 global layers: --depth 24
+    python examples/quickstart.py --preset release   # blocks 9..19 of 24; on fewer layers, the same share
 
 With upstream VGGT installed (`import vggt` works) and its weights on disk, it patches the real
 model and runs it on your images instead:
 
     python examples/quickstart.py --vggt-checkpoint model.pt --images path/to/frames/
-    python examples/quickstart.py --vggt-checkpoint model.pt --flashvggt-checkpoint flashvggt.pt \
-        --preset release --images path/to/frames/
+    python examples/quickstart.py --vggt-checkpoint model.pt --images frames/ --preset release --flashvggt-checkpoint flashvggt.pt
 """
 
 from __future__ import annotations
@@ -64,13 +63,20 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=224, help="synthetic image size in pixels (default 224: 16x16 patches)")
     ap.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="patch_vggt preset (default paper)")
     ap.add_argument("--ratio", type=int, default=None, help="descriptor compression r (default: the preset's, 4 for the paper)")
-    ap.add_argument("--keyframe-every", type=int, default=None)
+    ap.add_argument("--keyframe-every", type=int, default=None,
+                    help="one k-means keyframe per this many frames (default: the preset's, 200: none below 200 frames)")
     ap.add_argument("--depth", type=int, default=4, help="layers of the reference model (default 4)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per model, interleaved (default 3)")
     ap.add_argument("--vggt-checkpoint", help="path to an upstream VGGT state dict (needs `import vggt`)")
     ap.add_argument("--flashvggt-checkpoint", help="an official FlashVGGT checkpoint to load into it (load_checkpoint)")
     ap.add_argument("--images", help="folder of images for the upstream model")
     args = ap.parse_args()
+    for name in ("frames", "depth", "repeats", "ratio", "keyframe_every"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.size < 14 or args.size % 14:
+        ap.error(f"--size must be a positive multiple of the patch size 14, got {args.size}")
     options = {k: v for k, v in (("ratio", args.ratio), ("keyframe_every", args.keyframe_every)) if v is not None}
 
     torch.manual_seed(0)
@@ -90,6 +96,10 @@ def main() -> None:
         model = VGGT(img_size=args.size, embed_dim=128, depth=args.depth, num_heads=4, init_values=1.0).eval()
         images = synthetic_frames(args.frames, args.size)  # (1, S, 3, H, W)
         print(f"reference VGGT (C=128, {args.depth} layers, random weights); {args.frames} synthetic frames at {args.size}x{args.size}")
+        if PRESETS[args.preset]["layers"] is not None and args.depth != 24:  # the release's 9..19 are of 24 layers
+            options["layers"] = tuple(range(round(9 * args.depth / 24), max(round(20 * args.depth / 24), round(9 * args.depth / 24) + 1)))
+            print(f"preset {args.preset!r} uses global blocks 9..19 of VGGT's 24; on {args.depth} layers the same share: "
+                  f"blocks {list(options['layers'])}")
 
     agg = model.aggregator
     S, H, W = images.shape[1], images.shape[-2], images.shape[-1]
