@@ -83,7 +83,6 @@ import os
 import sys
 import tempfile
 import time
-import zlib
 from contextlib import nullcontext
 
 import numpy as np
@@ -98,6 +97,8 @@ for _p in (_ROOT, os.path.join(_ROOT, "tests")):  # patch_vggt.py; tests/referen
         sys.path.insert(0, _p)
 
 from patch_vggt import PRESETS, get_aggregator, patch_vggt  # noqa: E402
+
+from _images import read_png, read_pnm  # noqa: E402  (examples/_images.py)
 
 # reference-model presets (tests/reference_vggt.py); all use patch_size 14
 MODELS = {
@@ -283,90 +284,9 @@ def synthetic_clip(batch: int, frames: int, size: int, gen: torch.Generator) -> 
     return clip.view(B, S, 3, size, size).clamp(0, 1)
 
 
-def _read_png(path: str) -> np.ndarray:
-    """Minimal PNG decoder (8/16-bit, grey/grey+alpha/RGB/RGBA/palette, not interlaced) -> (H, W, C) uint8."""
-    data = open(path, "rb").read()
-    if data[:8] != b"\x89PNG\r\n\x1a\n":
-        raise ValueError(f"{path}: not a PNG file")
-    pos, idat, palette, head = 8, [], None, None
-    while pos < len(data):
-        n = int.from_bytes(data[pos : pos + 4], "big")
-        kind, body = data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + n]
-        pos += 12 + n
-        if kind == b"IHDR":
-            head = (int.from_bytes(body[0:4], "big"), int.from_bytes(body[4:8], "big"), body[8], body[9], body[12])
-        elif kind == b"PLTE":
-            palette = np.frombuffer(body, np.uint8).reshape(-1, 3)
-        elif kind == b"IDAT":
-            idat.append(body)
-        elif kind == b"IEND":
-            break
-    if head is None:
-        raise ValueError(f"{path}: PNG without IHDR")
-    w, h, depth, ctype, interlace = head
-    channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}.get(ctype)
-    if channels is None or interlace or depth not in ((8,) if ctype == 3 else (8, 16)):
-        raise ValueError(f"{path}: unsupported PNG (bit depth {depth}, colour type {ctype}, interlace {interlace})")
-    bpp = channels * depth // 8  # bytes per pixel
-    raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8).reshape(h, 1 + w * bpp)
-    out = np.zeros((h, w * bpp), np.int32)
-    prev = np.zeros(w * bpp, np.int32)
-    for y in range(h):
-        f, line = raw[y, 0], raw[y, 1:].astype(np.int32)
-        if f == 1:  # Sub: running sum along each byte lane
-            line = np.cumsum(line.reshape(w, bpp), axis=0).reshape(-1) % 256
-        elif f == 2:  # Up
-            line = (line + prev) % 256
-        elif f in (3, 4):  # Average, Paeth: sequential over pixels
-            line = line.copy()
-            for x in range(0, w * bpp, bpp):
-                left = line[x - bpp : x] if x else np.zeros(bpp, np.int32)
-                up = prev[x : x + bpp]
-                if f == 3:
-                    pred = (left + up) // 2
-                else:
-                    ul = prev[x - bpp : x] if x else np.zeros(bpp, np.int32)
-                    p = left + up - ul
-                    pa, pb, pc = np.abs(p - left), np.abs(p - up), np.abs(p - ul)
-                    pred = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up, ul))
-                line[x : x + bpp] = (line[x : x + bpp] + pred) % 256
-        elif f != 0:
-            raise ValueError(f"{path}: bad PNG filter type {f}")
-        out[y], prev = line, line
-    img = out.astype(np.uint8).reshape(h, w, bpp)
-    if depth == 16:
-        img = img.reshape(h, w, channels, 2)[..., 0]  # high byte
-    img = img.reshape(h, w, channels)
-    if ctype == 3:
-        img = palette[img[..., 0]]
-    return img
-
-
-def _read_pnm(path: str) -> np.ndarray:
-    """Binary PPM (P6) / PGM (P5), maxval <= 255 -> (H, W, C) uint8."""
-    data = open(path, "rb").read()
-    fields, pos = [], 0
-    while len(fields) < 4:  # magic, width, height, maxval; '#' comments allowed
-        while data[pos : pos + 1].isspace():
-            pos += 1
-        if data[pos : pos + 1] == b"#":
-            pos = data.index(b"\n", pos)
-            continue
-        end = pos
-        while not data[end : end + 1].isspace():
-            end += 1
-        fields.append(data[pos:end])
-        pos = end
-    magic, w, h, maxval = fields[0], int(fields[1]), int(fields[2]), int(fields[3])
-    if magic not in (b"P5", b"P6") or maxval > 255:
-        raise ValueError(f"{path}: only binary 8-bit PGM/PPM (P5/P6) is supported")
-    c = 3 if magic == b"P6" else 1
-    return np.frombuffer(data[pos + 1 : pos + 1 + w * h * c], np.uint8).reshape(h, w, c)
-
-
 def load_frames(directory: str, size: int) -> Tensor:
     """All frames of a directory in name order, centre-cropped square and resized: (N, 3, size, size) in [0, 1]."""
-    readers = {".png": _read_png, ".ppm": _read_pnm, ".pgm": _read_pnm, ".npy": np.load}
+    readers = {".png": read_png, ".ppm": read_pnm, ".pgm": read_pnm, ".npy": np.load}
     names = sorted(n for n in os.listdir(directory) if os.path.splitext(n)[1].lower() in readers)
     if not names:
         raise SystemExit(f"error: no .png / .ppm / .pgm / .npy frames in {directory}")

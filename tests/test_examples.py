@@ -57,3 +57,80 @@ def test_multi_gpu_example_under_torchrun_on_cpu(tmp_path):
 
     saved = torch.load(out, weights_only=True)
     assert saved["depth"].shape == (1, 7, 56, 56, 1) and saved["pose_enc"].shape == (1, 7, 9)
+
+
+EXAMPLES = ("quickstart", "finetune", "multi_gpu", "reconstruct")
+
+
+def test_every_example_has_a_clean_help():
+    """--help exits 0, shows each default once, leaves no option unexplained and joins no lines."""
+    for name in EXAMPLES:
+        out = subprocess.run([sys.executable, os.path.join(ROOT, "examples", f"{name}.py"), "--help"],
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, (name, out.stderr[-2000:])
+        text = out.stdout
+        assert "(default: None)" not in text and not re.search(r"default[^()]*\)\s*\(default", text), name
+        assert not re.search(r"\S {4,}--\w", text), name  # no two lines of a command joined into one
+        lines = text.splitlines()
+        for i, line in enumerate(lines):  # an option alone on its line has its help on the next
+            m = re.match(r"^  (--[\w-]+)( \S+)?$", line)
+            if m and m.group(1) != "--help":
+                assert i + 1 < len(lines) and lines[i + 1].startswith(" " * 10), (name, line)
+
+
+def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
+    sys.path.insert(0, os.path.join(ROOT, "examples"))
+    import numpy as np
+    from _images import read_png, write_png
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    g = np.random.default_rng(0)
+    for i in range(5):
+        write_png(str(frames / f"{i:03d}.png"), (g.random((60, 80, 3)) * 255).astype(np.uint8))
+    out = tmp_path / "scene"
+    run = subprocess.run([sys.executable, os.path.join(ROOT, "examples", "reconstruct.py"), "--images", str(frames),
+                          "--out", str(out), "--width", "112", "--frames-per-chunk", "2"],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "RANDOM weights" in run.stdout and "chunk 2: frames up to 5 of 5" in run.stdout
+    ply = (out / "points.ply").read_bytes()
+    header, body = ply.split(b"end_header\n", 1)
+    count = int(re.search(rb"element vertex (\d+)", header).group(1))
+    assert count > 0 and len(body) == count * 15  # 3 float32 + 3 uint8 a point
+    assert b"property uchar red" in header
+    import json
+
+    cams = json.loads((out / "cameras.json").read_text())
+    assert (cams["width"], cams["height"]) == (112, 84) and len(cams["frames"]) == 5
+    extrinsic = np.array(cams["frames"][0]["extrinsic"])
+    assert extrinsic.shape == (3, 4) and np.allclose(extrinsic[:, :3] @ extrinsic[:, :3].T, np.eye(3), atol=1e-6)
+    depths = sorted(os.listdir(out / "depth"))
+    assert depths == [f"{i:05d}.png" for i in range(5)]
+    assert read_png(str(out / "depth" / depths[0])).shape == (84, 112, 1)
+
+
+def test_reconstruct_unprojects_depth_through_the_cameras():
+    """Each unprojected pixel, projected again with the camera (K (R x + t)), lands on that pixel at that depth."""
+    sys.path.insert(0, os.path.join(ROOT, "examples"))
+    import math
+
+    import torch
+    from reconstruct import cameras, unproject
+
+    angle = 0.3
+    q = torch.tensor([0.0, math.sin(angle / 2), 0.0, math.cos(angle / 2)], dtype=torch.float64)  # about y, real part last
+    pose = torch.cat([torch.tensor([0.1, -0.2, 0.5], dtype=torch.float64), q, torch.tensor([1.0, 1.2], dtype=torch.float64)])[None]
+    extrinsic, K = cameras(pose, 8, 10)
+    R, t = extrinsic[0, :, :3], extrinsic[0, :, 3]
+    assert torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(R[[0, 2]][:, [0, 2]], torch.tensor([[math.cos(angle), math.sin(angle)], [-math.sin(angle), math.cos(angle)]],
+                                                            dtype=torch.float64), atol=1e-12)
+    depth = 1.0 + torch.rand(1, 8, 10, dtype=torch.float64)
+    points = unproject(depth, extrinsic, K)[0]  # (8, 10, 3)
+    cam = points.reshape(-1, 3) @ R.T + t  # camera frame
+    pixels = cam @ K[0].T
+    uv = pixels[:, :2] / pixels[:, 2:]
+    v, u = torch.meshgrid(torch.arange(8, dtype=torch.float64), torch.arange(10, dtype=torch.float64), indexing="ij")
+    assert torch.allclose(uv, torch.stack([u, v], dim=-1).reshape(-1, 2), atol=1e-9)
+    assert torch.allclose(cam[:, 2], depth.reshape(-1), atol=1e-12)
