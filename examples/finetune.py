@@ -92,7 +92,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for _p in (_ROOT, os.path.join(_ROOT, "tests")):  # patch_vggt.py; tests/reference_vggt.py
+for _p in (_ROOT, os.path.join(_ROOT, "tests"), os.path.join(_ROOT, "examples")):  # patch_vggt.py; tests/reference_vggt.py; _images.py
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
