@@ -404,7 +404,8 @@ class KeyValues(NamedTuple):
 
     tokens, pos: the set before the key/value projection, (B, L, C) and (B, L, 2) or None; k, v:
     projected, normed and rotated, (B, heads, L, D) each (None until `project_key_values`).
-    frames, unit: S and U, the sequence's frames and the tokens of each frame's unit.
+    frames, unit: S and U, the sequence's frames and the tokens of each frame's unit; grid: the
+    frames' (height, width, patch_start_idx), which the queries' layout must share.
     anchor: None for one-forward attention (the set is [every frame's unit, frame 0's patches,
     the keyframes' patches]); in the streaming-equivalent mode (chunk_size set) the number of
     anchor tokens (frame 0's patches) that come first, followed by the S units in frame order.
@@ -418,6 +419,7 @@ class KeyValues(NamedTuple):
     frames: int
     unit: int
     anchor: int | None = None
+    grid: tuple | None = None  # (height, width, patch_start_idx) of the frames it was built from
 
     @property
     def nbytes(self) -> int:
@@ -788,12 +790,11 @@ class DescriptorAttention(nn.Module):
         """
         if self.mode == "frame":
             raise ValueError("a frame-local layer (mode='frame') has no global key/value set")
-        if not isinstance(layout, FrameLayout):
-            raise TypeError(f"layout must be a FrameLayout, got {type(layout).__name__}")
+        self._check_inputs(x, pos, layout, keyframes, None, shard)
+        if norm is not None and not callable(norm):
+            raise TypeError(f"norm must be None or a module applied to x (the block's norm1), got {type(norm).__name__}")
         B, N, C = x.shape
         n, P, psi = layout.frames, layout.tokens_per_frame, layout.patch_start_idx
-        if N != n * P:
-            raise ValueError(f"x has N={N} tokens but layout {layout} expects S*P = {n * P}")
         step = n if frames_per_chunk is None else _check_int("frames_per_chunk", frames_per_chunk, 1)
         total = n if shard is None else shard.total
         streaming = self.chunk_size is not None
@@ -837,7 +838,7 @@ class DescriptorAttention(nn.Module):
             first, second = ((a_tok, tokens), (a_pos, tpos)) if streaming else ((tokens, a_tok), (tpos, a_pos))
             tokens = torch.cat(first, dim=1)
             tpos = None if pos is None else torch.cat(second, dim=1)
-        kv = KeyValues(tokens, tpos, None, None, total, U, count if streaming else None)
+        kv = KeyValues(tokens, tpos, None, None, total, U, count if streaming else None, (layout.height, layout.width, psi))
         return self.project_key_values(kv, step * P) if project else kv
 
     def project_key_values(self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False) -> KeyValues:
@@ -858,7 +859,7 @@ class DescriptorAttention(nn.Module):
                 if k is None:
                     k, v = kc.new_empty((*kc.shape[:2], L, kc.shape[3])), vc.new_empty((*vc.shape[:2], L, vc.shape[3]))
                 k[:, :, start:stop], v[:, :, start:stop] = kc, vc
-        return KeyValues(tokens if keep_tokens else None, tpos if keep_tokens else None, k, v, kv.frames, kv.unit, kv.anchor)
+        return kv._replace(tokens=tokens if keep_tokens else None, pos=tpos if keep_tokens else None, k=k, v=v)
 
     def _anchor_list(self, batch: int, device, keyframes: Tensor | None) -> Tensor | None:
         """(B, a): frame 0 (first_frame), then the keyframes, or None (also at ratio 1)."""
@@ -1074,11 +1075,23 @@ class DescriptorAttention(nn.Module):
                 raise ValueError("key_values is the layer's whole key/value set: pass no cache, shard or keyframes with it")
             if key_values.k is None or key_values.k.shape[0] != B:
                 raise ValueError(f"key_values must be projected keys/values for batch size {B}, got {_shape(key_values.k)}")
+            grid = (layout.height, layout.width, layout.patch_start_idx)
+            if key_values.grid is not None and tuple(key_values.grid) != grid:
+                raise ValueError(f"key_values were built from frames of (height, width, patch_start_idx) = {tuple(key_values.grid)}, "
+                                 f"the queries' layout has {grid}")
+            if (key_values.anchor is None) != (self.chunk_size is None):
+                raise ValueError(
+                    "key_values were built for " + ("one-forward" if key_values.anchor is None else "streaming-equivalent")
+                    + " attention but this layer runs " + ("one-forward" if self.chunk_size is None else f"chunk_size={self.chunk_size}")
+                    + " attention: build them with this layer's key_values()"
+                )
             if isinstance(frame_offset, bool) or not isinstance(frame_offset, int) or not 0 <= frame_offset <= key_values.frames - layout.frames:
                 raise ValueError(
                     f"frame_offset must be an int in [0, {key_values.frames - layout.frames}] (the set covers "
                     f"{key_values.frames} frames, x holds {layout.frames}), got {frame_offset!r}"
                 )
+        elif frame_offset != 0:
+            raise ValueError(f"frame_offset places x in a sequence whose key_values are given: pass key_values=..., got frame_offset={frame_offset!r} alone")
         if keyframes is not None:  # the checks a keyframe_selector's output gets
             _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total, anchors=True)
 

@@ -370,9 +370,12 @@ def _chunk_kwargs(attn, args, kwargs):
     return args, {**kwargs, **entry[2]}
 
 
+_CHUNKED = "_flash_descriptor_chunked"  # attribute on a block whose forward runs in chunks (also under a wrapper of its forward)
+
+
 def _pass_block(block, args, kwargs):
     """Pre-hook: hands a chunked forward the block it runs (a DataParallel replica: its own weights)."""
-    if isinstance(block.__dict__.get("forward"), _ChunkedForward):
+    if isinstance(block.__dict__.get(_CHUNKED), _ChunkedForward):
         return args, {**kwargs, _CALLEE: block}
     return None
 
@@ -389,8 +392,10 @@ class _ChunkedForward:
     the anchors), then each chunk's queries attend to it; a frame-local global block splits its
     frames. Installed as the block's instance `forward`; holds configuration only."""
 
-    def __init__(self, kind: str, frames: int, previous=None):
+    def __init__(self, kind: str, frames: int, previous=None, owner: nn.Module | None = None):
         self.kind, self.frames, self.previous = kind, frames, previous
+        self.active = True  # False once unpatched (a wrapper of the forward may still call it: then the block's own forward)
+        self.owner = None if owner is None else weakref.ref(owner)  # for a call that did not come through the block's hooks
 
     def run(self, block, *args, **kwargs):
         if self.previous is not None:
@@ -399,10 +404,12 @@ class _ChunkedForward:
 
     def __call__(self, *args, **kwargs):
         block = kwargs.pop(_CALLEE, None)
+        if block is None and self.owner is not None:
+            block = self.owner()
         if block is None:
             raise RuntimeError("a block patched with frames_per_chunk runs its chunks when called: use block(x, pos=pos), not block.forward(...)")
         x, pos = _arg(args, kwargs, "x"), _arg(args, kwargs, "pos", 1)
-        if len(args) > 2 or set(kwargs) - {"x", "pos"} or not isinstance(x, Tensor) or x.dim() != 3:
+        if not self.active or len(args) > 2 or set(kwargs) - {"x", "pos"} or not isinstance(x, Tensor) or x.dim() != 3:
             return self.run(block, *args, **kwargs)
         if self.kind == "frame":
             return self.rows(block, x, pos)
@@ -431,6 +438,11 @@ class _ChunkedForward:
         n, P = layout.frames, layout.tokens_per_frame
         if n <= self.frames or call.caches is not None or x.shape[1] != n * P:
             return self.run(block, x, pos=pos)
+        if set(attn._forward_pre_hooks) - call.state.hook_ids():
+            _warn_once(("attention pre-hook", id(attn)), "frames_per_chunk: a global attention has forward pre-hooks of its own, "
+                       "which may change its input; the key/value set is built from norm1(x) without them, so that block "
+                       "runs whole (no memory saved there)")
+            return self.run(block, x, pos=pos)
         _BLOCK.set(None)  # the chunks' attention calls take their arguments from _CHUNK
         kv = None
         if attn.mode != "frame":
@@ -456,6 +468,15 @@ class _ChunkedForward:
         return out
 
 
+_WARNED: set = set()
+
+
+def _warn_once(key, message: str) -> None:
+    if key not in _WARNED:
+        _WARNED.add(key)
+        warnings.warn(message, stacklevel=3)
+
+
 class _ForwardOverride:
     """The handle of a _ChunkedForward installed on a block: remove() puts back what was there."""
 
@@ -464,8 +485,11 @@ class _ForwardOverride:
     def __init__(self, block: nn.Module, forward: _ChunkedForward):
         self.block, self.forward, self.previous = block, forward, block.__dict__.get("forward")
         object.__setattr__(block, "forward", forward)
+        object.__setattr__(block, _CHUNKED, forward)
 
     def remove(self) -> None:
+        self.forward.active = False  # a wrapper installed over it since keeps calling it: it then runs the block whole
+        self.block.__dict__.pop(_CHUNKED, None)
         if self.block.__dict__.get("forward") is self.forward:
             if self.previous is None:
                 del self.block.__dict__["forward"]
@@ -537,7 +561,7 @@ class _PatchState:
             for kind, blocks in (("frame", _frame_targets(agg)), ("global", _targets(agg))):
                 for block in blocks:
                     previous = block.__dict__.get("forward")
-                    add(_ForwardOverride(block, _ChunkedForward(kind, chunk, previous)))
+                    add(_ForwardOverride(block, _ChunkedForward(kind, chunk, previous, owner=block)))
                     add(block.register_forward_pre_hook(_pass_block, with_kwargs=True))
             for block in _targets(agg):
                 add(block.attn.register_forward_pre_hook(_chunk_kwargs, with_kwargs=True))
@@ -1076,6 +1100,7 @@ def _shallow(module: nn.Module, drop: set) -> nn.Module:
     clone.__dict__.pop(_STATE, None)
     if isinstance(clone.__dict__.get("forward"), _ChunkedForward):  # a view runs its blocks whole
         del clone.__dict__["forward"]
+    clone.__dict__.pop(_CHUNKED, None)
     return clone
 
 
@@ -1292,8 +1317,10 @@ def infer_vggt(
     if output_device is not None:
         try:
             output_device = torch.device(output_device)
-        except (RuntimeError, TypeError) as err:
-            raise ValueError(f"output_device must be a torch.device or a device string, got {output_device!r}") from err
+            torch.empty(0, device=output_device)  # a device this machine has
+        except (RuntimeError, TypeError, AssertionError) as err:
+            raise ValueError(f"output_device must be a torch.device (or device string) this machine has, got {output_device!r}: "
+                             f"{str(err).splitlines()[0] if str(err) else type(err).__name__}") from err
     inner = _unwrap(model, "look through")
     agg = get_aggregator(inner)
     if agg is inner:
@@ -1336,8 +1363,18 @@ class _Inference:
         self.frame_blocks = [_shallow_chain(b, drop) for b in agg.frame_blocks]
         self.global_blocks = [_shallow_chain(b, drop) for b in agg.global_blocks]
         self.attns = []
-        for view, target, m in zip(self.global_blocks, _targets(agg), modes):
+        for i, (view, target, m) in enumerate(zip(self.global_blocks, _targets(agg), modes)):
             attn = DescriptorAttention.from_attention(target.attn, mode=m, **_module_options(opts))
+            for name in DescriptorAttention._HOOK_DICTS:  # the user's hooks on the attention, not the patch's
+                theirs = getattr(target.attn, name, None)
+                if isinstance(theirs, dict) and theirs:
+                    attn.__dict__[name] = type(theirs)((k, v) for k, v in theirs.items() if k not in drop)
+                elif isinstance(theirs, set) and theirs:
+                    attn.__dict__[name] = {k for k in theirs if k not in drop}
+            if attn._forward_pre_hooks or _block(view)._forward_pre_hooks:
+                warnings.warn(f"infer_vggt: global block {i} or its attention has forward pre-hooks: they see each chunk, while "
+                              "the layer's key/value set is built from the block's input without them; if they change the "
+                              "input, the predictions differ from model(images)", stacklevel=3)
             attn.register_forward_pre_hook(_chunk_kwargs, with_kwargs=True)
             _block(view).attn = attn
             self.attns.append(attn)
@@ -1401,7 +1438,7 @@ class _Inference:
         kv = attn.key_values(x.view(B, S * P, C), pos, FrameLayout(S, self.h, self.w, self.psi), keyframes=keyframes,
                              norm=_block(self.global_blocks[i]).norm1, frames_per_chunk=self.chunk, project=False)
         if _storage_key(kv.tokens) == _storage_key(x):  # never alias the stream updated in place
-            kv = KeyValues(kv.tokens.clone(), kv.pos, None, None, kv.frames, kv.unit, kv.anchor)
+            kv = kv._replace(tokens=kv.tokens.clone())
         return kv
 
     def project(self, i: int, kv: KeyValues | None) -> KeyValues | None:
@@ -1434,7 +1471,7 @@ class _Inference:
         last = self.depth - 1
         for kind, i, layer in self.layers():
             kv = self.key_values(i, x, keyframes) if kind == "global" else None
-            if recompute:
+            if recompute and kind == "global":
                 stores[i] = kv
             kv = self.project(i, kv)
             half = 0 if kind == "frame" else 1
@@ -1491,7 +1528,9 @@ class _Inference:
         halves[half][start:stop].copy_(y.transpose(0, 1), non_blocking=True)
 
     def host_empty(self, shape: tuple, dtype: torch.dtype) -> Tensor:
-        """Host memory for intermediates="cpu" (pinned where CUDA copies from it)."""
+        """Host memory for intermediates="cpu" (pinned where CUDA copies from it; meta for a meta model)."""
+        if self.device.type == "meta":
+            return torch.empty(shape, dtype=dtype, device="meta")
         return torch.empty(shape, dtype=dtype, device="cpu", pin_memory=self.device.type == "cuda")
 
     def bring_back(self, halves: list, start: int, stop: int) -> Tensor:

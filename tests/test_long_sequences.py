@@ -199,8 +199,7 @@ def test_a_block_called_outside_a_forward_runs_whole():
     with torch.no_grad():
         unpatched = type(block).forward(block, x, pos)
         assert torch.allclose(block(x, pos=pos), unpatched, atol=1e-6)  # rows in chunks of 2
-    with pytest.raises(RuntimeError, match="block\\(x, pos=pos\\)"):
-        block.forward(x, pos)
+        assert torch.allclose(block.forward(x, pos), unpatched, atol=1e-6)  # a direct forward call: the same
 
 
 def test_a_chunked_model_copies_streams_and_unpatches_like_any_patched_model():
@@ -367,3 +366,90 @@ def test_infer_vggt_rejects_bad_inputs():
         infer_vggt(model, torch.rand(3, 50, 70))
     with pytest.raises(ValueError, match="whole VGGT"):
         infer_vggt(model.aggregator, make_images(1, 3))
+
+
+# -- found by attacking it -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("intermediates", INTERMEDIATES)
+def test_infer_vggt_follows_an_aggregator_that_runs_global_blocks_first(intermediates):
+    model = make_model(CONFIGS["paper-keyframes"])
+    model.aggregator.aa_order = ["global", "frame"]
+    images = make_images(1, 5)
+    assert_close(infer_vggt(model, images, frames_per_chunk=2, intermediates=intermediates), run(model, images))
+
+
+def test_a_wrapper_of_a_chunked_forward_keeps_working_and_unpatching_undoes_the_chunks():
+    model = make_model(dict(keyframe_every=3))
+    images = make_images(1, 6)
+    ref = run(model, images)
+    patch_vggt(model, keyframe_every=3, frames_per_chunk=2)
+    block = model.aggregator.frame_blocks[0]
+    inner = block.forward
+    calls = []
+
+    def wrapper(*args, **kwargs):  # what accelerate's hooks and similar tools install
+        calls.append(1)
+        return inner(*args, **kwargs)
+
+    block.forward = wrapper
+    assert_close(run(model, images), ref)
+    seen = RowsSeen(model)
+    unpatch_vggt(model)
+    patch_vggt(model, keyframe_every=3)
+    assert_close(run(model, images), ref, tol=0)  # the wrapper now runs the block whole
+    assert calls and seen.most["frame"] == 6
+
+
+def test_an_attention_pre_hook_that_changes_its_input_runs_that_block_whole():
+    model = make_model(dict(keyframe_every=3))
+    shift = torch.linspace(-1, 1, 32)
+    model.aggregator.global_blocks[1].attn.register_forward_pre_hook(lambda m, a, kw: ((a[0] + shift,) + a[1:], kw), with_kwargs=True)
+    images = make_images(1, 6)
+    ref = run(model, images)
+    patch_vggt(model, keyframe_every=3, frames_per_chunk=2)
+    with pytest.warns(UserWarning, match="pre-hooks"):
+        got = run(model, images)
+    assert_close(got, ref)
+
+
+def test_infer_vggt_keeps_the_hooks_on_the_attentions():
+    model = make_model(CONFIGS["release"])
+    model.aggregator.global_blocks[1].attn.register_forward_hook(lambda m, a, out: out * 1.5)
+    images = make_images(1, 7)
+    for mode in INTERMEDIATES:
+        assert_close(infer_vggt(model, images, frames_per_chunk=3, intermediates=mode), run(model, images))
+
+
+def test_key_values_are_checked_against_the_queries():
+    torch.manual_seed(0)
+    attn = DescriptorAttention(32, num_heads=4).eval()
+    layout = FrameLayout(4, 4, 5, 5)
+    x = torch.randn(1, 100, 32)
+    kv = attn.key_values(x, None, layout)
+    with pytest.raises(ValueError, match="height, width, patch_start_idx"):
+        attn(torch.randn(1, 2 * 21, 32), layout=FrameLayout(2, 4, 4, 5), key_values=kv)
+    streaming = DescriptorAttention(32, num_heads=4, chunk_size=2).eval()
+    with pytest.raises(ValueError, match="one-forward"):
+        streaming(x, layout=layout, key_values=kv)
+    with pytest.raises(ValueError, match="streaming-equivalent"):
+        attn(x, layout=layout, key_values=streaming.key_values(x, None, layout))
+    with pytest.raises(ValueError, match="frame_offset"):
+        attn(x, layout=layout, frame_offset=2)
+    with pytest.raises(ValueError, match="x must be"):
+        attn.key_values(x[0], None, layout)
+    with pytest.raises(ValueError, match="channels"):
+        attn.key_values(torch.randn(1, 100, 16), None, layout)
+    with pytest.raises(ValueError, match="keyframes"):
+        attn.key_values(x, None, layout, keyframes=torch.tensor([[0.5]]))
+
+
+def test_infer_vggt_checks_the_output_device_first_and_runs_cpu_intermediates_on_meta():
+    model = make_model()
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="output_device"):
+            infer_vggt(model, make_images(1, 3), output_device="cuda")
+    with torch.device("meta"):
+        meta = tiny_vggt(depth=2).eval()
+    out = infer_vggt(meta, torch.empty(1, 5, 3, 56, 70, device="meta"), frames_per_chunk=2, intermediates="cpu")
+    assert out["depth"].shape == (1, 5, 56, 70, 1)

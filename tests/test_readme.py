@@ -1,4 +1,4 @@
-"""The README's claims about the API, checked against the code."""
+"""The README's and docs/' claims about the API, checked against the code; the README's code blocks run."""
 
 from __future__ import annotations
 
@@ -15,6 +15,9 @@ from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, resolve
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+DOCS = {name: open(os.path.join(ROOT, "docs", name), encoding="utf-8").read() for name in sorted(os.listdir(os.path.join(ROOT, "docs")))}
+API = DOCS["api.md"]
+SEMANTICS = DOCS["semantics.md"]
 
 
 def rendered(fn, name=None) -> str:
@@ -42,12 +45,12 @@ def rendered(fn, name=None) -> str:
 def test_signatures_in_the_readme_are_the_code(fn, name):
     signature = rendered(fn, name).replace("process_group=<object object>", "process_group=<not given>")
     signature = re.sub(r"=<object object at 0x[0-9a-f]+>", "=<not given>", signature)
-    assert f"`{signature}" in README, signature
+    assert any(f"`{signature}" in text for text in DOCS.values()), signature
 
 
 def test_options_table_lists_every_option_with_its_default():
     paper, _ = resolve_options(None, {}, 24)
-    rows = dict(re.findall(r"^\| `(\w+)` \| ([^|]+) \|", README, flags=re.M))
+    rows = dict(re.findall(r"^\| `(\w+)` \| ([^|]+) \|", API, flags=re.M))
     assert set(rows) >= set(paper), set(paper) - set(rows)
     for name, value in paper.items():
         shown = rows[name].strip()
@@ -57,7 +60,7 @@ def test_options_table_lists_every_option_with_its_default():
 
 def test_presets_table_matches_the_presets():
     for name, preset in PRESETS.items():
-        row = next(line for line in README.splitlines() if line.startswith(f'| `"{name}"`'))
+        row = next(line for line in SEMANTICS.splitlines() if line.startswith(f'| `"{name}"`'))
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert cells[2] == str(preset["ratio"]) and cells[3] == preset["resize"], row
         layers = preset["layers"]
@@ -95,3 +98,36 @@ def test_scripts_write_no_committed_file_unless_asked(tmp_path):
     finally:
         sys.path.remove(os.path.join(ROOT, "examples"))
     assert not default.startswith(ROOT + os.sep)
+
+
+def test_the_readme_is_a_short_guide_with_the_recipe_first():
+    lines = README.splitlines()
+    assert len(lines) <= 300, len(lines)
+    first = "\n".join(lines[:60])
+    assert "pip install" in first and "load_checkpoint(model" in first and 'preset="release"' in first
+
+
+def _links(text: str) -> list[str]:
+    return [t for t in re.findall(r"\]\(([^)#\s]+)", text) if not re.match(r"[a-z]+://", t)]
+
+
+def test_relative_links_resolve():
+    pages = {"README.md": README, **{os.path.join("docs", n): t for n, t in DOCS.items()},
+             os.path.join("benchmarks", "RESULTS.md"): open(os.path.join(ROOT, "benchmarks", "RESULTS.md"), encoding="utf-8").read()}
+    for page, text in pages.items():
+        for target in _links(text):
+            path = os.path.normpath(os.path.join(ROOT, os.path.dirname(page), target))
+            assert os.path.exists(path), (page, target)
+
+
+def test_the_readme_code_blocks_that_need_no_weights_run(tmp_path):
+    """Every python block of the README that does not need upstream VGGT or downloaded weights runs as written."""
+    blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
+    runnable = [b for b in blocks if "vggt." not in b and "hf_hub_download" not in b]
+    assert len(runnable) >= 2 and len(blocks) > len(runnable)
+    for block in runnable:
+        script = tmp_path / "block.py"
+        script.write_text(block)
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
+        out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+        assert out.returncode == 0, (block, out.stderr[-2000:])
