@@ -284,9 +284,10 @@ def test_backward_on_another_thread_finds_its_forward():
     """CPU autograd runs backward on the calling thread: a worker thread is a context without the
     forward's; the recomputed blocks must still find their own forward's layout and keyframes."""
     images, other = make_images(1, 5, seed=16).double(), make_images(2, 3, 3, 4, seed=17).double()
-    model = patch_vggt(make_model(depth=2, dtype=torch.float64), ratio=2, keyframe_every=2).train()
+    model = patch_vggt(make_model(depth=2, dtype=torch.float64), ratio=2, keyframe_every=2)
     params = list(model.aggregator.parameters())
-    expect = grads_of(model, images)
+    expect = grads_of(model.eval(), images)  # another path: eval mode does not checkpoint (nothing recomputed)
+    model.train()
     loss = sum(v.mean() for k, v in model(images).items() if k in KEYS)
     loss_b = sum(v.mean() for k, v in model(other).items() if k in KEYS)  # another forward in between
     got = in_thread(lambda: torch.autograd.grad(loss + 0 * loss_b, params, allow_unused=True))
@@ -296,8 +297,9 @@ def test_backward_on_another_thread_finds_its_forward():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (autograd's device threads)")
 def test_cuda_backward_on_autograd_device_thread():
     images = make_images(1, 5, seed=18).double().cuda()
-    model = patch_vggt(make_model(depth=2, dtype=torch.float64), ratio=2, keyframe_every=2).cuda().train()
-    expect = grads_of(model, images)
+    model = patch_vggt(make_model(depth=2, dtype=torch.float64), ratio=2, keyframe_every=2).cuda()
+    expect = grads_of(model.eval(), images)  # no checkpointing: nothing recomputed
+    model.train()
     got = in_thread(lambda: grads_of(model, images))
     assert_grads_equal(got, expect)
 

@@ -13,7 +13,6 @@ import subprocess
 import sys
 
 import pytest
-import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
@@ -127,9 +126,12 @@ def test_fsdp2_fully_shard_around_a_patched_model(reports):
 
 
 def test_bad_group_type_outside_distributed():
-    from patch_vggt import patch_vggt
-    from test_patch_vggt import make_model
-
-    if not torch.distributed.is_initialized():
-        with pytest.raises(ValueError, match="not initialised"):
-            patch_vggt(make_model(), process_group=object())
+    """In a fresh process, where torch.distributed is not initialised (the worker processes check
+    the initialised case: bad_group above)."""
+    code = ("import torch, pytest\nfrom patch_vggt import patch_vggt\nfrom test_patch_vggt import make_model\n"
+            "assert not torch.distributed.is_initialized()\n"
+            "with pytest.raises(ValueError, match='not initialised'):\n    patch_vggt(make_model(), process_group=object())\n"
+            "print('raised')\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(HERE), HERE]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
+    assert out.returncode == 0 and "raised" in out.stdout, out.stderr[-2000:]

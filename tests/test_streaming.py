@@ -34,13 +34,14 @@ def test_training_mode_equals_streaming(c, p, B):
 
 
 @pytest.mark.parametrize("store", ["kv", "tokens"])
-def test_cache_stores_agree(store):
+def test_each_cache_store_gives_the_streaming_equivalent_forward(store):
+    """Each store, against an independent path: the one-forward training mode with the same c and p."""
     model = make_model()
     images = make_images(1, 8)
-    a = stream_vggt(model, images, chunk_size=3, retain_every=2, store="kv")
-    b = stream_vggt(model, images, chunk_size=3, retain_every=2, store=store)
+    expect = full_forward(model, images, ratio=4, chunk_size=3, retain_every=2)
+    got = stream_vggt(model, images, chunk_size=3, retain_every=2, ratio=4, store=store)
     for key in KEYS:
-        assert rel(a[key], b[key]) <= 1e-5
+        assert rel(got[key], expect[key]) <= 1e-5, key
 
 
 def test_chunking_really_restricts_attention():
