@@ -645,18 +645,33 @@ class DescriptorAttention(nn.Module):
         """(h', w') = (max(1, h // r), max(1, w // r))."""
         return max(1, layout.height // self.ratio), max(1, layout.width // self.ratio)
 
-    def kv_length(self, layout: FrameLayout, total_frames: int | None = None) -> int:
-        """Number of key/value tokens a query sees in one forward (chunk_size=None), for `layout`
-        (or `total_frames` frames when the sequence is split across processes)."""
-        S = layout.frames if total_frames is None else total_frames
-        psi, hw = layout.patch_start_idx, layout.height * layout.width
-        if self.mode == "frame":
-            return psi + hw
+    def unit_length(self, layout: FrameLayout) -> int:
+        """Tokens in one frame's key/value unit: psi + h'*w' (h'*w' without special tokens; the
+        whole frame, P, at ratio 1)."""
         if self.effective_ratio == 1:
-            return S * (psi + hw)
+            return layout.tokens_per_frame
         hd, wd = self.descriptor_size(layout)
+        return (layout.patch_start_idx if self.special_tokens else 0) + hd * wd
+
+    def kv_length(self, layout: FrameLayout, total_frames: int | None = None) -> int:
+        """Number of key/value tokens a query sees, for `layout` (or `total_frames` frames when the
+        sequence is split across processes): in one forward every frame's unit plus the anchors
+        (frame 0, the keyframes); in the streaming-equivalent mode (chunk_size) what the last
+        chunk's queries see (frame 0's patches, earlier chunks' retained units, its own units); a
+        frame-local layer sees its own frame."""
+        S = layout.frames if total_frames is None else total_frames
+        hw, U = layout.height * layout.width, self.unit_length(layout)
+        if self.mode == "frame":
+            return layout.tokens_per_frame
+        if self.chunk_size is not None:
+            c, p = self.chunk_size, (1 if self.mode == "dense" else self.retain_every)
+            last = (S - 1) // c * c  # the last chunk's first frame
+            kept = sum(len(range(a, min(a + c, S), p)) for a in range(0, last, c))
+            return (hw if self.first_frame and self.effective_ratio > 1 else 0) + (kept + S - last) * U
+        if self.effective_ratio == 1:
+            return S * U
         k = num_keyframes(S, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
-        return S * ((psi if self.special_tokens else 0) + hd * wd) + (int(self.first_frame) + k) * hw
+        return S * U + (int(self.first_frame) + k) * hw
 
     def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> tuple[Tensor, Tensor | None]:
         """Each frame's key/value unit, before projection: [special tokens, descriptors].

@@ -95,3 +95,16 @@ def preset_options(preset: str, depth: int) -> dict:
     if preset == "paper" or depth == 24:
         return dict(preset=preset)
     return dict(preset=preset, layers=range(round(9 * depth / 24), round(20 * depth / 24)))
+
+
+def kv_length(frames: int, height: int, width: int, patch_start_idx: int = 5, *, unit: bool = False, **options) -> int:
+    """DescriptorAttention.kv_length (or, with unit=True, unit_length) for these options: the one
+    formula of the key/value count, on a meta-device attention (nothing allocated)."""
+    import torch
+
+    from flash_descriptor_attn import DescriptorAttention, FrameLayout
+
+    with torch.device("meta"):
+        attn = DescriptorAttention(8, num_heads=1, **options)
+    layout = FrameLayout(frames, height, width, patch_start_idx)
+    return attn.unit_length(layout) if unit else attn.kv_length(layout)

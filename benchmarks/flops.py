@@ -44,7 +44,6 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 from _memory import peak_memory  # noqa: E402  (the shared peak count)
 
-from flash_descriptor_attn import num_keyframes  # noqa: E402
 from patch_vggt import patch_vggt, unpatch_vggt  # noqa: E402
 
 # supplementary table tab:resources of the FlashVGGT paper (392x518 presumably; 1,000 images)
@@ -135,8 +134,7 @@ def analytic(cfg: dict, S: int, H: int, W: int, *, modes=None, ratio: int = 4, k
     if cfg.get("patch_embed", "conv") == "vit":
         enc += cfg.get("encoder_depth", 1) * S * (hw * block + 4 * hw * hw * C)
     frame = depth * S * (P * block + 4 * P * P * C)
-    hd, wd = max(1, h // ratio), max(1, w // ratio)
-    L = S * (psi + hd * wd) + (1 + num_keyframes(S, keyframe_every, min_keyframes)) * hw if ratio > 1 else N
+    L = _common.kv_length(S, h, w, psi, ratio=ratio, keyframe_every=keyframe_every, min_keyframes=min_keyframes)
     proj = attn = 0
     for mode in modes:
         keys = {"dense": N, "frame": P, "descriptor": L}[mode]

@@ -46,8 +46,8 @@ import _common  # noqa: E402  (sets up import paths)
 
 import torch  # noqa: E402
 
-from flash_descriptor_attn import FrameLayout  # noqa: E402
-from patch_vggt import infer_vggt, patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
+from flash_descriptor_attn import DescriptorAttention, FrameLayout  # noqa: E402
+from patch_vggt import PRESETS, infer_vggt, patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
 
 VARIANTS = ("dense", "patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu", "infer-recompute")
 CHUNKED = ("drop-in", "infer-device", "infer-cpu", "infer-recompute")  # the paper's options, frames in chunks of --chunk
@@ -192,9 +192,9 @@ def kv_length(model, variant: str, layout: FrameLayout, args) -> int:
     """Keys/values a descriptor layer's query sees (one forward; a stream's last chunk for release-stream)."""
     if variant == "dense":
         return layout.frames * layout.tokens_per_frame
-    if variant == "release-stream":
-        units = layout.patch_start_idx + (layout.height // 3) * (layout.width // 3)
-        return layout.height * layout.width + layout.frames * units  # frame 0's patches + every frame's unit
+    if variant == "release-stream":  # the stream's last chunk: frame 0's patches + every frame's unit (retain_every=1)
+        options = {k: v for k, v in PRESETS["release-stream"].items() if k in DescriptorAttention.OPTIONS}
+        return _common.kv_length(layout.frames, layout.height, layout.width, layout.patch_start_idx, **options)
     return next(b.attn for b in model.aggregator.global_blocks if b.attn.mode == "descriptor").kv_length(layout)
 
 

@@ -74,7 +74,7 @@ def bytes_per_forward(S, ranks, *, h, w, C, depth, ratio=4, keyframe_every=200, 
     if k and "descriptor" in modes:
         total += gather * C * element + (k * 8 * batch if rank != 0 else 0)  # per-frame means, picks
     total += gather * 2 * C * element  # the camera head's tokens
-    U = PSI + max(1, h // ratio) * max(1, w // ratio)
+    U = _common.kv_length(S, h, w, PSI, unit=True, ratio=ratio)  # tokens of a frame's unit
     for mode in modes:
         if mode == "descriptor":
             total += gather * U * (C * element + 2 * 8)
