@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import torch
@@ -45,6 +45,7 @@ __all__ = [
     "SequenceShard",
     "DescriptorAttention",
     "DescriptorCache",
+    "DescriptorOptions",
     "KeyValues",
     "select_keyframes",
     "choose_keyframes",
@@ -395,6 +396,51 @@ def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
     return t
 
 
+# -- the options: one definition, with the paper's values as defaults -----------------------------------
+
+
+@dataclass(frozen=True)
+class DescriptorOptions:
+    """Descriptor attention's options, each with its default (the paper's), validated when made
+    (a ValueError/TypeError naming the option). `DescriptorAttention`, `patch_vggt`'s presets and
+    `stream_vggt` all read their defaults here; see `DescriptorAttention` for what each means."""
+
+    mode: str = "descriptor"
+    ratio: int = 4
+    resize: str = "bilinear"
+    keyframe_every: int = 200
+    min_keyframes: int = 1
+    keyframe_selector: object = None
+    special_tokens: bool = True
+    first_frame: bool = True
+    keyframes: bool = True
+    chunk_size: int | None = None
+    retain_every: int = 5
+
+    def __post_init__(self):
+        _check_choice("mode", self.mode, MODES)
+        _check_int("ratio", self.ratio, 1)
+        _check_choice("resize", self.resize, RESIZE_MODES)
+        _check_int("keyframe_every", self.keyframe_every, 1)
+        _check_int("min_keyframes", self.min_keyframes, 1)
+        if self.keyframe_selector is not None and not callable(self.keyframe_selector):
+            raise TypeError(f"keyframe_selector must be None or a callable (frame_features, k) -> (B, k), got {self.keyframe_selector!r}")
+        if self.chunk_size is not None:
+            _check_int("chunk_size", self.chunk_size, 1)
+        _check_int("retain_every", self.retain_every, 1)
+        for flag in ("special_tokens", "first_frame", "keyframes"):
+            value = getattr(self, flag)
+            if not isinstance(value, bool):
+                raise TypeError(f"{flag} must be a bool, got {type(value).__name__} {value!r}")
+
+    @classmethod
+    def names(cls) -> tuple:
+        return tuple(f.name for f in fields(cls))
+
+    def as_dict(self) -> dict:
+        return {name: getattr(self, name) for name in self.names()}
+
+
 # -- a layer's key/value set, built once per forward and attended a chunk of queries at a time --------
 
 
@@ -456,14 +502,8 @@ class DescriptorAttention(nn.Module):
         A dense layer in this mode (and in streaming) keeps every earlier token (r = p = 1).
     """
 
-    OPTIONS = (
-        "mode", "ratio", "resize", "keyframe_every", "min_keyframes", "keyframe_selector",
-        "special_tokens", "first_frame", "keyframes", "chunk_size", "retain_every",
-    )
-    DEFAULTS = dict(
-        mode="descriptor", ratio=4, resize="bilinear", keyframe_every=200, min_keyframes=1, keyframe_selector=None,
-        special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5,
-    )
+    OPTIONS = DescriptorOptions.names()
+    DEFAULTS = DescriptorOptions().as_dict()  # the paper's
     preset: str | None = None  # the patch_vggt preset these options came from (shown by extra_repr)
 
     def __init__(
@@ -478,29 +518,14 @@ class DescriptorAttention(nn.Module):
         qk_norm: bool = False,
         fused_attn: bool = True,
         rope: nn.Module | None = None,
-        *,
-        mode: str = "descriptor",
-        ratio: int = 4,
-        resize: str = "bilinear",
-        keyframe_every: int = 200,
-        min_keyframes: int = 1,
-        keyframe_selector=None,
-        special_tokens: bool = True,
-        first_frame: bool = True,
-        keyframes: bool = True,
-        chunk_size: int | None = None,
-        retain_every: int = 5,
+        **options,
     ) -> None:
         super().__init__()
         _check_int("dim", dim, 1)
         _check_int("num_heads", num_heads, 1)
         if dim % num_heads:
             raise ValueError(f"dim must be divisible by num_heads, got dim={dim}, num_heads={num_heads}")
-        opts = self.check_options(
-            mode=mode, ratio=ratio, resize=resize, keyframe_every=keyframe_every, min_keyframes=min_keyframes,
-            keyframe_selector=keyframe_selector, special_tokens=special_tokens, first_frame=first_frame,
-            keyframes=keyframes, chunk_size=chunk_size, retain_every=retain_every,
-        )
+        opts = self.check_options(**options)
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
         self.scale = self.head_dim**-0.5
@@ -523,21 +548,7 @@ class DescriptorAttention(nn.Module):
         unknown = sorted(set(options) - set(cls.OPTIONS))
         if unknown:
             raise TypeError(f"unknown DescriptorAttention option(s) {unknown}; expected a subset of {list(cls.OPTIONS)}")
-        opts = {**cls.DEFAULTS, **options}
-        _check_choice("mode", opts["mode"], MODES)
-        _check_int("ratio", opts["ratio"], 1)
-        _check_choice("resize", opts["resize"], RESIZE_MODES)
-        _check_int("keyframe_every", opts["keyframe_every"], 1)
-        _check_int("min_keyframes", opts["min_keyframes"], 1)
-        if opts["keyframe_selector"] is not None and not callable(opts["keyframe_selector"]):
-            raise TypeError(f"keyframe_selector must be None or a callable (frame_features, k) -> (B, k), got {opts['keyframe_selector']!r}")
-        if opts["chunk_size"] is not None:
-            _check_int("chunk_size", opts["chunk_size"], 1)
-        _check_int("retain_every", opts["retain_every"], 1)
-        for flag in ("special_tokens", "first_frame", "keyframes"):
-            if not isinstance(opts[flag], bool):
-                raise TypeError(f"{flag} must be a bool, got {type(opts[flag]).__name__} {opts[flag]!r}")
-        return opts
+        return DescriptorOptions(**options).as_dict()  # defaults filled in, every value checked
 
     def configure(self, **options) -> DescriptorAttention:
         """Change options in place (validated first); unspecified ones keep their current value."""

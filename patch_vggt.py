@@ -29,6 +29,7 @@ import contextlib
 import contextvars
 import copy
 import functools
+from dataclasses import replace
 import os
 import threading
 import warnings
@@ -40,12 +41,12 @@ from torch import Tensor, nn
 
 try:  # inside a package: the sibling module; at a project's top level: the top-level module
     from .flash_descriptor_attn import (
-        DescriptorAttention, DescriptorCache, FrameLayout, KeyValues, SequenceShard, _check_int, _shape, choose_keyframes,
+        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _check_int, _shape, choose_keyframes,
         gather_frames, num_keyframes,
     )
 except ImportError:
     from flash_descriptor_attn import (  # type: ignore[no-redef]
-        DescriptorAttention, DescriptorCache, FrameLayout, KeyValues, SequenceShard, _check_int, _shape, choose_keyframes,
+        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _check_int, _shape, choose_keyframes,
         gather_frames, num_keyframes,
     )
 
@@ -67,20 +68,27 @@ __all__ = [
 
 _RELEASE_LAYERS = tuple(range(9, 20))  # global blocks 9..19 (0-based) of VGGT's 24
 
+_MODEL_DEFAULTS = dict(layers=None, other_layers="dense", frames_per_chunk=None)  # options of the model, not of one layer
+STREAM_CHUNK_SIZE = 10  # stream_vggt's chunks when neither the call nor the preset says (the release's demo)
+
+
+def _preset(options: DescriptorOptions, **model) -> dict:
+    return {**{k: v for k, v in options.as_dict().items() if k not in ("mode", "keyframe_selector")}, **_MODEL_DEFAULTS, **model}
+
+
+_PAPER = DescriptorOptions()  # the paper's options are the defaults
+_RELEASE = replace(_PAPER, ratio=3, resize="nearest", min_keyframes=2)
+
 PRESETS = {
     # the paper (and the first official commit): every global layer, bilinear, r = 4
-    "paper": dict(ratio=4, resize="bilinear", layers=None, other_layers="dense", keyframe_every=200, min_keyframes=1,
-                  special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5, frames_per_chunk=None),
+    "paper": _preset(_PAPER),
     # the official release, flashvggt.pt: r = 3, nearest, blocks 9..19, the other 13 frame-local,
     # no keyframes below 400 frames (S // 200 clusters, none when that is <= 1)
-    "release": dict(ratio=3, resize="nearest", layers=_RELEASE_LAYERS, other_layers="frame", keyframe_every=200,
-                    min_keyframes=2, special_tokens=True, first_frame=True, keyframes=True, chunk_size=None, retain_every=5,
-                    frames_per_chunk=None),
+    "release": _preset(_RELEASE, layers=_RELEASE_LAYERS, other_layers="frame"),
     # the official release, flashvggt_stream.pt: the same, with a memory in blocks 9..19 that
     # keeps every frame; chunks of 10 as in its demo; no keyframes
-    "release-stream": dict(ratio=3, resize="nearest", layers=_RELEASE_LAYERS, other_layers="frame", keyframe_every=200,
-                           min_keyframes=2, special_tokens=True, first_frame=True, keyframes=False, chunk_size=10,
-                           retain_every=1, frames_per_chunk=None),
+    "release-stream": _preset(replace(_RELEASE, keyframes=False, chunk_size=STREAM_CHUNK_SIZE, retain_every=1),
+                              layers=_RELEASE_LAYERS, other_layers="frame"),
 }
 _PRESET_DEPTH = {"release": 24, "release-stream": 24}  # the depth a preset's `layers` are for
 
@@ -115,7 +123,7 @@ def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict
     if unknown:
         raise TypeError(f"unknown option(s) {unknown}; expected a subset of {list(_MODEL_OPTIONS)}")
     defaults = {k: v for k, v in DescriptorAttention.DEFAULTS.items() if k != "mode"}
-    opts = {**defaults, "layers": None, "other_layers": "dense", "frames_per_chunk": None, **PRESETS[name], **options}
+    opts = {**defaults, **_MODEL_DEFAULTS, **PRESETS[name], **options}
     if "layers" not in options and name in _PRESET_DEPTH and depth != _PRESET_DEPTH[name]:
         raise ValueError(
             f"preset {name!r} selects global blocks {list(PRESETS[name]['layers'])} of a {_PRESET_DEPTH[name]}-layer VGGT, "
@@ -1193,8 +1201,8 @@ def stream_vggt(
         raise ValueError("stream_vggt needs the whole VGGT model (its heads), got its Aggregator")
     blocks = _targets(agg)
     base = PRESETS.get("paper" if preset is None else preset, {})
-    chunk_size = chunk_size if chunk_size is not None else (base.get("chunk_size") or 10)
-    retain_every = retain_every if retain_every is not None else base.get("retain_every", 5)
+    chunk_size = chunk_size if chunk_size is not None else (base.get("chunk_size") or STREAM_CHUNK_SIZE)
+    retain_every = retain_every if retain_every is not None else base.get("retain_every", DescriptorOptions.retain_every)
     _check_int("chunk_size", chunk_size, 1)
     _check_int("retain_every", retain_every, 1)
     opts, modes = resolve_options(preset, {**options, "keyframes": False, "chunk_size": None, "retain_every": retain_every}, len(blocks))
