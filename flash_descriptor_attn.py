@@ -1020,36 +1020,13 @@ class DescriptorAttention(nn.Module):
         return self.output(self.attend(q, *self.project_kv(*self.kv_tokens(x, pos, layout, keyframes, shard))))
 
     def _attend_streaming(self, q: Tensor, x: Tensor, pos: Tensor | None, layout: FrameLayout, cache: DescriptorCache) -> Tensor:
-        """One chunk of chunk-recursive inference: keys/values [memory, this chunk's units]; then
-        the memory gains this chunk's units of frames 0, p, 2p, ... (and frame 0's patches on the
-        first chunk)."""
-        B, _, C = x.shape
-        s, p = layout.frames, cache.retain_every
+        """One chunk of chunk-recursive inference: the cache gives the chunk's keys/values
+        [memory, frame 0's patches on the first chunk, the chunk's units] and retains what it keeps."""
         units, upos = self.frame_units(x, pos, layout)  # (B, s, U, C)
-        U = units.shape[2]
-        flat = lambda t, last: None if t is None else t.reshape(B, -1, last)  # noqa: E731
-        new = []  # what joins the memory before this chunk's units: frame 0's patches
+        anchor = None
         if cache.frames == 0 and self.first_frame and self.effective_ratio > 1:
-            new.append(self.anchor_tokens(x, pos, layout, torch.zeros(B, 1, dtype=torch.long, device=x.device)))
-        cur = (flat(units, C), flat(upos, 2))
-        if cache.store == "kv":
-            projected = [self.project_kv(*t) for t in (*new, cur)]
-            k = torch.cat([*cache.tensors[:1], *(kv[0] for kv in projected)], dim=2)
-            v = torch.cat([*cache.tensors[1:], *(kv[1] for kv in projected)], dim=2)
-            out = self.attend(q, k, v)
-            ks, vs = projected[-1]
-            keep_k = ks.unflatten(2, (s, U))[:, :, ::p].flatten(2, 3)
-            keep_v = vs.unflatten(2, (s, U))[:, :, ::p].flatten(2, 3)
-            cache.append([*(kv[0] for kv in projected[:-1]), keep_k], [*(kv[1] for kv in projected[:-1]), keep_v])
-        else:
-            parts = [*new, cur]
-            tokens = torch.cat([*cache.tensors[:1], *(t[0] for t in parts)], dim=1)
-            tpos = None if pos is None else torch.cat([*cache.tensors[1:], *(t[1] for t in parts)], dim=1)
-            out = self.attend(q, *self.project_kv(tokens, tpos))
-            kept = (flat(units[:, ::p], C), flat(None if upos is None else upos[:, ::p], 2))  # frames 0, p, 2p, ...
-            cache.append([*(t[0] for t in new), kept[0]], None if pos is None else [*(t[1] for t in new), kept[1]])
-        cache.frames += s
-        return out
+            anchor = self.anchor_tokens(x, pos, layout, torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device))
+        return self.attend(q, *cache.step(self.project_kv, units, upos, anchor))
 
     # -- input validation ---------------------------------------------------------------------------
 
@@ -1156,7 +1133,37 @@ class DescriptorCache:
                 f"a chunk must match the first chunk's (batch, height, width, patch_start_idx) = {self._shape}, got {shape}"
             )
 
+    def step(self, project, units: Tensor, upos: Tensor | None, anchor: tuple | None) -> tuple[Tensor, Tensor]:
+        """One chunk, in order. Returns its keys/values (B, heads, L, D): [memory, `anchor` (frame
+        0's patches, given on the first chunk), the chunk's units]; then retains, after the
+        memory, the anchor and the units of the chunk's frames 0, p, 2p, ..., and counts its frames.
+
+        project: the layer's key/value projection, (tokens (B, L, C), pos (B, L, 2) or None) ->
+        (k, v); units (B, s, U, C), upos (B, s, U, 2) or None; anchor (tokens, pos) or None.
+        """
+        B, s, U, C = units.shape
+        p = self.retain_every
+        new = [] if anchor is None else [anchor]
+        current = (units.reshape(B, s * U, C), None if upos is None else upos.reshape(B, s * U, 2))
+        if self.store == "kv":  # projected once; the memory holds keys and values
+            projected = [project(*t) for t in (*new, current)]
+            k = torch.cat([*self.tensors[:1], *(kv[0] for kv in projected)], dim=2)
+            v = torch.cat([*self.tensors[1:], *(kv[1] for kv in projected)], dim=2)
+            keep = [t.unflatten(2, (s, U))[:, :, ::p].flatten(2, 3) for t in projected[-1]]  # frames 0, p, 2p, ...
+            self.append([*(kv[0] for kv in projected[:-1]), keep[0]], [*(kv[1] for kv in projected[:-1]), keep[1]])
+        else:  # the memory holds tokens before projection: the whole set is projected every chunk
+            parts = [*new, current]
+            tokens = torch.cat([*self.tensors[:1], *(t[0] for t in parts)], dim=1)
+            tpos = None if upos is None else torch.cat([*self.tensors[1:], *(t[1] for t in parts)], dim=1)
+            k, v = project(tokens, tpos)
+            kept = units[:, ::p].reshape(B, -1, C)
+            kept_pos = None if upos is None else upos[:, ::p].reshape(B, -1, 2)
+            self.append([*(t[0] for t in new), kept], None if upos is None else [*(t[1] for t in new), kept_pos])
+        self.frames += s
+        return k, v
+
     def append(self, first: list[Tensor], second: list[Tensor] | None) -> None:
+        """Add tokens (or keys, with store="kv") and their positions (values) after the memory."""
         groups = [first] if second is None else [first, second]
         dim = 2 if self.store == "kv" else 1
         if self.tensors:
