@@ -30,6 +30,7 @@ import contextvars
 import copy
 import functools
 from dataclasses import replace
+from typing import NamedTuple
 import os
 import threading
 import warnings
@@ -267,9 +268,35 @@ def _check_group(group):
 
 # -- per-call state ------------------------------------------------------------------------------------
 
-_CALL = contextvars.ContextVar("flash_descriptor_call", default=None)  # the aggregator forward running here
-_BLOCK = contextvars.ContextVar("flash_descriptor_block", default=None)  # (call, layer, pos) of the global block whose attention is next
-_STREAM = contextvars.ContextVar("flash_descriptor_stream", default=None)  # the stream whose chunk runs here
+class _Here(NamedTuple):
+    """The one per-call context: what runs in this thread, task or nested call. Modules and the
+    patch's configuration hold none of it. call: the aggregator forward running here; block:
+    (call, layer, pos) of the global block whose attention is next; stream: the stream whose chunk
+    runs here; chunk: (attention, pos, kwargs) of the query chunk whose attention is next."""
+
+    call: object = None
+    block: tuple | None = None
+    stream: object = None
+    chunk: tuple | None = None
+
+
+_HERE = contextvars.ContextVar("flash_descriptor_context", default=_Here())
+
+
+def _here() -> _Here:
+    return _HERE.get()
+
+
+def _enter(**fields) -> contextvars.Token:
+    """Set fields of this context; _HERE.reset(token) puts back all of them as they were."""
+    return _HERE.set(_HERE.get()._replace(**fields))
+
+
+def _put(**fields) -> None:
+    """Set fields of this context for as long as it lasts (or until put again)."""
+    _HERE.set(_HERE.get()._replace(**fields))
+
+
 _TAG = "_flash_descriptor_call"  # attribute on a call's tensors: the call they belong to
 _BOUND: dict = {}  # storage address -> weak reference to a tensor of that storage tagged with its call
 _BOUND_LOCK = threading.RLock()  # re-entrant: a collection inside the lock may run `forget`
@@ -359,17 +386,16 @@ def _arg(args: tuple, kwargs: dict, name: str, position: int = 0):
 
 # -- frames in chunks ---------------------------------------------------------------------------------
 
-_CHUNK = contextvars.ContextVar("flash_descriptor_chunk", default=None)  # (attention, pos, kwargs) of the query chunk whose attention is next
 _CALLEE = "_flash_descriptor_block"  # keyword by which a block's pre-hook hands its chunked forward the block being called
 
 
 def _chunk_kwargs(attn, args, kwargs):
     """Pre-hook of a global attention whose block runs in chunks: the chunk's layout and the
     layer's key/value set, for the attention call with the chunk's own positions tensor."""
-    entry = _CHUNK.get()
+    entry = _here().chunk
     if entry is None or entry[0] is not attn:
         return None
-    _CHUNK.set(None)  # one attention call per chunk
+    _put(chunk=None)  # one attention call per chunk
     if _arg(args, kwargs, "pos", 1) is not entry[1]:
         raise ValueError(
             "a global block running in chunks (frames_per_chunk) called its attention with positions other than the "
@@ -437,7 +463,7 @@ class _ChunkedForward:
         return out
 
     def frames_of_sequence(self, block, x: Tensor, pos):
-        active = _BLOCK.get()
+        active = _here().block
         attn = block._modules.get("attn")
         if active is None or not isinstance(attn, DescriptorAttention):
             return self.run(block, x, pos=pos)  # not inside a forward of the model: as without chunks
@@ -451,7 +477,7 @@ class _ChunkedForward:
                        "which may change its input; the key/value set is built from norm1(x) without them, so that block "
                        "runs whole (no memory saved there)")
             return self.run(block, x, pos=pos)
-        _BLOCK.set(None)  # the chunks' attention calls take their arguments from _CHUNK
+        _put(block=None)  # the chunks' attention calls take their arguments from the context's chunk
         kv = None
         if attn.mode != "frame":
             kv = attn.key_values(x, pos, layout, keyframes=call.keyframes, shard=call.shard, norm=block.norm1,
@@ -465,11 +491,11 @@ class _ChunkedForward:
             extra = dict(layout=FrameLayout(stop - start, layout.height, layout.width, layout.patch_start_idx))
             if kv is not None:
                 extra.update(key_values=kv, frame_offset=offset + start)
-            token = _CHUNK.set((attn, pc, extra))
+            token = _enter(chunk=(attn, pc, extra))
             try:
                 y = self.run(block, xc, pos=pc)
             finally:
-                _CHUNK.reset(token)
+                _HERE.reset(token)
             if out is None:
                 out = y.new_empty((B, n * P, y.shape[-1]))
             out.view(B, n, P, -1)[:, start:stop] = y.view(B, stop - start, P, -1)
@@ -547,6 +573,10 @@ class _PatchState:
             state["group"] = None
         return state
 
+    def owns(self, call) -> bool:
+        """Whether `call` is a forward of this configuration (not another model's, not a replaced one's)."""
+        return call is not None and call.state is self
+
     @property
     def wants_keyframes(self) -> bool:
         o = self.options
@@ -593,7 +623,7 @@ class _PatchState:
         shard = self.exchange(images) if self.group is not None else None
         layout = self.layout(agg, images, shard)
         call = _Call(self, layout, shard)
-        stream = _STREAM.get()
+        stream = _here().stream
         if stream is not None and stream.state is self and not stream.used:
             stream.used = True
             call.caches = stream.caches
@@ -604,19 +634,18 @@ class _PatchState:
         # the view lives exactly as long as the forward's frames: a forward left by an exception the
         # post-hook never saw (KeyboardInterrupt) is recognised as over once its frames are gone
         call.running = weakref.ref(view)
-        call.tokens = (_CALL.set(call), _BLOCK.set(None))
+        call.tokens = _enter(call=call, block=None)
         return _replace(args, kwargs, "images", view)
 
     def on_aggregator_done(self, agg, args, kwargs, output):
         call = getattr(_arg(args, kwargs, "images"), _TAG, None)
-        if call is None or call.state is not self or call.tokens is None:
+        if not self.owns(call) or call.tokens is None:
             return  # this call's pre-hook did not run (an earlier pre-hook raised)
-        _BLOCK.reset(call.tokens[1])
-        _CALL.reset(call.tokens[0])
+        _HERE.reset(call.tokens)
         call.tokens = None
-        outer = _CALL.get()
+        outer = _here().call
         if outer is not None and not outer.is_running():  # an interrupted forward's context: not restored
-            _CALL.set(None)
+            _put(call=None)
         if call.shard is not None and isinstance(output, tuple) and output and isinstance(output[0], (list, tuple)) and output[0]:
             _tag(output[0][-1], call)  # for the camera head, which needs every frame
 
@@ -664,8 +693,8 @@ class _PatchState:
         return SequenceShard(group, rank, tuple(row[2] for row in rows))
 
     def on_patch_embed(self, module, args, output):
-        call = _CALL.get()
-        if call is None or call.state is not self or not call.is_running() or call.keyframes_done:
+        call = _here().call
+        if not self.owns(call) or not call.is_running() or call.keyframes_done:
             return
         call.keyframes_done = True  # once per forward: later calls of the encoder are not the sequence's
         if not self.wants_keyframes or call.caches is not None:
@@ -693,13 +722,13 @@ class _PatchState:
         for t in (tokens, pos):
             call = _bound_call(t)
             if call is not None:
-                if call.state is self:
+                if self.owns(call):
                     return call
                 self.check_current(call)
-        call = _CALL.get()
-        if call is not None and call.state is not self:
+        call = _here().call
+        if call is not None and not self.owns(call):
             self.check_current(call)
-        if call is None or call.state is not self or not call.is_running():
+        if not self.owns(call) or not call.is_running():
             return None  # no forward of this model runs here (a direct block call, or one after an interrupt)
         _bind(tokens, call)
         _bind(pos, call)
@@ -721,17 +750,17 @@ class _PatchState:
     def on_global_block(self, index, block, args, kwargs):
         pos = _arg(args, kwargs, "pos", 1)
         call = self.call_for(_arg(args, kwargs, "x"), pos)
-        _BLOCK.set(None if call is None else (call, index, pos))
+        _put(block=None if call is None else (call, index, pos))
 
     def on_global_block_done(self, block, args, output):
-        _BLOCK.set(None)  # also when the block raised (always_call); a BaseException is caught by on_attention's checks
+        _put(block=None)  # also when the block raised (always_call); a BaseException is caught by on_attention's checks
 
     def on_attention(self, attn, args, kwargs):
-        active = _BLOCK.get()
-        if active is None or active[0].state is not self or not isinstance(attn, DescriptorAttention):
+        active = _here().block
+        if active is None or not self.owns(active[0]) or not isinstance(attn, DescriptorAttention):
             return None
         call, index, pos = active
-        _BLOCK.set(None)  # one attention call per block call: nothing is left for a later direct call
+        _put(block=None)  # one attention call per block call: nothing is left for a later direct call
         if _arg(args, kwargs, "pos", 1) is not pos:  # not the block's own call of its attention
             if kwargs.get("layout") is None:
                 raise ValueError(
@@ -774,7 +803,7 @@ class _PatchState:
         tokens_list = _arg(args, kwargs, "aggregated_tokens_list")
         last = tokens_list[-1] if isinstance(tokens_list, (list, tuple)) and tokens_list else None
         call = getattr(last, _TAG, None)
-        if call is None or call.state is not self or call.shard is None:
+        if not self.owns(call) or call.shard is None:
             return None
         every = gather_frames(last[:, :, :1], call.shard)  # (B, S, 1, 2C): every frame's camera token
         _tag(every, call)
@@ -783,7 +812,7 @@ class _PatchState:
     def on_camera_head_done(self, head, args, kwargs, output):
         tokens_list = _arg(args, kwargs, "aggregated_tokens_list")
         call = getattr(tokens_list[-1], _TAG, None) if isinstance(tokens_list, (list, tuple)) and tokens_list else None
-        if call is None or call.state is not self or call.shard is None:
+        if not self.owns(call) or call.shard is None:
             return None
         first, n = call.shard.offset, call.shard.frames
         own = lambda t: t[:, first:first + n] if isinstance(t, Tensor) else t  # noqa: E731  this rank's frames
@@ -1217,11 +1246,11 @@ def stream_vggt(
     with torch.no_grad():
         for index, chunk in enumerate(_as_chunks(images, chunk_size)):
             device = output_device if output_device is not None else chunk.device
-            token = _STREAM.set(_Stream(state, caches, index))
+            token = _enter(stream=_Stream(state, caches, index))
             try:
                 tokens, psi = view(chunk)
             finally:
-                _STREAM.reset(token)
+                _HERE.reset(token)
             cams.append(tokens[-1][:, :, :1].clone())  # (B, s, 1, 2C): what the camera head reads; a copy, not a view of the layer
             predictions = StreamOutput()
             for head_name, keys in (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf"))):
@@ -1429,11 +1458,11 @@ class _Inference:
         if kv is not None:
             extra.update(key_values=kv, frame_offset=start)
         pos = None if pos is None else pos.reshape(B, n * P, 2)
-        token = _CHUNK.set((self.attns[i], pos, extra))
+        token = _enter(chunk=(self.attns[i], pos, extra))
         try:
             y = self.global_blocks[i](x.reshape(B, n * P, x.shape[-1]), pos=pos)
         finally:
-            _CHUNK.reset(token)
+            _HERE.reset(token)
         return y.view(B, n, P, -1)
 
     def key_values(self, i: int, x: Tensor, keyframes) -> KeyValues | None:
