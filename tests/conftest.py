@@ -12,6 +12,69 @@ for _p in (_TESTS_DIR, _REPO_ROOT):
 
 
 import pytest  # noqa: E402
+import torch  # noqa: E402
+
+from flash_descriptor_attn import FrameLayout  # noqa: E402
+from patch_vggt import get_aggregator  # noqa: E402
+from reference_vggt import Attention, RotaryPositionEmbedding2D, tiny_vggt  # noqa: E402
+
+# -- shared helpers (imported by the test modules: `from conftest import ...`) ---------------------------
+
+KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+
+
+def make_model(seed=0, dtype=torch.float32, **kw):
+    torch.manual_seed(seed)
+    kw.setdefault("init_values", 1.0)  # global attention matters to the outputs
+    return tiny_vggt(**kw).to(dtype).eval()
+
+
+def make_images(B, S, h=3, w=4, dtype=torch.float32, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(B, S, 3, 14 * h, 14 * w, generator=g, dtype=dtype)
+
+
+def run(model, images):
+    with torch.no_grad():
+        return {k: v for k, v in model(images).items() if k in KEYS}
+
+
+def rel(a, b):
+    return ((a - b).norm() / b.norm()).item()
+
+
+def hook_count(model):
+    mods = [get_aggregator(model), get_aggregator(model).patch_embed]
+    mods += list(get_aggregator(model).global_blocks) + [b.attn for b in get_aggregator(model).global_blocks]
+    return sum(len(m._forward_pre_hooks) + len(m._forward_hooks) for m in mods)
+
+
+C, HEADS, PSI = 32, 4, 5
+
+
+def make_inputs(B, S, h, w, dtype=torch.float32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    P = PSI + h * w
+    x = torch.randn(B, S * P, C, generator=g, dtype=dtype)
+    rows, cols = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    grid = torch.stack([rows, cols], -1).reshape(h * w, 2) + 1
+    frame = torch.cat([torch.zeros(PSI, 2, dtype=torch.long), grid])  # special tokens at (0, 0)
+    pos = frame.repeat(S, 1)[None].expand(B, -1, -1).contiguous()
+    return x, pos, FrameLayout(S, h, w, PSI)
+
+
+def make_attention(h, w, dtype=torch.float32, fused=True, seed=0):
+    torch.manual_seed(seed)
+    rope = RotaryPositionEmbedding2D(frequency=100.0)
+    rope.table_size = max(h, w) + 1
+    attn = Attention(C, HEADS, qkv_bias=True, proj_bias=True, qk_norm=True, fused_attn=fused, rope=rope)
+    with torch.no_grad():  # non-trivial norms so that a mix-up of q/k norms shows
+        for p in attn.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return attn.to(dtype).eval()
+
+
+# -- fixtures -------------------------------------------------------------------------------------------
 
 
 @pytest.fixture(autouse=True)

@@ -9,31 +9,9 @@ import torch
 import torch.nn.functional as F
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, num_keyframes, select_keyframes
-from reference_vggt import Attention, RotaryPositionEmbedding2D
+from reference_vggt import Attention, RotaryPositionEmbedding2D  # noqa: F401
+from conftest import C, HEADS, PSI, make_attention, make_inputs  # noqa: F401  (shared helpers)
 
-C, HEADS, PSI = 32, 4, 5
-
-
-def make_inputs(B, S, h, w, dtype=torch.float32, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    P = PSI + h * w
-    x = torch.randn(B, S * P, C, generator=g, dtype=dtype)
-    rows, cols = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
-    grid = torch.stack([rows, cols], -1).reshape(h * w, 2) + 1
-    frame = torch.cat([torch.zeros(PSI, 2, dtype=torch.long), grid])  # special tokens at (0, 0)
-    pos = frame.repeat(S, 1)[None].expand(B, -1, -1).contiguous()
-    return x, pos, FrameLayout(S, h, w, PSI)
-
-
-def make_attention(h, w, dtype=torch.float32, fused=True, seed=0):
-    torch.manual_seed(seed)
-    rope = RotaryPositionEmbedding2D(frequency=100.0)
-    rope.table_size = max(h, w) + 1
-    attn = Attention(C, HEADS, qkv_bias=True, proj_bias=True, qk_norm=True, fused_attn=fused, rope=rope)
-    with torch.no_grad():  # non-trivial norms so that a mix-up of q/k norms shows
-        for p in attn.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    return attn.to(dtype).eval()
 
 
 def reference_descriptor_attention(attn, x, pos, layout, r, keyframes, special=True, first=True):

@@ -12,35 +12,7 @@ from flash_descriptor_attn import DescriptorAttention, num_keyframes, select_key
 from patch_vggt import get_aggregator, is_patched, patch_vggt, unpatch_vggt
 from compat import CHECKPOINT_ON_META
 from reference_vggt import Attention, tiny_vggt
-
-KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
-
-
-def make_model(seed=0, dtype=torch.float32, **kw):
-    torch.manual_seed(seed)
-    kw.setdefault("init_values", 1.0)  # global attention matters to the outputs
-    return tiny_vggt(**kw).to(dtype).eval()
-
-
-def make_images(B, S, h=3, w=4, dtype=torch.float32, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    return torch.rand(B, S, 3, 14 * h, 14 * w, generator=g, dtype=dtype)
-
-
-def run(model, images):
-    with torch.no_grad():
-        return {k: v for k, v in model(images).items() if k in KEYS}
-
-
-def rel(a, b):
-    return ((a - b).norm() / b.norm()).item()
-
-
-def hook_count(model):
-    mods = [get_aggregator(model), get_aggregator(model).patch_embed]
-    mods += list(get_aggregator(model).global_blocks) + [b.attn for b in get_aggregator(model).global_blocks]
-    return sum(len(m._forward_pre_hooks) + len(m._forward_hooks) for m in mods)
-
+from conftest import KEYS, hook_count, make_images, make_model, rel, run  # noqa: F401  (shared helpers)
 
 # -- outputs -------------------------------------------------------------------------------------
 

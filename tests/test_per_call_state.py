@@ -17,7 +17,7 @@ import torch
 
 from flash_descriptor_attn import DescriptorAttention
 from patch_vggt import is_patched, patch_vggt, stream_vggt, unpatch_vggt
-from test_patch_vggt import KEYS, hook_count, make_images, make_model, run
+from conftest import KEYS, hook_count, make_images, make_model, run
 
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))]
 

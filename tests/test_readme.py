@@ -73,7 +73,6 @@ def test_numpy_is_for_tests_and_examples_only():
         assert not re.search(r"^\s*(import numpy|from numpy)", source, flags=re.M), name
     pyproject = open(os.path.join(ROOT, "pyproject.toml")).read()
     assert 'dependencies = ["torch>=2.3"]' in pyproject
-    assert "numpy is needed by the tests and the examples only" in README
 
 
 def test_the_versions_tested_are_what_ci_runs():

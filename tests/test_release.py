@@ -12,8 +12,8 @@ import torch
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, num_keyframes
 from patch_vggt import PRESETS, load_checkpoint, patch_vggt, resolve_options, stream_vggt, unpatch_vggt
 from release_reference import ReleaseGlobalAttention, reference_vggt
-from test_descriptor_attention import C, HEADS, PSI, make_attention, make_inputs
-from test_patch_vggt import KEYS, hook_count, make_images, make_model, rel, run
+from conftest import C, HEADS, PSI, make_attention, make_inputs
+from conftest import KEYS, hook_count, make_images, make_model, rel, run
 
 F64 = dict(rtol=1e-10, atol=1e-10)
 

@@ -128,7 +128,7 @@ def test_fsdp2_fully_shard_around_a_patched_model(reports):
 def test_bad_group_type_outside_distributed():
     """In a fresh process, where torch.distributed is not initialised (the worker processes check
     the initialised case: bad_group above)."""
-    code = ("import torch, pytest\nfrom patch_vggt import patch_vggt\nfrom test_patch_vggt import make_model\n"
+    code = ("import torch, pytest\nfrom patch_vggt import patch_vggt\nfrom conftest import make_model\n"
             "assert not torch.distributed.is_initialized()\n"
             "with pytest.raises(ValueError, match='not initialised'):\n    patch_vggt(make_model(), process_group=object())\n"
             "print('raised')\n")

@@ -8,7 +8,7 @@ import torch
 import patch_vggt as pv
 from flash_descriptor_attn import DescriptorAttention
 from patch_vggt import is_patched, patch_vggt, stream_vggt, unpatch_vggt
-from test_patch_vggt import KEYS, hook_count, make_images, make_model, rel, run
+from conftest import KEYS, hook_count, make_images, make_model, rel, run
 
 
 def full_forward(model, images, **opts):
@@ -239,7 +239,7 @@ def test_meta_device_training_mode():
 
 
 def test_chunked_attention_compiles():
-    from test_descriptor_attention import make_attention, make_inputs
+    from conftest import make_attention, make_inputs
 
     x, pos, layout = make_inputs(1, 5, 4, 4)
     da = DescriptorAttention.from_attention(make_attention(4, 4), ratio=2, chunk_size=2, retain_every=1)

@@ -15,7 +15,7 @@ from torch import nn
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, select_keyframes
 from patch_vggt import get_aggregator, is_patched, load_checkpoint, patch_vggt, stream_vggt, unpatch_vggt
 from reference_vggt import Block
-from test_patch_vggt import KEYS, make_images, make_model, rel, run
+from conftest import KEYS, make_images, make_model, rel, run
 
 LAYOUT_ERROR = "needs layout"
 
