@@ -645,7 +645,9 @@ class DescriptorAttention(nn.Module):
             text += f", chunk_size={self.chunk_size}, retain_every={self.retain_every}"
         return text + f", fused_attn={self.fused_attn}"
 
-    # -- the key/value set ----------------------------------------------------------------------
+    # -- the key/value set, in the paper's order (sec. 3.2) ------------------------------------------
+
+    # (1) descriptor size: what one frame's patch grid becomes
 
     @property
     def effective_ratio(self) -> int:
@@ -656,55 +658,7 @@ class DescriptorAttention(nn.Module):
         """(h', w') = (max(1, h // r), max(1, w // r))."""
         return max(1, layout.height // self.ratio), max(1, layout.width // self.ratio)
 
-    def unit_length(self, layout: FrameLayout) -> int:
-        """Tokens in one frame's key/value unit: psi + h'*w' (h'*w' without special tokens; the
-        whole frame, P, at ratio 1)."""
-        if self.effective_ratio == 1:
-            return layout.tokens_per_frame
-        hd, wd = self.descriptor_size(layout)
-        return (layout.patch_start_idx if self.special_tokens else 0) + hd * wd
-
-    def kv_length(self, layout: FrameLayout, total_frames: int | None = None) -> int:
-        """Number of key/value tokens a query sees, for `layout` (or `total_frames` frames when the
-        sequence is split across processes): in one forward every frame's unit plus the anchors
-        (frame 0, the keyframes); in the streaming-equivalent mode (chunk_size) what the last
-        chunk's queries see (frame 0's patches, earlier chunks' retained units, its own units); a
-        frame-local layer sees its own frame."""
-        S = layout.frames if total_frames is None else total_frames
-        hw, U = layout.height * layout.width, self.unit_length(layout)
-        if self.mode == "frame":
-            return layout.tokens_per_frame
-        if self.chunk_size is not None:
-            c, p = self.chunk_size, (1 if self.mode == "dense" else self.retain_every)
-            last = (S - 1) // c * c  # the last chunk's first frame
-            kept = sum(len(range(a, min(a + c, S), p)) for a in range(0, last, c))
-            return (hw if self.first_frame and self.effective_ratio > 1 else 0) + (kept + S - last) * U
-        if self.effective_ratio == 1:
-            return S * U
-        k = num_keyframes(S, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
-        return S * U + (int(self.first_frame) + k) * hw
-
-    def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> tuple[Tensor, Tensor | None]:
-        """Each frame's key/value unit, before projection: [special tokens, descriptors].
-
-        x: (B, S*P, C), pos: (B, S*P, 2) or None. Returns (B, S, U, C) and (B, S, U, 2) or None,
-        U = psi + h'*w' (h'*w' with special_tokens=False). At ratio 1 a unit is the whole frame.
-        """
-        B, N, C = x.shape
-        h, w, psi = layout.height, layout.width, layout.patch_start_idx
-        S = N // (psi + h * w)  # layout.frames, or the frames of a chunk of the sequence
-        frames = x.reshape(B, S, psi + h * w, C)
-        fpos = None if pos is None else pos.reshape(B, S, psi + h * w, 2)
-        if self.effective_ratio == 1:
-            return frames, fpos
-        hd, wd = self.descriptor_size(layout)
-        nearest = self._nearest_tokens(layout, x.device)  # (h'*w',)
-        desc = self.descriptors(frames[:, :, psi:], layout, nearest)  # (B, S, h'*w', C)
-        units = torch.cat([frames[:, :, :psi], desc], dim=2) if self.special_tokens else desc
-        if fpos is None:
-            return units, None
-        dpos = fpos[:, :, psi:].index_select(2, nearest)  # positions: always the nearest tokens'
-        return units, (torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos)
+    # (2) the resize rule
 
     def _nearest_tokens(self, layout: FrameLayout, device) -> Tensor:
         """Indices (h'*w',) of the patch tokens that F.interpolate(mode="nearest") selects."""
@@ -728,6 +682,55 @@ class DescriptorAttention(nn.Module):
         else:
             desc = F.adaptive_avg_pool2d(grid, (hd, wd))
         return desc.to(patches.dtype).permute(0, 2, 3, 1).reshape(B, S, hd * wd, C)
+
+    # (3) frame units: special tokens + descriptors
+
+    def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> tuple[Tensor, Tensor | None]:
+        """Each frame's key/value unit, before projection: [special tokens, descriptors].
+
+        x: (B, S*P, C), pos: (B, S*P, 2) or None. Returns (B, S, U, C) and (B, S, U, 2) or None,
+        U = psi + h'*w' (h'*w' with special_tokens=False). At ratio 1 a unit is the whole frame.
+        """
+        B, N, C = x.shape
+        h, w, psi = layout.height, layout.width, layout.patch_start_idx
+        S = N // (psi + h * w)  # layout.frames, or the frames of a chunk of the sequence
+        frames = x.reshape(B, S, psi + h * w, C)
+        fpos = None if pos is None else pos.reshape(B, S, psi + h * w, 2)
+        if self.effective_ratio == 1:
+            return frames, fpos
+        hd, wd = self.descriptor_size(layout)
+        nearest = self._nearest_tokens(layout, x.device)  # (h'*w',)
+        desc = self.descriptors(frames[:, :, psi:], layout, nearest)  # (B, S, h'*w', C)
+        units = torch.cat([frames[:, :, :psi], desc], dim=2) if self.special_tokens else desc
+        if fpos is None:
+            return units, None
+        dpos = fpos[:, :, psi:].index_select(2, nearest)  # positions: always the nearest tokens'
+        return units, (torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos)
+
+    # (4) anchors: frame 0 and the keyframes at full resolution
+
+    def anchor_frames(self, x: Tensor, layout: FrameLayout, keyframes: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
+        """(B, a) sequence indices of the full-resolution anchors: frame 0, then the keyframes."""
+        if self.effective_ratio == 1:
+            return None
+        B, _, C = x.shape
+        if self.keyframes and keyframes is None:
+            k = num_keyframes(layout.frames if shard is None else shard.total, self.keyframe_every, self.min_keyframes)
+            if k > 0:
+                means = x.reshape(B, layout.frames, -1, C)[:, :, layout.patch_start_idx:].mean(dim=2).detach()
+                keyframes = choose_keyframes(gather_frames(means, shard), k, self.keyframe_selector)
+        return self._anchor_list(B, x.device, keyframes)
+
+    def _anchor_list(self, batch: int, device, keyframes: Tensor | None) -> Tensor | None:
+        """(B, a): frame 0 (first_frame), then the keyframes, or None (also at ratio 1)."""
+        if self.effective_ratio == 1:
+            return None
+        anchors = []
+        if self.first_frame:
+            anchors.append(torch.zeros(batch, 1, dtype=torch.long, device=device))
+        if self.keyframes and keyframes is not None and keyframes.shape[1] > 0:
+            anchors.append(keyframes.to(device=device, dtype=torch.long))
+        return torch.cat(anchors, dim=1) if anchors else None
 
     def anchor_tokens(
         self, x: Tensor, pos: Tensor | None, layout: FrameLayout, frames: Tensor, shard: SequenceShard | None = None,
@@ -759,17 +762,7 @@ class DescriptorAttention(nn.Module):
 
         return take(x, norm), (None if pos is None else take(pos))
 
-    def anchor_frames(self, x: Tensor, layout: FrameLayout, keyframes: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
-        """(B, a) sequence indices of the full-resolution anchors: frame 0, then the keyframes."""
-        if self.effective_ratio == 1:
-            return None
-        B, _, C = x.shape
-        if self.keyframes and keyframes is None:
-            k = num_keyframes(layout.frames if shard is None else shard.total, self.keyframe_every, self.min_keyframes)
-            if k > 0:
-                means = x.reshape(B, layout.frames, -1, C)[:, :, layout.patch_start_idx:].mean(dim=2).detach()
-                keyframes = choose_keyframes(gather_frames(means, shard), k, self.keyframe_selector)
-        return self._anchor_list(B, x.device, keyframes)
+    # (5) the key/value set of a layer
 
     def kv_tokens(
         self, x: Tensor, pos: Tensor | None, layout: FrameLayout, keyframes: Tensor | None, shard: SequenceShard | None = None
@@ -887,16 +880,35 @@ class DescriptorAttention(nn.Module):
                 k[:, :, start:stop], v[:, :, start:stop] = kc, vc
         return kv._replace(tokens=tokens if keep_tokens else None, pos=tpos if keep_tokens else None, k=k, v=v)
 
-    def _anchor_list(self, batch: int, device, keyframes: Tensor | None) -> Tensor | None:
-        """(B, a): frame 0 (first_frame), then the keyframes, or None (also at ratio 1)."""
+    # counting
+
+    def unit_length(self, layout: FrameLayout) -> int:
+        """Tokens in one frame's key/value unit: psi + h'*w' (h'*w' without special tokens; the
+        whole frame, P, at ratio 1)."""
         if self.effective_ratio == 1:
-            return None
-        anchors = []
-        if self.first_frame:
-            anchors.append(torch.zeros(batch, 1, dtype=torch.long, device=device))
-        if self.keyframes and keyframes is not None and keyframes.shape[1] > 0:
-            anchors.append(keyframes.to(device=device, dtype=torch.long))
-        return torch.cat(anchors, dim=1) if anchors else None
+            return layout.tokens_per_frame
+        hd, wd = self.descriptor_size(layout)
+        return (layout.patch_start_idx if self.special_tokens else 0) + hd * wd
+
+    def kv_length(self, layout: FrameLayout, total_frames: int | None = None) -> int:
+        """Number of key/value tokens a query sees, for `layout` (or `total_frames` frames when the
+        sequence is split across processes): in one forward every frame's unit plus the anchors
+        (frame 0, the keyframes); in the streaming-equivalent mode (chunk_size) what the last
+        chunk's queries see (frame 0's patches, earlier chunks' retained units, its own units); a
+        frame-local layer sees its own frame."""
+        S = layout.frames if total_frames is None else total_frames
+        hw, U = layout.height * layout.width, self.unit_length(layout)
+        if self.mode == "frame":
+            return layout.tokens_per_frame
+        if self.chunk_size is not None:
+            c, p = self.chunk_size, (1 if self.mode == "dense" else self.retain_every)
+            last = (S - 1) // c * c  # the last chunk's first frame
+            kept = sum(len(range(a, min(a + c, S), p)) for a in range(0, last, c))
+            return (hw if self.first_frame and self.effective_ratio > 1 else 0) + (kept + S - last) * U
+        if self.effective_ratio == 1:
+            return S * U
+        k = num_keyframes(S, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
+        return S * U + (int(self.first_frame) + k) * hw
 
     # -- projections and attention ----------------------------------------------------------------
 
