@@ -810,7 +810,7 @@ class DescriptorAttention(nn.Module):
         if self.mode == "frame":
             raise ValueError("a frame-local layer (mode='frame') has no global key/value set")
         self._check_inputs(x, pos, layout, keyframes, None, shard)
-        if norm is not None and not callable(norm):
+        if norm is not None and not torch.compiler.is_compiling() and not callable(norm):
             raise TypeError(f"norm must be None or a module applied to x (the block's norm1), got {type(norm).__name__}")
         B, N, C = x.shape
         n, P, psi = layout.frames, layout.tokens_per_frame, layout.patch_start_idx
@@ -878,7 +878,8 @@ class DescriptorAttention(nn.Module):
                 if k is None:
                     k, v = kc.new_empty((*kc.shape[:2], L, kc.shape[3])), vc.new_empty((*vc.shape[:2], L, vc.shape[3]))
                 k[:, :, start:stop], v[:, :, start:stop] = kc, vc
-        return kv._replace(tokens=tokens if keep_tokens else None, pos=tpos if keep_tokens else None, k=k, v=v)
+        kept = (tokens, tpos) if keep_tokens else (None, None)
+        return KeyValues(*kept, k, v, kv.frames, kv.unit, kv.anchor, kv.grid)  # (not _replace: torch 2.3.1 cannot compile it)
 
     # counting
 

@@ -8,7 +8,7 @@ SDPA counted as a fused kernel). Weights and input are not counted; outputs are,
 kept. On meta nothing is computed: a count takes seconds to a minute.
 
     python benchmarks/memory.py                                   # S = 200, 1000, 2000, 3000 (about 30 min)
-    python benchmarks/memory.py --frames 10000 --variants infer-cpu infer-recompute   # (about 30 min)
+    python benchmarks/memory.py --frames 10000 --variants infer-cpu infer-recompute   # over an hour here
     python benchmarks/memory.py --frames 200 1000 --preset release
     python benchmarks/memory.py --out benchmarks                  # rewrite memory.csv and memory.png
     python benchmarks/memory.py --tiny --frames 9 --chunk 4       # the tiny model (tests)
