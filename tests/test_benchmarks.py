@@ -162,14 +162,14 @@ def test_gpu_meta_estimate_is_the_shared_count():
 
 def test_memory_script_meta_count_equals_the_real_count_and_chunks_lower_the_peak():
     """benchmarks/memory.py on the tiny model: meta and real CPU tensors give the same bytes for
-    every variant; with chunks of 2 at 17 frames, recompute and cpu hold less than the whole
+    every variant; with chunks of 2 at 9 frames, recompute and cpu hold less than the whole
     forward, drop-in no more."""
     if BENCH not in sys.path:
         sys.path.insert(0, BENCH)
     import memory
 
-    meta = memory.sweep([17], tiny=True, chunk=2, device="meta", log=lambda *a: None)[0]
-    real = memory.sweep([17], tiny=True, chunk=2, device="cpu", log=lambda *a: None)[0]
+    meta = memory.sweep([9], tiny=True, chunk=2, device="meta", log=lambda *a: None)[0]
+    real = memory.sweep([9], tiny=True, chunk=2, device="cpu", log=lambda *a: None)[0]
     for variant in memory.VARIANTS:
         assert meta[f"{variant}_peak_bytes"] == real[f"{variant}_peak_bytes"] > 0, variant
         assert meta[f"{variant}_outputs_bytes"] == real[f"{variant}_outputs_bytes"] > 0, variant

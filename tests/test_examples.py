@@ -64,11 +64,11 @@ EXAMPLES = ("quickstart", "finetune", "multi_gpu", "reconstruct")
 
 def test_every_example_has_a_clean_help():
     """--help exits 0, shows each default once, leaves no option unexplained and joins no lines."""
-    for name in EXAMPLES:
-        out = subprocess.run([sys.executable, os.path.join(ROOT, "examples", f"{name}.py"), "--help"],
-                             capture_output=True, text=True, timeout=300)
-        assert out.returncode == 0, (name, out.stderr[-2000:])
-        text = out.stdout
+    procs = {name: subprocess.Popen([sys.executable, os.path.join(ROOT, "examples", f"{name}.py"), "--help"],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for name in EXAMPLES}  # side by side
+    for name, proc in procs.items():
+        text, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, (name, err[-2000:])
         assert "(default: None)" not in text and not re.search(r"default[^()]*\)\s*\(default", text), name
         assert not re.search(r"\S {4,}--\w", text), name  # no two lines of a command joined into one
         lines = text.splitlines()

@@ -124,9 +124,13 @@ def test_the_readme_code_blocks_that_need_no_weights_run(tmp_path):
     blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
     runnable = [b for b in blocks if "vggt." not in b and "hf_hub_download" not in b]
     assert len(runnable) >= 2 and len(blocks) > len(runnable)
-    for block in runnable:
-        script = tmp_path / "block.py"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
+    procs = []
+    for i, block in enumerate(runnable):  # side by side
+        script = tmp_path / f"block{i}.py"
         script.write_text(block)
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
-        out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
-        assert out.returncode == 0, (block, out.stderr[-2000:])
+        procs.append((block, subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                              text=True, cwd=tmp_path, env=env)))
+    for block, proc in procs:
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, (block, err[-2000:])
