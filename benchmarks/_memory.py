@@ -44,6 +44,7 @@ class LiveBytes(TorchDispatchMode):
             if st._cdata not in self.resident_keys:
                 self.resident_keys.add(st._cdata)
                 self.resident += st.nbytes()
+        self.excluded = set()  # storages left out while they live (see exclude)
         self.current = 0
         self.peak = 0
         self.peak_op = None  # the op whose output set the peak
@@ -55,7 +56,7 @@ class LiveBytes(TorchDispatchMode):
     def _track(self, t: torch.Tensor, func) -> None:
         st = t.untyped_storage()
         key = st._cdata
-        if key in self.live or key in self.resident_keys:
+        if key in self.live or key in self.resident_keys or key in self.excluded:
             return
         n = st.nbytes()
         self.live[key] = n
@@ -74,10 +75,13 @@ class LiveBytes(TorchDispatchMode):
         return out
 
     def exclude(self, t: torch.Tensor) -> None:
-        """Leave t's storage out of the count from now on (memory that is not the device's)."""
-        key = t.untyped_storage()._cdata
+        """Leave t's storage out of the count for as long as it lives (memory that is not the device's).
+        Forgotten when it dies, so that a later storage at the same address is counted."""
+        st = t.untyped_storage()
+        key = st._cdata
         self._free(key)
-        self.resident_keys.add(key)
+        self.excluded.add(key)
+        weakref.finalize(st, self.excluded.discard, key)
 
     def bytes_of(self, tensors) -> int:
         """Bytes of the live storages (created inside the mode) behind `tensors`, each counted once."""
