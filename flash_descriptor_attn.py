@@ -467,10 +467,6 @@ class KeyValues(NamedTuple):
     anchor: int | None = None
     grid: tuple | None = None  # (height, width, patch_start_idx) of the frames it was built from
 
-    @property
-    def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.tokens, self.pos, self.k, self.v) if t is not None)
-
 
 # -- the attention ------------------------------------------------------------------------------------
 

@@ -473,9 +473,9 @@ class _ChunkedForward:
         if n <= self.frames or call.caches is not None or x.shape[1] != n * P:
             return self.run(block, x, pos=pos)
         if set(attn._forward_pre_hooks) - call.state.hook_ids():
-            _warn_once(("attention pre-hook", id(attn)), "frames_per_chunk: a global attention has forward pre-hooks of its own, "
-                       "which may change its input; the key/value set is built from norm1(x) without them, so that block "
-                       "runs whole (no memory saved there)")
+            warnings.warn("frames_per_chunk: a global attention has forward pre-hooks of its own, "
+                          "which may change its input; the key/value set is built from norm1(x) without them, so that block "
+                          "runs whole (no memory saved there)", stacklevel=2)
             return self.run(block, x, pos=pos)
         _put(block=None)  # the chunks' attention calls take their arguments from the context's chunk
         kv = None
@@ -500,15 +500,6 @@ class _ChunkedForward:
                 out = y.new_empty((B, n * P, y.shape[-1]))
             out.view(B, n, P, -1)[:, start:stop] = y.view(B, stop - start, P, -1)
         return out
-
-
-_WARNED: set = set()
-
-
-def _warn_once(key, message: str) -> None:
-    if key not in _WARNED:
-        _WARNED.add(key)
-        warnings.warn(message, stacklevel=3)
 
 
 class _ForwardOverride:
@@ -1421,7 +1412,7 @@ class _Inference:
         cached = getattr(agg, "cached_layer_indices", None)
         self.keep = sorted(int(i) for i in cached) if cached is not None else list(range(self.depth))
         self.size, self.order = getattr(agg, "aa_block_size", 1), list(getattr(agg, "aa_order", ["frame", "global"]))
-        self.pos_rows = None  # (B*chunk, P, 2): every frame has the same positions
+        self.pos_rows = self.pos_all = None  # (B*chunk, P, 2) and (B, S*P, 2): every frame has the same positions
         if getattr(agg, "rope", None) is not None:
             grid = agg.position_getter(B * min(chunk, S), self.h, self.w, device=self.device) + 1
             special = torch.zeros(grid.shape[0], self.psi, 2, dtype=grid.dtype, device=self.device)
@@ -1471,8 +1462,9 @@ class _Inference:
         if attn.mode == "frame":
             return None
         B, S, P, C = x.shape
-        pos = None if self.pos_rows is None else self.pos_rows[:1].expand(B * S, P, 2).reshape(B, S * P, 2)
-        kv = attn.key_values(x.view(B, S * P, C), pos, FrameLayout(S, self.h, self.w, self.psi), keyframes=keyframes,
+        if self.pos_rows is not None and self.pos_all is None:  # (B, S*P, 2), made once for every layer
+            self.pos_all = self.pos_rows[:1].expand(B * S, P, 2).reshape(B, S * P, 2)
+        kv = attn.key_values(x.view(B, S * P, C), self.pos_all, FrameLayout(S, self.h, self.w, self.psi), keyframes=keyframes,
                              norm=_block(self.global_blocks[i]).norm1, frames_per_chunk=self.chunk, project=False)
         if _storage_key(kv.tokens) == _storage_key(x):  # never alias the stream updated in place
             kv = kv._replace(tokens=kv.tokens.clone())

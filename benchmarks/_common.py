@@ -108,3 +108,16 @@ def kv_length(frames: int, height: int, width: int, patch_start_idx: int = 5, *,
         attn = DescriptorAttention(8, num_heads=1, **options)
     layout = FrameLayout(frames, height, width, patch_start_idx)
     return attn.unit_length(layout) if unit else attn.kv_length(layout)
+
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend, or None (with a note on stderr) when matplotlib is not installed."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed (pip install matplotlib): no plot", file=sys.stderr)
+        return None
+    return plt

@@ -382,13 +382,8 @@ def plot_flops(ax, rows: list[dict], paper: bool = True) -> None:
 
 
 def plot(rows: list[dict], path: str, paper: bool = True) -> bool:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed: skipping the plot (pip install matplotlib)", file=sys.stderr)
+    plt = _common.pyplot()
+    if plt is None:
         return False
     fig, ax = plt.subplots(figsize=(6, 4.5))
     plot_flops(ax, rows, paper)

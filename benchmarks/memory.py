@@ -138,13 +138,8 @@ def frames_that_fit(rows, variant: str, budget_gib: float) -> int | None:
 
 
 def plot(rows, path: str) -> bool:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed: no plot", file=sys.stderr)
+    plt = _common.pyplot()
+    if plt is None:
         return False
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for name in VARIANTS:

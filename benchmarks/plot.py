@@ -40,13 +40,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cpu-csv", default=os.path.join(_common.BENCH_DIR, "cpu_speed.csv"))
     ap.add_argument("--out", required=True, help="the PNG to write (benchmarks/figure.png is the committed one)")
     args = ap.parse_args(argv)
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed (pip install matplotlib): no figure", file=sys.stderr)
+    plt = _common.pyplot()
+    if plt is None:
         return 0
     from flops import plot_flops
 

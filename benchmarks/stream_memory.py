@@ -29,7 +29,9 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
+sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.dirname(os.path.abspath(__file__))]
+
+import _common  # noqa: E402
 
 CONFIG = dict(img_size=224, embed_dim=128, depth=4, num_heads=4, init_values=1.0)
 SIZE, CHUNK, RETAIN, RATIO = 224, 10, 5, 4
@@ -108,12 +110,8 @@ def time_stores(n: int, repeats: int) -> dict:
 
 def plot(rows: list[dict], path: str) -> bool:
     """Cache size against frames, ours (both stores) vs the StreamVGGT-style cache (matplotlib optional)."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = _common.pyplot()
+    if plt is None:
         return False
     ours = [r for r in rows if int(r["ratio"]) == RATIO]
     fig, ax = plt.subplots(figsize=(6, 4))
