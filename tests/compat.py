@@ -5,6 +5,8 @@ depends on one of these says what it checks in each case.
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.utils.checkpoint
 
@@ -21,3 +23,29 @@ def _checkpoint_runs_on_meta() -> bool:
 
 
 CHECKPOINT_ON_META = _checkpoint_runs_on_meta()
+
+
+def _cpu_bf16_sdpa_runs() -> bool:
+    """Newer torch's fused CPU attention kernel for bfloat16 packs its operands with AVX-512
+    instructions whenever the processor has them, and refuses to when ATEN_CPU_CAPABILITY asks for
+    less ("pack_vnni2 is only supported when avx512 is supported"): a torch limitation of that
+    setting, not a property of the code under test."""
+    q = torch.zeros(1, 1, 64, 16, dtype=torch.bfloat16)
+    try:
+        torch.nn.functional.scaled_dot_product_attention(q, q, q)
+        return True
+    except RuntimeError:
+        return False
+
+
+CPU_BF16_SDPA = _cpu_bf16_sdpa_runs()
+
+
+def cpu_bf16_attention():
+    """A context for bfloat16 work on the CPU: as it is where torch's fused kernel runs, else with
+    the math kernel (the same attention, computed without the fused kernel)."""
+    if CPU_BF16_SDPA:
+        return contextlib.nullcontext()
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    return sdpa_kernel([SDPBackend.MATH])

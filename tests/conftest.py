@@ -43,6 +43,21 @@ def rel(a, b):
     return ((a - b).norm() / b.norm()).item()
 
 
+def grad_error(got, ref) -> float:
+    """The worst gradient error over parameters, each relative to its own gradient's norm or, for
+    gradients that are zero up to rounding (the key norms' biases: softmax ignores a shift shared
+    by all keys), to 1e-6 of the whole model's gradient norm: never to a tensor's own rounding
+    noise. got, ref: dicts name -> gradient (or lists in the same order); None counts as zero."""
+    names = list(ref) if isinstance(ref, dict) else range(len(ref))
+    if isinstance(ref, dict):
+        assert set(got) == set(ref), sorted(set(got) ^ set(ref))
+    pairs = [(got[n], ref[n]) for n in names]
+    pairs = [(torch.zeros_like(r) if g is None else g, torch.zeros_like(g) if r is None else r) for g, r in pairs
+             if g is not None or r is not None]
+    total = torch.cat([r.detach().double().flatten() for _, r in pairs]).norm()
+    return max(((g.double() - r.double()).norm() / torch.maximum(r.double().norm(), 1e-6 * total)).item() for g, r in pairs)
+
+
 def hook_count(model):
     mods = [get_aggregator(model), get_aggregator(model).patch_embed]
     mods += list(get_aggregator(model).global_blocks) + [b.attn for b in get_aggregator(model).global_blocks]

@@ -49,18 +49,22 @@ def rel(a, b):
     return ((a - b).norm() / b.norm().clamp_min(1e-30)).item()
 
 
-def grad_error(grads, expect, params, group) -> float:
-    """The sum over ranks of each parameter's gradient against the single-process gradient: the
-    worst per-parameter error, relative to that gradient's norm or, for gradients that are zero up
-    to rounding (the key biases: softmax ignores them), to 1e-6 of the whole gradient's norm."""
-    expect = [torch.zeros_like(p) if e is None else e for e, p in zip(expect, params)]
+def relative_grad_error(grads, expect) -> float:
+    """The worst per-parameter error, relative to that gradient's norm or, for gradients that are
+    zero up to rounding (the key biases: softmax ignores them), to 1e-6 of the whole gradient's norm."""
     total = torch.cat([e.flatten() for e in expect]).norm()
-    worst = 0.0
+    return max(((g - e).norm() / torch.maximum(e.norm(), 1e-6 * total)).item() for g, e in zip(grads, expect))
+
+
+def grad_error(grads, expect, params, group) -> float:
+    """The sum over ranks of each parameter's gradient against the single-process gradient (see relative_grad_error)."""
+    expect = [torch.zeros_like(p) if e is None else e for e, p in zip(expect, params)]
+    summed = []
     for g, e in zip(grads, expect):
         g = torch.zeros_like(e) if g is None else g.clone()
         dist.all_reduce(g, group=group)  # the sum over ranks
-        worst = max(worst, ((g - e).norm() / torch.maximum(e.norm(), 1e-6 * total)).item())
-    return worst
+        summed.append(g)
+    return relative_grad_error(summed, expect)
 
 
 def forward_case(rank, group, counts, B, dtype, options, train=False, group_options=None):
@@ -250,13 +254,13 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
         sum(out[k].sum() for k in KEYS).backward()
         sum(expect[k].sum() for k in KEYS).backward()
         mine = dict(model.named_parameters())
-        worst = 0.0
+        grads, ref_grads = [], []
         for name, p in ref.named_parameters():
             if p.grad is not None:
                 g = mine[name].grad
-                g = g.full_tensor() if hasattr(g, "full_tensor") else g
-                worst = max(worst, ((g - p.grad).norm() / p.grad.norm().clamp_min(1e-12)).item())
-        return {"grad": worst, **{f"out_{k}": rel(out[k].detach(), expect[k].detach()) for k in KEYS}}
+                grads.append(g.full_tensor() if hasattr(g, "full_tensor") else g)
+                ref_grads.append(p.grad)
+        return {"grad": relative_grad_error(grads, ref_grads), **{f"out_{k}": rel(out[k].detach(), expect[k].detach()) for k in KEYS}}
 
     case("fsdp2", fsdp2)
 

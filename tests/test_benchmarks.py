@@ -19,8 +19,14 @@ import sys
 import pytest
 import torch
 
+from compat import CPU_BF16_SDPA, cpu_bf16_attention
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BENCH = os.path.join(ROOT, "benchmarks")
+
+# the smoke run's precision: gpu.py's default, bf16, where torch runs bf16 attention on this CPU
+# under this ATEN_CPU_CAPABILITY (see compat.CPU_BF16_SDPA), else fp32
+PRECISION = "bf16" if CPU_BF16_SDPA else "fp32"
 
 EXPECTED_KEYS = {
     "bench", "status", "model", "variant", "frames", "height", "width", "tokens", "kv_len", "device",
@@ -35,7 +41,7 @@ def scripts(tmp_path_factory):
     csv_path = str(tmp_path_factory.mktemp("flops") / "flops.csv")
     env = dict(os.environ, OMP_NUM_THREADS="1")  # a loaded 2-core machine: one thread is faster and steadier
     cmds = {
-        "gpu": [sys.executable, os.path.join(BENCH, "gpu.py"), "--device", "cpu", "--tiny", "--threads", "1"],
+        "gpu": [sys.executable, os.path.join(BENCH, "gpu.py"), "--device", "cpu", "--tiny", "--threads", "1", "--precision", PRECISION],
         "flops": [sys.executable, os.path.join(BENCH, "flops.py"), "--tiny", "--frames", "8", "--csv", csv_path],
     }
     procs = {k: subprocess.Popen(c, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -66,7 +72,7 @@ def _run_gpu_main(argv):
     threads = torch.get_num_threads()
     out = io.StringIO()
     try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()), cpu_bf16_attention():
             rc = gpu.main(argv)
     finally:
         torch.set_num_threads(threads)
@@ -85,7 +91,7 @@ def test_gpu_smoke_mode_prints_one_json_line_per_measurement(scripts):
         assert EXPECTED_KEYS <= r.keys(), EXPECTED_KEYS - r.keys()
         assert r["status"] == "ok"
         assert r["bench"] == "vggt_forward" and r["model"] == "tiny" and r["device"] == "cpu"
-        assert r["dtype"] == "bfloat16" and r["precision"] == "bf16" and r["threads"] == 1
+        assert r["dtype"] == {"bf16": "bfloat16", "fp32": "float32"}[PRECISION] and r["precision"] == PRECISION and r["threads"] == 1
         # the format of the timings, never their size (a duration depends on the machine's load)
         assert r["repeats"] == len(r["time_ms_all"]) >= 1
         assert all(isinstance(t, float) and math.isfinite(t) for t in r["time_ms_all"])

@@ -88,7 +88,7 @@ def test_a_budget_that_never_binds_changes_nothing_bit_for_bit(store):
     last = max(free_seen[-2][1].memory_tokens)  # what the last chunk attended to
     tighter = stream_vggt(model, images, store=store, memory_budget=last - 1, **OPTS)
     assert torch.equal(tighter["depth"][:, :9], free["depth"][:, :9])
-    assert rel(tighter["depth"][:, 9:], free["depth"][:, 9:]) > 0
+    assert rel(tighter["depth"][:, 9:], free["depth"][:, 9:]) > 1e-5  # about 2e-4: far above float32 rounding
 
 
 @pytest.mark.parametrize("store", ["tokens", "kv"])
@@ -189,7 +189,7 @@ def test_online_poses_do_not_depend_on_later_frames(budget):
     assert all(p.shape == (2, 3, 9) for p in poses_a)
     for i in (0, 1):  # chunks 0 and 1 hold frames 0..5
         assert torch.equal(poses_a[i], poses_b[i])
-    assert rel(poses_a[2], poses_b[2]) > 1e-4
+    assert rel(poses_a[2], poses_b[2]) > 1e-2  # about 1.2
 
 
 def test_online_pose_is_the_camera_head_over_the_frames_so_far():
@@ -202,7 +202,7 @@ def test_online_pose_is_the_camera_head_over_the_frames_so_far():
         assert rel(pred["pose_enc"], upto[:, 3 * t:]) <= 1e-6
     assert out["pose_enc"].shape == (1, 9, 9)  # the whole stream's: the camera head over every frame
     assert rel(seen[-1][1]["pose_enc"], out["pose_enc"][:, 6:]) <= 1e-6  # the last chunk saw every frame too
-    assert rel(seen[0][1]["pose_enc"], out["pose_enc"][:, :3]) > 1e-5  # an early chunk did not
+    assert rel(seen[0][1]["pose_enc"], out["pose_enc"][:, :3]) > 1e-4  # an early chunk did not (about 5e-3)
 
 
 @pytest.mark.parametrize("window, budget, expect", [(None, None, None), (2, None, 2), (None, FLOOR, POSE_WINDOW), (0, FLOOR, 0)])

@@ -8,7 +8,8 @@ import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from compat import CHECKPOINT_ON_META
+from compat import CHECKPOINT_ON_META, cpu_bf16_attention
+from conftest import grad_error
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, KeyValues
 from patch_vggt import INTERMEDIATES, get_aggregator, infer_vggt, is_patched, patch_vggt, stream_vggt, unpatch_vggt
 from reference_vggt import tiny_vggt
@@ -139,8 +140,7 @@ def test_drop_in_trains_with_block_checkpointing_like_the_unchunked_model(reentr
         grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
     assert abs(losses[0] - losses[1]) <= 1e-6 * abs(losses[0])
     assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 10
-    for n, g in grads[0].items():
-        assert ((grads[1][n] - g).abs().max() / g.abs().max().clamp_min(1e-12)).item() <= 1e-4, n
+    assert grad_error(grads[1], grads[0]) <= 1e-4
 
 
 def test_drop_in_threads_keep_their_own_chunks():
@@ -339,7 +339,7 @@ def test_infer_vggt_runs_on_meta_and_under_autocast():
     assert out["depth"].device.type == "meta" and out["depth"].shape == (2, 5, 56, 70, 1) and out["pose_enc"].shape == (2, 5, 9)
     model = make_model(CONFIGS["paper-keyframes"])
     images = make_images(1, 7)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast("cpu", dtype=torch.bfloat16), cpu_bf16_attention():
         ref = run(model, images)
         got = infer_vggt(model, images, frames_per_chunk=3)
     assert_close(got, ref, tol=2e-2)

@@ -26,7 +26,8 @@ with torch.no_grad():
     unpatch_vggt(model)
     again = model(images)["depth"]
 assert isinstance(model.aggregator.global_blocks[0].attn, torch.nn.Module)
-assert not torch.equal(patched, dense) and torch.equal(again, dense) and streamed.shape == dense.shape
+assert ((patched - dense).norm() / dense.norm()).item() > 1e-4  # compression changes depth, far above rounding
+assert torch.equal(again, dense) and streamed.shape == dense.shape
 print("ok", DescriptorAttention.__module__)
 """
 

@@ -30,7 +30,7 @@ def test_shapes_match_dense(B, S, hw):
         assert out[key].shape == dense[key].shape
         assert torch.isfinite(out[key]).all()
     if S > 1:  # compression is real: outputs differ from dense
-        assert rel(out["depth"], dense["depth"]) > 1e-6
+        assert rel(out["depth"], dense["depth"]) > 1e-4  # 3e-3 to 1e-2: far above rounding
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])

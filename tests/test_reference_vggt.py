@@ -113,11 +113,15 @@ def test_camera_slots():
         m.aggregator.camera_token[:, 1].add_(1.0)
         m.aggregator.register_token[:, 1].add_(1.0)
         same = m(imgs)
-        m.aggregator.camera_token[:, 0].add_(1.0)
+        # a direction the model can see: LayerNorm removes a shift shared by every channel, so
+        # adding 1.0 to each would change pose_enc by rounding only
+        g = torch.Generator().manual_seed(0)
+        m.aggregator.camera_token[:, 0].add_(torch.randn(m.aggregator.camera_token[:, 0].shape, generator=g))
         diff = m(imgs)
     for k in KEYS:
         _assert_close(ref[k], same[k])
-    assert not torch.allclose(ref["pose_enc"], diff["pose_enc"])
+    change = ((diff["pose_enc"] - ref["pose_enc"]).norm() / ref["pose_enc"].norm()).item()
+    assert change > 1e-2, change  # far above rounding (about 1e-7 relative in float32)
     tok = torch.arange(2 * 3 * 4, dtype=torch.float32).view(1, 2, 3, 4)
     e = slot_expand(tok, 2, 3).view(2, 3, 3, 4)
     assert torch.equal(e[:, 0], tok[:, 0].expand(2, 3, 4)) and torch.equal(e[:, 2], tok[:, 1].expand(2, 3, 4))
@@ -125,13 +129,14 @@ def test_camera_slots():
 
 
 def test_frames_interact_through_global_attention():
-    m = _model()
+    m = _model(init_values=1.0)  # layer scales of 1: another frame's change shows well above rounding
     imgs = _images(1, 3)
     imgs2 = imgs.clone()
     imgs2[:, 2] = torch.rand_like(imgs2[:, 2])
     with torch.no_grad():
         a, b = m(imgs), m(imgs2)
-    assert not torch.allclose(a["depth"][:, 0], b["depth"][:, 0])
+    change = ((a["depth"][:, 0] - b["depth"][:, 0]).norm() / a["depth"][:, 0].norm()).item()
+    assert change > 1e-4, change  # about 3e-3; float32 rounding is about 1e-7
 
 
 def test_rope_identity_and_norm():

@@ -50,8 +50,8 @@ def test_chunking_really_restricts_attention():
     causal = stream_vggt(model, images, chunk_size=1, retain_every=1)
     chunked = stream_vggt(model, images, chunk_size=3, retain_every=2)
     whole = full_forward(model, images, ratio=4, keyframes=False)
-    assert rel(causal["depth"], chunked["depth"]) > 1e-5
-    assert rel(causal["depth"], whole["depth"]) > 1e-5
+    assert rel(causal["depth"], chunked["depth"]) > 1e-4  # about 4e-3
+    assert rel(causal["depth"], whole["depth"]) > 1e-4  # about 7e-3
     # frame 0 sees the same keys in every mode (its chunk starts the sequence), with c = 1
     assert rel(causal["depth"][:, :1], stream_vggt(model, images[:, :1], chunk_size=1)["depth"]) <= 1e-5
 
@@ -76,7 +76,7 @@ def test_later_chunks_get_the_other_frames_slot(monkeypatch):
     full = full_forward(model, images, ratio=4, chunk_size=2, retain_every=1)
     monkeypatch.setattr(pv._PatchState, "other_frames_slot", lambda self, block, args, kwargs: None)
     broken = stream_vggt(model, images, chunk_size=2, retain_every=1)
-    assert rel(broken["depth"][:, 2:3], full["depth"][:, 2:3]) > 1e-5
+    assert rel(broken["depth"][:, 2:3], full["depth"][:, 2:3]) > 1e-4  # about 1e-2
 
 
 def test_iterable_of_chunks_equals_tensor():

@@ -15,7 +15,7 @@ from torch import nn
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, select_keyframes
 from patch_vggt import get_aggregator, is_patched, load_checkpoint, patch_vggt, stream_vggt, unpatch_vggt
 from reference_vggt import Block
-from conftest import KEYS, make_images, make_model, rel, run
+from conftest import KEYS, grad_error, make_images, make_model, rel, run
 
 LAYOUT_ERROR = "needs layout"
 
@@ -67,8 +67,7 @@ def test_peft_lora_at_ratio_one_equals_the_dense_lora_model_with_gradients(order
     grads = global_adapter_grads(model)
     assert all(g is not None and g.abs().sum() > 0 for g in grads.values())
     assert got.keys() == ref.keys()
-    for name in ref:
-        assert close(got[name], ref[name]), name
+    assert grad_error(got, ref) <= 1e-5
     # unpatching keeps the adapters: the model is the dense LoRA model again
     unpatch_vggt(model.eval())
     assert "lora" in type(get_aggregator(model).global_blocks[0].attn.qkv).__module__
@@ -252,8 +251,7 @@ def test_wrapped_blocks_train_with_the_gradients_of_unwrapped_ones(reentrant):
     model.aggregator.use_reentrant = reentrant
     got = {name.replace("._checkpoint_wrapped_module", ""): g for name, g in train_grads(model, images).items()}
     assert got.keys() == ref.keys() and len(ref) > 0
-    for name, grad in ref.items():
-        assert close(got[name], grad), name
+    assert grad_error(got, ref) <= 1e-5
 
 
 def test_reentrant_checkpointing_gives_the_non_reentrant_gradients():
@@ -265,8 +263,7 @@ def test_reentrant_checkpointing_gives_the_non_reentrant_gradients():
     b.aggregator.use_reentrant = True
     ga, gb = train_grads(a, x0), train_grads(b, x1)
     assert ga.keys() == gb.keys() and len(ga) > 0
-    for name in ga:
-        assert close(gb[name], ga[name]), name
+    assert grad_error(gb, ga) <= 1e-5
     assert close(x1.grad, x0.grad)
 
 
@@ -285,8 +282,7 @@ def test_a_users_reentrant_checkpoint_of_the_whole_aggregator():
 
     expect, got = grads(False), grads(True)
     assert len(got) == len(expect) > 0
-    for a, b in zip(got, expect):
-        assert close(a, b)
+    assert grad_error(got, expect) <= 1e-5
 
 
 # -- no state outlives its call ------------------------------------------------------------------------
