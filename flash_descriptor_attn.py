@@ -134,268 +134,6 @@ class FrameLayout:
         return self.patch_start_idx + self.height * self.width
 
 
-def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> int:
-    """k = min(S // keyframe_every, S - 1), or 0 when S // keyframe_every < min_keyframes.
-
-    min_keyframes=1 (the paper): one keyframe per `keyframe_every` frames, never frame 0.
-    min_keyframes=2 (the official release): no keyframes at all until there are two of them.
-    """
-    k = frames // keyframe_every
-    return 0 if k < min_keyframes else min(k, frames - 1)
-
-
-# -- keyframes: deterministic, tie-tolerant k-means ---------------------------------------------------
-
-
-def _first(mask: Tensor, dim: int) -> Tensor:
-    """Index of the first True along `dim` (the length of `dim` where there is none)."""
-    n = mask.shape[dim]
-    shape = [1] * mask.dim()
-    shape[dim] = n
-    index = torch.arange(n, device=mask.device).view(shape)
-    return torch.where(mask, index, torch.full_like(index, n)).amin(dim)
-
-
-def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
-    """The first index whose value is within `tol` of the minimum: near ties go to the lower index."""
-    return _first(d <= d.amin(dim, keepdim=True) + tol, dim)
-
-
-def _argmax(d: Tensor, dim: int, tol: float) -> Tensor:
-    return _first(d >= d.amax(dim, keepdim=True) - tol, dim)
-
-
-def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) -> Tensor:
-    """Pick k representative frames by k-means over per-frame features.
-
-    frame_features: (B, S, C), e.g. the per-frame mean of the encoder's patch tokens.
-    Returns (B, k) long, sorted ascending: k distinct frames in 1..S-1 (frame 0 is an anchor
-    already, so it is left out of the clustering). Each cluster is represented by its member
-    nearest the centre; a cluster left empty takes the unchosen frame farthest from its own centre.
-
-    Frames whose features hold NaN or Inf are placed at the mean of the others (still k distinct
-    frames, deterministic). Decided by the data, not by rounding: the features are centred and
-    scaled to unit RMS norm (so a positive rescaling changes nothing), Euclidean distances are computed in float64
-    (float32 on MPS), and every comparison treats distances within TIE_TOLERANCE of the best as
-    tied, resolving them by the lower index (cluster or frame). Deterministic (farthest-point
-    initialisation, `iters` Lloyd steps), no global RNG, no host synchronisation, no gradient.
-    """
-    if not isinstance(frame_features, Tensor) or frame_features.dim() != 3:
-        raise ValueError(f"frame_features must be a (B, S, C) tensor, got {_shape(frame_features)}")
-    if not frame_features.is_floating_point():
-        raise TypeError(f"frame_features must be floating point, got {frame_features.dtype}")
-    B, S, _ = frame_features.shape
-    _check_int("k", k, 0)
-    if k > S - 1:
-        raise ValueError(f"k must be <= S - 1 = {S - 1} (frame 0 is never a keyframe), got k={k}")
-    _check_int("iters", iters, 0)
-    device = frame_features.device
-    if k == 0:
-        return torch.zeros(B, 0, dtype=torch.long, device=device)
-
-    work = torch.float32 if device.type == "mps" else torch.float64
-    x = frame_features.detach()[:, 1:].to(work)  # (B, M, C) candidates: frames 1..S-1
-    # total on any input: a frame with a NaN/Inf feature sits at the mean of the finite frames
-    # (the clustering is then decided by the others; every comparison below stays well defined)
-    finite = torch.isfinite(x).all(-1, keepdim=True)  # (B, M, 1)
-    x = torch.where(finite, x, torch.zeros_like(x))
-    mean = x.sum(dim=1, keepdim=True) / finite.sum(dim=1, keepdim=True).clamp_min(1)
-    x = torch.where(finite, x - mean, torch.zeros_like(x))
-    spread = (x * x).sum(-1).mean(dim=1)  # (B,) mean squared norm
-    x = x / spread.sqrt().clamp_min(torch.finfo(work).tiny)[:, None, None]  # unit mean squared norm: scale-free
-    x2 = (x * x).sum(-1)  # (B, M)
-    M, tol = x.shape[1], TIE_TOLERANCE
-
-    def dist(c: Tensor) -> Tensor:  # (B, k', C) -> (B, M, k') Euclidean distances
-        return (x2[:, :, None] - 2 * x @ c.transpose(1, 2) + (c * c).sum(-1)[:, None, :]).clamp_min(0).sqrt()
-
-    def pick(index: Tensor) -> Tensor:  # (B,) -> (B, 1, C)
-        return x.gather(1, index[:, None, None].expand(-1, 1, x.shape[2]))
-
-    # farthest-point initialisation: the point farthest from the mean, then repeatedly the point
-    # farthest from every centre chosen so far
-    centres = pick(_argmax(x2.sqrt(), 1, tol))  # (B, 1, C)
-    nearest = dist(centres)[:, :, 0]  # (B, M)
-    for _ in range(k - 1):
-        c = pick(_argmax(nearest, 1, tol))
-        centres = torch.cat([centres, c], dim=1)
-        nearest = torch.minimum(nearest, dist(c)[:, :, 0])
-
-    for _ in range(iters):  # Lloyd; an empty cluster keeps its centre
-        onehot = F.one_hot(_argmin(dist(centres), 2, tol), k).to(x.dtype)  # (B, M, k)
-        counts = onehot.sum(dim=1)  # (B, k)
-        sums = onehot.transpose(1, 2) @ x  # (B, k, C)
-        centres = torch.where(counts[..., None] > 0, sums / counts.clamp_min(1)[..., None], centres)
-
-    d = dist(centres)  # (B, M, k)
-    assign = _argmin(d, 2, tol)  # (B, M)
-    member = assign[:, :, None] == torch.arange(k, device=device)  # (B, M, k)
-    nonempty = member.any(dim=1)  # (B, k)
-    rep = _argmin(torch.where(member, d, torch.full_like(d, math.inf)), 1, tol)  # (B, k) nearest member
-    # clusters are disjoint, so non-empty clusters have distinct representatives; an empty one
-    # takes the unchosen frame worst served by its own centre (first index on ties), in order
-    chosen = (F.one_hot(rep.clamp_max(M - 1), M) * nonempty[..., None]).sum(1) > 0  # (B, M)
-    own = d.gather(2, assign[:, :, None])[:, :, 0]  # (B, M)
-    columns = []
-    for j in range(k):
-        filler = _argmax(torch.where(chosen, torch.full_like(own, -math.inf), own), 1, tol)  # (B,)
-        empty = ~nonempty[:, j]
-        columns.append(torch.where(empty, filler, rep[:, j]))
-        chosen = chosen | (F.one_hot(filler, M).bool() & empty[:, None])
-    return torch.stack(columns, dim=1).sort(dim=1).values + 1  # back to frame indices 1..S-1
-
-
-def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False) -> Tensor:
-    """Shape and dtype always; values (range; with anchors=True also no frame 0 and distinct)
-    with a ValueError where that costs no device sync (CPU tensors in eager mode), with an
-    asynchronous device-side assertion on accelerators (eager mode). Under torch.compile a bad
-    index fails in the per-batch-item gather, never reading another batch item's frames."""
-    if not isinstance(keyframes, Tensor) or keyframes.dim() != 2 or keyframes.shape[0] != batch:
-        raise ValueError(f"{name} must be a (B, k) = ({batch}, k) long tensor, got {_shape(keyframes)}")
-    if keyframes.dtype not in (torch.long, torch.int32):
-        raise ValueError(f"{name} must be an integer (long) tensor, got {keyframes.dtype}")
-    if keyframes.device.type == "cpu" and keyframes.numel() and not torch.compiler.is_compiling():
-        lo, hi = int(keyframes.min()), int(keyframes.max())
-        first = 1 if anchors else 0
-        if lo < first or hi >= frames:
-            raise ValueError(f"{name} must lie in [{first}, S) = [{first}, {frames}), got values in [{lo}, {hi}]")
-        if anchors and bool((keyframes.sort(dim=1).values.diff(dim=1) == 0).any()):
-            raise ValueError(f"{name} must be distinct within each batch item, got {keyframes.tolist()}")
-    elif keyframes.device.type != "meta" and keyframes.numel() and not torch.compiler.is_compiling():
-        ok = ((keyframes >= (1 if anchors else 0)) & (keyframes < frames)).all()
-        if anchors:
-            ok = ok & (keyframes.sort(dim=1).values.diff(dim=1) != 0).all()
-        torch._assert_async(ok, f"{name} out of range or repeated")  # no host sync: fails on the device
-    return keyframes.long()
-
-
-def choose_keyframes(frame_features: Tensor, k: int, selector=None) -> Tensor | None:
-    """(B, k) keyframes for per-frame features (B, S, C) of the whole sequence, or None when k = 0.
-
-    selector: None (k-means, `select_keyframes`) or callable(frame_features, k) -> (B, k) long,
-    whose output is checked (shape, dtype; range 1..S-1 and distinct where that costs no sync)."""
-    B, S, _ = frame_features.shape
-    if k == 0:
-        return None
-    if selector is None:
-        return select_keyframes(frame_features, k)
-    with torch.no_grad():
-        picks = selector(frame_features.detach(), k)
-    picks = _check_keyframes(picks, B, S, name="keyframe_selector output", anchors=True)
-    if picks.shape[1] != k:
-        raise ValueError(f"keyframe_selector must return (B, k) = ({B}, {k}) frame indices, got {tuple(picks.shape)}")
-    return picks.to(frame_features.device)
-
-
-# -- sequence parallelism: the processes of a group hold contiguous slices of the frames -------------
-
-
-@dataclass(frozen=True, eq=False)
-class SequenceShard:
-    """This process's contiguous slice of a sequence split across a torch.distributed group.
-
-    group: the process group; ranks hold the frames in rank order. rank: this process's rank in
-    the group. counts: frames held by each rank (Python ints, >= 1, any sizes).
-    """
-
-    group: object
-    rank: int
-    counts: tuple
-
-    @property
-    def offset(self) -> int:
-        return sum(self.counts[: self.rank])
-
-    @property
-    def frames(self) -> int:
-        return self.counts[self.rank]
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts)
-
-
-def _all_gather(x: Tensor, shard: SequenceShard) -> Tensor:
-    """(n, ...) on every rank -> (S, ...): each rank's rows in rank order (padded to equal sizes)."""
-    import torch.distributed as dist
-
-    most = max(shard.counts)
-    x = x.contiguous()
-    if x.shape[0] < most:
-        x = torch.cat([x, x.new_zeros(most - x.shape[0], *x.shape[1:])])
-    out = x.new_empty(len(shard.counts) * most, *x.shape[1:])
-    dist.all_gather_into_tensor(out, x, group=shard.group)
-    return torch.cat([out[i * most:i * most + n] for i, n in enumerate(shard.counts)])
-
-
-class _GatherFrames(torch.autograd.Function):
-    """All-gather along the frame axis; backward: reduce-scatter (each rank gets the sum over
-    ranks of the gradient of its own frames)."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, shard: SequenceShard) -> Tensor:
-        ctx.shard = shard
-        return _all_gather(x, shard)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        import torch.distributed as dist
-
-        shard = ctx.shard
-        most = max(shard.counts)
-        parts = []
-        for part in grad.split(list(shard.counts)):
-            parts.append(part)
-            if part.shape[0] < most:
-                parts.append(part.new_zeros(most - part.shape[0], *part.shape[1:]))
-        out = grad.new_empty(most, *grad.shape[1:])
-        dist.reduce_scatter_tensor(out, torch.cat(parts).contiguous(), group=shard.group)
-        return out[: shard.frames], None
-
-
-class _AllReduceSum(torch.autograd.Function):
-    """Sum over the ranks of a group; backward: the sum over ranks of the gradient."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, group) -> Tensor:
-        import torch.distributed as dist
-
-        ctx.group = group
-        out = x.clone(memory_format=torch.contiguous_format)
-        dist.all_reduce(out, group=group)
-        return out
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        import torch.distributed as dist
-
-        grad = grad.clone(memory_format=torch.contiguous_format)
-        dist.all_reduce(grad, group=ctx.group)
-        return grad, None
-
-
-def gather_frames(x: Tensor, shard: SequenceShard | None, dim: int = 1) -> Tensor:
-    """Every rank's frames along `dim`, in rank order: (.., n, ..) -> (.., S, ..). Differentiable
-    for floating-point tensors (backward: reduce-scatter). The identity when shard is None."""
-    if shard is None:
-        return x
-    moved = x.movedim(dim, 0)
-    out = _GatherFrames.apply(moved, shard) if x.is_floating_point() else _all_gather(moved, shard)
-    return out.movedim(0, dim)
-
-
-def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
-    """t (B, a, ...) valid where `mine` (B, a): every rank's valid rows, summed over the group."""
-    t = t * mine.view(*mine.shape, *([1] * (t.dim() - 2))).to(t.dtype)
-    if t.is_floating_point():
-        return _AllReduceSum.apply(t, shard.group)
-    import torch.distributed as dist
-
-    t = t.contiguous()
-    dist.all_reduce(t, group=shard.group)
-    return t
-
-
 # -- the options: one definition, with the paper's values as defaults -----------------------------------
 
 
@@ -441,6 +179,16 @@ class DescriptorOptions:
         return {name: getattr(self, name) for name in self.names()}
 
 
+def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> int:
+    """k = min(S // keyframe_every, S - 1), or 0 when S // keyframe_every < min_keyframes.
+
+    min_keyframes=1 (the paper): one keyframe per `keyframe_every` frames, never frame 0.
+    min_keyframes=2 (the official release): no keyframes at all until there are two of them.
+    """
+    k = frames // keyframe_every
+    return 0 if k < min_keyframes else min(k, frames - 1)
+
+
 # -- a layer's key/value set, built once per forward and attended a chunk of queries at a time --------
 
 
@@ -466,6 +214,50 @@ class KeyValues(NamedTuple):
     unit: int
     anchor: int | None = None
     grid: tuple | None = None  # (height, width, patch_start_idx) of the frames it was built from
+
+
+# -- adopting a module in place: its class swapped for one that derives from a mixin and its own ------------
+
+_ADOPTED: dict = {}  # (mixin, class) -> the class of the two, made once
+
+
+def _adopted_class(mixin: type, base: type) -> type:
+    cls = _ADOPTED.get((mixin, base))
+    if cls is None:
+        name = mixin.__name__.lstrip("_")
+        cls = type(name, (mixin, base), {"_adopted": (mixin, base), "__reduce_ex__": _reduce_adopted, "__module__": mixin.__module__})
+        _ADOPTED[(mixin, base)] = cls
+    return cls
+
+
+def _reduce_adopted(self, protocol):
+    """Copies and pickles of an adopted module rebuild its class from the two it derives from (by name)."""
+    return _rebuild_adopted, type(self)._adopted, self.__dict__
+
+
+def _rebuild_adopted(mixin: type, base: type):
+    cls = _adopted_class(mixin, base)
+    return cls.__new__(cls)
+
+
+def _adopted_from(module) -> type | None:
+    """The class a module had before it adopted a mixin, or None."""
+    pair = type(module).__dict__.get("_adopted")
+    return None if pair is None else pair[1]
+
+
+def _adopt(module: nn.Module, mixin: type) -> nn.Module:
+    """Give `module` the behaviour of `mixin` in place, keeping everything it holds (a no-op if it has it)."""
+    if not isinstance(module, mixin):
+        module.__class__ = _adopted_class(mixin, type(module))
+    return module
+
+
+def _restore(module: nn.Module) -> nn.Module:
+    base = _adopted_from(module)
+    if base is not None:
+        module.__class__ = base
+    return module
 
 
 # -- the attention ------------------------------------------------------------------------------------
@@ -559,72 +351,80 @@ class DescriptorAttention(nn.Module):
     def options(self) -> dict:
         return {name: getattr(self, name) for name in self.OPTIONS}
 
-    # what a wrapper holds of the module it wraps: copies of these dicts, or with share=True the
-    # dicts themselves, and then also the hook dicts
-    _MEMBER_DICTS = ("_modules", "_parameters", "_buffers", "_non_persistent_buffers_set")
-    _HOOK_DICTS = (
-        "_forward_pre_hooks", "_forward_pre_hooks_with_kwargs", "_forward_hooks", "_forward_hooks_with_kwargs",
-        "_forward_hooks_always_called", "_backward_pre_hooks", "_backward_hooks",
-        "_state_dict_hooks", "_state_dict_pre_hooks", "_load_state_dict_pre_hooks", "_load_state_dict_post_hooks",
-    )
-
-    @property
-    def _is_full_backward_hook(self):
-        """nn.Module's flag for its backward hooks: one flag for a wrapper and the module it shares hooks with."""
-        peer = self.__dict__.get("_hook_peer")
-        return peer._is_full_backward_hook if peer is not None else self.__dict__.get("_full_backward_hook_flag")
-
-    @_is_full_backward_hook.setter
-    def _is_full_backward_hook(self, value) -> None:
-        peer = self.__dict__.get("_hook_peer")
-        if peer is not None:
-            peer._is_full_backward_hook = value
-        else:
-            self.__dict__["_full_backward_hook_flag"] = value
-
     @classmethod
-    def from_attention(cls, attn: nn.Module, *, share: bool = False, **options) -> DescriptorAttention:
-        """Wrap an existing VGGT Attention, sharing its submodules (the very same modules and
-        Parameters, under the same names in the same order: `state_dict()` keys, order and tensors
-        are identical).
-
-        attn.qkv may be any module mapping C to 3C channels (nn.Linear, a PEFT LoRA layer, a
-        quantised or FP8 Linear, ...): it is called, never bypassed. share=True makes the wrapper
-        and `attn` one module in two guises: they share the submodule, parameter and buffer dicts
-        (a submodule swapped in on either, as PEFT does, is seen by both) and the forward,
-        backward and state-dict hook dicts (hooks registered on `attn` fire on the wrapper, with
-        the same (input, output), and stay on `attn` when it is put back). share=False copies the
-        submodule dicts only (the wrapper starts without hooks).
-        """
+    def _parts_of(cls, attn: nn.Module) -> dict:
+        """What descriptor attention reads of a VGGT-style Attention, checked (TypeError otherwise):
+        num_heads, qkv mapping C to 3C channels, proj; head_dim, scale, fused_attn where it has them."""
         missing = [n for n in ("num_heads", "qkv", "proj") if not hasattr(attn, n)]
         if not isinstance(attn, nn.Module) or missing:
             raise TypeError(f"expected a VGGT-style Attention module with num_heads, qkv, proj; got {type(attn).__name__} (missing {missing})")
         dim = _projection_width(attn.qkv)
-        opts = cls.check_options(**options)
+        head_dim = getattr(attn, "head_dim", dim // attn.num_heads)
+        if attn.num_heads * head_dim != dim:
+            raise TypeError(f"expected num_heads * head_dim = C = {dim}, got {attn.num_heads} * {head_dim}")
+        return dict(dim=dim, head_dim=head_dim, scale=getattr(attn, "scale", head_dim**-0.5), fused_attn=getattr(attn, "fused_attn", True))
+
+    def _take_parts(self, parts: dict) -> list[str]:
+        """Set the attributes descriptor attention needs and `self` lacks; returns their names. The
+        optional submodules VGGT's Attention has (q_norm, k_norm, attn_drop, proj_drop, rope) get
+        stateless stand-ins outside the submodule dict where missing: the state dict is unchanged."""
+        added = []
+        stand_ins = dict(q_norm=nn.Identity, k_norm=nn.Identity, attn_drop=lambda: nn.Dropout(0.0), proj_drop=lambda: nn.Dropout(0.0),
+                         rope=lambda: None)
+        for name, value in (*parts.items(), *((n, None) for n in stand_ins)):
+            if name in self.__dict__ or name in self._modules:
+                continue
+            object.__setattr__(self, name, stand_ins[name]() if name in stand_ins else value)
+            added.append(name)
+        return added
+
+    @classmethod
+    def from_attention(cls, attn: nn.Module, **options) -> DescriptorAttention:
+        """A new DescriptorAttention over `attn`'s submodules: the very same modules and
+        Parameters, under the same names in the same order (its `state_dict()` keys, order and
+        tensors are `attn`'s). `attn` itself is left as it is, and its hooks stay its own.
+
+        attn.qkv may be any module mapping C to 3C channels (nn.Linear, a PEFT LoRA layer, a
+        quantised or FP8 Linear, ...): it is called, never bypassed. To make `attn` itself a
+        descriptor attention (hooks and all), use `adopt`.
+        """
+        parts, opts = cls._parts_of(attn), cls.check_options(**options)
         self = cls.__new__(cls)
         nn.Module.__init__(self)
+        for name in ("_modules", "_parameters", "_buffers", "_non_persistent_buffers_set"):
+            if name in attn.__dict__:  # same names, same order -> same state dict
+                self.__dict__[name] = copy.copy(attn.__dict__[name])
         self.num_heads = attn.num_heads
-        self.head_dim = getattr(attn, "head_dim", dim // attn.num_heads)
-        self.scale = getattr(attn, "scale", self.head_dim**-0.5)
-        self.fused_attn = getattr(attn, "fused_attn", True)
-        self.dim = dim
-        if self.num_heads * self.head_dim != dim:
-            raise TypeError(f"expected num_heads * head_dim = C = {dim}, got {self.num_heads} * {self.head_dim}")
-        for name in cls._MEMBER_DICTS + (cls._HOOK_DICTS if share else ()):
-            theirs = getattr(attn, name, None)
-            if theirs is not None:  # same names, same order -> same state dict
-                self.__dict__[name] = theirs if share else copy.copy(theirs)
-        if share:
-            self.__dict__["_hook_peer"] = attn  # not a submodule: the module whose hooks (and their flag) these are
-        defaults = dict(q_norm=nn.Identity, k_norm=nn.Identity, attn_drop=lambda: nn.Dropout(0.0), proj_drop=lambda: nn.Dropout(0.0))
-        for name, default in defaults.items():
-            if name not in self._modules:  # stateless stand-ins, kept out of the (possibly shared) submodule dict
-                object.__setattr__(self, name, default())
-        if "rope" not in self._modules:
-            object.__setattr__(self, "rope", getattr(attn, "rope", None))
+        self._take_parts(parts)
         self.configure(**opts)
         self.training = attn.training
         return self
+
+    @classmethod
+    def adopt(cls, attn: nn.Module, **options) -> nn.Module:
+        """Make `attn` itself a descriptor attention, in place, and return it. Its class becomes
+        one that derives from both DescriptorAttention and its own (made once per class), so what
+        it holds stays its own by construction: submodules (also those PEFT swaps in later),
+        parameters, state-dict keys, hooks. `restore(attn)` gives it back its class. An `attn`
+        that is a DescriptorAttention already is reconfigured (options not given take the
+        defaults). Everything is checked before anything changes."""
+        if isinstance(attn, DescriptorAttention):
+            return attn.configure(**{**cls.DEFAULTS, **cls.check_options(**options)})
+        parts, opts = cls._parts_of(attn), cls.check_options(**options)
+        _adopt(attn, cls)
+        added = attn._take_parts(parts)
+        attn.__dict__["_adopted_attributes"] = (*added, *(n for n in (*cls.OPTIONS, "preset") if n not in attn.__dict__))
+        attn.configure(**opts)
+        return attn
+
+    @staticmethod
+    def restore(attn: nn.Module) -> nn.Module:
+        """Undo `adopt`: `attn` gets back its own class, and loses the attributes adopt gave it."""
+        if _adopted_from(attn) is not None:
+            for name in attn.__dict__.pop("_adopted_attributes", ()):
+                attn.__dict__.pop(name, None)
+            _restore(attn)
+        return attn
 
     def extra_repr(self) -> str:
         text = f"preset={self.preset!r}, " if self.preset is not None else ""
@@ -705,18 +505,6 @@ class DescriptorAttention(nn.Module):
 
     # (4) anchors: frame 0 and the keyframes at full resolution
 
-    def anchor_frames(self, x: Tensor, layout: FrameLayout, keyframes: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
-        """(B, a) sequence indices of the full-resolution anchors: frame 0, then the keyframes."""
-        if self.effective_ratio == 1:
-            return None
-        B, _, C = x.shape
-        if self.keyframes and keyframes is None:
-            k = num_keyframes(layout.frames if shard is None else shard.total, self.keyframe_every, self.min_keyframes)
-            if k > 0:
-                means = x.reshape(B, layout.frames, -1, C)[:, :, layout.patch_start_idx:].mean(dim=2).detach()
-                keyframes = choose_keyframes(gather_frames(means, shard), k, self.keyframe_selector)
-        return self._anchor_list(B, x.device, keyframes)
-
     def _anchor_list(self, batch: int, device, keyframes: Tensor | None) -> Tensor | None:
         """(B, a): frame 0 (first_frame), then the keyframes, or None (also at ratio 1)."""
         if self.effective_ratio == 1:
@@ -760,26 +548,6 @@ class DescriptorAttention(nn.Module):
 
     # (5) the key/value set of a layer
 
-    def kv_tokens(
-        self, x: Tensor, pos: Tensor | None, layout: FrameLayout, keyframes: Tensor | None, shard: SequenceShard | None = None
-    ):
-        """The whole-sequence key/value tokens, before projection, and their positions.
-
-        x: (B, n*P, C) (n = S, or this process's frames with a shard), pos: (B, n*P, 2) integer or
-        None, keyframes: (B, k) long or None (then chosen from x). Returns (B, L, C) and (B, L, 2)
-        or None. Order: every frame's unit [special tokens, descriptors] (gathered from every rank
-        with a shard), then frame 0's patches, then the keyframes' patches.
-        """
-        B, _, C = x.shape
-        units, upos = self.frame_units(x, pos, layout)
-        units, upos = gather_frames(units, shard), (None if upos is None else gather_frames(upos, shard))
-        kv, kv_pos = units.reshape(B, -1, C), None if upos is None else upos.reshape(B, -1, 2)
-        anchors = self.anchor_frames(x, layout, keyframes, shard)
-        if anchors is None:
-            return kv, kv_pos
-        tokens, tpos = self.anchor_tokens(x, pos, layout, anchors, shard)
-        return torch.cat([kv, tokens], dim=1), (None if pos is None else torch.cat([kv_pos, tpos], dim=1))
-
     def key_values(
         self,
         x: Tensor,
@@ -805,12 +573,19 @@ class DescriptorAttention(nn.Module):
         """
         if self.mode == "frame":
             raise ValueError("a frame-local layer (mode='frame') has no global key/value set")
-        self._check_inputs(x, pos, layout, keyframes, None, shard)
+        _check_inputs(self, x, pos, layout, keyframes, None, shard)
         if norm is not None and not torch.compiler.is_compiling() and not callable(norm):
             raise TypeError(f"norm must be None or a module applied to x (the block's norm1), got {type(norm).__name__}")
+        if frames_per_chunk is not None:
+            _check_int("frames_per_chunk", frames_per_chunk, 1)
+        return self._key_values(x, pos, layout, keyframes=keyframes, shard=shard, norm=norm, frames_per_chunk=frames_per_chunk,
+                                project=project)
+
+    def _key_values(self, x, pos, layout, *, keyframes=None, shard=None, norm=None, frames_per_chunk=None, project=True) -> KeyValues:
+        """key_values without the checks of its inputs (forward has made them)."""
         B, N, C = x.shape
         n, P, psi = layout.frames, layout.tokens_per_frame, layout.patch_start_idx
-        step = n if frames_per_chunk is None else _check_int("frames_per_chunk", frames_per_chunk, 1)
+        step = n if frames_per_chunk is None else frames_per_chunk
         total = n if shard is None else shard.total
         streaming = self.chunk_size is not None
         k_count = num_keyframes(total, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
@@ -1012,7 +787,7 @@ class DescriptorAttention(nn.Module):
         frames of a sequence split across a process group; key_values: the layer's key/value set
         for the whole sequence (`key_values`), x then holding the frames frame_offset ..
         frame_offset + layout.frames - 1 of it (a chunk of queries). Returns (B, S*P, C)."""
-        self._check_inputs(x, pos, layout, keyframes, cache, shard, key_values, frame_offset)
+        _check_inputs(self, x, pos, layout, keyframes, cache, shard, key_values, frame_offset)
         if self.mode == "frame":  # local: no memory, no communication
             return self.frame_attention(x, pos, layout)
         if key_values is not None:
@@ -1021,12 +796,12 @@ class DescriptorAttention(nn.Module):
             return self.output(self._attend_streaming(self.project_q(x, pos), x, pos, layout, cache))
         if self.chunk_size is not None:
             first = 0 if shard is None else shard.offset
-            kv = self.key_values(x, pos, layout, shard=shard)
+            kv = self._key_values(x, pos, layout, shard=shard)
             return self.output(self.attend_key_values(self.project_q(x, pos), kv, first, layout))
         if self.mode == "dense" and shard is None:
             return self.full_attention(x, pos)
-        q = self.project_q(x, pos)  # (B, H, N, D)
-        return self.output(self.attend(q, *self.project_kv(*self.kv_tokens(x, pos, layout, keyframes, shard))))
+        kv = self._key_values(x, pos, layout, keyframes=keyframes, shard=shard)
+        return self.output(self.attend(self.project_q(x, pos), kv.k, kv.v))
 
     def _attend_streaming(self, q: Tensor, x: Tensor, pos: Tensor | None, layout: FrameLayout, cache: DescriptorCache) -> Tensor:
         """One chunk of chunk-recursive inference: the cache gives the chunk's keys/values
@@ -1037,75 +812,149 @@ class DescriptorAttention(nn.Module):
             anchor = self.anchor_tokens(x, pos, layout, torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device))
         return self.attend(q, *cache.step(self.project_kv, units, upos, anchor))
 
-    # -- input validation ---------------------------------------------------------------------------
 
-    def _check_inputs(self, x, pos, layout, keyframes, cache, shard, key_values=None, frame_offset=0) -> None:
-        if not isinstance(x, Tensor) or x.dim() != 3:
-            raise ValueError(f"x must be a (B, S*P, C) tensor, got {_shape(x)}")
-        B, N, C = x.shape
-        if C != self.dim:
-            raise ValueError(f"x must have C={self.dim} channels, got {C}")
-        if layout is None:
-            raise ValueError(
-                "DescriptorAttention needs layout=FrameLayout(frames, height, width, patch_start_idx) "
-                "(patch_vggt supplies it from the images); got layout=None"
-            )
-        if not isinstance(layout, FrameLayout):
-            raise TypeError(f"layout must be a FrameLayout, got {type(layout).__name__}")
-        if N != layout.frames * layout.tokens_per_frame:
-            raise ValueError(
-                f"x has N={N} tokens but layout {layout} expects S*P = {layout.frames}*{layout.tokens_per_frame}"
-                f" = {layout.frames * layout.tokens_per_frame}"
-            )
-        if pos is None:
-            if self.rope is not None:
-                raise ValueError("pos must be given (B, S*P, 2) integer positions when rope is set, got None")
-        else:
-            if not isinstance(pos, Tensor) or tuple(pos.shape) != (B, N, 2):
-                raise ValueError(f"pos must have shape (B, S*P, 2) = {(B, N, 2)}, got {_shape(pos)}")
-            if pos.dtype.is_floating_point or pos.dtype.is_complex or pos.dtype == torch.bool:
-                raise ValueError(f"pos must have an integer dtype (positions index the RoPE table), got {pos.dtype}")
-        if shard is not None:
-            if not isinstance(shard, SequenceShard):
-                raise TypeError(f"shard must be a SequenceShard, got {type(shard).__name__}")
-            if shard.frames != layout.frames:
-                raise ValueError(f"shard holds {shard.frames} frames on this rank but layout has {layout.frames}")
-        if cache is not None:
-            if not isinstance(cache, DescriptorCache):
-                raise TypeError(f"cache must be a DescriptorCache, got {type(cache).__name__}")
-            if self.mode == "frame":
-                raise ValueError("a frame-local layer (mode='frame') keeps no streaming memory: pass cache=None")
-            if shard is not None:
-                raise ValueError("streaming (cache=) and sequence parallelism (shard=) do not combine")
-            cache.check(B, layout)
-        if key_values is not None:
-            if not isinstance(key_values, KeyValues):
-                raise TypeError(f"key_values must be a KeyValues (DescriptorAttention.key_values), got {type(key_values).__name__}")
-            if self.mode == "frame":
-                raise ValueError("a frame-local layer (mode='frame') attends within each frame: pass key_values=None")
-            if cache is not None or shard is not None or keyframes is not None:
-                raise ValueError("key_values is the layer's whole key/value set: pass no cache, shard or keyframes with it")
-            if key_values.k is None or key_values.k.shape[0] != B:
-                raise ValueError(f"key_values must be projected keys/values for batch size {B}, got {_shape(key_values.k)}")
-            grid = (layout.height, layout.width, layout.patch_start_idx)
-            if key_values.grid is not None and tuple(key_values.grid) != grid:
-                raise ValueError(f"key_values were built from frames of (height, width, patch_start_idx) = {tuple(key_values.grid)}, "
-                                 f"the queries' layout has {grid}")
-            if (key_values.anchor is None) != (self.chunk_size is None):
-                raise ValueError(
-                    "key_values were built for " + ("one-forward" if key_values.anchor is None else "streaming-equivalent")
-                    + " attention but this layer runs " + ("one-forward" if self.chunk_size is None else f"chunk_size={self.chunk_size}")
-                    + " attention: build them with this layer's key_values()"
-                )
-            if isinstance(frame_offset, bool) or not isinstance(frame_offset, int) or not 0 <= frame_offset <= key_values.frames - layout.frames:
-                raise ValueError(
-                    f"frame_offset must be an int in [0, {key_values.frames - layout.frames}] (the set covers "
-                    f"{key_values.frames} frames, x holds {layout.frames}), got {frame_offset!r}"
-                )
-        elif frame_offset != 0:
-            raise ValueError(f"frame_offset places x in a sequence whose key_values are given: pass key_values=..., got frame_offset={frame_offset!r} alone")
-        if keyframes is not None:  # the checks a keyframe_selector's output gets
-            _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total, anchors=True)
+# -- keyframes: deterministic, tie-tolerant k-means ---------------------------------------------------
+
+
+def _first(mask: Tensor, dim: int) -> Tensor:
+    """Index of the first True along `dim` (the length of `dim` where there is none)."""
+    n = mask.shape[dim]
+    shape = [1] * mask.dim()
+    shape[dim] = n
+    index = torch.arange(n, device=mask.device).view(shape)
+    return torch.where(mask, index, torch.full_like(index, n)).amin(dim)
+
+
+def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
+    """The first index whose value is within `tol` of the minimum: near ties go to the lower index."""
+    return _first(d <= d.amin(dim, keepdim=True) + tol, dim)
+
+
+def _argmax(d: Tensor, dim: int, tol: float) -> Tensor:
+    return _first(d >= d.amax(dim, keepdim=True) - tol, dim)
+
+
+def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) -> Tensor:
+    """Pick k representative frames by k-means over per-frame features.
+
+    frame_features: (B, S, C), e.g. the per-frame mean of the encoder's patch tokens.
+    Returns (B, k) long, sorted ascending: k distinct frames in 1..S-1 (frame 0 is an anchor
+    already, so it is left out of the clustering). Each cluster is represented by its member
+    nearest the centre; a cluster left empty takes the unchosen frame farthest from its own centre.
+
+    Frames whose features hold NaN or Inf are placed at the mean of the others (still k distinct
+    frames, deterministic). Decided by the data, not by rounding: the features are centred and
+    scaled to unit RMS norm (so a positive rescaling changes nothing), Euclidean distances are computed in float64
+    (float32 on MPS), and every comparison treats distances within TIE_TOLERANCE of the best as
+    tied, resolving them by the lower index (cluster or frame). Deterministic (farthest-point
+    initialisation, `iters` Lloyd steps), no global RNG, no host synchronisation, no gradient.
+    """
+    if not isinstance(frame_features, Tensor) or frame_features.dim() != 3:
+        raise ValueError(f"frame_features must be a (B, S, C) tensor, got {_shape(frame_features)}")
+    if not frame_features.is_floating_point():
+        raise TypeError(f"frame_features must be floating point, got {frame_features.dtype}")
+    B, S, _ = frame_features.shape
+    _check_int("k", k, 0)
+    if k > S - 1:
+        raise ValueError(f"k must be <= S - 1 = {S - 1} (frame 0 is never a keyframe), got k={k}")
+    _check_int("iters", iters, 0)
+    device = frame_features.device
+    if k == 0:
+        return torch.zeros(B, 0, dtype=torch.long, device=device)
+
+    work = torch.float32 if device.type == "mps" else torch.float64
+    x = frame_features.detach()[:, 1:].to(work)  # (B, M, C) candidates: frames 1..S-1
+    # total on any input: a frame with a NaN/Inf feature sits at the mean of the finite frames
+    # (the clustering is then decided by the others; every comparison below stays well defined)
+    finite = torch.isfinite(x).all(-1, keepdim=True)  # (B, M, 1)
+    x = torch.where(finite, x, torch.zeros_like(x))
+    mean = x.sum(dim=1, keepdim=True) / finite.sum(dim=1, keepdim=True).clamp_min(1)
+    x = torch.where(finite, x - mean, torch.zeros_like(x))
+    spread = (x * x).sum(-1).mean(dim=1)  # (B,) mean squared norm
+    x = x / spread.sqrt().clamp_min(torch.finfo(work).tiny)[:, None, None]  # unit mean squared norm: scale-free
+    x2 = (x * x).sum(-1)  # (B, M)
+    M, tol = x.shape[1], TIE_TOLERANCE
+
+    def dist(c: Tensor) -> Tensor:  # (B, k', C) -> (B, M, k') Euclidean distances
+        return (x2[:, :, None] - 2 * x @ c.transpose(1, 2) + (c * c).sum(-1)[:, None, :]).clamp_min(0).sqrt()
+
+    def pick(index: Tensor) -> Tensor:  # (B,) -> (B, 1, C)
+        return x.gather(1, index[:, None, None].expand(-1, 1, x.shape[2]))
+
+    # farthest-point initialisation: the point farthest from the mean, then repeatedly the point
+    # farthest from every centre chosen so far
+    centres = pick(_argmax(x2.sqrt(), 1, tol))  # (B, 1, C)
+    nearest = dist(centres)[:, :, 0]  # (B, M)
+    for _ in range(k - 1):
+        c = pick(_argmax(nearest, 1, tol))
+        centres = torch.cat([centres, c], dim=1)
+        nearest = torch.minimum(nearest, dist(c)[:, :, 0])
+
+    for _ in range(iters):  # Lloyd; an empty cluster keeps its centre
+        onehot = (_argmin(dist(centres), 2, tol)[..., None] == torch.arange(k, device=device)).to(x.dtype)  # (B, M, k)
+        counts = onehot.sum(dim=1)  # (B, k)
+        sums = onehot.transpose(1, 2) @ x  # (B, k, C)
+        centres = torch.where(counts[..., None] > 0, sums / counts.clamp_min(1)[..., None], centres)
+
+    d = dist(centres)  # (B, M, k)
+    assign = _argmin(d, 2, tol)  # (B, M)
+    member = assign[:, :, None] == torch.arange(k, device=device)  # (B, M, k)
+    nonempty = member.any(dim=1)  # (B, k)
+    rep = _argmin(torch.where(member, d, torch.full_like(d, math.inf)), 1, tol)  # (B, k) nearest member
+    # clusters are disjoint, so non-empty clusters have distinct representatives; an empty one
+    # takes the unchosen frame worst served by its own centre (first index on ties), in order
+    frames = torch.arange(M, device=device)  # (comparisons, not F.one_hot: the frame count stays symbolic under torch.compile)
+    chosen = ((rep.clamp_max(M - 1)[..., None] == frames) & nonempty[..., None]).any(1)  # (B, M)
+    own = d.gather(2, assign[:, :, None])[:, :, 0]  # (B, M)
+    columns = []
+    for j in range(k):
+        filler = _argmax(torch.where(chosen, torch.full_like(own, -math.inf), own), 1, tol)  # (B,)
+        empty = ~nonempty[:, j]
+        columns.append(torch.where(empty, filler, rep[:, j]))
+        chosen = chosen | ((filler[:, None] == frames) & empty[:, None])
+    return torch.stack(columns, dim=1).sort(dim=1).values + 1  # back to frame indices 1..S-1
+
+
+def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False) -> Tensor:
+    """Shape and dtype always; values (range; with anchors=True also no frame 0 and distinct)
+    with a ValueError where that costs no device sync (CPU tensors in eager mode), with an
+    asynchronous device-side assertion on accelerators (eager mode). Under torch.compile a bad
+    index fails in the per-batch-item gather, never reading another batch item's frames."""
+    if not isinstance(keyframes, Tensor) or keyframes.dim() != 2 or keyframes.shape[0] != batch:
+        raise ValueError(f"{name} must be a (B, k) = ({batch}, k) long tensor, got {_shape(keyframes)}")
+    if keyframes.dtype not in (torch.long, torch.int32):
+        raise ValueError(f"{name} must be an integer (long) tensor, got {keyframes.dtype}")
+    if keyframes.device.type == "cpu" and keyframes.numel() and not torch.compiler.is_compiling():
+        lo, hi = int(keyframes.min()), int(keyframes.max())
+        first = 1 if anchors else 0
+        if lo < first or hi >= frames:
+            raise ValueError(f"{name} must lie in [{first}, S) = [{first}, {frames}), got values in [{lo}, {hi}]")
+        if anchors and bool((keyframes.sort(dim=1).values.diff(dim=1) == 0).any()):
+            raise ValueError(f"{name} must be distinct within each batch item, got {keyframes.tolist()}")
+    elif keyframes.device.type != "meta" and keyframes.numel() and not torch.compiler.is_compiling():
+        ok = ((keyframes >= (1 if anchors else 0)) & (keyframes < frames)).all()
+        if anchors:
+            ok = ok & (keyframes.sort(dim=1).values.diff(dim=1) != 0).all()
+        torch._assert_async(ok, f"{name} out of range or repeated")  # no host sync: fails on the device
+    return keyframes.long()
+
+
+def choose_keyframes(frame_features: Tensor, k: int, selector=None) -> Tensor | None:
+    """(B, k) keyframes for per-frame features (B, S, C) of the whole sequence, or None when k = 0.
+
+    selector: None (k-means, `select_keyframes`) or callable(frame_features, k) -> (B, k) long,
+    whose output is checked (shape, dtype; range 1..S-1 and distinct where that costs no sync)."""
+    B, S, _ = frame_features.shape
+    if k == 0:
+        return None
+    if selector is None:
+        return select_keyframes(frame_features, k)
+    with torch.no_grad():
+        picks = selector(frame_features.detach(), k)
+    picks = _check_keyframes(picks, B, S, name="keyframe_selector output", anchors=True)
+    if picks.shape[1] != k:
+        raise ValueError(f"keyframe_selector must return (B, k) = ({B}, {k}) frame indices, got {tuple(picks.shape)}")
+    return picks.to(frame_features.device)
 
 
 class DescriptorCache:
@@ -1311,3 +1160,185 @@ class DescriptorCache:
     @property
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in self.tensors)
+
+
+# -- sequence parallelism: the processes of a group hold contiguous slices of the frames -------------
+
+
+@dataclass(frozen=True, eq=False)
+class SequenceShard:
+    """This process's contiguous slice of a sequence split across a torch.distributed group.
+
+    group: the process group; ranks hold the frames in rank order. rank: this process's rank in
+    the group. counts: frames held by each rank (Python ints, >= 1, any sizes).
+    """
+
+    group: object
+    rank: int
+    counts: tuple
+
+    @property
+    def offset(self) -> int:
+        return sum(self.counts[: self.rank])
+
+    @property
+    def frames(self) -> int:
+        return self.counts[self.rank]
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts)
+
+
+def _all_gather(x: Tensor, shard: SequenceShard) -> Tensor:
+    """(n, ...) on every rank -> (S, ...): each rank's rows in rank order (padded to equal sizes)."""
+    import torch.distributed as dist
+
+    most = max(shard.counts)
+    x = x.contiguous()
+    if x.shape[0] < most:
+        x = torch.cat([x, x.new_zeros(most - x.shape[0], *x.shape[1:])])
+    out = x.new_empty(len(shard.counts) * most, *x.shape[1:])
+    dist.all_gather_into_tensor(out, x, group=shard.group)
+    return torch.cat([out[i * most:i * most + n] for i, n in enumerate(shard.counts)])
+
+
+class _GatherFrames(torch.autograd.Function):
+    """All-gather along the frame axis; backward: reduce-scatter (each rank gets the sum over
+    ranks of the gradient of its own frames)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, shard: SequenceShard) -> Tensor:
+        ctx.shard = shard
+        return _all_gather(x, shard)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        import torch.distributed as dist
+
+        shard = ctx.shard
+        most = max(shard.counts)
+        parts = []
+        for part in grad.split(list(shard.counts)):
+            parts.append(part)
+            if part.shape[0] < most:
+                parts.append(part.new_zeros(most - part.shape[0], *part.shape[1:]))
+        out = grad.new_empty(most, *grad.shape[1:])
+        dist.reduce_scatter_tensor(out, torch.cat(parts).contiguous(), group=shard.group)
+        return out[: shard.frames], None
+
+
+class _AllReduceSum(torch.autograd.Function):
+    """Sum over the ranks of a group; backward: the sum over ranks of the gradient."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, group) -> Tensor:
+        import torch.distributed as dist
+
+        ctx.group = group
+        out = x.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(out, group=group)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        import torch.distributed as dist
+
+        grad = grad.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(grad, group=ctx.group)
+        return grad, None
+
+
+def gather_frames(x: Tensor, shard: SequenceShard | None, dim: int = 1) -> Tensor:
+    """Every rank's frames along `dim`, in rank order: (.., n, ..) -> (.., S, ..). Differentiable
+    for floating-point tensors (backward: reduce-scatter). The identity when shard is None."""
+    if shard is None:
+        return x
+    moved = x.movedim(dim, 0)
+    out = _GatherFrames.apply(moved, shard) if x.is_floating_point() else _all_gather(moved, shard)
+    return out.movedim(0, dim)
+
+
+def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
+    """t (B, a, ...) valid where `mine` (B, a): every rank's valid rows, summed over the group."""
+    t = t * mine.view(*mine.shape, *([1] * (t.dim() - 2))).to(t.dtype)
+    if t.is_floating_point():
+        return _AllReduceSum.apply(t, shard.group)
+    import torch.distributed as dist
+
+    t = t.contiguous()
+    dist.all_reduce(t, group=shard.group)
+    return t
+
+
+# -- input validation ---------------------------------------------------------------------------------
+
+
+def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None, frame_offset=0) -> None:
+    """DescriptorAttention.forward's (and key_values') inputs: a clear ValueError/TypeError for each."""
+    if not isinstance(x, Tensor) or x.dim() != 3:
+        raise ValueError(f"x must be a (B, S*P, C) tensor, got {_shape(x)}")
+    B, N, C = x.shape
+    if C != attn.dim:
+        raise ValueError(f"x must have C={attn.dim} channels, got {C}")
+    if layout is None:
+        raise ValueError(
+            "DescriptorAttention needs layout=FrameLayout(frames, height, width, patch_start_idx) "
+            "(patch_vggt supplies it from the images); got layout=None"
+        )
+    if not isinstance(layout, FrameLayout):
+        raise TypeError(f"layout must be a FrameLayout, got {type(layout).__name__}")
+    if N != layout.frames * layout.tokens_per_frame:
+        raise ValueError(
+            f"x has N={N} tokens but layout {layout} expects S*P = {layout.frames}*{layout.tokens_per_frame}"
+            f" = {layout.frames * layout.tokens_per_frame}"
+        )
+    if pos is None:
+        if attn.rope is not None:
+            raise ValueError("pos must be given (B, S*P, 2) integer positions when rope is set, got None")
+    else:
+        if not isinstance(pos, Tensor) or tuple(pos.shape) != (B, N, 2):
+            raise ValueError(f"pos must have shape (B, S*P, 2) = {(B, N, 2)}, got {_shape(pos)}")
+        if pos.dtype.is_floating_point or pos.dtype.is_complex or pos.dtype == torch.bool:
+            raise ValueError(f"pos must have an integer dtype (positions index the RoPE table), got {pos.dtype}")
+    if shard is not None:
+        if not isinstance(shard, SequenceShard):
+            raise TypeError(f"shard must be a SequenceShard, got {type(shard).__name__}")
+        if shard.frames != layout.frames:
+            raise ValueError(f"shard holds {shard.frames} frames on this rank but layout has {layout.frames}")
+    if cache is not None:
+        if not isinstance(cache, DescriptorCache):
+            raise TypeError(f"cache must be a DescriptorCache, got {type(cache).__name__}")
+        if attn.mode == "frame":
+            raise ValueError("a frame-local layer (mode='frame') keeps no streaming memory: pass cache=None")
+        if shard is not None:
+            raise ValueError("streaming (cache=) and sequence parallelism (shard=) do not combine")
+        cache.check(B, layout)
+    if key_values is not None:
+        if not isinstance(key_values, KeyValues):
+            raise TypeError(f"key_values must be a KeyValues (DescriptorAttention.key_values), got {type(key_values).__name__}")
+        if attn.mode == "frame":
+            raise ValueError("a frame-local layer (mode='frame') attends within each frame: pass key_values=None")
+        if cache is not None or shard is not None or keyframes is not None:
+            raise ValueError("key_values is the layer's whole key/value set: pass no cache, shard or keyframes with it")
+        if key_values.k is None or key_values.k.shape[0] != B:
+            raise ValueError(f"key_values must be projected keys/values for batch size {B}, got {_shape(key_values.k)}")
+        grid = (layout.height, layout.width, layout.patch_start_idx)
+        if key_values.grid is not None and tuple(key_values.grid) != grid:
+            raise ValueError(f"key_values were built from frames of (height, width, patch_start_idx) = {tuple(key_values.grid)}, "
+                             f"the queries' layout has {grid}")
+        if (key_values.anchor is None) != (attn.chunk_size is None):
+            raise ValueError(
+                "key_values were built for " + ("one-forward" if key_values.anchor is None else "streaming-equivalent")
+                + " attention but this layer runs " + ("one-forward" if attn.chunk_size is None else f"chunk_size={attn.chunk_size}")
+                + " attention: build them with this layer's key_values()"
+            )
+        if isinstance(frame_offset, bool) or not isinstance(frame_offset, int) or not 0 <= frame_offset <= key_values.frames - layout.frames:
+            raise ValueError(
+                f"frame_offset must be an int in [0, {key_values.frames - layout.frames}] (the set covers "
+                f"{key_values.frames} frames, x holds {layout.frames}), got {frame_offset!r}"
+            )
+    elif frame_offset != 0:
+        raise ValueError(f"frame_offset places x in a sequence whose key_values are given: pass key_values=..., got frame_offset={frame_offset!r} alone")
+    if keyframes is not None:  # the checks a keyframe_selector's output gets
+        _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total, anchors=True)

@@ -1,55 +1,61 @@
 """Patch an existing VGGT model so that its global blocks use descriptor attention.
 
-    from patch_vggt import patch_vggt, unpatch_vggt, stream_vggt, load_checkpoint
+    from patch_vggt import patch_vggt, unpatch_vggt, stream_vggt, infer_vggt, load_checkpoint
     model = patch_vggt(VGGT.from_pretrained("facebook/VGGT-1B"))   # the paper: r=4, bilinear, every layer
     model = patch_vggt(model, preset="release")                    # the official flashvggt.pt semantics
     predictions = model(images)                                    # same outputs, keys, parameters
     model = unpatch_vggt(model)                                    # back to dense, bit for bit
     out = stream_vggt(model, images, chunk_size=10, retain_every=5)  # chunk-recursive streaming
+    out = infer_vggt(model, images, frames_per_chunk=32)           # one forward in bounded memory
 
-Only the model you pass is changed: each `aggregator.global_blocks[i].attn` is replaced by a
-`DescriptorAttention` that shares the original's submodules (the same Parameter objects), so
-state-dict keys, order and tensors stay as they were. VGGT's code is not edited; hooks installed
-once, at patch time, tell each attention the frame layout (S from the images, h = H // patch_size,
-w = W // patch_size, patch_start_idx from the aggregator) and the keyframes, chosen once per
-forward by k-means over the per-frame mean of the encoder's patch tokens.
+How: the patch drives the aggregator's loop itself. `Aggregator.forward` reads S, H and W from
+the images, so that is where the frame layout (S, h = H // patch_size, w = W // patch_size,
+patch_start_idx) and the call's keyframes (k-means over the per-frame mean of the encoder's patch
+tokens, once per forward) are known; the loop hands them to every global block as arguments, and
+the block hands them to its attention:
 
-Per-call state lives in the call, never on the model: each aggregator forward opens its own
-context (a `contextvars` value: every thread, and every call nested inside another, has its own),
-and the context is bound to the global blocks' input tensors, so checkpoint recomputation in the
-backward pass (any thread) finds the layout and keyframes of its own forward. `stream_vggt` runs
-on a private, patched shallow view of the aggregator that shares every parameter and leaves the
-model itself untouched. With `process_group`, each process holds a contiguous slice of the frames
-and the key/value units are all-gathered across the group (sequence parallelism).
+    tokens, pos = embed(images), positions(images)          # as VGGT: slots, (row + 1, col + 1)
+    for each round of aa_order:
+        frame block:  x = block(x (B*S, P, C), pos)         # the model's own block, unchanged
+        global block: x = block(x (B, S*P, C), pos, layout=..., keyframes=...)
+                      # -> x + ls1(attn(norm1(x), pos, layout=..., keyframes=...)) + ls2(mlp(norm2(x)))
+
+In training the block call is `checkpoint(partial(block, layout=..., keyframes=...), x, pos)`:
+recomputation (re-entrant or not, any thread, any saved-tensor hooks) gets the arguments from the
+closure. Nothing of a call is stored anywhere: the modules hold configuration only.
+
+Only the model you pass is changed, and only in place: the aggregator, each global block and its
+attention keep their identity, submodules, parameters, hooks and state-dict keys; each takes a
+class that derives from its own (the aggregator's forward is this loop; a global block's forward
+accepts the layout; the attention becomes a `DescriptorAttention`). `unpatch_vggt` gives each its
+class back. `stream_vggt` and `infer_vggt` run the same loop on private copies of the global
+blocks (sharing every parameter, submodule and hook) and leave the model as it is.
 """
 
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import copy
 import functools
 import itertools
+import os
+import warnings
+from collections.abc import Mapping
 from dataclasses import replace
 from typing import NamedTuple
-import os
-import threading
-import warnings
-import weakref
-from collections.abc import Mapping
 
 import torch
 from torch import Tensor, nn
 
 try:  # inside a package: the sibling module; at a project's top level: the top-level module
     from .flash_descriptor_attn import (
-        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _check_int, _shape, choose_keyframes,
-        gather_frames, num_keyframes,
+        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _adopt, _adopted_from,
+        _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes,
     )
 except ImportError:
     from flash_descriptor_attn import (  # type: ignore[no-redef]
-        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _check_int, _shape, choose_keyframes,
-        gather_frames, num_keyframes,
+        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _adopt, _adopted_from,
+        _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes,
     )
 
 __all__ = [
@@ -65,6 +71,7 @@ __all__ = [
     "is_patched",
     "get_aggregator",
 ]
+
 
 # -- presets ---------------------------------------------------------------------------------------
 
@@ -204,12 +211,12 @@ def get_aggregator(model: nn.Module) -> nn.Module:
     )
 
 
-_STATE = "_flash_descriptor_state"  # attribute on the aggregator (plain object: not in the state dict)
+_STATE = "_flash_descriptor_state"  # attribute of a patched aggregator (and camera head): its _Patch (not in the state dict)
 
 
 def is_patched(model: nn.Module) -> bool:
     """Whether `patch_vggt` has been applied to this model (and not undone)."""
-    return getattr(get_aggregator(model), _STATE, None) is not None
+    return get_aggregator(model).__dict__.get(_STATE) is not None
 
 
 def _patch_size(agg: nn.Module) -> int:
@@ -240,13 +247,6 @@ def _targets(agg: nn.Module) -> list[nn.Module]:
     return inner
 
 
-def _first_block(agg: nn.Module) -> nn.Module:
-    """The block that first sees the tokens (frame_blocks[0] in VGGT's ["frame", "global"] order)."""
-    first_kind = agg.aa_order[0] if getattr(agg, "aa_order", None) else "frame"
-    blocks = getattr(agg, "frame_blocks" if first_kind == "frame" else "global_blocks", None)
-    return _block(blocks[0] if isinstance(blocks, (nn.ModuleList, list, tuple)) and len(blocks) else agg.global_blocks[0])
-
-
 def _check_group(group):
     if group is _NO_GROUP:
         return None
@@ -267,152 +267,236 @@ def _check_group(group):
     return group
 
 
-# -- per-call state ------------------------------------------------------------------------------------
-
-class _Here(NamedTuple):
-    """The one per-call context: what runs in this thread, task or nested call. Modules and the
-    patch's configuration hold none of it. call: the aggregator forward running here; block:
-    (call, layer, pos) of the global block whose attention is next; stream: the stream whose chunk
-    runs here; chunk: (attention, pos, kwargs) of the query chunk whose attention is next."""
-
-    call: object = None
-    block: tuple | None = None
-    stream: object = None
-    chunk: tuple | None = None
+# -- the loop: the aggregator's forward, the layout handed to each global block as an argument ---------------
 
 
-_HERE = contextvars.ContextVar("flash_descriptor_context", default=_Here())
+_BLOCK_PARTS = ("norm1", "attn", "ls1", "norm2", "mlp", "ls2")  # VGGT's Block: x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))
 
 
-def _here() -> _Here:
-    return _HERE.get()
+def _check_slots(agg: nn.Module) -> None:
+    camera, register = getattr(agg, "camera_token", None), getattr(agg, "register_token", None)
+    if not (isinstance(camera, Tensor) and isinstance(register, Tensor) and camera.dim() == 4 == register.dim()
+            and camera.shape[1] == 2 == register.shape[1] and camera.shape[2] + register.shape[2] == agg.patch_start_idx):
+        raise ValueError("expected aggregator.camera_token (1, 2, 1, C) and register_token (1, 2, R, C) with 1 + R = patch_start_idx")
 
 
-def _enter(**fields) -> contextvars.Token:
-    """Set fields of this context; _HERE.reset(token) puts back all of them as they were."""
-    return _HERE.set(_HERE.get()._replace(**fields))
+def _check_structure(agg: nn.Module) -> None:
+    """What the loop reads of the aggregator, by upstream VGGT's names: a ValueError naming what is
+    missing (an aggregator the patch does not recognise is refused before anything changes)."""
+    if not isinstance(getattr(agg, "patch_embed", None), nn.Module):
+        raise ValueError("expected the aggregator to have a patch_embed module (the encoder)")
+    psi = getattr(agg, "patch_start_idx", None)
+    if isinstance(psi, bool) or not isinstance(psi, int):
+        raise ValueError(f"expected aggregator.patch_start_idx to be an int, got {psi!r}")
+    _patch_size(agg)
+    for name in ("_resnet_mean", "_resnet_std"):
+        if not isinstance(getattr(agg, name, None), Tensor):
+            raise ValueError(f"expected the aggregator's normalisation buffer {name} (1, 1, 3, 1, 1)")
+    _check_slots(agg)
+    frame, glob = getattr(agg, "frame_blocks", None), getattr(agg, "global_blocks", None)
+    if not (isinstance(frame, nn.ModuleList) and isinstance(glob, nn.ModuleList) and len(frame) == len(glob) > 0):
+        raise ValueError("expected aggregator.frame_blocks and aggregator.global_blocks: ModuleLists of equal depth")
+    order, size = list(getattr(agg, "aa_order", ["frame", "global"])), getattr(agg, "aa_block_size", 1)
+    if sorted(order) != ["frame", "global"] or isinstance(size, bool) or not isinstance(size, int) or size < 1 or len(glob) % size:
+        raise ValueError(f"expected aa_order of 'frame' and 'global' and an aa_block_size dividing the depth, got {order}, {size!r}")
+    if getattr(agg, "rope", None) is not None and not callable(getattr(agg, "position_getter", None)):
+        raise ValueError("expected aggregator.position_getter beside its rope")
+    for i, block in enumerate(_targets(agg)):
+        missing = [n for n in _BLOCK_PARTS if not isinstance(block._modules.get(n), nn.Module)]
+        if missing:
+            raise ValueError(f"expected VGGT's Block (x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))): global_blocks[{i}] has no {missing}")
+        if getattr(block, "sample_drop_ratio", 0.0):
+            raise ValueError(f"global_blocks[{i}] uses stochastic depth (sample_drop_ratio={block.sample_drop_ratio}), "
+                             "which a global block taking its layout does not run: build the model with drop_path=0")
 
 
-def _put(**fields) -> None:
-    """Set fields of this context for as long as it lasts (or until put again)."""
-    _HERE.set(_HERE.get()._replace(**fields))
+class _Call(NamedTuple):
+    """What one forward of the loop hands its global blocks besides tokens and positions. Made by the
+    caller for this call only, never stored: blocks, the global blocks to call (the model's, or a
+    stream's or infer_vggt's private copies); keyframes, (keyframe_every, min_keyframes, selector)
+    to choose them from the encoder's tokens, or None; caches, a stream's per-layer memories;
+    first, whether the call's frame 0 is the sequence's (slot 0 of the camera/register tokens)."""
+
+    blocks: list
+    keyframes: tuple | None = None
+    frames_per_chunk: int | None = None
+    caches: list | None = None
+    first: bool = True
+    group: object = None
 
 
-_TAG = "_flash_descriptor_call"  # attribute on a call's tensors: the call they belong to
-_BOUND: dict = {}  # storage address -> weak reference to a tensor of that storage tagged with its call
-_BOUND_LOCK = threading.RLock()  # re-entrant: a collection inside the lock may run `forget`
+def _layout(agg: nn.Module, images, group) -> tuple[FrameLayout, SequenceShard | None]:
+    shard = _exchange(group, images) if group is not None else None  # first: a bad slice raises on every rank
+    if not isinstance(images, Tensor) or images.dim() != 5:
+        raise ValueError(f"the aggregator expects images of shape (B, S, 3, H, W), got {_shape(images)}")
+    B, S, _, H, W = images.shape
+    if B == 0 or S == 0:
+        raise ValueError(f"images must hold at least one sequence and one frame, got shape {tuple(images.shape)}")
+    p = _patch_size(agg)
+    if H % p or W % p:
+        raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={H}, W={W}")
+    return FrameLayout(S, H // p, W // p, int(agg.patch_start_idx)), shard
 
 
-class _Call:
-    """What one aggregator forward tells its global attentions. Reachable only from the call's own
-    context variable and its own tensors, so threads and nested calls never share one."""
+def _embed(agg: nn.Module, images: Tensor, first: bool) -> tuple[Tensor, Tensor]:
+    """The tokens entering the first block, (B, S, P, C): [camera, registers, patches] per frame,
+    the sequence's frame 0 (when `first`) in slot 0, every other frame in slot 1; and the
+    encoder's patch tokens (B, S, h*w, C)."""
+    B, S = images.shape[:2]
+    x = (images - agg._resnet_mean) / agg._resnet_std
+    out = agg.patch_embed(x.reshape(B * S, *x.shape[2:]))
+    patches = out["x_norm_patchtokens"] if isinstance(out, dict) else out  # (B*S, h*w, C)
+    patches = patches.reshape(B, S, -1, patches.shape[-1])
 
-    def __init__(self, state, layout: FrameLayout, shard: SequenceShard | None):
-        self.state = state
-        self.layout = layout
-        self.shard = shard
-        self.keyframes: Tensor | None = None
-        self.keyframes_done = False
-        self.caches: list | None = None  # per global layer, while streaming
-        self.special: Tensor | None = None  # slot-1 camera + register tokens for the first frame
-        self.tokens: tuple | None = None  # context-variable tokens while the forward runs
-        self.running = None  # weak reference to the images view the forward's frames hold
+    def slots(token: Tensor) -> Tensor:  # (1, 2, X, C) -> (B, S, X, C)
+        others = token[:, 1:2].expand(B, S, *token.shape[2:])
+        return torch.cat([token[:, 0:1].expand(B, 1, *token.shape[2:]), others[:, 1:]], dim=1) if first else others
 
-    def is_running(self) -> bool:
-        return self.tokens is not None and self.running is not None and self.running() is not None
+    return torch.cat([slots(agg.camera_token), slots(agg.register_token), patches], dim=2), patches
 
 
-class _Stream:
-    def __init__(self, state, caches: list, index: int):
-        self.state, self.caches, self.index, self.used = state, caches, index, False
-
-
-def _tag(t, call) -> None:
-    if isinstance(t, Tensor):
-        setattr(t, _TAG, call)
-
-
-def _storage_key(t: Tensor):
-    try:
-        return t.untyped_storage()._cdata  # the StorageImpl's address: shared by views and detach()
-    except Exception:  # noqa: BLE001  (tensor subclasses and fake tensors without a plain storage)
+def _positions(agg: nn.Module, n: int, layout: FrameLayout, device) -> Tensor | None:
+    """(n, P, 2) integer positions: (0, 0) for the special tokens, (row + 1, col + 1) for patches; None without rope."""
+    if getattr(agg, "rope", None) is None:
         return None
+    grid = agg.position_getter(n, layout.height, layout.width, device=device)  # (n, h*w, 2)
+    if layout.patch_start_idx == 0:
+        return grid
+    special = torch.zeros(n, layout.patch_start_idx, 2, dtype=grid.dtype, device=device)
+    return torch.cat([special, grid + 1], dim=1)
 
 
-def _bind(t, call) -> None:
-    """Tag a block input with its call, and remember the tag by storage: re-entrant checkpointing
-    recomputes on detach()ed copies, which share the storage but not the tensor object's attributes."""
-    if not isinstance(t, Tensor):
-        return
-    _tag(t, call)
-    if torch.compiler.is_compiling():
-        return
-    key = _storage_key(t)
-    if key is None:
-        return
-
-    def forget(ref, key=key):
-        with _BOUND_LOCK:
-            if _BOUND.get(key) is ref:
-                del _BOUND[key]
-
-    with _BOUND_LOCK:
-        _BOUND[key] = weakref.ref(t, forget)  # the tagged tensor keeps its storage (and so the address) alive
+def _features(patches: Tensor) -> Tensor:
+    """Keyframe features: the per-frame mean of the encoder's patch tokens (B, n, h*w, C) -> (B, n, C),
+    averaged in float32 (or wider)."""
+    return patches.detach().to(torch.promote_types(patches.dtype, torch.float32)).mean(dim=2)
 
 
-def _bound_call(t):
-    """The call bound to tensor t: its own tag, else the tag of a live tensor sharing its storage."""
-    if not isinstance(t, Tensor):
+def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
+    """(B, k) keyframes shared by every global layer (chosen once per forward) from the frames'
+    features (B, n, C), or None. wanted: (keyframe_every, min_keyframes, selector), or None."""
+    if wanted is None:
         return None
-    call = getattr(t, _TAG, None)
-    if call is not None or torch.compiler.is_compiling():
-        return call
-    key = _storage_key(t)
-    ref = _BOUND.get(key) if key is not None else None
-    owner = ref() if ref is not None else None
-    if owner is None or _storage_key(owner) != key:
+    every, least, selector = wanted
+    k = num_keyframes(means.shape[1] if shard is None else shard.total, every, least)
+    if k == 0:
         return None
-    return getattr(owner, _TAG, None)
+    means = gather_frames(means, shard)
+    return choose_keyframes(means, k, selector) if shard is None else _agreed_keyframes(means, k, selector, shard)
 
 
-def _replace(args: tuple, kwargs: dict, name: str, value, position: int = 0):
-    if len(args) > position:
-        return (*args[:position], value, *args[position + 1:]), kwargs
-    return args, {**kwargs, name: value}
+def _run(agg: nn.Module, block: nn.Module, x: Tensor, pos: Tensor | None, arguments: dict) -> Tensor:
+    """One block call, as VGGT makes it: checkpointed in training (the arguments bound into the
+    call, so that recomputation gets them from the closure), else plain."""
+    if agg.training and torch.is_grad_enabled():
+        fn = functools.partial(block, **arguments) if arguments else block
+        return torch.utils.checkpoint.checkpoint(fn, x, pos, use_reentrant=getattr(agg, "use_reentrant", False))
+    return block(x, pos=pos, **arguments)
 
 
-def _arg(args: tuple, kwargs: dict, name: str, position: int = 0):
-    return args[position] if len(args) > position else kwargs.get(name)
+def _rows(agg: nn.Module, block: nn.Module, x: Tensor, pos: Tensor | None, step: int | None) -> Tensor:
+    """A frame block on (B*S, P, C), `step` rows at a time (frames_per_chunk), into one output."""
+    R = x.shape[0]
+    if step is None or R <= step:
+        return _run(agg, block, x, pos, {})
+    out = None
+    for start in range(0, R, step):
+        y = _run(agg, block, x[start:start + step], None if pos is None else pos[start:start + step], {})
+        if out is None:
+            out = y.new_empty((R, *y.shape[1:]))
+        out[start:start + step] = y
+    return out
 
 
-# -- frames in chunks ---------------------------------------------------------------------------------
-
-_CALLEE = "_flash_descriptor_block"  # keyword by which a block's pre-hook hands its chunked forward the block being called
-
-
-def _chunk_kwargs(attn, args, kwargs):
-    """Pre-hook of a global attention whose block runs in chunks: the chunk's layout and the
-    layer's key/value set, for the attention call with the chunk's own positions tensor."""
-    entry = _here().chunk
-    if entry is None or entry[0] is not attn:
-        return None
-    _put(chunk=None)  # one attention call per chunk
-    if _arg(args, kwargs, "pos", 1) is not entry[1]:
-        raise ValueError(
-            "a global block running in chunks (frames_per_chunk) called its attention with positions other than the "
-            "chunk's: a hook that replaces `pos` before the attention is not supported with frames_per_chunk"
-        )
-    return args, {**kwargs, **entry[2]}
+def _layers(agg: nn.Module):
+    """(kind, block index) in the aggregator's order, and after each round the layers it completes."""
+    size, order = getattr(agg, "aa_block_size", 1), list(getattr(agg, "aa_order", ["frame", "global"]))
+    for r in range(len(agg.global_blocks) // size):
+        yield [(kind, r * size + j) for kind in order for j in range(size)], range(r * size, (r + 1) * size)
 
 
-_CHUNKED = "_flash_descriptor_chunked"  # attribute on a block whose forward runs in chunks (also under a wrapper of its forward)
+def _cached_layers(agg: nn.Module) -> set:
+    cached = getattr(agg, "cached_layer_indices", None)
+    return set(range(len(agg.global_blocks))) if cached is None else {int(i) for i in cached}
 
 
-def _pass_block(block, args, kwargs):
-    """Pre-hook: hands a chunked forward the block it runs (a DataParallel replica: its own weights)."""
-    if isinstance(block.__dict__.get(_CHUNKED), _ChunkedForward):
-        return args, {**kwargs, _CALLEE: block}
-    return None
+def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
+    """The aggregator's forward: (per layer cat(frame_out, global_out) (B, S, P, 2C), or None for a
+    layer it does not return; patch_start_idx). Every global block gets the layout and keyframes."""
+    layout, shard = _layout(agg, images, call.group)
+    B, S, P = images.shape[0], layout.frames, layout.tokens_per_frame
+    tokens, patches = _embed(agg, images, call.first and (shard is None or shard.offset == 0))
+    keyframes = _keyframes(call.keyframes, None if call.keyframes is None else _features(patches), shard)
+    del patches
+    pos = _positions(agg, B * S, layout, images.device)
+    C = tokens.shape[-1]
+    x, gpos = tokens.reshape(B * S, P, C), None if pos is None else pos.reshape(B, S * P, 2)
+    arguments = dict(layout=layout, keyframes=keyframes, shard=shard, frames_per_chunk=call.frames_per_chunk)
+    cached, outputs = _cached_layers(agg), []
+    for blocks, completed in _layers(agg):
+        kept = {"frame": [], "global": []}
+        for kind, i in blocks:
+            if kind == "frame":
+                x = _rows(agg, agg.frame_blocks[i], x.reshape(B * S, P, C), pos, call.frames_per_chunk)
+            else:
+                cache = None if call.caches is None else call.caches[i]
+                x = _run(agg, call.blocks[i], x.reshape(B, S * P, C), gpos, dict(arguments, cache=cache))
+            kept[kind].append(x.view(B, S, P, C))
+        for j, layer in enumerate(completed):
+            outputs.append(torch.cat([kept["frame"][j], kept["global"][j]], dim=-1) if layer in cached else None)
+    return outputs, agg.patch_start_idx
+
+
+# -- the modules the patch adopts: each keeps its identity and takes a class derived from its own ----------
+
+
+class DescriptorAggregator:
+    """The aggregator of a patched model: its forward is the loop above (`_aggregate`)."""
+
+    def forward(self, images: Tensor, *, _call: _Call | None = None):
+        return _aggregate(self, images, self.__dict__[_STATE].call(self) if _call is None else _call)
+
+
+class DescriptorBlock:
+    """A global block that takes the call's layout (and keyframes, stream memory, sequence shard)
+    as arguments and hands them to its attention: x + ls1(attn(norm1(x), pos, **arguments)), then
+    + ls2(mlp(norm2(x))), through the block's own modules. frames_per_chunk: the block's frames N
+    at a time (the layer's whole key/value set built first, from norm1 of every frame). Called
+    without a layout it is the block it was (its attention then asks for one)."""
+
+    def forward(self, x: Tensor, pos: Tensor | None = None, *, layout: FrameLayout | None = None,
+                frames_per_chunk: int | None = None, **arguments) -> Tensor:
+        if layout is None:
+            return super().forward(x, pos=pos)
+        attn, n = self.attn, layout.frames
+        whole = frames_per_chunk is None or n <= frames_per_chunk or arguments.get("cache") is not None
+        if not whole and attn._forward_pre_hooks:
+            warnings.warn("frames_per_chunk: a global attention has forward pre-hooks of its own, which may change its input; "
+                          "the key/value set is built from norm1(x) without them, so that block runs whole (no memory saved there)",
+                          stacklevel=2)
+            whole = True
+        if whole or "key_values" in arguments:
+            return self._residual(x, pos, layout=layout, **arguments)
+        B, P, shard = x.shape[0], layout.tokens_per_frame, arguments.get("shard")
+        kv = None
+        if attn.mode != "frame":
+            kv = attn.key_values(x, pos, layout, keyframes=arguments.get("keyframes"), shard=shard, norm=self.norm1,
+                                 frames_per_chunk=frames_per_chunk)
+        offset, out = (0 if shard is None else shard.offset), None
+        for start in range(0, n, frames_per_chunk):
+            stop = min(start + frames_per_chunk, n)
+            part = FrameLayout(stop - start, layout.height, layout.width, layout.patch_start_idx)
+            extra = {} if kv is None else dict(key_values=kv, frame_offset=offset + start)
+            y = self._residual(_frames_of(x, B, n, start, stop), None if pos is None else _frames_of(pos, B, n, start, stop),
+                               layout=part, **extra)
+            if out is None:
+                out = y.new_empty((B, n * P, y.shape[-1]))
+            out.view(B, n, P, -1)[:, start:stop] = y.view(B, stop - start, P, -1)
+        return out
+
+    def _residual(self, x: Tensor, pos: Tensor | None, **arguments) -> Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x), pos=pos, **arguments))
+        return x + self.ls2(self.mlp(self.norm2(x)))
 
 
 def _frames_of(t: Tensor, batch: int, frames: int, start: int, stop: int) -> Tensor:
@@ -420,395 +504,113 @@ def _frames_of(t: Tensor, batch: int, frames: int, start: int, stop: int) -> Ten
     return t.reshape(batch, frames, -1, t.shape[-1])[:, start:stop].reshape(batch, -1, t.shape[-1])
 
 
-class _ChunkedForward:
-    """A block's forward, `frames` frames at a time (patch_vggt(frames_per_chunk=N)): the block's
-    own forward runs on each chunk and writes into one output. Frame blocks ((B*S, P, C)) split
-    their rows; a global block builds its layer's whole key/value set first (every frame's unit,
-    the anchors), then each chunk's queries attend to it; a frame-local global block splits its
-    frames. Installed as the block's instance `forward`; holds configuration only."""
+class SplitCameraHead:
+    """The camera head of a model patched with a process group: it attends across every frame, so
+    it runs on every rank's camera tokens (all-gathered) and returns this rank's frames' poses."""
 
-    def __init__(self, kind: str, frames: int, previous=None, owner: nn.Module | None = None):
-        self.kind, self.frames, self.previous = kind, frames, previous
-        self.active = True  # False once unpatched (a wrapper of the forward may still call it: then the block's own forward)
-        self.owner = None if owner is None else weakref.ref(owner)  # for a call that did not come through the block's hooks
-
-    def run(self, block, *args, **kwargs):
-        if self.previous is not None:
-            return self.previous(*args, **kwargs)
-        return type(block).forward(block, *args, **kwargs)
-
-    def __call__(self, *args, **kwargs):
-        block = kwargs.pop(_CALLEE, None)
-        if block is None and self.owner is not None:
-            block = self.owner()
-        if block is None:
-            raise RuntimeError("a block patched with frames_per_chunk runs its chunks when called: use block(x, pos=pos), not block.forward(...)")
-        x, pos = _arg(args, kwargs, "x"), _arg(args, kwargs, "pos", 1)
-        if not self.active or len(args) > 2 or set(kwargs) - {"x", "pos"} or not isinstance(x, Tensor) or x.dim() != 3:
-            return self.run(block, *args, **kwargs)
-        if self.kind == "frame":
-            return self.rows(block, x, pos)
-        return self.frames_of_sequence(block, x, pos)
-
-    def rows(self, block, x: Tensor, pos):
-        """A frame block on (B*S, P, C): rows in chunks."""
-        R, step = x.shape[0], self.frames
-        if R <= step:
-            return self.run(block, x, pos=pos)
-        out = None
-        for start in range(0, R, step):
-            y = self.run(block, x[start:start + step], pos=None if pos is None else pos[start:start + step])
-            if out is None:
-                out = y.new_empty((R, *y.shape[1:]))
-            out[start:start + step] = y
-        return out
-
-    def frames_of_sequence(self, block, x: Tensor, pos):
-        active = _here().block
-        attn = block._modules.get("attn")
-        if active is None or not isinstance(attn, DescriptorAttention):
-            return self.run(block, x, pos=pos)  # not inside a forward of the model: as without chunks
-        call = active[0]
-        layout, B = call.layout, x.shape[0]
-        n, P = layout.frames, layout.tokens_per_frame
-        if n <= self.frames or call.caches is not None or x.shape[1] != n * P:
-            return self.run(block, x, pos=pos)
-        if set(attn._forward_pre_hooks) - call.state.hook_ids():
-            warnings.warn("frames_per_chunk: a global attention has forward pre-hooks of its own, "
-                          "which may change its input; the key/value set is built from norm1(x) without them, so that block "
-                          "runs whole (no memory saved there)", stacklevel=2)
-            return self.run(block, x, pos=pos)
-        _put(block=None)  # the chunks' attention calls take their arguments from the context's chunk
-        kv = None
-        if attn.mode != "frame":
-            kv = attn.key_values(x, pos, layout, keyframes=call.keyframes, shard=call.shard, norm=block.norm1,
-                                 frames_per_chunk=self.frames)
-        offset = 0 if call.shard is None else call.shard.offset
-        out = None
-        for start in range(0, n, self.frames):
-            stop = min(start + self.frames, n)
-            xc = _frames_of(x, B, n, start, stop)
-            pc = None if pos is None else _frames_of(pos, B, n, start, stop)
-            extra = dict(layout=FrameLayout(stop - start, layout.height, layout.width, layout.patch_start_idx))
-            if kv is not None:
-                extra.update(key_values=kv, frame_offset=offset + start)
-            token = _enter(chunk=(attn, pc, extra))
-            try:
-                y = self.run(block, xc, pos=pc)
-            finally:
-                _HERE.reset(token)
-            if out is None:
-                out = y.new_empty((B, n * P, y.shape[-1]))
-            out.view(B, n, P, -1)[:, start:stop] = y.view(B, stop - start, P, -1)
-        return out
+    def forward(self, aggregated_tokens_list, *args, **kwargs):
+        config = self.__dict__.get(_STATE)
+        if config is None or config.group is None:
+            return super().forward(aggregated_tokens_list, *args, **kwargs)
+        last = aggregated_tokens_list[-1]
+        shard = _shard_of(config.group, last.shape[1], last.device)
+        every = gather_frames(last[:, :, :1], shard)  # (B, S, 1, 2C): every frame's camera token
+        out = super().forward([*aggregated_tokens_list[:-1], every], *args, **kwargs)
+        own = lambda t: t[:, shard.offset:shard.offset + shard.frames] if isinstance(t, Tensor) else t  # noqa: E731
+        return type(out)(own(t) for t in out) if isinstance(out, (list, tuple)) else own(out)
 
 
-class _ForwardOverride:
-    """The handle of a _ChunkedForward installed on a block: remove() puts back what was there."""
-
-    id = None  # not a hook
-
-    def __init__(self, block: nn.Module, forward: _ChunkedForward):
-        self.block, self.forward, self.previous = block, forward, block.__dict__.get("forward")
-        object.__setattr__(block, "forward", forward)
-        object.__setattr__(block, _CHUNKED, forward)
-
-    def remove(self) -> None:
-        self.forward.active = False  # a wrapper installed over it since keeps calling it: it then runs the block whole
-        self.block.__dict__.pop(_CHUNKED, None)
-        if self.block.__dict__.get("forward") is self.forward:
-            if self.previous is None:
-                del self.block.__dict__["forward"]
-            else:
-                object.__setattr__(self.block, "forward", self.previous)
+def _reject_query_points(model, args, kwargs):
+    """Pre-hook of a model patched with a process group: the tracking head needs every frame."""
+    if (args[1] if len(args) > 1 else kwargs.get("query_points")) is not None:
+        raise ValueError("the tracking head needs every frame: query_points is not supported under a process_group")
 
 
-def _frame_targets(agg: nn.Module) -> list[nn.Module]:
-    blocks = getattr(agg, "frame_blocks", None)
-    return [_block(b) for b in blocks] if isinstance(blocks, (nn.ModuleList, list, tuple)) else []
+class _Patch:
+    """A patched model's configuration: the options, each global block's mode, the preset's name,
+    the process group. It holds nothing of any call."""
 
+    def __init__(self, options: dict, modes: list[str], preset: str, group=None):
+        self.options, self.modes, self.preset, self.group = options, modes, preset, group
 
-def _check_chunkable(agg: nn.Module) -> None:
-    for i, block in enumerate(_targets(agg)):
-        if not isinstance(block._modules.get("norm1"), nn.Module):
-            raise ValueError(
-                f"frames_per_chunk needs VGGT's Block (x + ls1(attn(norm1(x)))...): global_blocks[{i}] has no norm1 module"
-            )
-    for i, block in enumerate(_frame_targets(agg)):
-        if not isinstance(block, nn.Module):
-            raise ValueError(f"expected aggregator.frame_blocks[{i}] to be a module, got {type(block).__name__}")
-
-
-class _PatchState:
-    """Configuration and hooks of one patched aggregator. Hooks are bound methods of this object
-    and read modules only from their arguments (so DataParallel replicas use their own weights);
-    a deep copy of the model copies a consistent state along with it. It holds no per-call state."""
-
-    def __init__(self, originals: list[nn.Module], options: dict, modes: list[str], group=None):
-        self.originals = originals  # the Attention modules to put back
-        self.options = options
-        self.modes = modes
-        self.group = group
-        self.handles = []
-        self.successor = None  # the state that replaced this one (re-patch), or self once unpatched
+    def call(self, agg: nn.Module) -> _Call:
+        o = self.options
+        wanted = o["keyframes"] and o["ratio"] > 1 and o["chunk_size"] is None and "descriptor" in self.modes
+        keyframes = (o["keyframe_every"], o["min_keyframes"], o["keyframe_selector"]) if wanted else None
+        return _Call(list(agg.global_blocks), keyframes, o["frames_per_chunk"], group=self.group)
 
     def __getstate__(self):
         """A ProcessGroup cannot be copied or saved: a copy of a process-group-patched model is
         patched without it (single process; patch the copy with process_group=... to split it again)."""
         state = dict(self.__dict__)
         if state["group"] is not None:
-            warnings.warn(
-                "copying a model patched with process_group: the copy runs single-process (a ProcessGroup "
-                "cannot be copied or saved); patch_vggt(copy, process_group=...) splits it again",
-                stacklevel=2,
-            )
+            warnings.warn("copying a model patched with process_group: the copy runs single-process (a ProcessGroup "
+                          "cannot be copied or saved); patch_vggt(copy, process_group=...) splits it again", stacklevel=2)
             state["group"] = None
         return state
 
-    def owns(self, call) -> bool:
-        """Whether `call` is a forward of this configuration (not another model's, not a replaced one's)."""
-        return call is not None and call.state is self
 
-    @property
-    def wants_keyframes(self) -> bool:
-        o = self.options
-        return o["keyframes"] and o["ratio"] > 1 and o["chunk_size"] is None and "descriptor" in self.modes
+def _global_views(agg: nn.Module, options: dict, modes: list[str], preset: str) -> list[nn.Module]:
+    """The global blocks as private copies (inside copies of their wrappers) whose attentions run
+    with these options: they share every parameter, submodule and hook with the model's blocks,
+    which are left as they are (a stream's or infer_vggt's configuration lives in its own copies)."""
+    return [_view(block, mode, options, preset) for block, mode in zip(agg.global_blocks, modes)]
 
-    # -- hooks ------------------------------------------------------------------------------
 
-    def install(self, agg: nn.Module, model: nn.Module | None) -> None:
-        add = self.handles.append
-        add(agg.register_forward_pre_hook(self.on_aggregator, with_kwargs=True))
-        add(agg.register_forward_hook(self.on_aggregator_done, with_kwargs=True, always_call=True))
-        add(agg.patch_embed.register_forward_hook(self.on_patch_embed))
-        for i, block in enumerate(_targets(agg)):
-            add(block.register_forward_pre_hook(functools.partial(self.on_global_block, i), with_kwargs=True, prepend=True))
-            add(block.register_forward_hook(self.on_global_block_done, always_call=True))
-            add(block.attn.register_forward_pre_hook(self.on_attention, with_kwargs=True))
-        add(_first_block(agg).register_forward_pre_hook(self.other_frames_slot, with_kwargs=True, prepend=True))
-        chunk = self.options.get("frames_per_chunk")
-        if chunk is not None:  # each block over `chunk` frames at a time
-            for kind, blocks in (("frame", _frame_targets(agg)), ("global", _targets(agg))):
-                for block in blocks:
-                    previous = block.__dict__.get("forward")
-                    add(_ForwardOverride(block, _ChunkedForward(kind, chunk, previous, owner=block)))
-                    add(block.register_forward_pre_hook(_pass_block, with_kwargs=True))
-            for block in _targets(agg):
-                add(block.attn.register_forward_pre_hook(_chunk_kwargs, with_kwargs=True))
-        if self.group is not None and model is not None and model is not agg:
-            add(model.register_forward_pre_hook(self.on_model, with_kwargs=True))
-            head = getattr(model, "camera_head", None)
-            if isinstance(head, nn.Module):
-                add(head.register_forward_pre_hook(self.on_camera_head, with_kwargs=True))
-                add(head.register_forward_hook(self.on_camera_head_done, with_kwargs=True))
+def _view(module: nn.Module, mode: str, options: dict, preset: str) -> nn.Module:
+    view = copy.copy(module)  # its own attribute dict; the submodule, parameter and hook dicts are the module's
+    view.__dict__["_modules"] = dict(module._modules)
+    if "attn" in module._modules:
+        _adopt(view, DescriptorBlock)
+        attn = DescriptorAttention.adopt(copy.copy(module._modules["attn"]), mode=mode, **_module_options(options))
+        attn.preset = preset
+        view._modules["attn"] = attn
+    else:
+        name = _wrapped(module)
+        view._modules[name] = _view(module._modules[name], mode, options, preset)
+    return view
 
-    def remove(self) -> None:
-        for handle in reversed(self.handles):
-            handle.remove()
-        self.handles.clear()
 
-    def hook_ids(self) -> set:
-        return {handle.id for handle in self.handles}
+# -- sequence parallelism: the slices' sizes, exchanged; keyframes agreed ------------------------------------
 
-    def on_aggregator(self, agg, args, kwargs):
-        images = _arg(args, kwargs, "images")
-        shard = self.exchange(images) if self.group is not None else None
-        layout = self.layout(agg, images, shard)
-        call = _Call(self, layout, shard)
-        stream = _here().stream
-        if stream is not None and stream.state is self and not stream.used:
-            stream.used = True
-            call.caches = stream.caches
-        if (stream is not None and call.caches is not None and stream.index > 0) or (shard is not None and shard.offset > 0):
-            call.special = torch.cat([agg.camera_token[0, 1], agg.register_token[0, 1]], dim=0)  # (psi, C)
-        view = images.view(images.shape)  # a new tensor object that carries this call to the post-hook
-        _tag(view, call)
-        # the view lives exactly as long as the forward's frames: a forward left by an exception the
-        # post-hook never saw (KeyboardInterrupt) is recognised as over once its frames are gone
-        call.running = weakref.ref(view)
-        call.tokens = _enter(call=call, block=None)
-        return _replace(args, kwargs, "images", view)
 
-    def on_aggregator_done(self, agg, args, kwargs, output):
-        call = getattr(_arg(args, kwargs, "images"), _TAG, None)
-        if not self.owns(call) or call.tokens is None:
-            return  # this call's pre-hook did not run (an earlier pre-hook raised)
-        _HERE.reset(call.tokens)
-        call.tokens = None
-        outer = _here().call
-        if outer is not None and not outer.is_running():  # an interrupted forward's context: not restored
-            _put(call=None)
-        if call.shard is not None and isinstance(output, tuple) and output and isinstance(output[0], (list, tuple)) and output[0]:
-            _tag(output[0][-1], call)  # for the camera head, which needs every frame
+def _exchange(group, images) -> SequenceShard:
+    """Every rank's (B, S, H, W), exchanged before anything else, so that inconsistent slices
+    raise the same error on every rank instead of hanging a collective."""
+    import torch.distributed as dist
 
-    def layout(self, agg, images, shard) -> FrameLayout:
-        if not isinstance(images, Tensor) or images.dim() != 5:
-            raise ValueError(f"the aggregator expects images of shape (B, S, 3, H, W), got {_shape(images)}")
-        B, S, _, H, W = images.shape
-        if B == 0 or S == 0:
-            raise ValueError(f"images must hold at least one sequence and one frame, got shape {tuple(images.shape)}")
-        p = _patch_size(agg)
-        if H % p or W % p:
-            raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={H}, W={W}")
-        return FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
+    world, rank = dist.get_world_size(group), dist.get_rank(group)
+    ok = isinstance(images, Tensor) and images.dim() == 5
+    device = images.device if ok else _group_device(group)
+    mine = [1, *images.shape[:2], *images.shape[3:]] if ok else [0, 0, 0, 0, 0]
+    table = torch.empty(world * 5, dtype=torch.long, device=device)
+    dist.all_gather_into_tensor(table, torch.tensor(mine, dtype=torch.long, device=device), group=group)
+    rows = table.view(world, 5).tolist()  # the one host sync: slice sizes are needed on the host
+    bad = [r for r, row in enumerate(rows) if not row[0]]
+    if bad:
+        raise ValueError(f"ranks {bad} of the sequence-parallel group passed no (B, S, 3, H, W) images tensor")
+    empty = [r for r, row in enumerate(rows) if row[2] == 0]
+    if empty:
+        raise ValueError(f"every rank of the sequence-parallel group needs at least one frame; ranks {empty} have none")
+    shapes = [tuple(row[i] for i in (1, 3, 4)) for row in rows]
+    if len(set(shapes)) > 1:
+        raise ValueError(f"the ranks' slices must agree in batch size and resolution; got (B, H, W) per rank {shapes}")
+    return SequenceShard(group, rank, tuple(row[2] for row in rows))
 
-    def exchange(self, images) -> SequenceShard:
-        """Every rank's (B, S, H, W), exchanged before anything else, so that inconsistent slices
-        raise the same error on every rank instead of hanging a collective."""
-        import torch.distributed as dist
 
-        group = self.group
-        world, rank = dist.get_world_size(group), dist.get_rank(group)
-        ok = isinstance(images, Tensor) and images.dim() == 5
-        if ok:
-            device = images.device
-        elif "nccl" in str(dist.get_backend(group)):
-            device = torch.device("cuda", torch.cuda.current_device())
-        else:
-            device = torch.device("cpu")
-        mine = [1, *images.shape[:2], *images.shape[3:]] if ok else [0, 0, 0, 0, 0]
-        table = torch.empty(world * 5, dtype=torch.long, device=device)
-        dist.all_gather_into_tensor(table, torch.tensor(mine, dtype=torch.long, device=device), group=group)
-        rows = table.view(world, 5).tolist()  # the one host sync: slice sizes are needed on the host
-        bad = [r for r, row in enumerate(rows) if not row[0]]
-        if bad:
-            raise ValueError(f"ranks {bad} of the sequence-parallel group passed no (B, S, 3, H, W) images tensor")
-        empty = [r for r, row in enumerate(rows) if row[2] == 0]
-        if empty:
-            raise ValueError(f"every rank of the sequence-parallel group needs at least one frame; ranks {empty} have none")
-        shapes = {tuple(row[i] for i in (1, 3, 4)) for row in rows}
-        if len(shapes) > 1:
-            raise ValueError(
-                "the ranks' slices must agree in batch size and resolution; got (B, H, W) per rank "
-                f"{[tuple(row[i] for i in (1, 3, 4)) for row in rows]}"
-            )
-        return SequenceShard(group, rank, tuple(row[2] for row in rows))
+def _group_device(group) -> torch.device:
+    import torch.distributed as dist
 
-    def on_patch_embed(self, module, args, output):
-        call = _here().call
-        if not self.owns(call) or not call.is_running() or call.keyframes_done:
-            return
-        call.keyframes_done = True  # once per forward: later calls of the encoder are not the sequence's
-        if not self.wants_keyframes or call.caches is not None:
-            return
-        o, layout = self.options, call.layout
-        total = layout.frames if call.shard is None else call.shard.total
-        k = num_keyframes(total, o["keyframe_every"], o["min_keyframes"])
-        if k == 0:
-            return
-        tokens = output["x_norm_patchtokens"] if isinstance(output, dict) else output
-        n = layout.frames
-        if not isinstance(tokens, Tensor) or tokens.dim() != 3 or tokens.shape[0] % n:
-            raise ValueError(f"expected patch_embed to give patch tokens (B*S, h*w, C) with S={n}, got {_shape(tokens)}")
-        means = tokens.detach().reshape(tokens.shape[0] // n, n, -1, tokens.shape[-1]).mean(dim=2)  # (B, S, C)
-        means = gather_frames(means, call.shard)
-        if call.shard is None:
-            call.keyframes = choose_keyframes(means, k, o["keyframe_selector"])  # (B, k), shared by all global layers
-        else:
-            call.keyframes = _agreed_keyframes(means, k, o["keyframe_selector"], call.shard)
+    return torch.device("cuda", torch.cuda.current_device()) if "nccl" in str(dist.get_backend(group)) else torch.device("cpu")
 
-    def call_for(self, tokens, pos):
-        """The call a block's input belongs to: the one bound to the tensor or to its storage
-        (checkpoint recomputation, re-entrant or not, any thread), else the forward running in
-        this context (and bind it)."""
-        for t in (tokens, pos):
-            call = _bound_call(t)
-            if call is not None:
-                if self.owns(call):
-                    return call
-                self.check_current(call)
-        call = _here().call
-        if call is not None and not self.owns(call):
-            self.check_current(call)
-        if not self.owns(call) or not call.is_running():
-            return None  # no forward of this model runs here (a direct block call, or one after an interrupt)
-        _bind(tokens, call)
-        _bind(pos, call)
-        return call
 
-    def check_current(self, call) -> None:
-        """A call of a configuration this state replaced is still running: say so, never mix two."""
-        older = call.state
-        while older.successor is not None and older.successor is not older:  # unpatched: its own successor
-            older = older.successor
-            if older is not self:
-                continue
-            raise RuntimeError(
-                "patch_vggt reconfigured this model while one of its forwards was running (another thread, or a "
-                "backward of a forward from before the change): re-patching during forwards is not supported; "
-                "finish them (and their backward passes) first"
-            )
+def _shard_of(group, frames: int, device) -> SequenceShard:
+    """This rank's slice of `frames` frames among the group's (the sizes exchanged)."""
+    import torch.distributed as dist
 
-    def on_global_block(self, index, block, args, kwargs):
-        pos = _arg(args, kwargs, "pos", 1)
-        call = self.call_for(_arg(args, kwargs, "x"), pos)
-        _put(block=None if call is None else (call, index, pos))
-
-    def on_global_block_done(self, block, args, output):
-        _put(block=None)  # also when the block raised (always_call); a BaseException is caught by on_attention's checks
-
-    def on_attention(self, attn, args, kwargs):
-        active = _here().block
-        if active is None or not self.owns(active[0]) or not isinstance(attn, DescriptorAttention):
-            return None
-        call, index, pos = active
-        _put(block=None)  # one attention call per block call: nothing is left for a later direct call
-        if _arg(args, kwargs, "pos", 1) is not pos:  # not the block's own call of its attention
-            if kwargs.get("layout") is None:
-                raise ValueError(
-                    f"DescriptorAttention needs layout: the attention of global block {index} did not receive its block's "
-                    "positions tensor. Either a hook replaced `pos` before the attention (a pre-hook on the original "
-                    "attention, or one registered with prepend=True: not supported; modify it in place or after the "
-                    "patch's hook), or this is a direct call after an interrupted forward (pass layout=...)"
-                )
-            return None
-        kwargs.setdefault("layout", call.layout)
-        kwargs.setdefault("keyframes", call.keyframes)
-        if call.caches is not None and call.caches[index] is not None:
-            kwargs.setdefault("cache", call.caches[index])
-        if call.shard is not None:
-            kwargs.setdefault("shard", call.shard)
-        return args, kwargs
-
-    def other_frames_slot(self, block, args, kwargs):
-        """First block of a later chunk (streaming) or of rank > 0 (sequence parallelism): the
-        call's first frame gets the "other frames" camera/register slot, as in one forward over
-        the whole sequence (the aggregator gave it slot 0). Also in checkpoint recomputation."""
-        tokens = _arg(args, kwargs, "x")
-        call = self.call_for(tokens, _arg(args, kwargs, "pos", 1))
-        if call is None or call.special is None:
-            return None
-        layout = call.layout
-        fixed = tokens.clone()  # (B*S, P, C) or (B, S*P, C)
-        view = fixed.view(-1, layout.frames, layout.tokens_per_frame, fixed.shape[-1])  # (B, S, P, C)
-        view[:, 0, : layout.patch_start_idx] = call.special.to(fixed.dtype)
-        _bind(fixed, call)
-        return _replace(args, kwargs, "x", fixed)
-
-    # sequence parallelism: the heads
-
-    def on_model(self, model, args, kwargs):
-        if _arg(args, kwargs, "query_points", 1) is not None:
-            raise ValueError("the tracking head needs every frame: query_points is not supported under a process_group")
-
-    def on_camera_head(self, head, args, kwargs):
-        tokens_list = _arg(args, kwargs, "aggregated_tokens_list")
-        last = tokens_list[-1] if isinstance(tokens_list, (list, tuple)) and tokens_list else None
-        call = getattr(last, _TAG, None)
-        if not self.owns(call) or call.shard is None:
-            return None
-        every = gather_frames(last[:, :, :1], call.shard)  # (B, S, 1, 2C): every frame's camera token
-        _tag(every, call)
-        return _replace(args, kwargs, "aggregated_tokens_list", [*tokens_list[:-1], every])
-
-    def on_camera_head_done(self, head, args, kwargs, output):
-        tokens_list = _arg(args, kwargs, "aggregated_tokens_list")
-        call = getattr(tokens_list[-1], _TAG, None) if isinstance(tokens_list, (list, tuple)) and tokens_list else None
-        if not self.owns(call) or call.shard is None:
-            return None
-        first, n = call.shard.offset, call.shard.frames
-        own = lambda t: t[:, first:first + n] if isinstance(t, Tensor) else t  # noqa: E731  this rank's frames
-        return type(output)(own(t) for t in output) if isinstance(output, (list, tuple)) else own(output)
+    counts = torch.empty(dist.get_world_size(group), dtype=torch.long, device=device)
+    dist.all_gather_into_tensor(counts, torch.tensor([frames], dtype=torch.long, device=device), group=group)
+    return SequenceShard(group, dist.get_rank(group), tuple(counts.tolist()))
 
 
 def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> Tensor:
@@ -855,7 +657,7 @@ _NO_GROUP = object()  # process_group not given (None is refused: it is what tor
 
 def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO_GROUP, **options) -> nn.Module:
     """Use descriptor attention in the global blocks of `model` (a VGGT or its Aggregator; also
-    through DataParallel / DistributedDataParallel).
+    through DataParallel / DistributedDataParallel and torch's checkpoint wrappers).
 
     preset: "paper" (default), "release" (the official flashvggt.pt) or "release-stream" (the
         official flashvggt_stream.pt, here as the streaming-equivalent training mode); see PRESETS.
@@ -863,8 +665,9 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO
     options (DescriptorAttention's, and): ratio, resize ("bilinear" | "nearest" | "area"),
         keyframe_every, min_keyframes, keyframe_selector, special_tokens, first_frame, keyframes,
         chunk_size, retain_every (the streaming-equivalent training mode), layers (None = every
-        global block, or the indices that use descriptor attention) and other_layers ("dense":
-        plain global attention, or "frame": attention within each frame).
+        global block, or the indices that use descriptor attention), other_layers ("dense":
+        plain global attention, or "frame": attention within each frame) and frames_per_chunk
+        (None, or N: every block runs N frames (frame blocks: N rows) at a time).
     process_group: a torch.distributed group over which one sequence is split: each rank's
         forward takes its contiguous slice of the frames (ranks in frame order, any sizes >= 1)
         and returns its own frames' outputs, equal to the single-process forward's.
@@ -877,69 +680,47 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO
     blocks = _targets(agg)
     opts, modes = resolve_options(preset, options, len(blocks))
     group = _check_group(process_group)
+    _check_structure(agg)
+    for block in blocks:
+        if not isinstance(block.attn, DescriptorAttention):
+            DescriptorAttention._parts_of(block.attn)  # qkv mapping C to 3C, num_heads, proj: a TypeError otherwise
     name = "paper" if preset is None else preset
-    state = getattr(agg, _STATE, None)
-    if opts["frames_per_chunk"] is not None:
-        _check_chunkable(agg)
-    if state is not None:  # already patched: reconfigure, never stack
-        for block in blocks:
-            if not isinstance(block.attn, DescriptorAttention):
-                raise ValueError("the model is marked as patched but a global block's attention is not a DescriptorAttention")
-        state.remove()
-        for block, mode in zip(blocks, modes):
-            block.attn.configure(mode=mode, **_module_options(opts))
-            block.attn.preset = name
-        fresh = _PatchState(state.originals, opts, modes, group)
-        state.successor = fresh  # a forward still running under the old configuration raises, never mixes the two
-        setattr(agg, _STATE, fresh)
-        fresh.install(agg, inner)
-        return model
-
-    if not isinstance(getattr(agg, "patch_embed", None), nn.Module):
-        raise ValueError("expected the aggregator to have a patch_embed module (the encoder)")
-    if isinstance(getattr(agg, "patch_start_idx", None), bool) or not isinstance(getattr(agg, "patch_start_idx", None), int):
-        raise ValueError(f"expected aggregator.patch_start_idx to be an int, got {getattr(agg, 'patch_start_idx', None)!r}")
-    _patch_size(agg)
-    for i, block in enumerate(blocks):
-        if isinstance(block.attn, DescriptorAttention):
-            raise ValueError(f"global_blocks[{i}].attn is already a DescriptorAttention but the model has no patch state")
-    if group is not None:
-        _check_slots(agg)
-    # share=True: the wrapper and the original are one module in two guises (submodules swapped in
-    # while patched, e.g. by PEFT, and hooks registered on either are kept by both)
-    wrappers = [DescriptorAttention.from_attention(b.attn, share=True, mode=m, **_module_options(opts)) for b, m in zip(blocks, modes)]
-    state = _PatchState([block.attn for block in blocks], opts, modes, group)
-    for block, wrapper in zip(blocks, wrappers):
-        wrapper.preset = name
-        block.attn = wrapper
-    setattr(agg, _STATE, state)
-    state.install(agg, inner)
+    unpatch_vggt(model)  # patching twice is patching once
+    config = _Patch(opts, modes, name, group)
+    agg.__dict__[_STATE] = config
+    _adopt(agg, DescriptorAggregator)
+    for block, mode in zip(blocks, modes):
+        _adopt(block, DescriptorBlock)
+        DescriptorAttention.adopt(block.attn, mode=mode, **_module_options(opts)).preset = name
+    head = inner._modules.get("camera_head")
+    if group is not None and inner is not agg:
+        inner.register_forward_pre_hook(_reject_query_points, with_kwargs=True)
+        if isinstance(head, nn.Module):
+            head.__dict__[_STATE] = config
+            _adopt(head, SplitCameraHead)
     return model
 
 
-def _check_slots(agg: nn.Module) -> None:
-    camera, register = getattr(agg, "camera_token", None), getattr(agg, "register_token", None)
-    if not (isinstance(camera, Tensor) and isinstance(register, Tensor) and camera.dim() == 4 == register.dim()
-            and camera.shape[1] == 2 == register.shape[1] and camera.shape[2] + register.shape[2] == agg.patch_start_idx):
-        raise ValueError("expected aggregator.camera_token (1, 2, 1, C) and register_token (1, 2, R, C) with 1 + R = patch_start_idx")
-
-
 def unpatch_vggt(model: nn.Module) -> nn.Module:
-    """Put the original Attention modules back and remove every hook. A no-op on an unpatched model.
-
-    The originals share their submodules and hooks with the patched modules, so a submodule
-    swapped in while patched (a PEFT adapter) stays; they take the patched modules' train/eval
-    mode. Looks through wrappers and torch.compile (a compiled model recompiles on its next call)."""
-    agg = get_aggregator(model)
-    state = getattr(agg, _STATE, None)
-    if state is None:
+    """Give the aggregator, the global blocks and their attentions back their classes (the same
+    objects throughout: submodules swapped in while patched, such as PEFT adapters, and hooks stay).
+    A no-op on an unpatched model. Looks through wrappers and torch.compile (a compiled model
+    recompiles on its next call)."""
+    inner = _unwrap(model, "look through")
+    agg = get_aggregator(inner)
+    if agg.__dict__.pop(_STATE, None) is None:
         return model
-    state.remove()
-    for block, original in zip(_targets(agg), state.originals):
-        original.train(block.attn.training)
-        block.attn = original
-    state.successor = state
-    delattr(agg, _STATE)
+    for block in _targets(agg):
+        DescriptorAttention.restore(block.attn)
+        _restore(block)
+    _restore(agg)
+    head = inner._modules.get("camera_head")
+    if isinstance(head, nn.Module) and head.__dict__.pop(_STATE, None) is not None:
+        _restore(head)
+    for hook_id, hook in list(inner._forward_pre_hooks.items()):
+        if hook is _reject_query_points:
+            del inner._forward_pre_hooks[hook_id]
+            inner._forward_pre_hooks_with_kwargs.pop(hook_id, None)
     return model
 
 
@@ -1129,58 +910,6 @@ def _as_chunks(images, chunk_size: int):
         yield torch.cat(pending, dim=1)
 
 
-def _shallow(module: nn.Module, drop: set) -> nn.Module:
-    """A shallow copy sharing parameters, buffers and submodules, with its own submodule and hook
-    dicts (so changing it leaves `module` alone), without the hooks whose ids are in `drop`."""
-    clone = copy.copy(module)
-    for name, value in list(clone.__dict__.items()):
-        if isinstance(value, (dict, set)):
-            value = copy.copy(value)
-            if "hook" in name:
-                for hook_id in drop & set(value):
-                    value.discard(hook_id) if isinstance(value, set) else value.pop(hook_id)
-            clone.__dict__[name] = value
-    clone.__dict__.pop(_STATE, None)
-    if isinstance(clone.__dict__.get("forward"), _ChunkedForward):  # a view runs its blocks whole
-        del clone.__dict__["forward"]
-    clone.__dict__.pop(_CHUNKED, None)
-    return clone
-
-
-def _shallow_chain(block: nn.Module, drop: set) -> nn.Module:
-    """_shallow of a block and of every wrapper around it (a checkpoint wrapper's copy calls the block's copy)."""
-    clone = _shallow(block, drop)
-    name = None if "attn" in block._modules else _wrapped(block)
-    if name is not None:
-        clone._modules[name] = _shallow_chain(block._modules[name], drop)
-    return clone
-
-
-def _stream_view(agg: nn.Module, opts: dict, modes: list[str], preset: str) -> tuple[nn.Module, _PatchState]:
-    """The aggregator as a private, patched shallow copy: same parameters, the model untouched."""
-    original = getattr(agg, _STATE, None)
-    drop = original.hook_ids() if original is not None else set()
-    view = _shallow(agg, drop)
-    view.patch_embed = _shallow(agg.patch_embed, drop)
-    first = _first_block(agg)
-    for name in ("frame_blocks", "global_blocks"):
-        blocks = getattr(agg, name, None)
-        if isinstance(blocks, nn.ModuleList) and (name == "global_blocks" or any(_block(b) is first for b in blocks)):
-            copies = _shallow(blocks, drop)
-            for i, block in enumerate(blocks):
-                if name == "global_blocks" or _block(block) is first:
-                    copies[i] = _shallow_chain(block, drop)
-            setattr(view, name, copies)
-    targets = _targets(agg)
-    attns = [DescriptorAttention.from_attention(b.attn, mode=m, **_module_options(opts)) for b, m in zip(targets, modes)]
-    for block, attn in zip(_targets(view), attns):
-        attn.preset = preset
-        block.attn = attn
-    state = _PatchState([b.attn for b in targets], opts, modes)
-    state.install(view, None)
-    return view, state
-
-
 POSE_WINDOW = 64  # once a memory budget has bound: the recent frames a chunk's online camera head sees besides frame 0
 _STREAM_STATE = ("flash-descriptor-attn/stream", 1)  # a stream state's format and version
 
@@ -1267,11 +996,6 @@ def _check_device(name: str, device):
         raise ValueError(f"{name} must be a torch.device (or device string) this machine has, got {device!r}: "
                          f"{str(err).splitlines()[0] if str(err) else type(err).__name__}") from err
     return device
-
-
-def _no_autocast(device: torch.device):
-    """The heads of a stream run with autocast off (VGGT.forward: CUDA autocast; here CPU autocast too)."""
-    return torch.autocast(device.type, enabled=False) if device.type in ("cuda", "cpu") else contextlib.nullcontext()
 
 
 def _check_optional_int(name: str, value, minimum: int) -> None:
@@ -1434,13 +1158,13 @@ def stream_vggt(
     _check_int("chunk_size", chunk_size, 1)
     _check_int("retain_every", retain_every, 1)
     opts, modes = resolve_options(preset, {**options, "keyframes": False, "chunk_size": None, "retain_every": retain_every}, len(blocks))
-    _check_slots(agg)
+    _check_structure(agg)
     name = "paper" if preset is None else preset
     settings = {"preset": name, "chunk_size": chunk_size, "retain_every": retain_every, "store": store,
                 "memory_budget": memory_budget, "pose_window": pose_window,
                 **{k: opts[k] for k in ("ratio", "resize", "special_tokens", "first_frame")}, "layers": list(modes)}
-    patch, width = _patch_size(agg), int(agg.camera_token.shape[-1])
-    model_info = {"width": width, "global_layers": len(blocks), "patch_size": patch, "patch_start_idx": int(agg.patch_start_idx)}
+    model_info = {"width": int(agg.camera_token.shape[-1]), "global_layers": len(blocks), "patch_size": _patch_size(agg),
+                  "patch_start_idx": int(agg.patch_start_idx)}
     if resume is not None:
         _check_stream_state(resume, settings, model_info)
     total = None  # S, when images is a tensor: outputs are written in place
@@ -1454,121 +1178,175 @@ def stream_vggt(
     pending = None if resume is None else resume["pending"]
     if pending is not None and not (isinstance(pending, Tensor) and pending.dim() == 5 and 0 < pending.shape[1] < chunk_size):
         raise ValueError(f"resume: the state's pending frames must be (B, n, 3, H, W) with 0 < n < chunk_size, got {_shape(pending)}")
-    skip = 0 if pending is None else pending.shape[1]  # frames run again: reported by the stream that stopped
     if pending is not None and isinstance(images, Tensor):
         images = images.split(chunk_size, dim=1)  # regrouped with the pending frames a chunk at a time
     chunks = _as_chunks(images if pending is None else _after(pending, images), chunk_size)
-    view, state = _stream_view(agg, opts, modes, name)
+    stream = _Stream(inner, agg, _global_views(agg, opts, modes, name), modes, settings, model_info, output_device, keep_outputs, total,
+                     0 if pending is None else pending.shape[1])
     with torch.no_grad():
         first = next(chunks, None)
         if first is None:
             raise ValueError("images held no frames")
+        stream.begin(first, resume)
+        for chunk in itertools.chain([first], chunks):
+            predictions = stream.step(chunk)
+            if on_chunk is not None:
+                on_chunk(stream.index - 1, predictions)
+        return stream.result()
+
+
+class _Stream:
+    """One stream_vggt call: the loop over private copies of the global blocks (the stream's
+    options), each layer's memory, the camera tokens kept for the heads, and the outputs."""
+
+    def __init__(self, model, agg, blocks, modes, settings, model_info, output_device, keep_outputs, total, skip):
+        self.model, self.agg, self.blocks, self.modes = model, agg, blocks, modes
+        self.view = _adopt(copy.copy(agg), DescriptorAggregator)  # the loop, with the aggregator's own hooks; the model untouched
+        self.settings, self.model_info = settings, model_info
+        self.chunk_size, self.retain_every = settings["chunk_size"], settings["retain_every"]
+        self.store, self.budget, self.pose_window = settings["store"], settings["memory_budget"], settings["pose_window"]
+        self.output_device, self.keep_outputs, self.total = output_device, keep_outputs, total
+        self.skip = skip  # pending frames of a resumed stream, run again: reported by the stream that stopped
+        self.outputs, self.done, self.saved, self.last = {}, 0, None, None  # done: new frames so far
+
+    # -- the memory and the cameras, fresh or resumed --------------------------------------------------
+
+    def begin(self, first: Tensor, resume) -> None:
+        """Checks that need the first chunk (its shape), then the per-layer memories and cameras."""
         B, _, _, H, W = first.shape
-        if H % patch or W % patch:
-            raise ValueError(f"image height and width must be multiples of patch_size={patch}, got H={H}, W={W}")
-        shape = {"batch": B, "height": H, "width": W}
-        if resume is not None and resume["input"] != shape:
+        p, psi = self.model_info["patch_size"], self.model_info["patch_start_idx"]
+        if H % p or W % p:
+            raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={H}, W={W}")
+        self.shape = {"batch": B, "height": H, "width": W}
+        layout = FrameLayout(self.chunk_size, H // p, W // p, psi)
+        if resume is not None and resume["input"] != self.shape:
             had = resume["input"]
             if not isinstance(had, Mapping):
                 raise ValueError(f"resume: the state's input must be a dict of batch, height and width, got {_shape(had)}")
-            raise ValueError(f"resume: the state's stream had (batch, height, width) = {tuple(had.get(k) for k in shape)}, "
+            raise ValueError(f"resume: the state's stream had (batch, height, width) = {tuple(had.get(k) for k in self.shape)}, "
                              f"these images have {(B, H, W)}")
-        if memory_budget is not None:
-            layout = FrameLayout(chunk_size, H // patch, W // patch, int(agg.patch_start_idx))
-            floors = [(DescriptorCache.smallest_budget(b.attn, layout, chunk_size, 1 if m == "dense" else retain_every), i)
-                      for i, (b, m) in enumerate(zip(_targets(view), modes)) if m != "frame"]
-            need, layer = max(floors, key=lambda f: f[0], default=(0, None))
-            if memory_budget < need:
-                raise ValueError(
-                    f"memory_budget={memory_budget} is smaller than global layer {layer}'s memory after one chunk ({need} tokens: "
-                    f"frame 0's anchor and the units a chunk of {chunk_size} frames retains at {H}x{W}); pass memory_budget >= {need}"
-                )
+        self.check_budget(layout)
         if resume is None:
-            caches = [None if m == "frame" else DescriptorCache(1 if m == "dense" else retain_every, store, memory_budget) for m in modes]
-            seen, index = 0, 0  # frames and chunks before this call's first chunk
-        bound = lambda: any(c is not None and c.evictions > 0 for c in caches)  # noqa: E731  the budget has bound
-        # the online pose window: the one given; by default every earlier frame until the budget binds, POSE_WINDOW after
-        window = lambda: pose_window if pose_window is not None else (POSE_WINDOW if bound() else None)  # noqa: E731
-        if resume is None:
-            cameras = _Cameras(window(), True, keep_outputs)
+            self.caches = [None if m == "frame" else DescriptorCache(self.every(m), self.store, self.budget) for m in self.modes]
+            self.seen, self.index = 0, 0  # frames and chunks before this call's first chunk
+            self.cameras = _Cameras(self.window(), True, self.keep_outputs)
         else:
-            caches = _restore_caches(resume, _targets(view), modes, retain_every, store, memory_budget, B,
-                                     FrameLayout(chunk_size, H // patch, W // patch, int(agg.patch_start_idx)), first.device)
-            seen, index = resume["frames"] - skip, resume["chunks"]
-            if seen < 0 or any(c is not None and c.frames != seen for c in caches):
-                raise ValueError(f"resume: the state's memory has seen {[c.frames for c in caches if c is not None]} frames, expected {seen}")
+            self.caches = _restore_caches(resume, [_block(b) for b in self.blocks], self.modes, self.retain_every, self.store,
+                                          self.budget, B, layout, first.device)
+            self.seen, self.index = resume["frames"] - self.skip, resume["chunks"]
+            if self.seen < 0 or any(c is not None and c.frames != self.seen for c in self.caches):
+                raise ValueError(f"resume: the state's memory has seen {[c.frames for c in self.caches if c is not None]} frames, "
+                                 f"expected {self.seen}")
             if not isinstance(resume["cameras"], Mapping):
                 raise ValueError(f"resume: the state's cameras must be a dict, got {_shape(resume['cameras'])}")
-            cameras = _Cameras(window(), keep_outputs or not bound(), keep_outputs)  # every frame's until the budget binds
-            cameras.bound = bound()
-            cameras.restore(resume["cameras"], seen, 2 * width, B, first.device)
-        start = seen + skip  # the stream's index of this call's first new frame
-        outputs, done, saved = {}, 0, None  # done: new frames so far
-        camera_head = getattr(inner, "camera_head", None)
-        sizes = lambda: tuple(0 if c is None else len(c) for c in caches)  # noqa: E731
-        for chunk in itertools.chain([first], chunks):
-            s = chunk.shape[1]
-            device = output_device if output_device is not None else chunk.device
-            if s < chunk_size:  # the last chunk: a resumed stream runs it again with the frames that follow
-                saved = ([None if c is None else c.state() for c in caches], cameras.mark(), chunk.clone(), seen, index)
-            token = _enter(stream=_Stream(state, caches, index))
-            try:
-                tokens, psi = view(chunk)
-            finally:
-                _HERE.reset(token)
-            cams = tokens[-1][:, :, :1].clone()  # (B, s, 1, 2C): what the camera head reads; a copy, not a view of the layer
-            if cameras.first is not None and cameras.first.dtype != cams.dtype:
-                raise ValueError(f"resume: the state's camera tokens are {cameras.first.dtype}, this stream's {cams.dtype}")
-            if not cameras.bound and bound():
-                cameras.bind(window())  # this chunk's retention evicted for the first time
-            predictions = StreamOutput()
-            for head_name, keys in _DENSE_HEADS:
-                head = getattr(inner, head_name, None)
-                if head is not None:
-                    with _no_autocast(chunk.device):  # as VGGT.forward runs its heads
-                        pred, conf = head(tokens, chunk, psi)
-                    predictions[keys[0]], predictions[keys[1]] = pred.to(device), conf.to(device)
-            del tokens
-            if camera_head is not None:  # online: frame 0, the frames before the chunk (or the window), the chunk
-                with _no_autocast(chunk.device):
-                    pose = camera_head([None] * (len(blocks) - 1) + [torch.cat([*cameras.context(), cams], dim=1)])
-                predictions["pose_enc"] = (pose[-1] if isinstance(pose, (list, tuple)) else pose)[:, -s:].to(device)
-            cameras.add(cams)
-            predictions.cache_bytes, predictions.memory_tokens, predictions.start = sum(c.nbytes for c in caches if c is not None), sizes(), seen
-            drop = min(skip, s)  # pending frames run again: not this call's outputs
-            for key, value in (predictions.items() if keep_outputs else ()):
-                value = value[:, drop:]
-                if key == "pose_enc" or value.shape[1] == 0:  # the whole stream's pose_enc comes at the end
-                    continue
-                if total is None:  # frames of unknown number: concatenate at the end
-                    outputs.setdefault(key, []).append(value)
-                    continue
-                if key not in outputs:  # known number: write in place, no second copy
-                    outputs[key] = value.new_empty((value.shape[0], total, *value.shape[2:]))
-                outputs[key][:, done:done + value.shape[1]] = value
-            skip, done, seen, index = skip - drop, done + s - drop, seen + s, index + 1
-            if saved is not None:  # the state of a stream that stops here: before this chunk, which is pending
-                memory, mark, pending, frames, chunks_done = saved
-            else:
-                memory, mark, pending, frames, chunks_done = [None if c is None else c.state() for c in caches], cameras.mark(), None, seen, index
-            predictions._state = functools.partial(
-                _stream_state, settings, model_info, shape, frames + (0 if pending is None else pending.shape[1]), chunks_done,
-                pending, memory, cameras, mark)
-            if on_chunk is not None:
-                on_chunk(index - 1, predictions)
-        if done == 0:
+            self.cameras = _Cameras(self.window(), self.keep_outputs or not self.bound(), self.keep_outputs)  # every frame's until it binds
+            self.cameras.bound = self.bound()
+            self.cameras.restore(resume["cameras"], self.seen, 2 * self.model_info["width"], B, first.device)
+        self.start = self.seen + self.skip  # the stream's index of this call's first new frame
+
+    def every(self, mode: str) -> int:
+        return 1 if mode == "dense" else self.retain_every
+
+    def check_budget(self, layout: FrameLayout) -> None:
+        if self.budget is None:
+            return
+        floors = [(DescriptorCache.smallest_budget(_block(b).attn, layout, self.chunk_size, self.every(m)), i)
+                  for i, (b, m) in enumerate(zip(self.blocks, self.modes)) if m != "frame"]
+        need, layer = max(floors, key=lambda f: f[0], default=(0, None))
+        if self.budget < need:
+            raise ValueError(
+                f"memory_budget={self.budget} is smaller than global layer {layer}'s memory after one chunk ({need} tokens: "
+                f"frame 0's anchor and the units a chunk of {self.chunk_size} frames retains at {self.shape['height']}x"
+                f"{self.shape['width']}); pass memory_budget >= {need}"
+            )
+
+    def bound(self) -> bool:
+        """Whether the memory budget has bound (evicted) in any layer."""
+        return any(c is not None and c.evictions > 0 for c in self.caches)
+
+    def window(self) -> int | None:
+        """The online pose window: the one given; by default every earlier frame until the budget binds, POSE_WINDOW after."""
+        return self.pose_window if self.pose_window is not None else (POSE_WINDOW if self.bound() else None)
+
+    # -- one chunk --------------------------------------------------------------------------------
+
+    def step(self, chunk: Tensor) -> StreamOutput:
+        """The chunk through the loop (its layers reading and extending their memories), its dense
+        heads, its online poses; its outputs kept; returns its predictions."""
+        s = chunk.shape[1]
+        device = self.output_device if self.output_device is not None else chunk.device
+        if s < self.chunk_size:  # the last chunk: a resumed stream runs it again with the frames that follow
+            self.saved = ([None if c is None else c.state() for c in self.caches], self.cameras.mark(), chunk.clone(), self.seen,
+                          self.index)
+        call = _Call(self.blocks, caches=self.caches, first=self.seen == 0)
+        tokens, psi = self.view(chunk, _call=call)
+        cams = tokens[-1][:, :, :1].clone()  # (B, s, 1, 2C): what the camera head reads; a copy, not a view of the layer
+        if self.cameras.first is not None and self.cameras.first.dtype != cams.dtype:
+            raise ValueError(f"resume: the state's camera tokens are {self.cameras.first.dtype}, this stream's {cams.dtype}")
+        if not self.cameras.bound and self.bound():
+            self.cameras.bind(self.window())  # this chunk's retention evicted for the first time
+        predictions = StreamOutput(_dense_heads(self.model, tokens, chunk, psi, device))
+        del tokens
+        poses = _camera(self.model, torch.cat([*self.cameras.context(), cams], dim=1), len(self.blocks))
+        if poses is not None:  # online: frame 0, the frames before the chunk (or the window), the chunk
+            predictions["pose_enc"] = poses[-1][:, -s:].to(device)
+        self.cameras.add(cams)
+        predictions.cache_bytes, predictions.memory_tokens, predictions.start = self.memory(), self.sizes(), self.seen
+        self.keep(predictions, s)
+        self.seen, self.index = self.seen + s, self.index + 1
+        predictions._state = self.state_after()
+        self.last = predictions._state
+        return predictions
+
+    def keep(self, predictions: StreamOutput, s: int) -> None:
+        """The chunk's per-frame outputs into the result (copies: the result never aliases what on_chunk gets)."""
+        drop = min(self.skip, s)  # pending frames run again: not this call's outputs
+        for key, value in (predictions.items() if self.keep_outputs else ()):
+            value = value[:, drop:]
+            if key == "pose_enc" or value.shape[1] == 0:  # the whole stream's pose_enc comes at the end
+                continue
+            if self.total is None:  # frames of unknown number: concatenated at the end
+                self.outputs.setdefault(key, []).append(value.clone())
+                continue
+            if key not in self.outputs:  # known number: written in place, no second copy
+                self.outputs[key] = value.new_empty((value.shape[0], self.total, *value.shape[2:]))
+            self.outputs[key][:, self.done:self.done + value.shape[1]] = value
+        self.skip, self.done = self.skip - drop, self.done + s - drop
+
+    def state_after(self):
+        """What `state` gives after this chunk: the stream that stops here (before the chunk, if it is pending)."""
+        if self.saved is not None:
+            memory, mark, pending, frames, chunks = self.saved
+        else:
+            memory, mark, pending, frames, chunks = ([None if c is None else c.state() for c in self.caches], self.cameras.mark(), None,
+                                                     self.seen, self.index)
+        return functools.partial(_stream_state, self.settings, self.model_info, self.shape,
+                                 frames + (0 if pending is None else pending.shape[1]), chunks, pending, memory, self.cameras, mark)
+
+    def memory(self) -> int:
+        return sum(c.nbytes for c in self.caches if c is not None)
+
+    def sizes(self) -> tuple:
+        return tuple(0 if c is None else len(c) for c in self.caches)
+
+    # -- the end ----------------------------------------------------------------------------------
+
+    def result(self) -> StreamOutput:
+        if self.done == 0:
             raise ValueError("images held no frames")
         result = StreamOutput()
-        if camera_head is not None and cameras.keep_all:
-            cam_tokens = torch.cat(cameras.all, dim=1)  # (B, S, 1, 2C): every frame of the stream
-            with _no_autocast(cam_tokens.device):
-                pose = camera_head([None] * (len(blocks) - 1) + [cam_tokens])
-            result["pose_enc"] = (pose[-1] if isinstance(pose, (list, tuple)) else pose).to(device)
-        for key, values in outputs.items():
-            result[key] = values if total is not None else torch.cat(values, dim=1)
-        result.cache_bytes, result.memory_tokens, result.start = sum(c.nbytes for c in caches if c is not None), sizes(), start
-        result._state = predictions._state
-    return result
+        if self.cameras.keep_all:
+            cam_tokens = torch.cat(self.cameras.all, dim=1)  # (B, S, 1, 2C): every frame of the stream
+            poses = _camera(self.model, cam_tokens, len(self.blocks))
+            if poses is not None:
+                device = self.output_device if self.output_device is not None else cam_tokens.device
+                result["pose_enc"] = poses[-1].to(device)
+                result["pose_enc_list"] = [p.to(device) for p in poses]
+        for key, values in self.outputs.items():
+            result[key] = values if self.total is not None else values[0] if len(values) == 1 else torch.cat(values, dim=1)
+        result.cache_bytes, result.memory_tokens, result.start = self.memory(), self.sizes(), self.start
+        result._state = self.last
+        return result
 
 
 def _stream_state(settings, model_info, shape, frames, chunks, pending, memory, cameras, mark) -> dict:
@@ -1578,34 +1356,42 @@ def _stream_state(settings, model_info, shape, frames, chunks, pending, memory, 
             "cameras": cameras.state(mark)}
 
 
-# -- bounded-memory inference: the loop owned here, layer-major, frames in chunks -------------------------
+# -- the heads, as VGGT.forward runs them -------------------------------------------------------------------
 
-INTERMEDIATES = ("device", "cpu", "recompute")
 _DENSE_HEADS = (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf")))
 
 
-def _no_cuda_autocast(device: torch.device):
-    """VGGT.forward runs its heads with CUDA autocast off."""
+def _heads_autocast(device: torch.device):
+    """VGGT.forward runs its heads with CUDA autocast off: so do stream_vggt and infer_vggt."""
     return torch.autocast("cuda", enabled=False) if device.type == "cuda" else contextlib.nullcontext()
 
 
-def _check_loop_parts(agg: nn.Module) -> None:
-    """The pieces of the aggregator a loop of one's own needs, by upstream VGGT's names."""
-    if not isinstance(getattr(agg, "patch_embed", None), nn.Module):
-        raise ValueError("infer_vggt expects the aggregator to have a patch_embed module (the encoder)")
-    for name in ("_resnet_mean", "_resnet_std"):
-        if not isinstance(getattr(agg, name, None), Tensor):
-            raise ValueError(f"infer_vggt expects the aggregator's normalisation buffer {name}")
-    _check_slots(agg)
-    frame, glob = getattr(agg, "frame_blocks", None), getattr(agg, "global_blocks", None)
-    if not (isinstance(frame, nn.ModuleList) and isinstance(glob, nn.ModuleList) and len(frame) == len(glob) > 0):
-        raise ValueError("infer_vggt expects aggregator.frame_blocks and aggregator.global_blocks of equal depth")
-    order, size = list(getattr(agg, "aa_order", ["frame", "global"])), getattr(agg, "aa_block_size", 1)
-    if sorted(order) != ["frame", "global"] or not isinstance(size, int) or size < 1 or len(glob) % size:
-        raise ValueError(f"infer_vggt expects aa_order of 'frame' and 'global' and an aa_block_size dividing the depth, got {order}, {size!r}")
-    if getattr(agg, "rope", None) is not None and not callable(getattr(agg, "position_getter", None)):
-        raise ValueError("infer_vggt expects aggregator.position_getter beside its rope")
-    _check_chunkable(agg)
+def _dense_heads(model: nn.Module, tokens_list: list, images: Tensor, psi: int, device) -> dict:
+    """The per-frame heads (depth, points) on these frames' layer outputs, their outputs moved to `device`."""
+    out = {}
+    with _heads_autocast(images.device):
+        for name, keys in _DENSE_HEADS:
+            head = getattr(model, name, None)
+            if head is not None:
+                pred, conf = head(tokens_list, images=images, patch_start_idx=psi)
+                out[keys[0]], out[keys[1]] = pred.to(device), conf.to(device)
+    return out
+
+
+def _camera(model: nn.Module, cams: Tensor, depth: int) -> list | None:
+    """The camera head over camera tokens (B, n, 1, 2C), as the last of `depth` layers: its pose
+    encodings per refinement iteration (the last is pose_enc), or None when the model has none."""
+    head = getattr(model, "camera_head", None)
+    if head is None:
+        return None
+    with _heads_autocast(cams.device):
+        out = head([None] * (depth - 1) + [cams])
+    return list(out) if isinstance(out, (list, tuple)) else [out]
+
+
+# -- bounded-memory inference: the same loop, layer-major, frames in chunks ---------------------------------
+
+INTERMEDIATES = ("device", "cpu", "recompute")
 
 
 def infer_vggt(
@@ -1657,124 +1443,83 @@ def infer_vggt(
     p = _patch_size(agg)
     if images.shape[3] % p or images.shape[4] % p:
         raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={images.shape[3]}, W={images.shape[4]}")
-    _check_loop_parts(agg)
-    state = getattr(agg, _STATE, None)
-    if state is not None and state.group is not None:
+    _check_structure(agg)
+    config = agg.__dict__.get(_STATE)
+    if config is not None and config.group is not None:
         raise ValueError("infer_vggt runs in one process: this model is patched with a process_group (patch it without one)")
     with torch.no_grad():
-        return _Inference(inner, agg, state, images, frames_per_chunk, intermediates, output_device, on_chunk).run()
+        return _Inference(inner, agg, config, images, frames_per_chunk, intermediates, output_device, on_chunk).run()
 
 
 class _Inference:
-    """One infer_vggt call: its private view of the blocks and everything it computes."""
+    """One infer_vggt call: the loop layer-major over private copies of the global blocks (the
+    model's configuration), the residual stream updated in place, and everything it computes."""
 
-    def __init__(self, model, agg, state, images, chunk, mode, output_device, on_chunk):
+    def __init__(self, model, agg, config, images, chunk, mode, output_device, on_chunk):
         self.model, self.agg, self.images, self.mode, self.on_chunk = model, agg, images, mode, on_chunk
         self.device = agg.camera_token.device
         self.out_device = output_device if output_device is not None else images.device
         B, S, _, H, W = images.shape
         p = _patch_size(agg)
-        self.B, self.S, self.h, self.w, self.psi = B, S, H // p, W // p, int(agg.patch_start_idx)
-        self.P = self.psi + self.h * self.w
+        self.B, self.S = B, S
+        self.layout = FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
+        self.P = self.layout.tokens_per_frame
         self.chunks = [(start, min(start + chunk, S)) for start in range(0, S, chunk)]
         self.chunk = chunk
-        # the blocks as private shallow copies (same parameters, the patch's hooks and chunking left out),
-        # the global ones with their own attention modules in the model's configuration
-        if state is not None:
-            opts, modes, drop = state.options, state.modes, state.hook_ids()
-        else:
-            opts, modes, drop = {}, ["dense"] * len(agg.global_blocks), set()
-        self.frame_blocks = [_shallow_chain(b, drop) for b in agg.frame_blocks]
-        self.global_blocks = [_shallow_chain(b, drop) for b in agg.global_blocks]
-        self.attns = []
-        for i, (view, target, m) in enumerate(zip(self.global_blocks, _targets(agg), modes)):
-            attn = DescriptorAttention.from_attention(target.attn, mode=m, **_module_options(opts))
-            for name in DescriptorAttention._HOOK_DICTS:  # the user's hooks on the attention, not the patch's
-                theirs = getattr(target.attn, name, None)
-                if isinstance(theirs, dict) and theirs:
-                    attn.__dict__[name] = type(theirs)((k, v) for k, v in theirs.items() if k not in drop)
-                elif isinstance(theirs, set) and theirs:
-                    attn.__dict__[name] = {k for k in theirs if k not in drop}
-            if attn._forward_pre_hooks or _block(view)._forward_pre_hooks:
+        if config is not None:
+            opts, modes, preset, self.wanted = config.options, config.modes, config.preset, config.call(agg).keyframes
+        else:  # unpatched: dense global attention
+            opts, modes, preset, self.wanted = {}, ["dense"] * len(agg.global_blocks), None, None
+        self.blocks = _global_views(agg, opts, modes, preset)
+        for i, view in enumerate(self.blocks):
+            if _block(view).attn._forward_pre_hooks or _block(view)._forward_pre_hooks:
                 warnings.warn(f"infer_vggt: global block {i} or its attention has forward pre-hooks: they see each chunk, while "
                               "the layer's key/value set is built from the block's input without them; if they change the "
                               "input, the predictions differ from model(images)", stacklevel=3)
-            attn.register_forward_pre_hook(_chunk_kwargs, with_kwargs=True)
-            _block(view).attn = attn
-            self.attns.append(attn)
-        self.wants_keyframes = state is not None and state.wants_keyframes
-        self.options = opts
-        self.depth = len(self.global_blocks)
-        cached = getattr(agg, "cached_layer_indices", None)
-        self.keep = sorted(int(i) for i in cached) if cached is not None else list(range(self.depth))
-        self.size, self.order = getattr(agg, "aa_block_size", 1), list(getattr(agg, "aa_order", ["frame", "global"]))
-        self.pos_rows = self.pos_all = None  # (B*chunk, P, 2) and (B, S*P, 2): every frame has the same positions
-        if getattr(agg, "rope", None) is not None:
-            grid = agg.position_getter(B * min(chunk, S), self.h, self.w, device=self.device) + 1
-            special = torch.zeros(grid.shape[0], self.psi, 2, dtype=grid.dtype, device=self.device)
-            self.pos_rows = torch.cat([special, grid], dim=1)
+        self.depth = len(self.blocks)
+        self.keep = sorted(_cached_layers(agg))
+        rows = _positions(agg, B * min(chunk, S), self.layout, self.device)  # (B*chunk, P, 2): every frame has the same positions
+        self.pos_rows = rows
+        self.pos_all = None if rows is None else rows[:1].expand(B * S, self.P, 2).reshape(B, S * self.P, 2)
 
     # -- pieces ---------------------------------------------------------------------------------
 
-    def rows(self, n: int):
-        return None if self.pos_rows is None else self.pos_rows[: self.B * n]
-
     def embed(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
-        """The frames' tokens (B, n, P, C) entering the first block, and the keyframe features (B, n, C)."""
-        agg, B, n = self.agg, self.B, stop - start
-        x = self.images[:, start:stop].to(self.device)
-        x = (x - agg._resnet_mean) / agg._resnet_std
-        out = agg.patch_embed(x.reshape(B * n, *x.shape[2:]))
-        patches = out["x_norm_patchtokens"] if isinstance(out, dict) else out  # (B*n, h*w, C)
-        patches = patches.reshape(B, n, -1, patches.shape[-1])
-
-        def slots(token: Tensor) -> Tensor:  # (1, 2, X, C) -> (B, n, X, C): slot 0 for the sequence's frame 0
-            others = token[:, 1:2].expand(B, n, *token.shape[2:])
-            return others if start else torch.cat([token[:, 0:1].expand(B, 1, *token.shape[2:]), others[:, 1:]], dim=1)
-
-        tokens = torch.cat([slots(agg.camera_token), slots(agg.register_token), patches], dim=2)
-        return tokens, patches.detach().mean(dim=2)
+        """The frames' tokens (B, n, P, C) entering the first block and their encoder patch tokens."""
+        return _embed(self.agg, self.images[:, start:stop].to(self.device), start == 0)
 
     def block(self, kind: str, i: int, x: Tensor, start: int, kv: KeyValues | None) -> Tensor:
         """Block i of `kind` on the frames start.. of the sequence, x (B, n, P, C) -> (B, n, P, C')."""
         B, n, P = x.shape[0], x.shape[1], self.P
-        pos = self.rows(n)
+        pos = None if self.pos_rows is None else self.pos_rows[: B * n]
         if kind == "frame":
-            return self.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
-        extra = dict(layout=FrameLayout(n, self.h, self.w, self.psi))
+            return self.agg.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
+        arguments = dict(layout=FrameLayout(n, self.layout.height, self.layout.width, self.layout.patch_start_idx))
         if kv is not None:
-            extra.update(key_values=kv, frame_offset=start)
+            arguments.update(key_values=kv, frame_offset=start)
         pos = None if pos is None else pos.reshape(B, n * P, 2)
-        token = _enter(chunk=(self.attns[i], pos, extra))
-        try:
-            y = self.global_blocks[i](x.reshape(B, n * P, x.shape[-1]), pos=pos)
-        finally:
-            _HERE.reset(token)
-        return y.view(B, n, P, -1)
+        return self.blocks[i](x.reshape(B, n * P, x.shape[-1]), pos, **arguments).view(B, n, P, -1)
 
     def key_values(self, i: int, x: Tensor, keyframes) -> KeyValues | None:
         """Global layer i's key/value set over the whole residual stream x (B, S, P, C), before projection."""
-        attn = self.attns[i]
-        if attn.mode == "frame":
+        block = _block(self.blocks[i])
+        if block.attn.mode == "frame":
             return None
         B, S, P, C = x.shape
-        if self.pos_rows is not None and self.pos_all is None:  # (B, S*P, 2), made once for every layer
-            self.pos_all = self.pos_rows[:1].expand(B * S, P, 2).reshape(B, S * P, 2)
-        kv = attn.key_values(x.view(B, S * P, C), self.pos_all, FrameLayout(S, self.h, self.w, self.psi), keyframes=keyframes,
-                             norm=_block(self.global_blocks[i]).norm1, frames_per_chunk=self.chunk, project=False)
+        kv = block.attn.key_values(x.view(B, S * P, C), self.pos_all, self.layout, keyframes=keyframes, norm=block.norm1,
+                                   frames_per_chunk=self.chunk, project=False)
         if _storage_key(kv.tokens) == _storage_key(x):  # never alias the stream updated in place
             kv = kv._replace(tokens=kv.tokens.clone())
         return kv
 
     def project(self, i: int, kv: KeyValues | None) -> KeyValues | None:
-        return None if kv is None else self.attns[i].project_key_values(kv, self.chunk * self.P)
+        return None if kv is None else _block(self.blocks[i]).attn.project_key_values(kv, self.chunk * self.P)
 
     def layers(self):
         """(kind, block index, output-list layer) in the aggregator's order."""
-        for r in range(self.depth // self.size):
-            for kind in self.order:
-                for j in range(self.size):
-                    yield kind, r * self.size + j, r * self.size + j
+        for blocks, _ in _layers(self.agg):
+            for kind, i in blocks:
+                yield kind, i, i
 
     # -- the run --------------------------------------------------------------------------------
 
@@ -1782,12 +1527,13 @@ class _Inference:
         B, S, P = self.B, self.S, self.P
         x, means = None, []
         for start, stop in self.chunks:  # the encoder, per chunk, into the residual stream
-            tokens, m = self.embed(start, stop)
+            tokens, patches = self.embed(start, stop)
             if x is None:
                 x = tokens.new_empty((B, S, P, tokens.shape[-1]))
             x[:, start:stop] = tokens
-            means.append(m)
-        keyframes = self.keyframes(torch.cat(means, dim=1) if len(means) > 1 else means[0])
+            if self.wanted is not None:
+                means.append(_features(patches))
+        keyframes = _keyframes(self.wanted, torch.cat(means, dim=1), None) if means else None
         del means
         recompute = self.mode == "recompute"
         stores = [None] * self.depth  # recompute: each global layer's key/value set, before projection
@@ -1825,21 +1571,13 @@ class _Inference:
             self.dense_heads(index, start, stop, tokens_list, outputs)
         del stores, kept
         result = {}
-        head = getattr(self.model, "camera_head", None)
-        if head is not None:
-            with _no_cuda_autocast(self.device):
-                pose = head([None] * (self.depth - 1) + [cams])
-            result["pose_enc"] = (pose[-1] if isinstance(pose, (list, tuple)) else pose).to(self.out_device)
+        poses = _camera(self.model, cams, self.depth)
+        if poses is not None:
+            result["pose_enc"] = poses[-1].to(self.out_device)
+            result["pose_enc_list"] = [p.to(self.out_device) for p in poses]
         result.update(outputs)
         result["images"] = self.images
         return result
-
-    def keyframes(self, means: Tensor):
-        if not self.wants_keyframes:
-            return None
-        o = self.options
-        k = num_keyframes(self.S, o["keyframe_every"], o["min_keyframes"])
-        return choose_keyframes(means, k, o["keyframe_selector"]) if k else None
 
     def keep_half(self, kept: dict, layer: int, half: int, start: int, stop: int, y: Tensor) -> None:
         halves = kept.setdefault(layer, [None, None])
@@ -1892,18 +1630,18 @@ class _Inference:
         return tokens_list, cam
 
     def dense_heads(self, index: int, start: int, stop: int, tokens_list: list, outputs: dict) -> None:
-        images = self.images[:, start:stop].to(self.device)
-        predictions = {}
-        with _no_cuda_autocast(self.device):
-            for name, keys in _DENSE_HEADS:
-                head = getattr(self.model, name, None)
-                if head is None:
-                    continue
-                pred, conf = head(tokens_list, images=images, patch_start_idx=self.psi)
-                predictions[keys[0]], predictions[keys[1]] = pred.to(self.out_device), conf.to(self.out_device)
+        predictions = _dense_heads(self.model, tokens_list, self.images[:, start:stop].to(self.device), self.layout.patch_start_idx,
+                                   self.out_device)
         for key, value in predictions.items():
             if key not in outputs:
                 outputs[key] = value.new_empty((value.shape[0], self.S, *value.shape[2:]))
             outputs[key][:, start:stop] = value
         if self.on_chunk is not None:
             self.on_chunk(index, predictions)
+
+
+def _storage_key(t: Tensor):
+    try:
+        return t.untyped_storage()._cdata  # the StorageImpl's address: shared by views (unique on meta too)
+    except Exception:  # noqa: BLE001  (tensor subclasses and fake tensors without a plain storage)
+        return None

@@ -19,7 +19,7 @@ patch grid, P = 5 + 256 tokens a frame); eval mode, no_grad, float32.
                        + F.scaled_dot_product_attention (N queries, L keys) + output projection;
       bare+norm+rope = bare + qk-norm (LayerNorm per head) + RoPE on q and k, i.e. everything
                        DescriptorAttention does except building the key/value set;
-      kv_tokens      = DescriptorAttention.kv_tokens alone (descriptors + anchors, gathered).
+      kv_tokens      = DescriptorAttention.key_values(project=False) alone (descriptors + anchors, gathered).
     overhead = descriptor / bare - 1 (split into qk-norm+RoPE, kv_tokens and the rest).
 
 Timing: warm-up, then rounds that call every variant once in turn (dense, patched, dense, ...);
@@ -180,14 +180,14 @@ def bench_layer(args, S: int) -> dict:
     release = DescriptorAttention.from_attention(attn, ratio=3, resize="nearest", keyframe_every=200, min_keyframes=2).eval()
     frame = DescriptorAttention.from_attention(attn, mode="frame").eval()
     with torch.no_grad():
-        kv, kv_pos = desc.kv_tokens(x, pos, layout, None)
+        kv, kv_pos = desc.key_values(x, pos, layout, project=False)[:2]
         torch.testing.assert_close(release_order(attn, x, pos, layout), release(x, pos, layout=layout), rtol=1e-4, atol=1e-5)
         fns = dict(
             dense=lambda: attn(x, pos),
             descriptor=lambda: desc(x, pos, layout=layout),
             bare=lambda: bare_attention(attn, x, kv),
             bare_norm_rope=lambda: bare_attention(attn, x, kv, pos, kv_pos, norm_rope=True),
-            kv_tokens=lambda: desc.kv_tokens(x, pos, layout, None),
+            kv_tokens=lambda: desc.key_values(x, pos, layout, project=False),
             release=lambda: release(x, pos, layout=layout),
             release_order=lambda: release_order(attn, x, pos, layout),
             frame=lambda: frame(x, pos, layout=layout),
@@ -257,7 +257,7 @@ def profile_layer(args, S: int) -> None:
 
         setattr(obj, name, wrapped)  # instance attribute: shadows the method on this object only
 
-    for name in ("_check_inputs", "project_q", "kv_tokens", "frame_units", "anchor_tokens", "project_kv", "attend"):
+    for name in ("project_q", "key_values", "frame_units", "anchor_tokens", "project_kv", "attend"):
         label(desc, name, f"## DescriptorAttention.{name}")
     for name in ("q_norm", "k_norm", "rope", "proj"):
         sub = getattr(desc, name, None)

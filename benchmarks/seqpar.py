@@ -56,8 +56,8 @@ def bytes_per_forward(S, ranks, *, h, w, C, depth, ratio=4, keyframe_every=200, 
     contiguous slices of at most ceil(S/n) frames (the all-gathers pad to that size).
 
     Per forward: the slice sizes (5 int64 per rank), the per-frame features for k-means when
-    keyframes are due (C numbers a frame) and the picks (broadcast), the camera head's camera
-    tokens (2C a frame). Per descriptor layer: every frame's unit (special tokens + h'w'
+    keyframes are due (C numbers a frame, float32 or wider) and the picks (broadcast), the camera
+    head's frame counts (1 int64 per rank) and camera tokens (2C a frame). Per descriptor layer: every frame's unit (special tokens + h'w'
     descriptors, C numbers a token) and its positions (2 int64), and the anchors' patches (frame 0,
     keyframes: h*w tokens each, with positions) from their owners, by all-reduce. Per dense
     layer: every token (C numbers, 2 positions). Frame-local layers: nothing.
@@ -70,9 +70,9 @@ def bytes_per_forward(S, ranks, *, h, w, C, depth, ratio=4, keyframe_every=200, 
     if dense_baseline:
         return int(depth * gather * P * 2 * C * element)
     k = num_keyframes(S, keyframe_every, min_keyframes)
-    total = (n - 1) * 5 * 8  # slice sizes
+    total = (n - 1) * 5 * 8 + (n - 1) * 8  # slice sizes; the camera head's frame counts
     if k and "descriptor" in modes:
-        total += gather * C * element + (k * 8 * batch if rank != 0 else 0)  # per-frame means, picks
+        total += gather * C * max(element, 4) + (k * 8 * batch if rank != 0 else 0)  # per-frame means (float32 or wider), picks
     total += gather * 2 * C * element  # the camera head's tokens
     U = _common.kv_length(S, h, w, PSI, unit=True, ratio=ratio)  # tokens of a frame's unit
     for mode in modes:

@@ -688,6 +688,7 @@ class VGGT(nn.Module):
         if self.camera_head is not None:
             pose_enc_list = self.camera_head(aggregated_tokens_list)
             predictions["pose_enc"] = pose_enc_list[-1]  # (B, S, 9)
+            predictions["pose_enc_list"] = pose_enc_list  # one per refinement iteration, as upstream returns them
         if self.depth_head is not None:
             depth, depth_conf = self.depth_head(aggregated_tokens_list, images, patch_start_idx)
             predictions["depth"] = depth  # (B, S, H, W, 1)

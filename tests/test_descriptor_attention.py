@@ -78,7 +78,7 @@ def test_kv_count(S, h, w, r, special, first, kf):
     da = DescriptorAttention(C, HEADS, ratio=r, keyframe_every=2, special_tokens=special, first_frame=first, keyframes=kf)
     k = num_keyframes(S, 2) if kf else 0
     expect = S * ((PSI if special else 0) + (h // r or 1) * (w // r or 1)) + (int(first) + k) * h * w
-    kv, kv_pos = da.kv_tokens(x, pos, layout, None)
+    kv, kv_pos = da.key_values(x, pos, layout, project=False)[:2]
     assert kv.shape == (1, expect, C) and kv_pos.shape == (1, expect, 2)
     assert da.kv_length(layout) == expect
     assert kv_pos.dtype == pos.dtype
@@ -128,7 +128,7 @@ def test_keyframes_chosen_from_x_when_not_given():
 def test_bf16_descriptors_interpolated_in_float32():
     x, pos, layout = make_inputs(1, 2, 5, 6, torch.bfloat16)
     da = DescriptorAttention(C, HEADS, ratio=4).to(torch.bfloat16)
-    kv, _ = da.kv_tokens(x, pos, layout, None)
+    kv = da.key_values(x, pos, layout, project=False).tokens
     grid = x.view(1, 2, PSI + 30, C)[:, :, PSI:].reshape(2, 5, 6, C).permute(0, 3, 1, 2)
     expect = F.interpolate(grid.float(), size=(1, 1), mode="bilinear", align_corners=False).to(torch.bfloat16)
     assert kv.dtype == torch.bfloat16

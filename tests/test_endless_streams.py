@@ -76,8 +76,8 @@ def test_a_budget_that_never_binds_changes_nothing_bit_for_bit(store):
     free, free_seen = collect(model, images, store=store)
     final = max(free.memory_tokens)  # exactly the memory the stream ends with: the tightest budget that never binds
     bound, bound_seen = collect(model, images, store=store, memory_budget=final)
-    assert set(bound) == set(free) == set(KEYS)
-    for key in free:
+    assert set(bound) == set(free) == {*KEYS, "pose_enc_list"}
+    for key in KEYS:
         assert torch.equal(bound[key], free[key]), key
     for (_, a), (_, b) in zip(free_seen, bound_seen):
         for key in a:
@@ -444,7 +444,7 @@ def test_the_default_pose_window_applies_once_the_budget_binds():
     kw = dict(OPTS, keep_outputs=False)
     free, free_seen = collect(model, images, **kw)
     loose, loose_seen = collect(model, images, memory_budget=10**6, **kw)
-    assert set(loose) == set(free) == {"pose_enc"} and torch.equal(loose["pose_enc"], free["pose_enc"])
+    assert set(loose) == set(free) == {"pose_enc", "pose_enc_list"} and torch.equal(loose["pose_enc"], free["pose_enc"])
     for (_, a), (_, b) in zip(free_seen, loose_seen):
         assert torch.equal(a["pose_enc"], b["pose_enc"])
     frames = []

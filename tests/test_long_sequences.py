@@ -11,7 +11,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from compat import CHECKPOINT_ON_META, cpu_bf16_attention
 from conftest import grad_error
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, KeyValues
-from patch_vggt import INTERMEDIATES, get_aggregator, infer_vggt, is_patched, patch_vggt, stream_vggt, unpatch_vggt
+from patch_vggt import INTERMEDIATES, DescriptorBlock, get_aggregator, infer_vggt, is_patched, patch_vggt, stream_vggt, unpatch_vggt
 from reference_vggt import tiny_vggt
 
 KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
@@ -93,15 +93,17 @@ def test_drop_in_equals_the_unchunked_patched_forward(name, B):
 def test_drop_in_is_a_preset_option_and_keeps_the_state_dict():
     model = make_model()
     keys = list(model.state_dict())
+    classes = [type(m) for m in model.modules()]
     patch_vggt(model, preset="paper", frames_per_chunk=3)
     assert list(model.state_dict()) == keys
     assert all(isinstance(b.attn, DescriptorAttention) for b in model.aggregator.global_blocks)
-    assert all("forward" in b.__dict__ for b in model.aggregator.frame_blocks)
-    patch_vggt(model, preset="paper")  # reconfigured without chunks: the overrides are gone
-    assert not any("forward" in b.__dict__ for b in [*model.aggregator.frame_blocks, *model.aggregator.global_blocks])
+    # the loop hands each block its chunks: no hook, no instance forward anywhere, frame blocks as they were
+    assert not any(m._forward_pre_hooks or m._forward_hooks or "forward" in m.__dict__ for m in model.modules())
+    assert all(type(b) is type(model.aggregator.frame_blocks[0]) and not isinstance(b, DescriptorBlock) for b in model.aggregator.frame_blocks)
+    patch_vggt(model, preset="paper")  # reconfigured without chunks
     patch_vggt(model, frames_per_chunk=3)
     unpatch_vggt(model)
-    assert not any("forward" in b.__dict__ for b in [*model.aggregator.frame_blocks, *model.aggregator.global_blocks])
+    assert [type(m) for m in model.modules()] == classes
     assert list(model.state_dict()) == keys
 
 
@@ -209,7 +211,7 @@ def test_a_chunked_model_copies_streams_and_unpatches_like_any_patched_model():
     twin = copy.deepcopy(model)
     assert_close(run(twin, images), ref, tol=0)
     unpatch_vggt(twin)
-    assert not any("forward" in m.__dict__ for m in twin.modules()) and any("forward" in m.__dict__ for m in model.modules())
+    assert [type(m) for m in twin.modules()] == [type(m) for m in make_model().modules()] and is_patched(model)
     streamed = stream_vggt(model, images, chunk_size=4)  # the stream's view runs its blocks whole
     assert streamed["depth"].shape == ref["depth"].shape
     with pytest.raises(TypeError, match="frames_per_chunk"):
@@ -263,10 +265,13 @@ def test_key_values_arguments_are_checked():
 def test_infer_vggt_equals_the_model(name, B, intermediates):
     model = make_model(CONFIGS[name])
     images = make_images(B, 11)
-    ref = run(model, images)
+    with torch.no_grad():
+        full = model(images)
+    ref = {k: v for k, v in full.items() if k in KEYS}
     got = infer_vggt(model, images, frames_per_chunk=4, intermediates=intermediates)
-    assert list(got) == list(ref) + ["images"]
+    assert list(got) == list(full)  # every key model(images) returns, in its order (pose_enc_list included)
     assert_close(got, ref)
+    assert len(got["pose_enc_list"]) == len(full["pose_enc_list"]) and got["pose_enc_list"][-1] is got["pose_enc"]
     assert got["images"] is images
 
 
@@ -278,7 +283,7 @@ def test_infer_vggt_hands_each_chunk_over_and_writes_to_the_output_device():
     got = infer_vggt(model, images[0], frames_per_chunk=4, output_device="meta",
                      on_chunk=lambda index, p: seen.append((index, {k: v.clone() for k, v in p.items()})))
     assert [i for i, _ in seen] == [0, 1, 2]
-    assert all(v.device.type == "meta" for k, v in got.items() if k != "images") and got["depth"].shape == ref["depth"].shape
+    assert all(v.device.type == "meta" for k, v in got.items() if k in KEYS) and got["depth"].shape == ref["depth"].shape
     for (index, p), (start, stop) in zip(seen, [(0, 4), (4, 8), (8, 10)]):
         assert set(p) == {"depth", "depth_conf", "world_points", "world_points_conf"}
         assert p["depth"].device.type == "meta" and p["depth"].shape[1] == stop - start
@@ -290,12 +295,12 @@ def test_infer_vggt_leaves_the_model_as_it_was():
     attns = [b.attn for b in model.aggregator.global_blocks]
     options = [a.options for a in attns]
     hooks = [len(m._forward_pre_hooks) + len(m._forward_hooks) for m in model.modules()]
-    overrides = [m.__dict__.get("forward") for m in model.modules()]
+    classes = [type(m) for m in model.modules()]
     infer_vggt(model, make_images(1, 7), frames_per_chunk=3, intermediates="recompute")
     assert all(torch.equal(v, state[k]) for k, v in model.state_dict().items())
     assert [b.attn for b in model.aggregator.global_blocks] == attns and [a.options for a in attns] == options
     assert [len(m._forward_pre_hooks) + len(m._forward_hooks) for m in model.modules()] == hooks
-    assert [m.__dict__.get("forward") for m in model.modules()] == overrides
+    assert [type(m) for m in model.modules()] == classes
     unpatched = make_model()
     infer_vggt(unpatched, make_images(1, 5), frames_per_chunk=2)
     assert not is_patched(unpatched)

@@ -25,7 +25,8 @@ DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.i
 def assert_same(a: dict, b: dict) -> None:
     assert set(a) == set(b)
     for key in a:
-        assert torch.equal(a[key], b[key]), key
+        pairs = zip(a[key], b[key]) if isinstance(a[key], list) else [(a[key], b[key])]  # pose_enc_list: a list
+        assert all(torch.equal(x, y) for x, y in pairs), key
 
 
 def in_thread(fn):

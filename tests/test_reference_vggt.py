@@ -35,7 +35,8 @@ def _images(B: int, S: int, H: int = 42, W: int = 70, seed: int = 1, dtype=torch
 
 
 def _check_shapes(out: dict, B: int, S: int, H: int, W: int) -> None:
-    assert set(out) == KEYS
+    assert set(out) == KEYS | {"pose_enc_list"}  # as upstream: the pose encodings of every refinement iteration too
+    assert out["pose_enc_list"][-1] is out["pose_enc"]
     assert out["pose_enc"].shape == (B, S, 9)
     assert out["depth"].shape == (B, S, H, W, 1)
     assert out["depth_conf"].shape == (B, S, H, W)

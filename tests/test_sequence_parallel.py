@@ -79,10 +79,10 @@ def test_a_group_of_size_one_equals_the_plain_patch(reports):
 
 def test_frame_local_layers_communicate_nothing(reports):
     for world, rank, result in cases(reports, "collectives"):
-        # the size exchange and the camera head's gather are all that is left
-        assert result["frame_only"] == {"all_gather_into_tensor": 2, "reduce_scatter_tensor": 0, "all_reduce": 0, "broadcast": 0}
+        # the aggregator's size exchange, and the camera head's (frame counts) and gather, are all that is left
+        assert result["frame_only"] == {"all_gather_into_tensor": 3, "reduce_scatter_tensor": 0, "all_reduce": 0, "broadcast": 0}
         # two descriptor layers: units + their positions gathered, frame 0's patches + positions from its owner
-        assert result["descriptor"] == {"all_gather_into_tensor": 2 + 2 * 2, "reduce_scatter_tensor": 0, "all_reduce": 2 * 2, "broadcast": 0}
+        assert result["descriptor"] == {"all_gather_into_tensor": 3 + 2 * 2, "reduce_scatter_tensor": 0, "all_reduce": 2 * 2, "broadcast": 0}
 
 
 def test_distributed_data_parallel_is_looked_through(reports):

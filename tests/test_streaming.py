@@ -27,7 +27,7 @@ def test_training_mode_equals_streaming(c, p, B):
     images = make_images(B, 7, 3, 5)  # S = 7: not a multiple of 3
     full = full_forward(model, images, ratio=4, chunk_size=c, retain_every=p)
     streamed = stream_vggt(model, images, chunk_size=c, retain_every=p, ratio=4)
-    assert set(streamed) == set(KEYS)
+    assert set(streamed) == {*KEYS, "pose_enc_list"}
     for key in KEYS:
         assert streamed[key].shape == full[key].shape
         assert rel(streamed[key], full[key]) <= 1e-5, key
@@ -69,14 +69,20 @@ def test_one_chunk_is_the_whole_sequence():
         assert rel(exact[key], dense[key]) <= 1e-5
 
 
-def test_later_chunks_get_the_other_frames_slot(monkeypatch):
-    """Without the slot fix, a later chunk's first frame would get slot 0: the test above would fail."""
+def test_later_chunks_get_the_other_frames_slot():
+    """A later chunk's first frame takes the other-frames camera/register slot, as in one forward:
+    with the two slots far apart, the stream still equals the streaming-equivalent forward."""
     model = make_model()
     images = make_images(1, 4)
+    before = stream_vggt(model, images, chunk_size=2, retain_every=1)
+    with torch.no_grad():
+        agg = model.aggregator
+        agg.camera_token[:, 0] = agg.camera_token[:, 1] + 3 * torch.randn(agg.camera_token[:, 1].shape, generator=torch.Generator().manual_seed(0))
     full = full_forward(model, images, ratio=4, chunk_size=2, retain_every=1)
-    monkeypatch.setattr(pv._PatchState, "other_frames_slot", lambda self, block, args, kwargs: None)
-    broken = stream_vggt(model, images, chunk_size=2, retain_every=1)
-    assert rel(broken["depth"][:, 2:3], full["depth"][:, 2:3]) > 1e-4  # about 1e-2
+    got = stream_vggt(model, images, chunk_size=2, retain_every=1)
+    for key in KEYS:
+        assert rel(got[key], full[key]) <= 1e-5, key
+    assert rel(got["depth"][:, :1], before["depth"][:, :1]) > 1e-3  # slot 0 (frame 0's) matters
 
 
 def test_iterable_of_chunks_equals_tensor():
@@ -259,7 +265,7 @@ def test_keep_outputs_false_hands_outputs_to_on_chunk_only():
     seen = []
     out = stream_vggt(model, images, chunk_size=2, keep_outputs=False, on_chunk=lambda i, pred: seen.append(pred))
     full = stream_vggt(model, images, chunk_size=2)
-    assert set(out) == {"pose_enc"} and torch.equal(out["pose_enc"], full["pose_enc"])
+    assert set(out) == {"pose_enc", "pose_enc_list"} and torch.equal(out["pose_enc"], full["pose_enc"])
     assert torch.equal(torch.cat([p["depth"] for p in seen], dim=1), full["depth"])
 
 

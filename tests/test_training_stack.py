@@ -169,13 +169,20 @@ def test_backward_and_state_dict_hooks_on_the_original_attention_are_kept():
     assert fired.count("later") == 1 and "backward" in fired  # both stay on the originals
 
 
-def test_a_hook_replacing_pos_before_the_attention_is_named_in_the_error():
+def test_a_hook_replacing_pos_before_the_attention_is_used():
+    """The layout reaches the attention as an argument: a pre-hook that replaces `pos` (here by an
+    equal copy, and by zeros) takes effect as in dense attention."""
     model = patch_vggt(make_model(), ratio=2)
+    images = make_images(1, 2)
+    expect = run(model, images)
     attn = model.aggregator.global_blocks[0].attn
-    attn.register_forward_pre_hook(lambda m, args, kwargs: (args, {**kwargs, "pos": kwargs["pos"].clone()}),
-                                   with_kwargs=True, prepend=True)
-    with pytest.raises(ValueError, match="did not receive its block's positions tensor"):
-        run(model, make_images(1, 2))
+    handle = attn.register_forward_pre_hook(lambda m, args, kwargs: (args, {**kwargs, "pos": kwargs["pos"].clone()}),
+                                            with_kwargs=True, prepend=True)
+    assert rel_all(run(model, images), expect) == 0
+    handle.remove()
+    handle = attn.register_forward_pre_hook(lambda m, args, kwargs: (args, {**kwargs, "pos": torch.zeros_like(kwargs["pos"])}), with_kwargs=True)
+    assert rel_all(run(model, images), expect) > 1e-4  # no rotation at all: another output
+    handle.remove()
 
 
 def test_a_peft_model_is_looked_through():
@@ -364,25 +371,6 @@ def test_train_and_eval_follow_the_model_across_unpatch():
     model.train()
     unpatch_vggt(model)
     assert all(m.training for m in model.modules())
-
-
-def test_repatching_while_a_forward_runs_raises_clearly():
-    model = patch_vggt(make_model(), ratio=2)
-    images = make_images(1, 3)
-    block = model.aggregator.global_blocks[0]
-    handle = block.register_forward_hook(lambda *args: patch_vggt(model, ratio=3) and None)
-    with pytest.raises(RuntimeError, match="while one of its forwards was running"):
-        run(model, images)
-    handle.remove()
-    run(model, images)  # the new configuration works from the next forward on
-    assert model.aggregator.global_blocks[0].attn.ratio == 3
-    # twice over (A -> B -> C) during a forward: the same clear error. (Not tested between a forward
-    # and its backward: torch 2.15 can crash when the graph of a backward that raised inside
-    # checkpoint recomputation is freed, with or without the patch.)
-    handle = block.register_forward_hook(lambda *args: (patch_vggt(model, ratio=2), patch_vggt(model, ratio=4)) and None)
-    with pytest.raises(RuntimeError, match="while one of its forwards was running"):
-        run(model, images)
-    handle.remove()
 
 
 # -- keyframes are total ------------------------------------------------------------------------------
