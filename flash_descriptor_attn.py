@@ -585,7 +585,8 @@ class DescriptorAttention(nn.Module):
         """key_values without the checks of its inputs (forward has made them)."""
         B, N, C = x.shape
         n, P, psi = layout.frames, layout.tokens_per_frame, layout.patch_start_idx
-        step = n if frames_per_chunk is None else frames_per_chunk
+        whole = frames_per_chunk is None  # (no loop over a frame count that torch.compile keeps symbolic)
+        bounds = [(0, n)] if whole else [(a, min(a + frames_per_chunk, n)) for a in range(0, n, frames_per_chunk)]
         total = n if shard is None else shard.total
         streaming = self.chunk_size is not None
         k_count = num_keyframes(total, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
@@ -594,15 +595,14 @@ class DescriptorAttention(nn.Module):
         fpos = None if pos is None else pos.reshape(B, n, P, 2)
         units = upos = None
         means = []
-        for start in range(0, n, step):
-            stop = min(start + step, n)
+        for start, stop in bounds:
             part = frames[:, start:stop].reshape(B, (stop - start) * P, C)
             part = part if norm is None else norm(part)
             ppos = None if fpos is None else fpos[:, start:stop].reshape(B, (stop - start) * P, 2)
             u, up = self.frame_units(part, ppos, layout)  # (frame_units reads the chunk's frames off its shape)
             if choose:  # keyframe features: the per-frame mean of the attention input's patch tokens
                 means.append(part.reshape(B, stop - start, P, C)[:, :, psi:].mean(dim=2).detach())
-            if step >= n:
+            if len(bounds) == 1:
                 units, upos = u, up
                 continue
             if units is None:  # one buffer for the whole sequence's units, filled chunk by chunk
@@ -629,7 +629,7 @@ class DescriptorAttention(nn.Module):
             tokens = torch.cat(first, dim=1)
             tpos = None if pos is None else torch.cat(second, dim=1)
         kv = KeyValues(tokens, tpos, None, None, total, U, count if streaming else None, (layout.height, layout.width, psi))
-        return self.project_key_values(kv, step * P) if project else kv
+        return self.project_key_values(kv, None if whole else frames_per_chunk * P) if project else kv
 
     def project_key_values(self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False) -> KeyValues:
         """kv with its keys and values projected (qkv's last 2C channels, k_norm, rope), `piece`

@@ -15,7 +15,7 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 from flash_descriptor_attn import FrameLayout  # noqa: E402
-from patch_vggt import get_aggregator  # noqa: E402
+from patch_vggt import get_aggregator, patch_vggt  # noqa: E402
 from reference_vggt import Attention, RotaryPositionEmbedding2D, tiny_vggt  # noqa: E402
 
 # -- shared helpers (imported by the test modules: `from conftest import ...`) ---------------------------
@@ -37,6 +37,26 @@ def make_images(B, S, h=3, w=4, dtype=torch.float32, seed=1):
 def run(model, images):
     with torch.no_grad():
         return {k: v for k, v in model(images).items() if k in KEYS}
+
+
+def make_deep_model(config=None, seed=0, **kw):
+    """The 3-layer reference VGGT with a ViT encoder that returns layers 0 and 2 (as upstream
+    returns only its cached layers), patched with `config` (None: left dense)."""
+    torch.manual_seed(seed)
+    kw.setdefault("init_values", 1.0)  # global attention matters to the outputs
+    model = tiny_vggt(depth=3, cached_layer_indices=[0, 2], patch_embed="vit", **kw).eval()
+    if config is not None:
+        patch_vggt(model, **config)
+    return model
+
+
+def assert_close(got, ref, tol=1e-5):
+    """Every output of `ref` in `got`, of its shape, within `tol` of the output's largest value."""
+    assert set(got) >= set(ref)
+    for k in ref:
+        assert got[k].shape == ref[k].shape, k
+        err = ((got[k] - ref[k]).abs().max() / ref[k].abs().max().clamp_min(1e-12)).item()
+        assert err <= tol, (k, err)
 
 
 def rel(a, b):

@@ -422,23 +422,19 @@ class Aggregator(nn.Module):
         self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
         self.use_reentrant = False  # checkpointing in training mode
 
-    def _run_blocks(
-        self,
-        blocks: nn.ModuleList,
-        tokens: torch.Tensor,
-        pos: torch.Tensor | None,
-        idx: int,
-        shape: tuple[int, int, int, int],
-        kind: str,
-    ) -> tuple[torch.Tensor, int, list[torch.Tensor]]:
-        """Run aa_block_size blocks of one kind starting at idx; returns (tokens, idx, intermediates)."""
-        B, S, P, C = shape
-        if kind == "frame":
-            tokens = tokens.view(B * S, P, C)  # (B*S, P, C)
-            pos = pos.view(B * S, P, 2) if pos is not None else None
-        else:
-            tokens = tokens.view(B, S * P, C)  # (B, S*P, C)
-            pos = pos.view(B, S * P, 2) if pos is not None else None
+    def _process_frame_attention(self, tokens, B, S, P, C, frame_idx, pos=None):
+        """aa_block_size frame blocks from frame_idx on (B*S, P, C); returns (tokens, frame_idx, intermediates)."""
+        tokens = tokens.view(B * S, P, C)  # (B*S, P, C)
+        pos = pos.view(B * S, P, 2) if pos is not None else None
+        return self._run(self.frame_blocks, tokens, pos, frame_idx, (B, S, P, C))
+
+    def _process_global_attention(self, tokens, B, S, P, C, global_idx, pos=None):
+        """aa_block_size global blocks from global_idx on (B, S*P, C); returns (tokens, global_idx, intermediates)."""
+        tokens = tokens.view(B, S * P, C)  # (B, S*P, C)
+        pos = pos.view(B, S * P, 2) if pos is not None else None
+        return self._run(self.global_blocks, tokens, pos, global_idx, (B, S, P, C))
+
+    def _run(self, blocks, tokens, pos, idx, shape):
         intermediates = []
         for _ in range(self.aa_block_size):
             block = blocks[idx]
@@ -447,7 +443,7 @@ class Aggregator(nn.Module):
             else:
                 tokens = block(tokens, pos=pos)
             idx += 1
-            intermediates.append(tokens.view(B, S, P, C))
+            intermediates.append(tokens.view(*shape))  # (B, S, P, C)
         return tokens, idx, intermediates
 
     def forward(self, images: torch.Tensor) -> tuple[list[torch.Tensor | None], int]:
@@ -478,19 +474,14 @@ class Aggregator(nn.Module):
 
         frame_idx = global_idx = 0
         output_list: list[torch.Tensor | None] = []
-        shape = (B, S, P, C)
         for _ in range(self.aa_block_num):
             frame_inter: list[torch.Tensor] = []
             global_inter: list[torch.Tensor] = []
             for kind in self.aa_order:
                 if kind == "frame":
-                    tokens, frame_idx, frame_inter = self._run_blocks(
-                        self.frame_blocks, tokens, pos, frame_idx, shape, "frame"
-                    )
+                    tokens, frame_idx, frame_inter = self._process_frame_attention(tokens, B, S, P, C, frame_idx, pos=pos)
                 else:
-                    tokens, global_idx, global_inter = self._run_blocks(
-                        self.global_blocks, tokens, pos, global_idx, shape, "global"
-                    )
+                    tokens, global_idx, global_inter = self._process_global_attention(tokens, B, S, P, C, global_idx, pos=pos)
             for i in range(self.aa_block_size):
                 layer = len(output_list)
                 if layer in self.cached_layer_indices:

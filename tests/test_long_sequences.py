@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 import threading
 
 import pytest
@@ -13,8 +14,7 @@ from conftest import grad_error
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, KeyValues
 from patch_vggt import INTERMEDIATES, DescriptorBlock, get_aggregator, infer_vggt, is_patched, patch_vggt, stream_vggt, unpatch_vggt
 from reference_vggt import tiny_vggt
-
-KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+from conftest import KEYS, assert_close, make_deep_model, make_images, run
 
 # (patch_vggt options) for a 3-layer model: None = unpatched (dense)
 CONFIGS = {
@@ -26,32 +26,8 @@ CONFIGS = {
     "ratio-1": dict(ratio=1),
 }
 
-
-def make_model(config=None, seed=0, **kw):
-    torch.manual_seed(seed)
-    kw.setdefault("init_values", 1.0)  # global attention matters to the outputs
-    model = tiny_vggt(depth=3, cached_layer_indices=[0, 2], patch_embed="vit", **kw).eval()
-    if config is not None:
-        patch_vggt(model, **config)
-    return model
-
-
-def make_images(B, S, h=4, w=5, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    return torch.rand(B, S, 3, 14 * h, 14 * w, generator=g)
-
-
-def run(model, images):
-    with torch.no_grad():
-        return {k: v for k, v in model(images).items() if k in KEYS}
-
-
-def assert_close(got, ref, tol=1e-5):
-    assert set(got) >= set(ref)
-    for k in ref:
-        assert got[k].shape == ref[k].shape, k
-        err = ((got[k] - ref[k]).abs().max() / ref[k].abs().max().clamp_min(1e-12)).item()
-        assert err <= tol, (k, err)
+make_model = make_deep_model
+make_images = functools.partial(make_images, h=4, w=5)  # 56x70 frames
 
 
 class RowsSeen:
