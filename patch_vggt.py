@@ -735,9 +735,10 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
     torch.compile, "model."; warned about), then loads with strict=False. Everything is checked
     before anything is written: keys the model does not have, shapes, dtype kinds (floating,
     integer, bool, complex), tensors that cannot be copied (meta, sparse, quantised) raise a
-    ValueError and leave the model as it was. Returns the names of the model's modules that kept
-    their previous weights (for the official checkpoints: the point head and, where the model has
-    one, the track head), and any single parameters left out.
+    ValueError and leave the model as it was; so does a checkpoint that leaves out part of a
+    module it holds (a block, a layer: a checkpoint of another depth or width). Whole top-level
+    modules may be absent: returns their names, which keep their previous weights (for the
+    official checkpoints: the point head and, where the model has one, the track head).
 
     Files are read with weights_only=True (tensors only, never code); weights_only=False unpickles
     arbitrary objects and is for files you trust. Empty or non-checkpoint files raise ValueError.
@@ -780,9 +781,16 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
     bad = [(k, why) for k, v in state.items() for why in [_uncopyable(v, expected[k])] if why]
     if bad:
         raise ValueError(f"the checkpoint does not fit this model: {len(bad)} tensor(s) cannot be copied into it, e.g. {bad[:5]}")
+    missing = [k for k in expected if k not in state]
+    absent = sorted({k.split(".")[0] for k in expected} - {k.split(".")[0] for k in state})  # whole top-level modules
+    partial = [k for k in missing if k.split(".")[0] not in absent]
+    if partial:
+        raise ValueError(
+            f"the checkpoint does not fit this model: it leaves out {len(partial)} parameter(s) of modules it holds, e.g. "
+            f"{partial[:5]} (a checkpoint of a model of another depth or width?); only whole top-level modules may be absent"
+        )
     inner.load_state_dict(state, strict=False)
-    missing = set(expected) - set(state)
-    return _kept(inner, "", sorted(expected), missing)
+    return absent
 
 
 def _read_checkpoint(path, weights_only: bool):
@@ -838,22 +846,6 @@ def _uncopyable(value: Tensor, target: Tensor) -> str | None:
     if _kind(value.dtype) != _kind(target.dtype):
         return f"{value.dtype} into {target.dtype}"
     return None
-
-
-def _kept(module: nn.Module, prefix: str, keys: list[str], missing: set) -> list[str]:
-    """The largest submodules all of whose state keys are missing, and any lone missing keys."""
-    out = []
-    for name, child in module.named_children():
-        sub = prefix + name + "."
-        mine = [k for k in keys if k.startswith(sub)]
-        if not mine or not any(k in missing for k in mine):
-            continue
-        if all(k in missing for k in mine):
-            out.append(prefix + name)
-        else:
-            out += _kept(child, sub, mine, missing)
-    out += [k for k in keys if k in missing and k.startswith(prefix) and "." not in k[len(prefix):]]
-    return out
 
 
 # -- chunk-recursive streaming ---------------------------------------------------------------------
@@ -1013,7 +1005,7 @@ def _check_stream_state(state, settings: dict, model: dict) -> None:
     missing = sorted({"options", "model", "input", "frames", "chunks", "pending", "memory", "cameras"} - set(state))
     if missing:
         raise ValueError(f"resume: the state lacks {missing}")
-    for group, expected in (("options", settings), ("model", model)):
+    for group, expected in (("model", model), ("options", settings)):  # the model first: another model's layers differ too
         got = state[group] if isinstance(state[group], Mapping) else {}
         differ = [f"{k}={got.get(k)!r} in the state, {v!r} in this call" for k, v in expected.items() if got.get(k) != v]
         if differ:

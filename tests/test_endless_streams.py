@@ -331,6 +331,9 @@ def test_resume_with_another_model_or_input_raises():
     state = saved(stream_vggt(model, make_images(2, 6), **OPTS).state)
     with pytest.raises(ValueError, match="another model: width=32 in the state, 64 in this call"):
         stream_vggt(make_model(embed_dim=64), make_images(2, 3), resume=state, **OPTS)
+    deeper = saved(stream_vggt(make_model(depth=3), make_images(2, 6), **OPTS).state)  # another depth: named as such
+    with pytest.raises(ValueError, match="another model: global_layers=3 in the state, 2 in this call"):
+        stream_vggt(model, make_images(2, 3), resume=deeper, **OPTS)
     with pytest.raises(ValueError, match=r"had \(batch, height, width\) = \(2, 42, 56\), these images have \(2, 56, 56\)"):
         stream_vggt(model, make_images(2, 3, 4, 4), resume=state, **OPTS)
     with pytest.raises(ValueError, match=r"\(2, 42, 56\), these images have \(1, 42, 56\)"):

@@ -284,3 +284,46 @@ def test_earlier_chunks_layer_outputs_are_freed():
 
     stream_vggt(model, make_images(1, 6), chunk_size=2, on_chunk=check)
     assert alive == [0, 0, 0]
+
+
+# -- outputs are their own tensors ------------------------------------------------------------------------
+
+
+def storages(tensors):
+    return [t.untyped_storage()._cdata for t in tensors]
+
+
+@pytest.mark.parametrize("source", ["tensor", "iterable"])
+def test_stream_outputs_never_alias_what_on_chunk_gets(source):
+    """An on_chunk that changes its predictions in place (a viewer clamping depth) leaves the result alone."""
+    model = make_model()
+    images = make_images(1, 6)
+    frames = images if source == "tensor" else [images[:, i:i + 2] for i in range(0, 6, 2)]
+    clean = stream_vggt(model, frames, chunk_size=2)
+    seen = []
+
+    def clamp(index, pred):
+        seen.append(pred)
+        pred["depth"].clamp_(max=0.0)
+
+    out = stream_vggt(model, frames, chunk_size=2, on_chunk=clamp)
+    for key in KEYS:
+        assert torch.equal(out[key], clean[key]), key
+    tensors = [out[k] for k in KEYS] + list(out["pose_enc_list"][:-1])
+    assert len(set(storages(tensors))) == len(tensors)  # no output aliases another
+    assert not set(storages(tensors)) & set(storages(p[k] for p in seen for k in p))
+
+
+def test_infer_outputs_never_alias_what_on_chunk_gets():
+    from patch_vggt import infer_vggt
+
+    model = patch_vggt(make_model(), ratio=2)
+    images = make_images(1, 6)
+    clean = infer_vggt(model, images, frames_per_chunk=2)
+    seen = []
+    out = infer_vggt(model, images, frames_per_chunk=2, on_chunk=lambda i, p: (seen.append(p), p["depth"].clamp_(max=0.0)))
+    for key in KEYS:
+        assert torch.equal(out[key], clean[key]), key
+    tensors = [out[k] for k in KEYS]
+    assert len(set(storages(tensors))) == len(tensors)
+    assert not set(storages(tensors)) & set(storages(p[k] for p in seen for k in p))
