@@ -1,32 +1,16 @@
 """Compressed descriptor attention (FlashVGGT, sec. 3.2) as a drop-in for VGGT's global attention.
 
-VGGT's global attention is dense self-attention over every token of every frame: O((S*P)^2).
-Descriptor attention keeps every token as a query but lets it attend to a compact key/value set,
-gathered from the attention's input *before* the key/value projection:
-
-  (a) per frame: its special tokens (camera + registers) unchanged, and its h x w patch grid
-      resized to (max(1, h // r), max(1, w // r)) -- the "descriptors" (bilinear as in the paper,
-      nearest as in the official release, or area = average pooling);
-  (b) anchor frames at full resolution (patch tokens only): frame 0, which defines the world
-      frame, and k-means keyframes (one every `keyframe_every` frames).
-
-A layer can also run as plain dense global attention (mode="dense") or attend within each frame
-only (mode="frame", as the official release does in 13 of its 24 global layers).
-
-For chunk-recursive streaming (sec. 3.3) a `DescriptorCache` per layer keeps earlier chunks'
-descriptors (M_t = [M_{t-1}, D_t[::p]], frame 0's patches first); the `chunk_size`/`retain_every`
-options give one whole-sequence forward exactly the key/value sets that streaming gives each frame.
-For sequence parallelism a `SequenceShard` says which contiguous slice of the frames this process
-holds: the key/value units are all-gathered (differentiably) from every process of the group.
-
-Queries are the first C output channels of `qkv`, keys/values the last 2C, so the module has
-exactly the parameters (and state-dict keys) of VGGT's `Attention` and loads its checkpoints
-unchanged. `qkv` and `proj` are called as modules: a LoRA adapter, a quantised or FP8 Linear or any
-instrumented layer in their place takes part as it does in dense attention (only a plain
-`nn.Linear` qkv is sliced by weight, to project just the rows a token needs). With ratio=1 the
-key/value set is the dense token set and the output equals dense attention.
-
-This file depends on torch only and imports nothing from VGGT: copy it into your project.
+VGGT's global attention is dense self-attention over every token of every frame: O((S*P)^2). Descriptor attention
+keeps every token as a query but attends to a compact key/value set, gathered before the key/value projection:
+(a) per frame, its special tokens (camera + registers) and its h x w patch grid resized to (max(1, h // r),
+max(1, w // r)) descriptors (bilinear as in the paper, nearest as in the official release, or area pooling);
+(b) anchor frames at full resolution (patch tokens only): frame 0, which defines the world frame, and k-means
+keyframes (one every `keyframe_every` frames). A layer can also be dense (mode="dense") or frame-local ("frame").
+Streaming (sec. 3.3): a `DescriptorCache` per layer keeps earlier chunks' descriptors (M_t = [M_{t-1}, D_t[::p]]);
+`chunk_size`/`retain_every` give one forward the key/value sets streaming gives each frame. A `SequenceShard` names
+this process's slice of the frames. The module has exactly the parameters of VGGT's `Attention` (queries: qkv's first
+C channels, keys/values the last 2C) and loads its checkpoints; qkv and proj are called as modules (LoRA, quantised,
+FP8 layers take part). With ratio=1 the output equals dense attention. Depends on torch only: copy this file.
 """
 
 from __future__ import annotations
@@ -37,25 +21,13 @@ from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import torch
+import torch.distributed
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = [
-    "FrameLayout",
-    "SequenceShard",
-    "DescriptorAttention",
-    "DescriptorCache",
-    "DescriptorOptions",
-    "KeyValues",
-    "select_keyframes",
-    "choose_keyframes",
-    "num_keyframes",
-    "gather_frames",
-    "KMEANS_ITERS",
-    "TIE_TOLERANCE",
-    "MODES",
-    "RESIZE_MODES",
-]
+__all__ = ["FrameLayout", "SequenceShard", "DescriptorAttention", "DescriptorCache", "DescriptorOptions", "KeyValues",
+           "select_keyframes", "choose_keyframes", "num_keyframes", "gather_frames", "KMEANS_ITERS", "TIE_TOLERANCE", "MODES",
+           "RESIZE_MODES"]
 
 KMEANS_ITERS = 20  # fixed Lloyd iteration count: no data-dependent stopping, no host sync
 TIE_TOLERANCE = 1e-5  # k-means: distances this close (relative to the features' RMS norm) are ties
@@ -81,41 +53,10 @@ def _shape(t) -> object:
     return tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
 
 
-def _plain_linear(m: nn.Module) -> bool:
-    """Exactly nn.Linear with no hooks of its own (pruning and old-style weight_norm are pre-hooks
-    that recompute the weight). Global module hooks (profilers, FLOP counters) only observe, and
-    keep the fast path."""
-    if type(m) is not nn.Linear:
-        return False
-    return not (m._forward_pre_hooks or m._forward_hooks or m._backward_hooks or getattr(m, "_backward_pre_hooks", None))
-
-
-def _projection_width(qkv) -> int:
-    """C for a qkv projection from C to 3C channels: an nn.Linear, or any module that says its
-    in_features/out_features (PEFT, quantised and FP8 layers do) or holds a (3C, C) weight."""
-    if not isinstance(qkv, nn.Module):
-        raise TypeError(f"expected attn.qkv to be a module mapping C to 3C channels, got {type(qkv).__name__}")
-    c_in, c_out = getattr(qkv, "in_features", None), getattr(qkv, "out_features", None)
-    if not (isinstance(c_in, int) and isinstance(c_out, int)):
-        weight = getattr(qkv, "weight", None)
-        if isinstance(weight, Tensor) and weight.dim() == 2:
-            c_out, c_in = weight.shape
-    if not (isinstance(c_in, int) and isinstance(c_out, int)) or c_in < 1 or c_out != 3 * c_in:
-        raise TypeError(
-            f"expected attn.qkv to map C to 3C channels (in_features/out_features or a (3C, C) weight), got "
-            f"{type(qkv).__name__} with in={c_in}, out={c_out}"
-        )
-    return c_in
-
-
 @dataclass(frozen=True)
 class FrameLayout:
-    """How a global-attention sequence (B, S*P, C) splits into frames.
-
-    frames: S (under sequence parallelism: the frames this process holds). height, width: the
-    patch grid h x w. patch_start_idx: special tokens per frame (camera + registers, 5 in VGGT),
-    stored before the h*w patch tokens of each frame.
-    """
+    """How a sequence (B, S*P, C) splits into frames: frames S (with a shard, this process's), the patch grid height x
+    width, and patch_start_idx special tokens (camera + registers, 5 in VGGT) before each frame's h*w patch tokens."""
 
     frames: int
     height: int
@@ -123,10 +64,8 @@ class FrameLayout:
     patch_start_idx: int
 
     def __post_init__(self):
-        _check_int("FrameLayout.frames", self.frames, 1)
-        _check_int("FrameLayout.height", self.height, 1)
-        _check_int("FrameLayout.width", self.width, 1)
-        _check_int("FrameLayout.patch_start_idx", self.patch_start_idx, 0)
+        for name, minimum in (("frames", 1), ("height", 1), ("width", 1), ("patch_start_idx", 0)):
+            _check_int(f"FrameLayout.{name}", getattr(self, name), minimum)
 
     @property
     def tokens_per_frame(self) -> int:
@@ -139,9 +78,8 @@ class FrameLayout:
 
 @dataclass(frozen=True)
 class DescriptorOptions:
-    """Descriptor attention's options, each with its default (the paper's), validated when made
-    (a ValueError/TypeError naming the option). `DescriptorAttention`, `patch_vggt`'s presets and
-    `stream_vggt` all read their defaults here; see `DescriptorAttention` for what each means."""
+    """Descriptor attention's options with the paper's defaults (read by `DescriptorAttention`, `patch_vggt`'s presets
+    and `stream_vggt`), validated when made: a ValueError/TypeError naming the option. Meanings: `DescriptorAttention`."""
 
     mode: str = "descriptor"
     ratio: int = 4
@@ -180,11 +118,8 @@ class DescriptorOptions:
 
 
 def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> int:
-    """k = min(S // keyframe_every, S - 1), or 0 when S // keyframe_every < min_keyframes.
-
-    min_keyframes=1 (the paper): one keyframe per `keyframe_every` frames, never frame 0.
-    min_keyframes=2 (the official release): no keyframes at all until there are two of them.
-    """
+    """k = min(S // keyframe_every, S - 1), or 0 when S // keyframe_every < min_keyframes (1: the paper, one keyframe
+    per `keyframe_every` frames, never frame 0; 2: the official release, none until there are two)."""
     k = frames // keyframe_every
     return 0 if k < min_keyframes else min(k, frames - 1)
 
@@ -193,18 +128,13 @@ def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> i
 
 
 class KeyValues(NamedTuple):
-    """One global layer's key/value set for one forward (`DescriptorAttention.key_values`), which
-    the queries of any frames of the sequence attend to, a chunk of frames at a time.
-
-    tokens, pos: the set before the key/value projection, (B, L, C) and (B, L, 2) or None; k, v:
-    projected, normed and rotated, (B, heads, L, D) each (None until `project_key_values`).
-    frames, unit: S and U, the sequence's frames and the tokens of each frame's unit; grid: the
-    frames' (height, width, patch_start_idx), which the queries' layout must share.
-    anchor: None for one-forward attention (the set is [every frame's unit, frame 0's patches,
-    the keyframes' patches]); in the streaming-equivalent mode (chunk_size set) the number of
-    anchor tokens (frame 0's patches) that come first, followed by the S units in frame order.
-    (A named tuple: torch.compile builds it inside a compiled region on every supported torch.)
-    """
+    """One global layer's key/value set for one forward (`DescriptorAttention.key_values`), which the queries of any
+    frames attend to, a chunk at a time. tokens, pos: the set before projection, (B, L, C), (B, L, 2) or None; k, v:
+    projected, normed, rotated, (B, heads, L, D) (None until `project_key_values`); frames, unit: S, U; grid: the
+    frames' (height, width, patch_start_idx), which the queries' layout must share; anchor: None for one-forward
+    attention ([every frame's unit, frame 0's patches, the keyframes' patches]), with chunk_size set the number of
+    anchor tokens (frame 0's patches) that come first, then the S units in frame order. (A named tuple: torch.compile
+    builds it inside a compiled region on every supported torch.)"""
 
     tokens: Tensor | None
     pos: Tensor | None
@@ -213,7 +143,7 @@ class KeyValues(NamedTuple):
     frames: int
     unit: int
     anchor: int | None = None
-    grid: tuple | None = None  # (height, width, patch_start_idx) of the frames it was built from
+    grid: tuple | None = None
 
 
 # -- adopting a module in place: its class swapped for one that derives from a mixin and its own ------------
@@ -222,12 +152,10 @@ _ADOPTED: dict = {}  # (mixin, class) -> the class of the two, made once
 
 
 def _adopted_class(mixin: type, base: type) -> type:
-    cls = _ADOPTED.get((mixin, base))
-    if cls is None:
-        name = mixin.__name__.lstrip("_")
-        cls = type(name, (mixin, base), {"_adopted": (mixin, base), "__reduce_ex__": _reduce_adopted, "__module__": mixin.__module__})
-        _ADOPTED[(mixin, base)] = cls
-    return cls
+    if (mixin, base) not in _ADOPTED:
+        _ADOPTED[(mixin, base)] = type(mixin.__name__.lstrip("_"), (mixin, base),
+                                       {"_adopted": (mixin, base), "__reduce_ex__": _reduce_adopted, "__module__": mixin.__module__})
+    return _ADOPTED[(mixin, base)]
 
 
 def _reduce_adopted(self, protocol):
@@ -254,9 +182,8 @@ def _adopt(module: nn.Module, mixin: type) -> nn.Module:
 
 
 def _restore(module: nn.Module) -> nn.Module:
-    base = _adopted_from(module)
-    if base is not None:
-        module.__class__ = base
+    if _adopted_from(module) is not None:
+        module.__class__ = _adopted_from(module)
     return module
 
 
@@ -266,59 +193,41 @@ def _restore(module: nn.Module) -> nn.Module:
 class DescriptorAttention(nn.Module):
     """Global attention from every token to compressed descriptors plus full-resolution anchors.
 
-    Constructor arguments mirror VGGT's Attention (and its submodule names: qkv, q_norm, k_norm,
-    attn_drop, proj, proj_drop, rope), so state dicts are interchangeable. Keyword-only options:
+    Constructor arguments (and submodule names: qkv, q_norm, k_norm, attn_drop, proj, proj_drop, rope) mirror
+    VGGT's Attention, so state dicts are interchangeable. Keyword-only options:
 
-    mode: "descriptor" (default), "dense" (plain global attention over every token), or "frame"
-        (attention within each frame only, as VGGT's frame blocks do, with this layer's weights).
-    ratio: r >= 1; each frame's h x w patch grid becomes (max(1, h//r), max(1, w//r)) descriptors.
-        ratio=1 is exactly dense attention (the anchor flags then add nothing).
-    resize: "bilinear" (the paper; align_corners=False, in float32), "nearest" (the tokens that
-        F.interpolate(mode="nearest") selects: the official release), "area" (average pooling).
-        Descriptor positions are always the nearest tokens' positions.
-    keyframe_every, min_keyframes: k = min(S // keyframe_every, S - 1) k-means keyframes, none
-        when S // keyframe_every < min_keyframes (1: the paper; 2: the official release).
-    keyframe_selector: None (k-means, `select_keyframes`) or callable(frame_features (B, S, C),
-        k) -> (B, k) long, distinct frames in 1..S-1 (checked).
-    special_tokens: keep every frame's camera + register tokens in the key/value set.
-    first_frame: keep frame 0's patch tokens at full resolution.
-    keyframes: keep the keyframes' patch tokens at full resolution.
-    chunk_size, retain_every: the streaming-equivalent training mode (chunk_size=None: off). Each
-        query frame then sees exactly what chunk-recursive inference (`DescriptorCache`) gives it:
-        frame 0's patches, the units of frames 0, p, 2p, ... of every earlier chunk of c frames,
-        and all units of its own chunk; no keyframes. c = p = 1 is the paper's causal stage.
-        A dense layer in this mode (and in streaming) keeps every earlier token (r = p = 1).
+    mode: "descriptor" (default), "dense" (plain global attention), or "frame" (within each frame, this layer's weights).
+    ratio: r >= 1; each frame's h x w patch grid becomes (max(1, h//r), max(1, w//r)) descriptors; 1: dense attention.
+    resize: "bilinear" (the paper; align_corners=False, in float32), "nearest" (the tokens F.interpolate
+        (mode="nearest") selects: the official release), "area" (average pooling). Descriptor positions are
+        always the nearest tokens' positions.
+    keyframe_every, min_keyframes: k = min(S // keyframe_every, S - 1) k-means keyframes, none when
+        S // keyframe_every < min_keyframes (1: the paper; 2: the official release).
+    keyframe_selector: None (k-means, `select_keyframes`) or callable(frame_features (B, S, C), k) -> (B, k) long,
+        distinct frames in 1..S-1 (checked).
+    special_tokens: keep every frame's camera + register tokens; first_frame, keyframes: keep frame 0's / the
+        keyframes' patch tokens at full resolution.
+    chunk_size, retain_every: the streaming-equivalent training mode (chunk_size=None: off): each query frame sees
+        what chunk-recursive inference (`DescriptorCache`) gives it: frame 0's patches, the units of frames 0, p,
+        2p, ... of every earlier chunk of c frames, and all units of its own chunk; no keyframes. c = p = 1 is the
+        paper's causal stage. A dense layer here (and in streaming) keeps every earlier token (r = p = 1).
     """
 
     OPTIONS = DescriptorOptions.names()
     DEFAULTS = DescriptorOptions().as_dict()  # the paper's
     preset: str | None = None  # the patch_vggt preset these options came from (shown by extra_repr)
 
-    def __init__(
-        self,
-        dim: int,
-        num_heads: int = 8,
-        qkv_bias: bool = True,
-        proj_bias: bool = True,
-        attn_drop: float = 0.0,
-        proj_drop: float = 0.0,
-        norm_layer: type[nn.Module] = nn.LayerNorm,
-        qk_norm: bool = False,
-        fused_attn: bool = True,
-        rope: nn.Module | None = None,
-        **options,
-    ) -> None:
+    def __init__(self, dim: int, num_heads: int = 8, qkv_bias: bool = True, proj_bias: bool = True, attn_drop: float = 0.0,
+                 proj_drop: float = 0.0, norm_layer: type[nn.Module] = nn.LayerNorm, qk_norm: bool = False, fused_attn: bool = True,
+                 rope: nn.Module | None = None, **options) -> None:
         super().__init__()
         _check_int("dim", dim, 1)
         _check_int("num_heads", num_heads, 1)
         if dim % num_heads:
             raise ValueError(f"dim must be divisible by num_heads, got dim={dim}, num_heads={num_heads}")
         opts = self.check_options(**options)
-        self.num_heads = num_heads
-        self.head_dim = dim // num_heads
-        self.scale = self.head_dim**-0.5
-        self.fused_attn = fused_attn
-        self.dim = dim
+        self.num_heads, self.head_dim, self.dim = num_heads, dim // num_heads, dim
+        self.scale, self.fused_attn = self.head_dim**-0.5, fused_attn
         self.qkv = nn.Linear(dim, dim * 3, bias=qkv_bias)
         self.q_norm = norm_layer(self.head_dim) if qk_norm else nn.Identity()
         self.k_norm = norm_layer(self.head_dim) if qk_norm else nn.Identity()
@@ -353,21 +262,30 @@ class DescriptorAttention(nn.Module):
 
     @classmethod
     def _parts_of(cls, attn: nn.Module) -> dict:
-        """What descriptor attention reads of a VGGT-style Attention, checked (TypeError otherwise):
-        num_heads, qkv mapping C to 3C channels, proj; head_dim, scale, fused_attn where it has them."""
+        """What descriptor attention reads of a VGGT-style Attention, checked (TypeError otherwise): num_heads, proj, qkv
+        mapping C to 3C (in_features/out_features or a (3C, C) weight); head_dim, scale, fused_attn where it has them."""
         missing = [n for n in ("num_heads", "qkv", "proj") if not hasattr(attn, n)]
         if not isinstance(attn, nn.Module) or missing:
             raise TypeError(f"expected a VGGT-style Attention module with num_heads, qkv, proj; got {type(attn).__name__} (missing {missing})")
-        dim = _projection_width(attn.qkv)
+        qkv = attn.qkv
+        if not isinstance(qkv, nn.Module):
+            raise TypeError(f"expected attn.qkv to be a module mapping C to 3C channels, got {type(qkv).__name__}")
+        dim, c_out = getattr(qkv, "in_features", None), getattr(qkv, "out_features", None)
+        if not (isinstance(dim, int) and isinstance(c_out, int)):
+            weight = getattr(qkv, "weight", None)
+            if isinstance(weight, Tensor) and weight.dim() == 2:
+                c_out, dim = weight.shape
+        if not (isinstance(dim, int) and isinstance(c_out, int)) or dim < 1 or c_out != 3 * dim:
+            raise TypeError(f"expected attn.qkv to map C to 3C channels (in_features/out_features or a (3C, C) weight), got "
+                            f"{type(qkv).__name__} with in={dim}, out={c_out}")
         head_dim = getattr(attn, "head_dim", dim // attn.num_heads)
         if attn.num_heads * head_dim != dim:
             raise TypeError(f"expected num_heads * head_dim = C = {dim}, got {attn.num_heads} * {head_dim}")
         return dict(dim=dim, head_dim=head_dim, scale=getattr(attn, "scale", head_dim**-0.5), fused_attn=getattr(attn, "fused_attn", True))
 
     def _take_parts(self, parts: dict) -> list[str]:
-        """Set the attributes descriptor attention needs and `self` lacks; returns their names. The
-        optional submodules VGGT's Attention has (q_norm, k_norm, attn_drop, proj_drop, rope) get
-        stateless stand-ins outside the submodule dict where missing: the state dict is unchanged."""
+        """Set the attributes descriptor attention needs and `self` lacks; returns their names. Missing q_norm, k_norm,
+        attn_drop, proj_drop, rope get stateless stand-ins outside the submodule dict (the state dict is unchanged)."""
         added = []
         stand_ins = dict(q_norm=nn.Identity, k_norm=nn.Identity, attn_drop=lambda: nn.Dropout(0.0), proj_drop=lambda: nn.Dropout(0.0),
                          rope=lambda: None)
@@ -380,14 +298,9 @@ class DescriptorAttention(nn.Module):
 
     @classmethod
     def from_attention(cls, attn: nn.Module, **options) -> DescriptorAttention:
-        """A new DescriptorAttention over `attn`'s submodules: the very same modules and
-        Parameters, under the same names in the same order (its `state_dict()` keys, order and
-        tensors are `attn`'s). `attn` itself is left as it is, and its hooks stay its own.
-
-        attn.qkv may be any module mapping C to 3C channels (nn.Linear, a PEFT LoRA layer, a
-        quantised or FP8 Linear, ...): it is called, never bypassed. To make `attn` itself a
-        descriptor attention (hooks and all), use `adopt`.
-        """
+        """A new DescriptorAttention over `attn`'s very submodules and Parameters, same names, same order (its
+        `state_dict()` is `attn`'s); `attn` and its hooks are left as they are. attn.qkv may be any module mapping C to
+        3C channels (nn.Linear, PEFT LoRA, quantised, FP8, ...): it is called, never bypassed. In place: `adopt`."""
         parts, opts = cls._parts_of(attn), cls.check_options(**options)
         self = cls.__new__(cls)
         nn.Module.__init__(self)
@@ -402,12 +315,10 @@ class DescriptorAttention(nn.Module):
 
     @classmethod
     def adopt(cls, attn: nn.Module, **options) -> nn.Module:
-        """Make `attn` itself a descriptor attention, in place, and return it. Its class becomes
-        one that derives from both DescriptorAttention and its own (made once per class), so what
-        it holds stays its own by construction: submodules (also those PEFT swaps in later),
-        parameters, state-dict keys, hooks. `restore(attn)` gives it back its class. An `attn`
-        that is a DescriptorAttention already is reconfigured (options not given take the
-        defaults). Everything is checked before anything changes."""
+        """Make `attn` itself a descriptor attention, in place, and return it: its class becomes one deriving from
+        DescriptorAttention and its own (made once per class), so submodules (also PEFT's later), parameters, state-dict
+        keys, hooks stay its own; `restore(attn)` undoes it. A DescriptorAttention already is reconfigured (options
+        not given take the defaults). Everything is checked before anything changes."""
         if isinstance(attn, DescriptorAttention):
             return attn.configure(**{**cls.DEFAULTS, **cls.check_options(**options)})
         parts, opts = cls._parts_of(attn), cls.check_options(**options)
@@ -430,11 +341,9 @@ class DescriptorAttention(nn.Module):
         text = f"preset={self.preset!r}, " if self.preset is not None else ""
         text += f"mode={self.mode!r}, heads={self.num_heads}, head_dim={self.head_dim}"
         if self.mode == "descriptor":
-            text += (
-                f", ratio={self.ratio}, resize={self.resize!r}, keyframe_every={self.keyframe_every}, "
-                f"min_keyframes={self.min_keyframes}, special_tokens={self.special_tokens}, "
-                f"first_frame={self.first_frame}, keyframes={self.keyframes}"
-            )
+            text += (f", ratio={self.ratio}, resize={self.resize!r}, keyframe_every={self.keyframe_every}, "
+                     f"min_keyframes={self.min_keyframes}, special_tokens={self.special_tokens}, "
+                     f"first_frame={self.first_frame}, keyframes={self.keyframes}")
             if self.keyframe_selector is not None:
                 text += f", keyframe_selector={getattr(self.keyframe_selector, '__name__', repr(self.keyframe_selector))}"
         if self.chunk_size is not None and self.mode != "frame":
@@ -444,7 +353,6 @@ class DescriptorAttention(nn.Module):
     # -- the key/value set, in the paper's order (sec. 3.2) ------------------------------------------
 
     # (1) descriptor size: what one frame's patch grid becomes
-
     @property
     def effective_ratio(self) -> int:
         """r, or 1 for a dense layer (its key/value unit is the whole frame)."""
@@ -455,18 +363,9 @@ class DescriptorAttention(nn.Module):
         return max(1, layout.height // self.ratio), max(1, layout.width // self.ratio)
 
     # (2) the resize rule
-
-    def _nearest_tokens(self, layout: FrameLayout, device) -> Tensor:
-        """Indices (h'*w',) of the patch tokens that F.interpolate(mode="nearest") selects."""
-        h, w = layout.height, layout.width
-        grid = torch.arange(h * w, device=device, dtype=torch.float32).view(1, 1, h, w)  # exact below 2**24
-        return F.interpolate(grid, size=self.descriptor_size(layout), mode="nearest").view(-1).long()
-
     def descriptors(self, patches: Tensor, layout: FrameLayout, nearest: Tensor) -> Tensor:
-        """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C).
-
-        bilinear (align_corners=False) and area (average pooling) are computed in float32 for
-        bf16/fp16 inputs (float64 stays float64) and cast back; nearest selects tokens."""
+        """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C). bilinear (align_corners=False)
+        and area (average pooling) run in float32 for bf16/fp16 (float64 stays) and cast back; nearest selects tokens."""
         if self.resize == "nearest":
             return patches.index_select(2, nearest)
         B, S, _, C = patches.shape
@@ -480,13 +379,9 @@ class DescriptorAttention(nn.Module):
         return desc.to(patches.dtype).permute(0, 2, 3, 1).reshape(B, S, hd * wd, C)
 
     # (3) frame units: special tokens + descriptors
-
     def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> tuple[Tensor, Tensor | None]:
-        """Each frame's key/value unit, before projection: [special tokens, descriptors].
-
-        x: (B, S*P, C), pos: (B, S*P, 2) or None. Returns (B, S, U, C) and (B, S, U, 2) or None,
-        U = psi + h'*w' (h'*w' with special_tokens=False). At ratio 1 a unit is the whole frame.
-        """
+        """Each frame's key/value unit before projection, [special tokens, descriptors] (the whole frame at ratio 1):
+        x (B, S*P, C), pos (B, S*P, 2) or None -> (B, S, U, C), (B, S, U, 2) or None; U = psi + h'*w' (or h'*w')."""
         B, N, C = x.shape
         h, w, psi = layout.height, layout.width, layout.patch_start_idx
         S = N // (psi + h * w)  # layout.frames, or the frames of a chunk of the sequence
@@ -494,8 +389,8 @@ class DescriptorAttention(nn.Module):
         fpos = None if pos is None else pos.reshape(B, S, psi + h * w, 2)
         if self.effective_ratio == 1:
             return frames, fpos
-        hd, wd = self.descriptor_size(layout)
-        nearest = self._nearest_tokens(layout, x.device)  # (h'*w',)
+        grid = torch.arange(h * w, device=x.device, dtype=torch.float32).view(1, 1, h, w)  # exact below 2**24
+        nearest = F.interpolate(grid, size=self.descriptor_size(layout), mode="nearest").view(-1).long()  # (h'*w',) tokens picked
         desc = self.descriptors(frames[:, :, psi:], layout, nearest)  # (B, S, h'*w', C)
         units = torch.cat([frames[:, :, :psi], desc], dim=2) if self.special_tokens else desc
         if fpos is None:
@@ -504,7 +399,6 @@ class DescriptorAttention(nn.Module):
         return units, (torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos)
 
     # (4) anchors: frame 0 and the keyframes at full resolution
-
     def _anchor_list(self, batch: int, device, keyframes: Tensor | None) -> Tensor | None:
         """(B, a): frame 0 (first_frame), then the keyframes, or None (also at ratio 1)."""
         if self.effective_ratio == 1:
@@ -516,16 +410,10 @@ class DescriptorAttention(nn.Module):
             anchors.append(keyframes.to(device=device, dtype=torch.long))
         return torch.cat(anchors, dim=1) if anchors else None
 
-    def anchor_tokens(
-        self, x: Tensor, pos: Tensor | None, layout: FrameLayout, frames: Tensor, shard: SequenceShard | None = None,
-        norm=None,
-    ) -> tuple[Tensor, Tensor | None]:
-        """Full-resolution patch tokens of the frames `frames` (B, a): (B, a*h*w, C), (B, a*h*w, 2).
-
-        Indexed within each batch item, so a bad index fails instead of reading another item's
-        frames. With a shard, `frames` are sequence indices and each comes from the rank holding it.
-        norm: applied to the tokens taken (before they are exchanged: every rank sends normed tokens).
-        """
+    def anchor_tokens(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, frames: Tensor,
+                      shard: SequenceShard | None = None, norm=None) -> tuple[Tensor, Tensor | None]:
+        """Full-resolution patch tokens of the frames `frames` (B, a): (B, a*h*w, C), (B, a*h*w, 2), indexed per batch
+        item (a bad index fails). With a shard `frames` index the sequence, each sent by its rank; norm: applied first."""
         B, _, C = x.shape
         n, psi, hw = layout.frames, layout.patch_start_idx, layout.height * layout.width
         a = frames.shape[1]
@@ -547,30 +435,15 @@ class DescriptorAttention(nn.Module):
         return take(x, norm), (None if pos is None else take(pos))
 
     # (5) the key/value set of a layer
-
-    def key_values(
-        self,
-        x: Tensor,
-        pos: Tensor | None,
-        layout: FrameLayout,
-        *,
-        keyframes: Tensor | None = None,
-        shard: SequenceShard | None = None,
-        norm=None,
-        frames_per_chunk: int | None = None,
-        project: bool = True,
-    ) -> KeyValues:
-        """This layer's whole key/value set, built `frames_per_chunk` frames at a time.
-
-        x: (B, n*P, C), the input of the layer's block (with `norm`, the block's norm1, applied
-        here chunk by chunk: the attention's input is norm(x)), or the attention's input itself
-        (norm=None); pos, layout, keyframes and shard as in `forward`. The set is exactly the one
-        `forward` attends to: every frame's unit (gathered from every rank with a shard), frame
-        0's patches and the keyframes' (chosen from norm(x) when keyframes is None and there are
-        any), or in the streaming-equivalent mode frame 0's patches first and then the units.
-        Nothing of the size of x is allocated beyond one chunk, except for a dense layer, whose
-        units are whole frames. project=False leaves k, v None (see `project_key_values`).
-        """
+    def key_values(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, *, keyframes: Tensor | None = None,
+                   shard: SequenceShard | None = None, norm=None, frames_per_chunk: int | None = None,
+                   project: bool = True) -> KeyValues:
+        """This layer's whole key/value set, built `frames_per_chunk` frames at a time. x: (B, n*P, C), the block's
+        input (with `norm`, the block's norm1, applied here chunk by chunk) or the attention's input (norm=None); pos,
+        layout, keyframes, shard as in `forward`. The set is exactly the one `forward` attends to: every frame's unit
+        (from every rank with a shard), frame 0's and the keyframes' patches (chosen from norm(x) when keyframes is
+        None), or with chunk_size frame 0's patches, then the units. Nothing of x's size is allocated beyond one chunk
+        (but for a dense layer: whole-frame units). project=False leaves k, v None."""
         if self.mode == "frame":
             raise ValueError("a frame-local layer (mode='frame') has no global key/value set")
         _check_inputs(self, x, pos, layout, keyframes, None, shard)
@@ -593,8 +466,7 @@ class DescriptorAttention(nn.Module):
         choose = not streaming and self.effective_ratio > 1 and keyframes is None and k_count > 0
         frames = x.reshape(B, n, P, C)
         fpos = None if pos is None else pos.reshape(B, n, P, 2)
-        units = upos = None
-        means = []
+        units, upos, means = None, None, []
         for start, stop in bounds:
             part = frames[:, start:stop].reshape(B, (stop - start) * P, C)
             part = part if norm is None else norm(part)
@@ -614,13 +486,10 @@ class DescriptorAttention(nn.Module):
         U = units.shape[2]
         units, upos = gather_frames(units, shard), (None if upos is None else gather_frames(upos, shard))
         tokens, tpos = units.reshape(B, total * U, C), None if upos is None else upos.reshape(B, total * U, 2)
-        if streaming:
-            anchors = torch.zeros(B, 1, dtype=torch.long, device=x.device) if self.first_frame and self.effective_ratio > 1 else None
-        else:
-            if choose:
-                means = torch.cat(means, dim=1) if len(means) > 1 else means[0]
-                keyframes = choose_keyframes(gather_frames(means, shard), k_count, self.keyframe_selector)
-            anchors = self._anchor_list(B, x.device, keyframes)
+        if choose:  # (never when streaming: no keyframes)
+            means = torch.cat(means, dim=1) if len(means) > 1 else means[0]
+            keyframes = choose_keyframes(gather_frames(means, shard), k_count, self.keyframe_selector)
+        anchors = self._anchor_list(B, x.device, None if streaming else keyframes)
         count = 0
         if anchors is not None:
             a_tok, a_pos = self.anchor_tokens(x, pos, layout, anchors, shard, norm=norm)
@@ -632,42 +501,35 @@ class DescriptorAttention(nn.Module):
         return self.project_key_values(kv, None if whole else frames_per_chunk * P) if project else kv
 
     def project_key_values(self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False) -> KeyValues:
-        """kv with its keys and values projected (qkv's last 2C channels, k_norm, rope), `piece`
-        tokens at a time (None: all at once); keep_tokens=False drops the pre-projection tokens."""
+        """kv with its keys and values projected (qkv's last 2C channels, k_norm, rope), `piece` tokens at a time
+        (None: all at once); keep_tokens=False drops the pre-projection tokens."""
         tokens, tpos = kv.tokens, kv.pos
         if tokens is None:
             raise ValueError("KeyValues without tokens: it is projected already (k, v) or empty")
         L = tokens.shape[1]
-        piece = L if piece is None or piece >= L else piece
-        if piece == L:
+        if piece is None or piece >= L:
             k, v = self.project_kv(tokens, tpos)
         else:
             k = v = None
             for start in range(0, L, piece):
-                stop = min(start + piece, L)
-                kc, vc = self.project_kv(tokens[:, start:stop], None if tpos is None else tpos[:, start:stop])
+                kc, vc = self.project_kv(tokens[:, start:start + piece], None if tpos is None else tpos[:, start:start + piece])
                 if k is None:
                     k, v = kc.new_empty((*kc.shape[:2], L, kc.shape[3])), vc.new_empty((*vc.shape[:2], L, vc.shape[3]))
-                k[:, :, start:stop], v[:, :, start:stop] = kc, vc
+                k[:, :, start:start + piece], v[:, :, start:start + piece] = kc, vc
         kept = (tokens, tpos) if keep_tokens else (None, None)
         return KeyValues(*kept, k, v, kv.frames, kv.unit, kv.anchor, kv.grid)  # (not _replace: torch 2.3.1 cannot compile it)
 
     # counting
-
     def unit_length(self, layout: FrameLayout) -> int:
-        """Tokens in one frame's key/value unit: psi + h'*w' (h'*w' without special tokens; the
-        whole frame, P, at ratio 1)."""
+        """Tokens in one frame's key/value unit: psi + h'*w' (h'*w' without special tokens; P at ratio 1)."""
         if self.effective_ratio == 1:
             return layout.tokens_per_frame
         hd, wd = self.descriptor_size(layout)
         return (layout.patch_start_idx if self.special_tokens else 0) + hd * wd
 
     def kv_length(self, layout: FrameLayout, total_frames: int | None = None) -> int:
-        """Number of key/value tokens a query sees, for `layout` (or `total_frames` frames when the
-        sequence is split across processes): in one forward every frame's unit plus the anchors
-        (frame 0, the keyframes); in the streaming-equivalent mode (chunk_size) what the last
-        chunk's queries see (frame 0's patches, earlier chunks' retained units, its own units); a
-        frame-local layer sees its own frame."""
+        """Key/value tokens a query sees for `layout` (or `total_frames` frames, split across processes): every unit plus
+        the anchors; with chunk_size what the last chunk's queries see; in a frame-local layer its own frame."""
         S = layout.frames if total_frames is None else total_frames
         hw, U = layout.height * layout.width, self.unit_length(layout)
         if self.mode == "frame":
@@ -685,20 +547,19 @@ class DescriptorAttention(nn.Module):
     # -- projections and attention ----------------------------------------------------------------
 
     def _project(self, x: Tensor, rows: slice) -> Tensor:
-        """qkv(x)'s output channels `rows`. A plain nn.Linear (exactly that type, with no hooks:
-        pruning and old-style weight_norm recompute its weight in a pre-hook) projects only those
-        rows of its weight; anything else (LoRA, quantised, FP8, a subclass, a hooked Linear) is
-        called on the whole of x and its output sliced, so it takes part exactly as in dense attention."""
+        """qkv(x)'s output channels `rows`. A plain nn.Linear (exactly that type, no hooks of its own: pruning and
+        old-style weight_norm recompute the weight in a pre-hook) projects only those rows of its weight; anything else
+        (LoRA, quantised, FP8, a subclass, a hooked Linear) is called on all of x and sliced, as in dense attention."""
         qkv = self.qkv
-        if _plain_linear(qkv):
+        if type(qkv) is nn.Linear and not (qkv._forward_pre_hooks or qkv._forward_hooks or qkv._backward_hooks
+                                           or getattr(qkv, "_backward_pre_hooks", None)):
             return F.linear(x, qkv.weight[rows], None if qkv.bias is None else qkv.bias[rows])
         return qkv(x)[..., rows]
 
     def project_q(self, x: Tensor, pos: Tensor | None) -> Tensor:
         """Queries from the first C output channels of qkv, q_norm, rope: (B, N, C) -> (B, heads, N, D)."""
         B, N, C = x.shape
-        q = self._project(x, slice(0, C)).reshape(B, N, self.num_heads, self.head_dim).transpose(1, 2)
-        q = self.q_norm(q)
+        q = self.q_norm(self._project(x, slice(0, C)).reshape(B, N, self.num_heads, self.head_dim).transpose(1, 2))
         return q if self.rope is None else self.rope(q, pos)
 
     def project_kv(self, tokens: Tensor, pos: Tensor | None) -> tuple[Tensor, Tensor]:
@@ -722,17 +583,14 @@ class DescriptorAttention(nn.Module):
         return self.proj_drop(self.proj(out.transpose(1, 2).reshape(B, N, -1)))
 
     def attend_key_values(self, q: Tensor, kv: KeyValues, frame_offset: int, layout: FrameLayout) -> Tensor:
-        """Queries (B, heads, n*P, D) of the frames frame_offset .. frame_offset + n - 1 of the
-        sequence attend to the layer's key/value set: all of it in one-forward attention; in the
-        streaming-equivalent mode, per chunk of c frames, [frame 0's patches, the retained units
-        of earlier chunks, the chunk's own units] (what chunk-recursive inference gives it)."""
+        """Queries (B, heads, n*P, D) of frames frame_offset .. frame_offset + n - 1 attend to all of `kv`, or with
+        chunk_size, per chunk, to [frame 0's patches, earlier chunks' retained units, the chunk's own units]."""
         if kv.k is None:
             raise ValueError("KeyValues must be projected (project_key_values) before queries attend to them")
         if kv.anchor is None:
             return self.attend(q, kv.k, kv.v)
-        n, P, S, U = layout.frames, layout.tokens_per_frame, kv.frames, kv.unit
+        n, P, S, U, a = layout.frames, layout.tokens_per_frame, kv.frames, kv.unit, kv.anchor
         c, p = self.chunk_size, (1 if self.mode == "dense" else self.retain_every)
-        a = kv.anchor
         ku, vu = kv.k[:, :, a:].unflatten(2, (S, U)), kv.v[:, :, a:].unflatten(2, (S, U))  # (B, H, S, U, D)
         keys, values = ([kv.k[:, :, :a]], [kv.v[:, :, :a]]) if a else ([], [])
         outs = []
@@ -752,8 +610,7 @@ class DescriptorAttention(nn.Module):
     def full_attention(self, x: Tensor, pos: Tensor | None) -> Tensor:
         """Plain self-attention over x (B, N, C), computed as VGGT's Attention computes it."""
         B, N, C = x.shape
-        qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)  # (B, heads, N, D)
+        q, k, v = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)  # (B, heads, N, D)
         q, k = self.q_norm(q), self.k_norm(k)
         if self.rope is not None:
             q, k = self.rope(q, pos), self.rope(k, pos)
@@ -768,87 +625,55 @@ class DescriptorAttention(nn.Module):
 
     # -- forward -----------------------------------------------------------------------------
 
-    def forward(
-        self,
-        x: Tensor,
-        pos: Tensor | None = None,
-        *,
-        layout: FrameLayout | None = None,
-        keyframes: Tensor | None = None,
-        cache: DescriptorCache | None = None,
-        shard: SequenceShard | None = None,
-        key_values: KeyValues | None = None,
-        frame_offset: int = 0,
-    ) -> Tensor:
-        """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer
-        (y, x) or None; layout: the FrameLayout of x; keyframes: (B, k) frame indices, or None to
-        choose them from x (per-frame mean of patch tokens); cache: a DescriptorCache to run x as
-        the next chunk of chunk-recursive inference (it is updated); shard: x holds this process's
-        frames of a sequence split across a process group; key_values: the layer's key/value set
-        for the whole sequence (`key_values`), x then holding the frames frame_offset ..
-        frame_offset + layout.frames - 1 of it (a chunk of queries). Returns (B, S*P, C)."""
+    def forward(self, x: Tensor, pos: Tensor | None = None, *, layout: FrameLayout | None = None, keyframes: Tensor | None = None,
+                cache: DescriptorCache | None = None, shard: SequenceShard | None = None, key_values: KeyValues | None = None,
+                frame_offset: int = 0) -> Tensor:
+        """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer (y, x) or None; layout:
+        the FrameLayout of x; keyframes: (B, k) frame indices, or None to choose them from x (per-frame mean of patch
+        tokens); cache: a DescriptorCache, x being the next chunk of chunk-recursive inference (the cache is updated);
+        shard: x holds this process's frames of a sequence split across a process group; key_values: the layer's set
+        for the whole sequence (`key_values`), x holding its frames frame_offset .. frame_offset + layout.frames - 1."""
         _check_inputs(self, x, pos, layout, keyframes, cache, shard, key_values, frame_offset)
         if self.mode == "frame":  # local: no memory, no communication
             return self.frame_attention(x, pos, layout)
         if key_values is not None:
             return self.output(self.attend_key_values(self.project_q(x, pos), key_values, frame_offset, layout))
-        if cache is not None:
-            return self.output(self._attend_streaming(self.project_q(x, pos), x, pos, layout, cache))
+        if cache is not None:  # one chunk: keys/values [memory, frame 0's patches on the first chunk, the chunk's units]
+            q, (units, upos) = self.project_q(x, pos), self.frame_units(x, pos, layout)  # (B, s, U, C)
+            anchor = None
+            if cache.frames == 0 and self.first_frame and self.effective_ratio > 1:
+                anchor = self.anchor_tokens(x, pos, layout, torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device))
+            return self.output(self.attend(q, *cache.step(self.project_kv, units, upos, anchor)))
         if self.chunk_size is not None:
-            first = 0 if shard is None else shard.offset
             kv = self._key_values(x, pos, layout, shard=shard)
-            return self.output(self.attend_key_values(self.project_q(x, pos), kv, first, layout))
+            return self.output(self.attend_key_values(self.project_q(x, pos), kv, 0 if shard is None else shard.offset, layout))
         if self.mode == "dense" and shard is None:
             return self.full_attention(x, pos)
         kv = self._key_values(x, pos, layout, keyframes=keyframes, shard=shard)
         return self.output(self.attend(self.project_q(x, pos), kv.k, kv.v))
 
-    def _attend_streaming(self, q: Tensor, x: Tensor, pos: Tensor | None, layout: FrameLayout, cache: DescriptorCache) -> Tensor:
-        """One chunk of chunk-recursive inference: the cache gives the chunk's keys/values
-        [memory, frame 0's patches on the first chunk, the chunk's units] and retains what it keeps."""
-        units, upos = self.frame_units(x, pos, layout)  # (B, s, U, C)
-        anchor = None
-        if cache.frames == 0 and self.first_frame and self.effective_ratio > 1:
-            anchor = self.anchor_tokens(x, pos, layout, torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device))
-        return self.attend(q, *cache.step(self.project_kv, units, upos, anchor))
-
 
 # -- keyframes: deterministic, tie-tolerant k-means ---------------------------------------------------
 
 
-def _first(mask: Tensor, dim: int) -> Tensor:
-    """Index of the first True along `dim` (the length of `dim` where there is none)."""
-    n = mask.shape[dim]
-    shape = [1] * mask.dim()
-    shape[dim] = n
-    index = torch.arange(n, device=mask.device).view(shape)
-    return torch.where(mask, index, torch.full_like(index, n)).amin(dim)
-
-
 def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
-    """The first index whose value is within `tol` of the minimum: near ties go to the lower index."""
-    return _first(d <= d.amin(dim, keepdim=True) + tol, dim)
-
-
-def _argmax(d: Tensor, dim: int, tol: float) -> Tensor:
-    return _first(d >= d.amax(dim, keepdim=True) - tol, dim)
+    """The first index along `dim` whose value is within `tol` of the minimum: near ties go to the lower index.
+    _argmin(-d) is the tie-tolerant argmax (negation is exact)."""
+    n = d.shape[dim]
+    shape = [1] * d.dim()
+    shape[dim] = n
+    index = torch.arange(n, device=d.device).view(shape)
+    return torch.where(d <= d.amin(dim, keepdim=True) + tol, index, torch.full_like(index, n)).amin(dim)
 
 
 def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) -> Tensor:
-    """Pick k representative frames by k-means over per-frame features.
-
-    frame_features: (B, S, C), e.g. the per-frame mean of the encoder's patch tokens.
-    Returns (B, k) long, sorted ascending: k distinct frames in 1..S-1 (frame 0 is an anchor
-    already, so it is left out of the clustering). Each cluster is represented by its member
-    nearest the centre; a cluster left empty takes the unchosen frame farthest from its own centre.
-
-    Frames whose features hold NaN or Inf are placed at the mean of the others (still k distinct
-    frames, deterministic). Decided by the data, not by rounding: the features are centred and
-    scaled to unit RMS norm (so a positive rescaling changes nothing), Euclidean distances are computed in float64
-    (float32 on MPS), and every comparison treats distances within TIE_TOLERANCE of the best as
-    tied, resolving them by the lower index (cluster or frame). Deterministic (farthest-point
-    initialisation, `iters` Lloyd steps), no global RNG, no host synchronisation, no gradient.
-    """
+    """Pick k representative frames by k-means over per-frame features (B, S, C), e.g. the per-frame mean of the
+    encoder's patch tokens. Returns (B, k) long, sorted: k distinct frames in 1..S-1 (frame 0, an anchor already, is
+    left out). A cluster is represented by its member nearest the centre; an empty one by the unchosen frame farthest
+    from its own centre. NaN/Inf frames sit at the mean of the others. Decided by the data, not by rounding: features
+    centred and scaled to unit RMS norm, distances in float64 (float32 on MPS), distances within TIE_TOLERANCE of the
+    best tied and resolved by the lower index. Deterministic (farthest-point initialisation, `iters` Lloyd steps): no
+    global RNG, no host synchronisation, no gradient."""
     if not isinstance(frame_features, Tensor) or frame_features.dim() != 3:
         raise ValueError(f"frame_features must be a (B, S, C) tensor, got {_shape(frame_features)}")
     if not frame_features.is_floating_point():
@@ -865,7 +690,6 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     work = torch.float32 if device.type == "mps" else torch.float64
     x = frame_features.detach()[:, 1:].to(work)  # (B, M, C) candidates: frames 1..S-1
     # total on any input: a frame with a NaN/Inf feature sits at the mean of the finite frames
-    # (the clustering is then decided by the others; every comparison below stays well defined)
     finite = torch.isfinite(x).all(-1, keepdim=True)  # (B, M, 1)
     x = torch.where(finite, x, torch.zeros_like(x))
     mean = x.sum(dim=1, keepdim=True) / finite.sum(dim=1, keepdim=True).clamp_min(1)
@@ -881,34 +705,32 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     def pick(index: Tensor) -> Tensor:  # (B,) -> (B, 1, C)
         return x.gather(1, index[:, None, None].expand(-1, 1, x.shape[2]))
 
-    # farthest-point initialisation: the point farthest from the mean, then repeatedly the point
-    # farthest from every centre chosen so far
-    centres = pick(_argmax(x2.sqrt(), 1, tol))  # (B, 1, C)
+    # farthest-point initialisation: the point farthest from the mean, then the one farthest from every centre so far
+    centres = pick(_argmin(-x2.sqrt(), 1, tol))  # (B, 1, C)
     nearest = dist(centres)[:, :, 0]  # (B, M)
     for _ in range(k - 1):
-        c = pick(_argmax(nearest, 1, tol))
+        c = pick(_argmin(-nearest, 1, tol))
         centres = torch.cat([centres, c], dim=1)
         nearest = torch.minimum(nearest, dist(c)[:, :, 0])
 
     for _ in range(iters):  # Lloyd; an empty cluster keeps its centre
         onehot = (_argmin(dist(centres), 2, tol)[..., None] == torch.arange(k, device=device)).to(x.dtype)  # (B, M, k)
         counts = onehot.sum(dim=1)  # (B, k)
-        sums = onehot.transpose(1, 2) @ x  # (B, k, C)
-        centres = torch.where(counts[..., None] > 0, sums / counts.clamp_min(1)[..., None], centres)
+        centres = torch.where(counts[..., None] > 0, (onehot.transpose(1, 2) @ x) / counts.clamp_min(1)[..., None], centres)
 
     d = dist(centres)  # (B, M, k)
     assign = _argmin(d, 2, tol)  # (B, M)
     member = assign[:, :, None] == torch.arange(k, device=device)  # (B, M, k)
     nonempty = member.any(dim=1)  # (B, k)
     rep = _argmin(torch.where(member, d, torch.full_like(d, math.inf)), 1, tol)  # (B, k) nearest member
-    # clusters are disjoint, so non-empty clusters have distinct representatives; an empty one
-    # takes the unchosen frame worst served by its own centre (first index on ties), in order
+    # non-empty (disjoint) clusters have distinct representatives; an empty one takes the unchosen frame worst
+    # served by its own centre (first index on ties), in order
     frames = torch.arange(M, device=device)  # (comparisons, not F.one_hot: the frame count stays symbolic under torch.compile)
     chosen = ((rep.clamp_max(M - 1)[..., None] == frames) & nonempty[..., None]).any(1)  # (B, M)
     own = d.gather(2, assign[:, :, None])[:, :, 0]  # (B, M)
     columns = []
     for j in range(k):
-        filler = _argmax(torch.where(chosen, torch.full_like(own, -math.inf), own), 1, tol)  # (B,)
+        filler = _argmin(torch.where(chosen, torch.full_like(own, math.inf), -own), 1, tol)  # (B,) the farthest unchosen
         empty = ~nonempty[:, j]
         columns.append(torch.where(empty, filler, rep[:, j]))
         chosen = chosen | ((filler[:, None] == frames) & empty[:, None])
@@ -916,23 +738,21 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
 
 
 def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False) -> Tensor:
-    """Shape and dtype always; values (range; with anchors=True also no frame 0 and distinct)
-    with a ValueError where that costs no device sync (CPU tensors in eager mode), with an
-    asynchronous device-side assertion on accelerators (eager mode). Under torch.compile a bad
-    index fails in the per-batch-item gather, never reading another batch item's frames."""
+    """Shape and dtype always; values (range; with anchors=True no frame 0, distinct): a ValueError on CPU in eager mode
+    (no sync), else an async device-side assertion; under torch.compile a bad index fails in the per-item gather."""
     if not isinstance(keyframes, Tensor) or keyframes.dim() != 2 or keyframes.shape[0] != batch:
         raise ValueError(f"{name} must be a (B, k) = ({batch}, k) long tensor, got {_shape(keyframes)}")
     if keyframes.dtype not in (torch.long, torch.int32):
         raise ValueError(f"{name} must be an integer (long) tensor, got {keyframes.dtype}")
+    first = 1 if anchors else 0
     if keyframes.device.type == "cpu" and keyframes.numel() and not torch.compiler.is_compiling():
         lo, hi = int(keyframes.min()), int(keyframes.max())
-        first = 1 if anchors else 0
         if lo < first or hi >= frames:
             raise ValueError(f"{name} must lie in [{first}, S) = [{first}, {frames}), got values in [{lo}, {hi}]")
         if anchors and bool((keyframes.sort(dim=1).values.diff(dim=1) == 0).any()):
             raise ValueError(f"{name} must be distinct within each batch item, got {keyframes.tolist()}")
     elif keyframes.device.type != "meta" and keyframes.numel() and not torch.compiler.is_compiling():
-        ok = ((keyframes >= (1 if anchors else 0)) & (keyframes < frames)).all()
+        ok = ((keyframes >= first) & (keyframes < frames)).all()
         if anchors:
             ok = ok & (keyframes.sort(dim=1).values.diff(dim=1) != 0).all()
         torch._assert_async(ok, f"{name} out of range or repeated")  # no host sync: fails on the device
@@ -940,10 +760,8 @@ def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyfram
 
 
 def choose_keyframes(frame_features: Tensor, k: int, selector=None) -> Tensor | None:
-    """(B, k) keyframes for per-frame features (B, S, C) of the whole sequence, or None when k = 0.
-
-    selector: None (k-means, `select_keyframes`) or callable(frame_features, k) -> (B, k) long,
-    whose output is checked (shape, dtype; range 1..S-1 and distinct where that costs no sync)."""
+    """(B, k) keyframes for per-frame features (B, S, C) of the whole sequence, or None when k = 0. selector: None
+    (k-means) or callable(frame_features, k) -> (B, k) long, checked (shape, dtype; range, distinct where no sync)."""
     B, S, _ = frame_features.shape
     if k == 0:
         return None
@@ -958,23 +776,14 @@ def choose_keyframes(frame_features: Tensor, k: int, selector=None) -> Tensor | 
 
 
 class DescriptorCache:
-    """The memory M_t of chunk-recursive inference for one global layer (paper sec. 3.3).
-
-    Pass it as `cache=` to DescriptorAttention.forward once per chunk, in order. The keys/values
-    of a chunk are [memory, the chunk's units (special tokens + descriptors)]; afterwards the
-    memory gains the units of the chunk's frames 0, p, 2p, ... (p = retain_every: M_t =
-    [M_{t-1}, D_t[::p]]), and, on the first chunk, frame 0's full-resolution patches (the anchor,
-    first in the memory). No keyframes: future frames are unknown.
-
-    store="tokens" (default) keeps pre-projection tokens and their positions (C numbers a token,
-    keys/values re-projected every chunk); store="kv" keeps projected, normed, rotated keys and
-    values (2C numbers a token, nothing recomputed).
-
-    budget: at most this many tokens in the memory (None: no bound). Frame 0's contribution (its
-    full-resolution patches and its unit: the anchor) is never evicted; when a chunk's retained
-    units take the memory past the budget, the most redundant of the other tokens are dropped
-    (`evict`). It must hold the first chunk's memory (`smallest_budget`).
-    """
+    """The memory M_t of chunk-recursive inference for one global layer (paper sec. 3.3), passed as `cache=` to
+    DescriptorAttention.forward once per chunk, in order. A chunk's keys/values are [memory, its units]; then the
+    memory gains the units of its frames 0, p, 2p, ... (p = retain_every: M_t = [M_{t-1}, D_t[::p]]) and, on the
+    first chunk, frame 0's full-resolution patches (the anchor, first). No keyframes: future frames are unknown.
+    store="tokens" (default) keeps pre-projection tokens and positions (C numbers a token, re-projected every chunk);
+    store="kv" keeps projected, normed, rotated keys and values (2C numbers a token). budget: at most this many
+    tokens (None: no bound); frame 0's patches and unit are never evicted, past the budget the most redundant others
+    are dropped (`evict`). It must hold the first chunk's memory (`smallest_budget`)."""
 
     STORES = ("kv", "tokens")
 
@@ -983,9 +792,7 @@ class DescriptorCache:
         _check_choice("store", store, self.STORES)
         if budget is not None:
             _check_int("budget", budget, 1)
-        self.retain_every = retain_every
-        self.store = store
-        self.budget = budget
+        self.retain_every, self.store, self.budget = retain_every, store, budget
         self.frames = 0  # frames seen so far
         self.protected = 0  # tokens at the front of the memory that are never evicted (frame 0's)
         self.evictions = 0  # chunks after which the budget bound
@@ -994,16 +801,14 @@ class DescriptorCache:
 
     @staticmethod
     def protected_length(attn, layout: FrameLayout) -> int:
-        """The tokens of frame 0 that layer `attn`'s memory never evicts: its patches (when the
-        layer keeps that anchor) and its unit."""
+        """The tokens of frame 0 that layer `attn`'s memory never evicts: its patches (if kept as anchor) and its unit."""
         anchor = layout.height * layout.width if attn.first_frame and attn.effective_ratio > 1 else 0
         return anchor + attn.unit_length(layout)
 
     @staticmethod
     def smallest_budget(attn, layout: FrameLayout, chunk_size: int, retain_every: int) -> int:
-        """The memory after a first chunk of `chunk_size` frames in layer `attn`: frame 0's
-        tokens and the units of the chunk's frames p, 2p, ... -- the smallest budget a stream
-        with these settings can keep."""
+        """The memory after a first chunk of `chunk_size` frames in layer `attn` (frame 0's tokens and the units of
+        frames p, 2p, ...): the smallest budget a stream with these settings can keep."""
         later = len(range(0, chunk_size, retain_every)) - 1
         return DescriptorCache.protected_length(attn, layout) + later * attn.unit_length(layout)
 
@@ -1012,28 +817,22 @@ class DescriptorCache:
         if self._shape is None:
             self._shape = shape
         elif shape != self._shape:
-            raise ValueError(
-                f"a chunk must match the first chunk's (batch, height, width, patch_start_idx) = {self._shape}, got {shape}"
-            )
+            raise ValueError(f"a chunk must match the first chunk's (batch, height, width, patch_start_idx) = {self._shape}, "
+                             f"got {shape}")
 
     def step(self, project, units: Tensor, upos: Tensor | None, anchor: tuple | None) -> tuple[Tensor, Tensor]:
-        """One chunk, in order. Returns its keys/values (B, heads, L, D): [memory, `anchor` (frame
-        0's patches, given on the first chunk), the chunk's units]; then retains, after the
-        memory, the anchor and the units of the chunk's frames 0, p, 2p, ..., counts its frames,
-        and evicts down to the budget.
-
-        project: the layer's key/value projection, (tokens (B, L, C), pos (B, L, 2) or None) ->
-        (k, v); units (B, s, U, C), upos (B, s, U, 2) or None; anchor (tokens, pos) or None.
-        """
+        """One chunk, in order: returns its keys/values (B, heads, L, D), [memory, `anchor` (frame 0's patches, on the
+        first chunk), the chunk's units]; then retains the anchor and the units of frames 0, p, 2p, ..., counts the
+        frames and evicts down to the budget. project: (tokens (B, L, C), pos (B, L, 2) or None) -> (k, v), the
+        layer's key/value projection; units (B, s, U, C), upos (B, s, U, 2) or None; anchor (tokens, pos) or None."""
         B, s, U, C = units.shape
         p = self.retain_every
         new = [] if anchor is None else [anchor]
         before = len(self) + sum(t[0].shape[1] for t in new)  # memory and anchor, ahead of the units in k
-        if self.frames == 0 and self.budget is not None and before + len(range(0, s, p)) * U > self.budget:
-            raise ValueError(
-                f"budget={self.budget} is smaller than the first chunk's memory ({before + len(range(0, s, p)) * U} tokens: "
-                f"frame 0's anchor and the units of {len(range(0, s, p))} frames); see DescriptorCache.smallest_budget"
-            )
+        retained = len(range(0, s, p))  # frames 0, p, 2p, ... of the chunk
+        if self.frames == 0 and self.budget is not None and before + retained * U > self.budget:
+            raise ValueError(f"budget={self.budget} is smaller than the first chunk's memory ({before + retained * U} tokens: "
+                             f"frame 0's anchor and the units of {retained} frames); see DescriptorCache.smallest_budget")
         current = (units.reshape(B, s * U, C), None if upos is None else upos.reshape(B, s * U, 2))
         if self.store == "kv":  # projected once; the memory holds keys and values
             projected = [project(*t) for t in (*new, current)]
@@ -1051,9 +850,8 @@ class DescriptorCache:
             tokens = torch.cat([*self.tensors[:1], *(t[0] for t in parts)], dim=1)
             tpos = None if upos is None else torch.cat([*self.tensors[1:], *(t[1] for t in parts)], dim=1)
             k, v = project(tokens, tpos)
-            kept = units[:, ::p].reshape(B, -1, C)
-            kept_pos = None if upos is None else upos[:, ::p].reshape(B, -1, 2)
-            self.append([*(t[0] for t in new), kept], None if upos is None else [*(t[1] for t in new), kept_pos])
+            self.append([*(t[0] for t in new), units[:, ::p].reshape(B, -1, C)],  # frames 0, p, 2p, ...
+                        None if upos is None else [*(t[1] for t in new), upos[:, ::p].reshape(B, -1, 2)])
         if self.frames == 0:
             self.protected = before + U  # the anchor and frame 0's unit
         self.frames += s
@@ -1067,20 +865,14 @@ class DescriptorCache:
     def append(self, first: list[Tensor], second: list[Tensor] | None) -> None:
         """Add tokens (or keys, with store="kv") and their positions (values) after the memory."""
         groups = [first] if second is None else [first, second]
-        dim = 2 if self.store == "kv" else 1
-        if self.tensors:
-            self.tensors = [torch.cat([old, *new], dim=dim) for old, new in zip(self.tensors, groups)]
-        else:
-            self.tensors = [torch.cat(new, dim=dim) for new in groups]
+        olds = [[t] for t in self.tensors] if self.tensors else [[] for _ in groups]
+        self.tensors = [torch.cat([*old, *new], dim=2 if self.store == "kv" else 1) for old, new in zip(olds, groups)]
 
     def evict(self, keys: Tensor) -> None:
-        """Keep `budget` tokens: the protected ones and, of the others (the candidates), the least
-        redundant. keys (B, heads, M, D): the memory's keys as the layer attends with them (normed,
-        rotated). A candidate's redundancy is the cosine similarity of its L2-normalised key to
-        the normalised mean of the candidates' normalised keys, averaged over heads (one choice a
-        token, so both stores drop the same tokens: the tokens store has no per-head copy); the
-        lowest `budget - protected` are kept, ties to the earlier token, in their order in the
-        memory. Scores only (no attention weights): any attention kernel stays usable."""
+        """Keep `budget` tokens: the protected ones and the least redundant others (candidates). keys (B, heads, M, D):
+        the memory's keys as attended (normed, rotated). Redundancy: the cosine similarity of a candidate's normalised
+        key to the normalised mean of the candidates' normalised keys, averaged over heads (both stores drop the same
+        tokens); the lowest `budget - protected` are kept (ties: the earlier), in memory order. No attention weights."""
         if self.budget is None:
             raise ValueError("evict keeps `budget` tokens: this cache has budget=None")
         B, P = keys.shape[0], self.protected
@@ -1090,10 +882,9 @@ class DescriptorCache:
         chosen = torch.sort(redundancy, dim=1, stable=True).indices[:, : self.budget - P]
         index = torch.cat([torch.arange(P, device=keys.device).expand(B, P), torch.sort(chosen, dim=1).values + P], dim=1)
         if self.store == "kv":  # (B, H, M, D)
-            pick = lambda t: t.gather(2, index[:, None, :, None].expand(-1, t.shape[1], -1, t.shape[3]))  # noqa: E731
+            self.tensors = [t.gather(2, index[:, None, :, None].expand(-1, t.shape[1], -1, t.shape[3])) for t in self.tensors]
         else:  # (B, M, C) and (B, M, 2)
-            pick = lambda t: t.gather(1, index[:, :, None].expand(-1, -1, t.shape[2]))  # noqa: E731
-        self.tensors = [pick(t) for t in self.tensors]
+            self.tensors = [t.gather(1, index[:, :, None].expand(-1, -1, t.shape[2])) for t in self.tensors]
         self.evictions += 1
 
     # -- the memory as data: what a stream keeps to resume ----------------------------------------
@@ -1112,38 +903,31 @@ class DescriptorCache:
             raise ValueError(f"a DescriptorCache state must be a dict with keys {sorted(cls(1).state())}, got {got}")
         cache = cls(state["retain_every"], state["store"], state["budget"])
         frames, protected, shape, tensors = state["frames"], state["protected"], state["shape"], state["tensors"]
-        _check_int("frames", frames, 0)
-        _check_int("protected", protected, 0)
-        _check_int("evictions", state["evictions"], 0)
+        for name in ("frames", "protected", "evictions"):
+            _check_int(name, state[name], 0)
         if not isinstance(tensors, (list, tuple)) or len(tensors) > 2 or not all(isinstance(t, Tensor) for t in tensors):
             raise ValueError(f"a DescriptorCache state's tensors must be a list of up to 2 tensors, got {_shape(tensors)}")
         if (frames == 0) != (len(tensors) == 0) or (frames > 0 and shape is None):
             raise ValueError(f"a DescriptorCache state of {frames} frames must hold {'no' if frames == 0 else 'its'} memory")
-        if tensors:
-            cls._check_tensors(cache.store, list(tensors), protected)
+        if tensors:  # what the store keeps: kv: keys and values (B, H, M, D) alike; tokens: (B, M, C), integer (B, M, 2)
+            first = tensors[0]
+            if cache.store == "kv":
+                ok = (len(tensors) == 2 and first.dim() == 4 and tensors[1].shape == first.shape and first.is_floating_point()
+                      and tensors[1].dtype == first.dtype)
+                want = "keys and values of one shape (B, heads, M, head_dim) and one floating dtype"
+            else:
+                ok = first.dim() == 3 and first.is_floating_point() and (len(tensors) == 1 or (
+                    tensors[1].shape == (*first.shape[:2], 2) and not tensors[1].is_floating_point() and not tensors[1].is_complex()
+                    and tensors[1].dtype != torch.bool))
+                want = "tokens (B, M, C) of a floating dtype and their integer positions (B, M, 2)"
+            held = first.shape[2] if first.dim() == 4 else first.shape[1] if first.dim() == 3 else -1
+            if not ok or protected > held:
+                got = ", ".join(f"{tuple(t.shape)} {t.dtype}" for t in tensors)
+                raise ValueError(f"a store={cache.store!r} memory holds {want}, at least {protected} tokens; got {got}")
         cache.frames, cache.protected, cache.evictions = frames, protected, state["evictions"]
         cache._shape = None if shape is None else tuple(shape)
         cache.tensors = [t if device is None else t.to(device) for t in tensors]
         return cache
-
-    @staticmethod
-    def _check_tensors(store: str, tensors: list, protected: int) -> None:
-        """A memory's tensors are what `store` keeps: kv: keys and values, (B, H, M, D) floating point
-        alike; tokens: tokens (B, M, C) floating point and, if any, positions (B, M, 2) integer."""
-        first = tensors[0]
-        if store == "kv":
-            ok = (len(tensors) == 2 and first.dim() == 4 and tensors[1].shape == first.shape and first.is_floating_point()
-                  and tensors[1].dtype == first.dtype)
-            want = "keys and values of one shape (B, heads, M, head_dim) and one floating dtype"
-        else:
-            ok = first.dim() == 3 and first.is_floating_point() and (len(tensors) == 1 or (
-                tensors[1].shape == (*first.shape[:2], 2) and not tensors[1].is_floating_point() and not tensors[1].is_complex()
-                and tensors[1].dtype != torch.bool))
-            want = "tokens (B, M, C) of a floating dtype and their integer positions (B, M, 2)"
-        tokens = first.shape[2] if first.dim() == 4 else first.shape[1] if first.dim() == 3 else -1
-        if not ok or protected > tokens:
-            got = ", ".join(f"{tuple(t.shape)} {t.dtype}" for t in tensors)
-            raise ValueError(f"a store={store!r} memory holds {want}, at least {protected} tokens; got {got}")
 
     def _check_dtype(self, new: Tensor, what: str) -> None:
         """A memory restored from a state meets the chunk's tensors: one dtype (else a raw torch error)."""
@@ -1153,9 +937,7 @@ class DescriptorCache:
 
     def __len__(self) -> int:
         """Tokens in the memory."""
-        if not self.tensors:
-            return 0
-        return self.tensors[0].shape[2] if self.store == "kv" else self.tensors[0].shape[1]
+        return self.tensors[0].shape[2 if self.store == "kv" else 1] if self.tensors else 0
 
     @property
     def nbytes(self) -> int:
@@ -1167,11 +949,8 @@ class DescriptorCache:
 
 @dataclass(frozen=True, eq=False)
 class SequenceShard:
-    """This process's contiguous slice of a sequence split across a torch.distributed group.
-
-    group: the process group; ranks hold the frames in rank order. rank: this process's rank in
-    the group. counts: frames held by each rank (Python ints, >= 1, any sizes).
-    """
+    """This process's contiguous slice of a sequence split across a torch.distributed `group` whose ranks hold the
+    frames in rank order: `rank`, this process's rank; `counts`, the frames each rank holds (Python ints >= 1)."""
 
     group: object
     rank: int
@@ -1192,20 +971,17 @@ class SequenceShard:
 
 def _all_gather(x: Tensor, shard: SequenceShard) -> Tensor:
     """(n, ...) on every rank -> (S, ...): each rank's rows in rank order (padded to equal sizes)."""
-    import torch.distributed as dist
-
     most = max(shard.counts)
     x = x.contiguous()
     if x.shape[0] < most:
         x = torch.cat([x, x.new_zeros(most - x.shape[0], *x.shape[1:])])
     out = x.new_empty(len(shard.counts) * most, *x.shape[1:])
-    dist.all_gather_into_tensor(out, x, group=shard.group)
+    torch.distributed.all_gather_into_tensor(out, x, group=shard.group)
     return torch.cat([out[i * most:i * most + n] for i, n in enumerate(shard.counts)])
 
 
 class _GatherFrames(torch.autograd.Function):
-    """All-gather along the frame axis; backward: reduce-scatter (each rank gets the sum over
-    ranks of the gradient of its own frames)."""
+    """All-gather along the frame axis; backward: reduce-scatter (each rank gets the sum over ranks of its frames' gradient)."""
 
     @staticmethod
     def forward(ctx, x: Tensor, shard: SequenceShard) -> Tensor:
@@ -1214,17 +990,10 @@ class _GatherFrames(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        import torch.distributed as dist
-
-        shard = ctx.shard
-        most = max(shard.counts)
-        parts = []
-        for part in grad.split(list(shard.counts)):
-            parts.append(part)
-            if part.shape[0] < most:
-                parts.append(part.new_zeros(most - part.shape[0], *part.shape[1:]))
+        shard, most = ctx.shard, max(ctx.shard.counts)
+        parts = [t for part in grad.split(list(shard.counts)) for t in (part, part.new_zeros(most - part.shape[0], *part.shape[1:]))]
         out = grad.new_empty(most, *grad.shape[1:])
-        dist.reduce_scatter_tensor(out, torch.cat(parts).contiguous(), group=shard.group)
+        torch.distributed.reduce_scatter_tensor(out, torch.cat(parts).contiguous(), group=shard.group)
         return out[: shard.frames], None
 
 
@@ -1233,25 +1002,21 @@ class _AllReduceSum(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: Tensor, group) -> Tensor:
-        import torch.distributed as dist
-
         ctx.group = group
         out = x.clone(memory_format=torch.contiguous_format)
-        dist.all_reduce(out, group=group)
+        torch.distributed.all_reduce(out, group=group)
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        import torch.distributed as dist
-
         grad = grad.clone(memory_format=torch.contiguous_format)
-        dist.all_reduce(grad, group=ctx.group)
+        torch.distributed.all_reduce(grad, group=ctx.group)
         return grad, None
 
 
 def gather_frames(x: Tensor, shard: SequenceShard | None, dim: int = 1) -> Tensor:
-    """Every rank's frames along `dim`, in rank order: (.., n, ..) -> (.., S, ..). Differentiable
-    for floating-point tensors (backward: reduce-scatter). The identity when shard is None."""
+    """Every rank's frames along `dim`, in rank order: (.., n, ..) -> (.., S, ..). Differentiable for floating-point
+    tensors (backward: reduce-scatter). The identity when shard is None."""
     if shard is None:
         return x
     moved = x.movedim(dim, 0)
@@ -1264,10 +1029,8 @@ def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
     t = t * mine.view(*mine.shape, *([1] * (t.dim() - 2))).to(t.dtype)
     if t.is_floating_point():
         return _AllReduceSum.apply(t, shard.group)
-    import torch.distributed as dist
-
     t = t.contiguous()
-    dist.all_reduce(t, group=shard.group)
+    torch.distributed.all_reduce(t, group=shard.group)
     return t
 
 
@@ -1282,17 +1045,13 @@ def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None
     if C != attn.dim:
         raise ValueError(f"x must have C={attn.dim} channels, got {C}")
     if layout is None:
-        raise ValueError(
-            "DescriptorAttention needs layout=FrameLayout(frames, height, width, patch_start_idx) "
-            "(patch_vggt supplies it from the images); got layout=None"
-        )
+        raise ValueError("DescriptorAttention needs layout=FrameLayout(frames, height, width, patch_start_idx) "
+                         "(patch_vggt supplies it from the images); got layout=None")
     if not isinstance(layout, FrameLayout):
         raise TypeError(f"layout must be a FrameLayout, got {type(layout).__name__}")
     if N != layout.frames * layout.tokens_per_frame:
-        raise ValueError(
-            f"x has N={N} tokens but layout {layout} expects S*P = {layout.frames}*{layout.tokens_per_frame}"
-            f" = {layout.frames * layout.tokens_per_frame}"
-        )
+        raise ValueError(f"x has N={N} tokens but layout {layout} expects S*P = {layout.frames}*{layout.tokens_per_frame}"
+                         f" = {layout.frames * layout.tokens_per_frame}")
     if pos is None:
         if attn.rope is not None:
             raise ValueError("pos must be given (B, S*P, 2) integer positions when rope is set, got None")
@@ -1328,16 +1087,13 @@ def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None
             raise ValueError(f"key_values were built from frames of (height, width, patch_start_idx) = {tuple(key_values.grid)}, "
                              f"the queries' layout has {grid}")
         if (key_values.anchor is None) != (attn.chunk_size is None):
-            raise ValueError(
-                "key_values were built for " + ("one-forward" if key_values.anchor is None else "streaming-equivalent")
-                + " attention but this layer runs " + ("one-forward" if attn.chunk_size is None else f"chunk_size={attn.chunk_size}")
-                + " attention: build them with this layer's key_values()"
-            )
+            built = "one-forward" if key_values.anchor is None else "streaming-equivalent"
+            runs = "one-forward" if attn.chunk_size is None else f"chunk_size={attn.chunk_size}"
+            raise ValueError(f"key_values were built for {built} attention but this layer runs {runs} attention: "
+                             "build them with this layer's key_values()")
         if isinstance(frame_offset, bool) or not isinstance(frame_offset, int) or not 0 <= frame_offset <= key_values.frames - layout.frames:
-            raise ValueError(
-                f"frame_offset must be an int in [0, {key_values.frames - layout.frames}] (the set covers "
-                f"{key_values.frames} frames, x holds {layout.frames}), got {frame_offset!r}"
-            )
+            raise ValueError(f"frame_offset must be an int in [0, {key_values.frames - layout.frames}] (the set covers "
+                             f"{key_values.frames} frames, x holds {layout.frames}), got {frame_offset!r}")
     elif frame_offset != 0:
         raise ValueError(f"frame_offset places x in a sequence whose key_values are given: pass key_values=..., got frame_offset={frame_offset!r} alone")
     if keyframes is not None:  # the checks a keyframe_selector's output gets

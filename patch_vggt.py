@@ -8,28 +8,17 @@
     out = stream_vggt(model, images, chunk_size=10, retain_every=5)  # chunk-recursive streaming
     out = infer_vggt(model, images, frames_per_chunk=32)           # one forward in bounded memory
 
-How: the patch drives the aggregator's loop itself. `Aggregator.forward` reads S, H and W from
-the images, so that is where the frame layout (S, h = H // patch_size, w = W // patch_size,
-patch_start_idx) and the call's keyframes (k-means over the per-frame mean of the encoder's patch
-tokens, once per forward) are known; the loop hands them to every global block as arguments, and
-the block hands them to its attention:
+The patch drives the aggregator's loop itself: its forward reads S, H, W from the images, so the
+frame layout (S, h = H // patch_size, w = W // patch_size, patch_start_idx) and the call's
+keyframes (k-means over the per-frame mean of the encoder's patch tokens, once per forward) are
+known there, and every global block gets them as arguments, x + ls1(attn(norm1(x), pos,
+layout=..., keyframes=...)) + ls2(mlp(norm2(x))); in training through
+checkpoint(partial(block, layout=..., ...), x, pos). No state of a call is stored anywhere.
 
-    tokens, pos = embed(images), positions(images)          # as VGGT: slots, (row + 1, col + 1)
-    for each round of aa_order:
-        frame block:  x = block(x (B*S, P, C), pos)         # the model's own block, unchanged
-        global block: x = block(x (B, S*P, C), pos, layout=..., keyframes=...)
-                      # -> x + ls1(attn(norm1(x), pos, layout=..., keyframes=...)) + ls2(mlp(norm2(x)))
-
-In training the block call is `checkpoint(partial(block, layout=..., keyframes=...), x, pos)`:
-recomputation (re-entrant or not, any thread, any saved-tensor hooks) gets the arguments from the
-closure. Nothing of a call is stored anywhere: the modules hold configuration only.
-
-Only the model you pass is changed, and only in place: the aggregator, each global block and its
-attention keep their identity, submodules, parameters, hooks and state-dict keys; each takes a
-class that derives from its own (the aggregator's forward is this loop; a global block's forward
-accepts the layout; the attention becomes a `DescriptorAttention`). `unpatch_vggt` gives each its
-class back. `stream_vggt` and `infer_vggt` run the same loop on private copies of the global
-blocks (sharing every parameter, submodule and hook) and leave the model as it is.
+Only the model you pass is changed, in place: the aggregator, each global block and its attention
+keep their identity, submodules, parameters, hooks and state-dict keys, and take a class derived
+from their own (restored by `unpatch_vggt`). `stream_vggt` and `infer_vggt` run the same loop on
+private copies of the global blocks (sharing every parameter, submodule and hook).
 """
 
 from __future__ import annotations
@@ -58,19 +47,8 @@ except ImportError:
         _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes,
     )
 
-__all__ = [
-    "PRESETS",
-    "patch_vggt",
-    "unpatch_vggt",
-    "stream_vggt",
-    "infer_vggt",
-    "INTERMEDIATES",
-    "load_checkpoint",
-    "resolve_options",
-    "StreamOutput",
-    "is_patched",
-    "get_aggregator",
-]
+__all__ = ["PRESETS", "patch_vggt", "unpatch_vggt", "stream_vggt", "infer_vggt", "INTERMEDIATES", "load_checkpoint", "resolve_options",
+           "StreamOutput", "is_patched", "get_aggregator", "DescriptorAggregator", "DescriptorBlock"]
 
 
 # -- presets ---------------------------------------------------------------------------------------
@@ -440,7 +418,7 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
                 x = _rows(agg, agg.frame_blocks[i], x.reshape(B * S, P, C), pos, call.frames_per_chunk)
             else:
                 cache = None if call.caches is None else call.caches[i]
-                x = _run(agg, call.blocks[i], x.reshape(B, S * P, C), gpos, dict(arguments, cache=cache))
+                x = _run(agg, call.blocks[i], x.reshape(B, S * P, C), gpos, {**arguments, "cache": cache})
             kept[kind].append(x.view(B, S, P, C))
         for j, layer in enumerate(completed):
             outputs.append(torch.cat([kept["frame"][j], kept["global"][j]], dim=-1) if layer in cached else None)
@@ -454,7 +432,7 @@ class DescriptorAggregator:
     """The aggregator of a patched model: its forward is the loop above (`_aggregate`)."""
 
     def forward(self, images: Tensor, *, _call: _Call | None = None):
-        return _aggregate(self, images, self.__dict__[_STATE].call(self) if _call is None else _call)
+        return _aggregate(self, images, getattr(self, _STATE).call(self) if _call is None else _call)
 
 
 class DescriptorBlock:
@@ -1086,42 +1064,28 @@ def stream_vggt(
     """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global
     attention reading a per-layer memory of earlier chunks' descriptors.
 
-    model: a VGGT, patched or not: it is neither changed nor reconfigured (the stream runs on a
-        private view of its aggregator that shares every parameter), so other threads keep using
-        it as it is. images: (S, 3, H, W), (B, S, 3, H, W), or an iterable of chunks
-        (B, s, 3, H, W) of any sizes, regrouped into chunks of `chunk_size`.
-    preset: "paper" (default) or "release-stream" (the official flashvggt_stream.pt); explicit
-        options override it. chunk_size and retain_every default to the preset's (10 and 5 for
-        the paper, 10 and 1 for release-stream).
-    Per chunk and descriptor layer, keys/values = [memory, the chunk's special tokens +
-    descriptors]. The memory starts with frame 0's full-resolution patches and gains the units of
-    each chunk's frames 0, p, 2p, ... (p = retain_every). No keyframes. Frame-local layers keep no
-    memory; dense layers keep every token. Later chunks' frames get the "other frames"
-    camera/register slot, exactly as in one full forward.
-    memory_budget: at most this many tokens in each layer's memory (None: unbounded). Frame 0's
-        (its patches and its unit) are never evicted; past the budget the most redundant other
-        tokens go (DescriptorCache.evict: key similarity to the mean key). At least the first
-        chunk's memory (ValueError otherwise, before any work).
-    The depth and point heads run per chunk; their outputs go to `output_device` (default: the
-    images' device) and to `on_chunk(index, predictions)` as soon as they exist, with the chunk's
-    online `pose_enc` (B, s, 9): the camera head over frame 0, the `pose_window` frames before the
-    chunk (default: all of them; with a memory_budget, POSE_WINDOW once it has bound) and the
-    chunk, so it depends on no later frame. The whole stream's pose_enc is the camera head over
-    every frame at the end.
-    store: "tokens" (default) keeps pre-projection tokens (half the bytes; keys/values re-projected
-        every chunk), "kv" keeps projected, normed, rotated keys/values (no recompute).
-    keep_outputs: False hands the per-frame outputs to `on_chunk` only (nothing accumulates: for
-        unbounded online streams); the result then holds pose_enc alone (and, once a
-        memory_budget has bound, not that: only frame 0's and the window's camera tokens are kept).
-    resume: the `.state` of an earlier stream's result (also after torch.save / torch.load with
-        weights_only=True): `images` continue that stream exactly as if it had not stopped (the
-        same options must be passed). A last chunk shorter than chunk_size is run again with the
-        frames that follow, so chunks fall where one stream's would; the result covers `images`.
+    model: a VGGT, patched or not; neither changed nor reconfigured (the stream runs the loop on
+        private copies of its global blocks, which share every parameter, submodule and hook).
+    images: (S, 3, H, W), (B, S, 3, H, W), or an iterable of chunks (B, s, 3, H, W) of any sizes,
+        regrouped into chunks of `chunk_size` (default the preset's: 10; retain_every 5 for the
+        paper, 1 for "release-stream"). Per chunk and layer the keys/values are [memory, the
+        chunk's units]; the memory starts with frame 0's patches and gains the units of each
+        chunk's frames 0, p, 2p, ... (p = retain_every); no keyframes; frame-local layers keep no
+        memory, dense ones every token; later chunks' frames take the other-frames slot.
+    memory_budget: at most this many tokens in each layer's memory (None: unbounded); frame 0's
+        are never evicted, past the budget the most redundant others go (DescriptorCache.evict).
+    Outputs: the depth and point heads per chunk, to `output_device` (default: the images') and
+        to `on_chunk(index, predictions)` with the chunk's online `pose_enc` (B, s, 9): the camera
+        head over frame 0, the `pose_window` frames before the chunk (default all; POSE_WINDOW
+        once a budget has bound) and the chunk. The result's pose_enc (and pose_enc_list) is the
+        camera head over every frame. What on_chunk receives is its own: changing it in place
+        changes nothing else. keep_outputs=False: per-frame outputs go to on_chunk only.
+    store: "tokens" (pre-projection tokens, re-projected every chunk) or "kv" (keys/values).
+    resume: the `.state` of an earlier result (or of a chunk's predictions): `images` continue that
+        stream exactly (pass the same options); a pending short last chunk is run again.
     options: ratio, resize, layers, other_layers, special_tokens, first_frame (see patch_vggt).
-    Returns a StreamOutput with depth, depth_conf, world_points, world_points_conf over `images`
-    (those whose heads the model has; `start` is the stream's index of their first frame),
-    pose_enc over every frame of the stream (from frame 0, also when resumed), cache_bytes,
-    memory_tokens and state.
+    Returns a StreamOutput over `images` (`start`: the stream's index of their first frame) with
+    pose_enc over every frame of the stream, cache_bytes, memory_tokens and state.
     """
     if query_points is not None:
         raise ValueError("stream_vggt does not support the tracking head: query_points must be None")
@@ -1159,22 +1123,9 @@ def stream_vggt(
                   "patch_start_idx": int(agg.patch_start_idx)}
     if resume is not None:
         _check_stream_state(resume, settings, model_info)
-    total = None  # S, when images is a tensor: outputs are written in place
-    if isinstance(images, Tensor):
-        images = images[None] if images.dim() == 4 else images
-        if images.dim() != 5:
-            raise ValueError(f"images must be (S, 3, H, W), (B, S, 3, H, W) or an iterable of chunks, got shape {tuple(images.shape)}")
-        if images.shape[1] == 0:
-            raise ValueError("images held no frames")
-        total = images.shape[1]
-    pending = None if resume is None else resume["pending"]
-    if pending is not None and not (isinstance(pending, Tensor) and pending.dim() == 5 and 0 < pending.shape[1] < chunk_size):
-        raise ValueError(f"resume: the state's pending frames must be (B, n, 3, H, W) with 0 < n < chunk_size, got {_shape(pending)}")
-    if pending is not None and isinstance(images, Tensor):
-        images = images.split(chunk_size, dim=1)  # regrouped with the pending frames a chunk at a time
-    chunks = _as_chunks(images if pending is None else _after(pending, images), chunk_size)
+    chunks, total, skip = _stream_chunks(images, None if resume is None else resume["pending"], chunk_size)
     stream = _Stream(inner, agg, _global_views(agg, opts, modes, name), modes, settings, model_info, output_device, keep_outputs, total,
-                     0 if pending is None else pending.shape[1])
+                     skip)
     with torch.no_grad():
         first = next(chunks, None)
         if first is None:
@@ -1185,6 +1136,26 @@ def stream_vggt(
             if on_chunk is not None:
                 on_chunk(stream.index - 1, predictions)
         return stream.result()
+
+
+def _stream_chunks(images, pending, chunk_size: int):
+    """The chunks of a stream (a resumed one's pending frames first), the number of new frames
+    when known (a tensor: outputs are written in place) and the number of pending frames."""
+    total = None
+    if isinstance(images, Tensor):
+        images = images[None] if images.dim() == 4 else images
+        if images.dim() != 5:
+            raise ValueError(f"images must be (S, 3, H, W), (B, S, 3, H, W) or an iterable of chunks, got shape {tuple(images.shape)}")
+        if images.shape[1] == 0:
+            raise ValueError("images held no frames")
+        total = images.shape[1]
+    if pending is None:
+        return _as_chunks(images, chunk_size), total, 0
+    if not (isinstance(pending, Tensor) and pending.dim() == 5 and 0 < pending.shape[1] < chunk_size):
+        raise ValueError(f"resume: the state's pending frames must be (B, n, 3, H, W) with 0 < n < chunk_size, got {_shape(pending)}")
+    if isinstance(images, Tensor):
+        images = images.split(chunk_size, dim=1)  # regrouped with the pending frames a chunk at a time
+    return _as_chunks(_after(pending, images), chunk_size), total, pending.shape[1]
 
 
 class _Stream:

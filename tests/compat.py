@@ -49,3 +49,30 @@ def cpu_bf16_attention():
     from torch.nn.attention import SDPBackend, sdpa_kernel
 
     return sdpa_kernel([SDPBackend.MATH])
+
+
+def _dynamo_builds_dataclasses() -> bool:
+    """torch 2.3.1's dynamo cannot build a (frozen) dataclass such as FrameLayout inside a compiled
+    region: a model whose forward makes its layout from the images' shape breaks the graph there."""
+    import dataclasses
+
+    import torch._dynamo
+
+    @dataclasses.dataclass(frozen=True)
+    class Pair:
+        a: int
+        b: int
+
+    def f(x):
+        return x * Pair(x.shape[0], 2).b
+
+    try:
+        torch.compile(f, backend="eager", fullgraph=True)(torch.ones(2))
+        return True
+    except Exception:  # noqa: BLE001  (dynamo's Unsupported and friends)
+        return False
+    finally:
+        torch._dynamo.reset()
+
+
+DYNAMO_BUILDS_DATACLASSES = _dynamo_builds_dataclasses()

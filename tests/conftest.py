@@ -60,7 +60,7 @@ def assert_close(got, ref, tol=1e-5):
 
 
 def rel(a, b):
-    return ((a - b).norm() / b.norm()).item()
+    return ((a - b).norm() / b.norm().clamp_min(1e-30)).item()
 
 
 def grad_error(got, ref) -> float:

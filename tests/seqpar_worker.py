@@ -29,7 +29,8 @@ import torch.distributed as dist  # noqa: E402
 from patch_vggt import is_patched, patch_vggt, unpatch_vggt  # noqa: E402
 from reference_vggt import tiny_vggt  # noqa: E402
 
-KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+from conftest import KEYS, rel  # noqa: E402
+from conftest import grad_error as grad_error_of  # noqa: E402  (relative to the model's gradient scale)
 
 
 def model_and_images(B, S, dtype=torch.float32, depth=2, h=3, w=4, seed=0):
@@ -45,26 +46,15 @@ def slices(counts):
     return [slice(a, a + n) for a, n in zip(starts, counts)]
 
 
-def rel(a, b):
-    return ((a - b).norm() / b.norm().clamp_min(1e-30)).item()
-
-
-def relative_grad_error(grads, expect) -> float:
-    """The worst per-parameter error, relative to that gradient's norm or, for gradients that are
-    zero up to rounding (the key biases: softmax ignores them), to 1e-6 of the whole gradient's norm."""
-    total = torch.cat([e.flatten() for e in expect]).norm()
-    return max(((g - e).norm() / torch.maximum(e.norm(), 1e-6 * total)).item() for g, e in zip(grads, expect))
-
-
 def grad_error(grads, expect, params, group) -> float:
-    """The sum over ranks of each parameter's gradient against the single-process gradient (see relative_grad_error)."""
+    """The sum over ranks of each parameter's gradient against the single-process gradient (see conftest.grad_error)."""
     expect = [torch.zeros_like(p) if e is None else e for e, p in zip(expect, params)]
     summed = []
     for g, e in zip(grads, expect):
         g = torch.zeros_like(e) if g is None else g.clone()
         dist.all_reduce(g, group=group)  # the sum over ranks
         summed.append(g)
-    return relative_grad_error(summed, expect)
+    return grad_error_of(summed, list(expect))
 
 
 def forward_case(rank, group, counts, B, dtype, options, train=False, group_options=None):
@@ -260,7 +250,7 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
                 g = mine[name].grad
                 grads.append(g.full_tensor() if hasattr(g, "full_tensor") else g)
                 ref_grads.append(p.grad)
-        return {"grad": relative_grad_error(grads, ref_grads), **{f"out_{k}": rel(out[k].detach(), expect[k].detach()) for k in KEYS}}
+        return {"grad": grad_error_of(grads, ref_grads), **{f"out_{k}": rel(out[k].detach(), expect[k].detach()) for k in KEYS}}
 
     case("fsdp2", fsdp2)
 

@@ -11,6 +11,7 @@ import pickle
 import pytest
 import torch
 
+from compat import DYNAMO_BUILDS_DATACLASSES
 from conftest import KEYS, grad_error, make_images, make_model, rel, run
 from flash_descriptor_attn import DescriptorAttention, FrameLayout
 from patch_vggt import DescriptorBlock, get_aggregator, is_patched, patch_vggt, stream_vggt, unpatch_vggt
@@ -181,6 +182,7 @@ def graph_breaks(model, images) -> int:
         return torch._dynamo.explain(model)(images).graph_break_count
 
 
+@pytest.mark.skipif(not DYNAMO_BUILDS_DATACLASSES, reason="this torch's dynamo cannot build the layout (a dataclass) in a compiled region")
 @pytest.mark.parametrize("options", [dict(ratio=2, keyframe_every=2), dict(ratio=2, keyframe_every=2, frames_per_chunk=2)],
                          ids=["patched", "frames_per_chunk"])
 def test_the_patch_adds_no_graph_break(options):

@@ -15,7 +15,7 @@ import sys
 import pytest
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-KEYS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+from conftest import KEYS
 WORLDS = (2, 3)
 
 
