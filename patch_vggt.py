@@ -8,17 +8,16 @@
     out = stream_vggt(model, images, chunk_size=10, retain_every=5)  # chunk-recursive streaming
     out = infer_vggt(model, images, frames_per_chunk=32)           # one forward in bounded memory
 
-The patch drives the aggregator's loop itself: its forward reads S, H, W from the images, so the
-frame layout (S, h = H // patch_size, w = W // patch_size, patch_start_idx) and the call's
-keyframes (k-means over the per-frame mean of the encoder's patch tokens, once per forward) are
-known there, and every global block gets them as arguments, x + ls1(attn(norm1(x), pos,
-layout=..., keyframes=...)) + ls2(mlp(norm2(x))); in training through
-checkpoint(partial(block, layout=..., ...), x, pos). No state of a call is stored anywhere.
+The patch runs the aggregator's loop itself, so the frame layout (S, h = H // patch_size, w = W // patch_size,
+patch_start_idx) and the call's keyframes (k-means over the per-frame mean of the encoder's patch tokens, once per
+forward) are known there and reach every global block as arguments: x + ls1(attn(norm1(x), pos, layout=...,
+keyframes=...)) + ls2(mlp(norm2(x))), in training through checkpoint(partial(block, layout=..., ...), x, pos).
+No state of a call is stored anywhere.
 
-Only the model you pass is changed, in place: the aggregator, each global block and its attention
-keep their identity, submodules, parameters, hooks and state-dict keys, and take a class derived
-from their own (restored by `unpatch_vggt`). `stream_vggt` and `infer_vggt` run the same loop on
-private copies of the global blocks (sharing every parameter, submodule and hook).
+Only the model you pass is changed, in place: the aggregator, each global block and its attention keep their identity,
+submodules, parameters, hooks and state-dict keys, and take a class derived from their own (restored by `unpatch_vggt`).
+`stream_vggt` and `infer_vggt` run the same loop on private copies of the global blocks (sharing parameters, submodules
+and hooks).
 """
 
 from __future__ import annotations
@@ -34,17 +33,18 @@ from dataclasses import replace
 from typing import NamedTuple
 
 import torch
+import torch.distributed as dist
 from torch import Tensor, nn
 
 try:  # inside a package: the sibling module; at a project's top level: the top-level module
     from .flash_descriptor_attn import (
-        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _adopt, _adopted_from,
-        _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes,
+        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _adopt, _check_int,
+        _restore, _shape, choose_keyframes, gather_frames, num_keyframes,
     )
 except ImportError:
     from flash_descriptor_attn import (  # type: ignore[no-redef]
-        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _adopt, _adopted_from,
-        _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes,
+        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _adopt, _check_int,
+        _restore, _shape, choose_keyframes, gather_frames, num_keyframes,
     )
 
 __all__ = ["PRESETS", "patch_vggt", "unpatch_vggt", "stream_vggt", "infer_vggt", "INTERMEDIATES", "load_checkpoint", "resolve_options",
@@ -54,7 +54,6 @@ __all__ = ["PRESETS", "patch_vggt", "unpatch_vggt", "stream_vggt", "infer_vggt",
 # -- presets ---------------------------------------------------------------------------------------
 
 _RELEASE_LAYERS = tuple(range(9, 20))  # global blocks 9..19 (0-based) of VGGT's 24
-
 _MODEL_DEFAULTS = dict(layers=None, other_layers="dense", frames_per_chunk=None)  # options of the model, not of one layer
 STREAM_CHUNK_SIZE = 10  # stream_vggt's chunks when neither the call nor the preset says (the release's demo)
 
@@ -67,13 +66,10 @@ _PAPER = DescriptorOptions()  # the paper's options are the defaults
 _RELEASE = replace(_PAPER, ratio=3, resize="nearest", min_keyframes=2)
 
 PRESETS = {
-    # the paper (and the first official commit): every global layer, bilinear, r = 4
-    "paper": _preset(_PAPER),
-    # the official release, flashvggt.pt: r = 3, nearest, blocks 9..19, the other 13 frame-local,
-    # no keyframes below 400 frames (S // 200 clusters, none when that is <= 1)
+    "paper": _preset(_PAPER),  # the paper (and the first official commit): every global layer, bilinear, r = 4
+    # flashvggt.pt: r = 3, nearest, blocks 9..19, the other 13 frame-local, no keyframes below 400 frames (S // 200 clusters)
     "release": _preset(_RELEASE, layers=_RELEASE_LAYERS, other_layers="frame"),
-    # the official release, flashvggt_stream.pt: the same, with a memory in blocks 9..19 that
-    # keeps every frame; chunks of 10 as in its demo; no keyframes
+    # flashvggt_stream.pt: the same, with a memory in blocks 9..19 that keeps every frame; chunks of 10 (its demo); no keyframes
     "release-stream": _preset(replace(_RELEASE, keyframes=False, chunk_size=STREAM_CHUNK_SIZE, retain_every=1),
                               layers=_RELEASE_LAYERS, other_layers="frame"),
 }
@@ -88,13 +84,12 @@ def _check_layers(layers, depth: int):
         return None
     if isinstance(layers, (str, bytes)) or not hasattr(layers, "__iter__"):
         raise TypeError(f"layers must be None or an iterable of global-block indices, got {layers!r}")
-    out = []
-    for i in layers:
+    out = list(layers)
+    for i in out:
         if isinstance(i, bool) or not isinstance(i, int):
             raise TypeError(f"layers must hold ints (global-block indices), got {i!r}")
         if not 0 <= i < depth:
             raise ValueError(f"layers must lie in [0, {depth}) for a model with {depth} global blocks, got {i}")
-        out.append(i)
     if len(set(out)) != len(out):
         raise ValueError(f"layers must be distinct, got {sorted(out)}")
     return tuple(sorted(out))
@@ -106,16 +101,14 @@ def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict
     name = "paper" if preset is None else preset
     if not isinstance(name, str) or name not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
-    unknown = sorted(set(options) - set(_MODEL_OPTIONS))
-    if unknown:
+    if unknown := sorted(set(options) - set(_MODEL_OPTIONS)):
         raise TypeError(f"unknown option(s) {unknown}; expected a subset of {list(_MODEL_OPTIONS)}")
     defaults = {k: v for k, v in DescriptorAttention.DEFAULTS.items() if k != "mode"}
     opts = {**defaults, **_MODEL_DEFAULTS, **PRESETS[name], **options}
     if "layers" not in options and name in _PRESET_DEPTH and depth != _PRESET_DEPTH[name]:
-        raise ValueError(
-            f"preset {name!r} selects global blocks {list(PRESETS[name]['layers'])} of a {_PRESET_DEPTH[name]}-layer VGGT, "
-            f"but this model has {depth} global blocks; pass layers=... to choose its descriptor layers"
-        )
+        raise ValueError(f"preset {name!r} selects global blocks {list(PRESETS[name]['layers'])} of a "
+                         f"{_PRESET_DEPTH[name]}-layer VGGT, but this model has {depth} global blocks; pass layers=... to choose "
+                         "its descriptor layers")
     opts["layers"] = _check_layers(opts["layers"], depth)
     if opts["frames_per_chunk"] is not None:
         _check_int("frames_per_chunk", opts["frames_per_chunk"], 1)
@@ -124,8 +117,7 @@ def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict
     opts.update(DescriptorAttention.check_options(**_module_options(opts)))
     opts.pop("mode")
     layers = opts["layers"]
-    modes = ["descriptor" if layers is None or i in layers else opts["other_layers"] for i in range(depth)]
-    return opts, modes
+    return opts, ["descriptor" if layers is None or i in layers else opts["other_layers"] for i in range(depth)]
 
 
 def _module_options(opts: dict) -> dict:
@@ -134,22 +126,16 @@ def _module_options(opts: dict) -> dict:
 
 # -- finding the model -------------------------------------------------------------------------------
 
-
 _WRAPPED = ("_checkpoint_wrapped_module", "_fsdp_wrapped_module", "module")  # where wrappers keep the module they wrap
 _MODEL_WRAPPED = _WRAPPED + ("base_model", "model")  # also PEFT's PeftModel -> LoraModel -> the model
 
 
 def _inside(module: nn.Module, *names: str, through: tuple = _WRAPPED) -> nn.Module:
-    """The module inside wrappers (torch's CheckpointWrapper / OffloadWrapper, FSDP1, DataParallel,
-    DistributedDataParallel, any `.module` wrapper) that has one of `names` as its own submodule.
-    Wrappers forward attribute reads to what they wrap, so membership in `_modules` is what counts."""
-    inner = module
-    while not any(n in inner._modules for n in names):
-        name = _wrapped(inner, through)
-        if name is None:
-            return inner
-        inner = inner._modules[name]
-    return inner
+    """The module inside wrappers (CheckpointWrapper / OffloadWrapper, FSDP1, (Distributed)DataParallel, any `.module`
+    wrapper) that has one of `names` in its own `_modules` (wrappers forward attribute reads to what they wrap)."""
+    while not any(n in module._modules for n in names) and (name := _wrapped(module, through)) is not None:
+        module = module._modules[name]
+    return module
 
 
 def _wrapped(module: nn.Module, through: tuple = _WRAPPED) -> str | None:
@@ -158,35 +144,30 @@ def _wrapped(module: nn.Module, through: tuple = _WRAPPED) -> str | None:
 
 
 def _unwrap(model: nn.Module, compiled: str = "reject") -> nn.Module:
-    """The VGGT (or Aggregator) inside its wrappers. compiled="reject" (patching) refuses a
-    torch.compile'd module; "look through" reads its `._orig_mod` (inspecting, unpatching, streaming, loading)."""
+    """The VGGT (or Aggregator) inside its wrappers. compiled="reject" (patching) refuses a torch.compile'd
+    module; "look through" reads its `._orig_mod` (inspecting, unpatching, streaming, loading)."""
     if not isinstance(model, nn.Module):
         raise TypeError(f"expected a VGGT model or its Aggregator (an nn.Module), got {type(model).__name__}")
     inner = model
     while isinstance(getattr(inner, "_orig_mod", None), nn.Module):
         if compiled == "reject":
-            raise TypeError(
-                f"got a torch.compile'd module ({type(model).__name__}); patch the model before compiling it: "
-                "patch_vggt(model); model = torch.compile(model)  (its uncompiled model is ._orig_mod; to re-patch, "
-                "patch ._orig_mod and compile again)"
-            )
+            raise TypeError(f"got a torch.compile'd module ({type(model).__name__}); patch the model before compiling it: "
+                            "patch_vggt(model); model = torch.compile(model)  (its uncompiled model is ._orig_mod; to re-patch, "
+                            "patch ._orig_mod and compile again)")
         inner = inner._orig_mod
     return _inside(inner, "aggregator", "global_blocks", through=_MODEL_WRAPPED)
 
 
 def get_aggregator(model: nn.Module) -> nn.Module:
-    """The VGGT aggregator: `model.aggregator`, or `model` itself if it has `global_blocks`
-    (wrappers such as DistributedDataParallel or torch's checkpoint wrappers, and torch.compile,
-    are looked through)."""
+    """The VGGT aggregator: `model.aggregator`, or `model` itself if it has `global_blocks` (wrappers such as
+    DistributedDataParallel or torch's checkpoint wrappers, and torch.compile, are looked through)."""
     inner = _unwrap(model, "look through")
-    agg = inner._modules.get("aggregator")
-    if isinstance(agg, nn.Module):
+    if isinstance(agg := inner._modules.get("aggregator"), nn.Module):
         return _inside(agg, "global_blocks")
     if "global_blocks" in inner._modules:
         return inner
-    raise ValueError(
-        f"expected a VGGT model (with .aggregator) or an Aggregator (with .global_blocks), got {type(model).__name__} with neither"
-    )
+    raise ValueError("expected a VGGT model (with .aggregator) or an Aggregator (with .global_blocks), "
+                     f"got {type(model).__name__} with neither")
 
 
 _STATE = "_flash_descriptor_state"  # attribute of a patched aggregator (and camera head): its _Patch (not in the state dict)
@@ -199,8 +180,7 @@ def is_patched(model: nn.Module) -> bool:
 
 def _patch_size(agg: nn.Module) -> int:
     p = getattr(agg, "patch_size", None)
-    if p is None:
-        p = getattr(getattr(agg, "patch_embed", None), "patch_size", None)
+    p = getattr(getattr(agg, "patch_embed", None), "patch_size", None) if p is None else p
     if isinstance(p, (tuple, list)) and len(p) == 2 and p[0] == p[1]:
         p = p[0]
     if isinstance(p, bool) or not isinstance(p, int) or p < 1:
@@ -225,42 +205,13 @@ def _targets(agg: nn.Module) -> list[nn.Module]:
     return inner
 
 
-def _check_group(group):
-    if group is _NO_GROUP:
-        return None
-    if group is None:
-        raise ValueError(
-            "process_group=None: that is what torch.distributed.group.WORLD is before init_process_group; call "
-            "torch.distributed.init_process_group first, or leave process_group out for a single process"
-        )
-    import torch.distributed as dist
-
-    if not dist.is_available() or not dist.is_initialized():
-        raise ValueError("process_group was given but torch.distributed is not initialised (call torch.distributed.init_process_group first)")
-    if not isinstance(group, dist.ProcessGroup):
-        raise TypeError(
-            f"process_group must be a torch.distributed.ProcessGroup (torch.distributed.group.WORLD or one from "
-            f"torch.distributed.new_group), got {type(group).__name__}"
-        )
-    return group
-
-
 # -- the loop: the aggregator's forward, the layout handed to each global block as an argument ---------------
-
 
 _BLOCK_PARTS = ("norm1", "attn", "ls1", "norm2", "mlp", "ls2")  # VGGT's Block: x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))
 
 
-def _check_slots(agg: nn.Module) -> None:
-    camera, register = getattr(agg, "camera_token", None), getattr(agg, "register_token", None)
-    if not (isinstance(camera, Tensor) and isinstance(register, Tensor) and camera.dim() == 4 == register.dim()
-            and camera.shape[1] == 2 == register.shape[1] and camera.shape[2] + register.shape[2] == agg.patch_start_idx):
-        raise ValueError("expected aggregator.camera_token (1, 2, 1, C) and register_token (1, 2, R, C) with 1 + R = patch_start_idx")
-
-
 def _check_structure(agg: nn.Module) -> None:
-    """What the loop reads of the aggregator, by upstream VGGT's names: a ValueError naming what is
-    missing (an aggregator the patch does not recognise is refused before anything changes)."""
+    """What the loop reads of the aggregator (upstream VGGT's names): a ValueError naming what is missing, before any change."""
     if not isinstance(getattr(agg, "patch_embed", None), nn.Module):
         raise ValueError("expected the aggregator to have a patch_embed module (the encoder)")
     psi = getattr(agg, "patch_start_idx", None)
@@ -270,7 +221,10 @@ def _check_structure(agg: nn.Module) -> None:
     for name in ("_resnet_mean", "_resnet_std"):
         if not isinstance(getattr(agg, name, None), Tensor):
             raise ValueError(f"expected the aggregator's normalisation buffer {name} (1, 1, 3, 1, 1)")
-    _check_slots(agg)
+    camera, register = getattr(agg, "camera_token", None), getattr(agg, "register_token", None)
+    if not (isinstance(camera, Tensor) and isinstance(register, Tensor) and camera.dim() == 4 == register.dim()
+            and camera.shape[1] == 2 == register.shape[1] and camera.shape[2] + register.shape[2] == agg.patch_start_idx):
+        raise ValueError("expected aggregator.camera_token (1, 2, 1, C) and register_token (1, 2, R, C) with 1 + R = patch_start_idx")
     frame, glob = getattr(agg, "frame_blocks", None), getattr(agg, "global_blocks", None)
     if not (isinstance(frame, nn.ModuleList) and isinstance(glob, nn.ModuleList) and len(frame) == len(glob) > 0):
         raise ValueError("expected aggregator.frame_blocks and aggregator.global_blocks: ModuleLists of equal depth")
@@ -280,8 +234,7 @@ def _check_structure(agg: nn.Module) -> None:
     if getattr(agg, "rope", None) is not None and not callable(getattr(agg, "position_getter", None)):
         raise ValueError("expected aggregator.position_getter beside its rope")
     for i, block in enumerate(_targets(agg)):
-        missing = [n for n in _BLOCK_PARTS if not isinstance(block._modules.get(n), nn.Module)]
-        if missing:
+        if missing := [n for n in _BLOCK_PARTS if not isinstance(block._modules.get(n), nn.Module)]:
             raise ValueError(f"expected VGGT's Block (x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))): global_blocks[{i}] has no {missing}")
         if getattr(block, "sample_drop_ratio", 0.0):
             raise ValueError(f"global_blocks[{i}] uses stochastic depth (sample_drop_ratio={block.sample_drop_ratio}), "
@@ -289,11 +242,10 @@ def _check_structure(agg: nn.Module) -> None:
 
 
 class _Call(NamedTuple):
-    """What one forward of the loop hands its global blocks besides tokens and positions. Made by the
-    caller for this call only, never stored: blocks, the global blocks to call (the model's, or a
-    stream's or infer_vggt's private copies); keyframes, (keyframe_every, min_keyframes, selector)
-    to choose them from the encoder's tokens, or None; caches, a stream's per-layer memories;
-    first, whether the call's frame 0 is the sequence's (slot 0 of the camera/register tokens)."""
+    """What one forward of the loop hands its global blocks besides tokens and positions, made for this call only
+    (never stored): blocks, the global blocks to call (the model's, or a stream's or infer_vggt's private copies);
+    keyframes, (keyframe_every, min_keyframes, selector) or None; caches, a stream's per-layer memories; first,
+    whether the call's frame 0 is the sequence's (slot 0 of the camera/register tokens)."""
 
     blocks: list
     keyframes: tuple | None = None
@@ -317,9 +269,8 @@ def _layout(agg: nn.Module, images, group) -> tuple[FrameLayout, SequenceShard |
 
 
 def _embed(agg: nn.Module, images: Tensor, first: bool) -> tuple[Tensor, Tensor]:
-    """The tokens entering the first block, (B, S, P, C): [camera, registers, patches] per frame,
-    the sequence's frame 0 (when `first`) in slot 0, every other frame in slot 1; and the
-    encoder's patch tokens (B, S, h*w, C)."""
+    """The tokens entering the first block, (B, S, P, C): [camera, registers, patches] per frame, the sequence's
+    frame 0 (when `first`) in slot 0, every other frame in slot 1; and the encoder's patch tokens (B, S, h*w, C)."""
     B, S = images.shape[:2]
     x = (images - agg._resnet_mean) / agg._resnet_std
     out = agg.patch_embed(x.reshape(B * S, *x.shape[2:]))
@@ -340,19 +291,16 @@ def _positions(agg: nn.Module, n: int, layout: FrameLayout, device) -> Tensor | 
     grid = agg.position_getter(n, layout.height, layout.width, device=device)  # (n, h*w, 2)
     if layout.patch_start_idx == 0:
         return grid
-    special = torch.zeros(n, layout.patch_start_idx, 2, dtype=grid.dtype, device=device)
-    return torch.cat([special, grid + 1], dim=1)
+    return torch.cat([grid.new_zeros(n, layout.patch_start_idx, 2), grid + 1], dim=1)
 
 
 def _features(patches: Tensor) -> Tensor:
-    """Keyframe features: the per-frame mean of the encoder's patch tokens (B, n, h*w, C) -> (B, n, C),
-    averaged in float32 (or wider)."""
+    """Keyframe features: the per-frame mean of the encoder's patch tokens (B, n, h*w, C) -> (B, n, C), in float32 or wider."""
     return patches.detach().to(torch.promote_types(patches.dtype, torch.float32)).mean(dim=2)
 
 
 def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
-    """(B, k) keyframes shared by every global layer (chosen once per forward) from the frames'
-    features (B, n, C), or None. wanted: (keyframe_every, min_keyframes, selector), or None."""
+    """(B, k) keyframes for every global layer from features (B, n, C); wanted: (keyframe_every, min_keyframes, selector)."""
     if wanted is None:
         return None
     every, least, selector = wanted
@@ -364,8 +312,7 @@ def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard 
 
 
 def _run(agg: nn.Module, block: nn.Module, x: Tensor, pos: Tensor | None, arguments: dict) -> Tensor:
-    """One block call, as VGGT makes it: checkpointed in training (the arguments bound into the
-    call, so that recomputation gets them from the closure), else plain."""
+    """One block call as VGGT makes it: in training checkpointed (the arguments bound into the call), else plain."""
     if agg.training and torch.is_grad_enabled():
         fn = functools.partial(block, **arguments) if arguments else block
         return torch.utils.checkpoint.checkpoint(fn, x, pos, use_reentrant=getattr(agg, "use_reentrant", False))
@@ -399,8 +346,7 @@ def _cached_layers(agg: nn.Module) -> set:
 
 
 def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
-    """The aggregator's forward: (per layer cat(frame_out, global_out) (B, S, P, 2C), or None for a
-    layer it does not return; patch_start_idx). Every global block gets the layout and keyframes."""
+    """The aggregator's forward: (per layer cat(frame_out, global_out) (B, S, P, 2C) or None, patch_start_idx)."""
     layout, shard = _layout(agg, images, call.group)
     B, S, P = images.shape[0], layout.frames, layout.tokens_per_frame
     tokens, patches = _embed(agg, images, call.first and (shard is None or shard.offset == 0))
@@ -427,7 +373,6 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
 
 # -- the modules the patch adopts: each keeps its identity and takes a class derived from its own ----------
 
-
 class DescriptorAggregator:
     """The aggregator of a patched model: its forward is the loop above (`_aggregate`)."""
 
@@ -436,11 +381,10 @@ class DescriptorAggregator:
 
 
 class DescriptorBlock:
-    """A global block that takes the call's layout (and keyframes, stream memory, sequence shard)
-    as arguments and hands them to its attention: x + ls1(attn(norm1(x), pos, **arguments)), then
-    + ls2(mlp(norm2(x))), through the block's own modules. frames_per_chunk: the block's frames N
-    at a time (the layer's whole key/value set built first, from norm1 of every frame). Called
-    without a layout it is the block it was (its attention then asks for one)."""
+    """A global block that takes the call's layout (and keyframes, stream memory, sequence shard) as arguments and
+    hands them to its attention: x + ls1(attn(norm1(x), pos, **arguments)) + ls2(mlp(norm2(x))), through its own
+    modules. frames_per_chunk: its frames N at a time (the layer's whole key/value set built first, from norm1 of
+    every frame). Called without a layout it is the block it was (its attention then asks for one)."""
 
     def forward(self, x: Tensor, pos: Tensor | None = None, *, layout: FrameLayout | None = None,
                 frames_per_chunk: int | None = None, **arguments) -> Tensor:
@@ -456,17 +400,18 @@ class DescriptorBlock:
         if whole or "key_values" in arguments:
             return self._residual(x, pos, layout=layout, **arguments)
         B, P, shard = x.shape[0], layout.tokens_per_frame, arguments.get("shard")
-        kv = None
-        if attn.mode != "frame":
-            kv = attn.key_values(x, pos, layout, keyframes=arguments.get("keyframes"), shard=shard, norm=self.norm1,
-                                 frames_per_chunk=frames_per_chunk)
+        kv = None if attn.mode == "frame" else attn.key_values(x, pos, layout, keyframes=arguments.get("keyframes"),
+                                                               shard=shard, norm=self.norm1, frames_per_chunk=frames_per_chunk)
         offset, out = (0 if shard is None else shard.offset), None
+
+        def frames(t: Tensor, start: int, stop: int) -> Tensor:  # (B, n*P, c) -> (B, (stop-start)*P, c), a view when B = 1
+            return t.reshape(B, n, -1, t.shape[-1])[:, start:stop].reshape(B, -1, t.shape[-1])
+
         for start in range(0, n, frames_per_chunk):
             stop = min(start + frames_per_chunk, n)
             part = FrameLayout(stop - start, layout.height, layout.width, layout.patch_start_idx)
             extra = {} if kv is None else dict(key_values=kv, frame_offset=offset + start)
-            y = self._residual(_frames_of(x, B, n, start, stop), None if pos is None else _frames_of(pos, B, n, start, stop),
-                               layout=part, **extra)
+            y = self._residual(frames(x, start, stop), None if pos is None else frames(pos, start, stop), layout=part, **extra)
             if out is None:
                 out = y.new_empty((B, n * P, y.shape[-1]))
             out.view(B, n, P, -1)[:, start:stop] = y.view(B, stop - start, P, -1)
@@ -477,14 +422,182 @@ class DescriptorBlock:
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 
-def _frames_of(t: Tensor, batch: int, frames: int, start: int, stop: int) -> Tensor:
-    """(B, n*P, c) -> the frames start..stop-1: (B, (stop-start)*P, c) (a view when B = 1)."""
-    return t.reshape(batch, frames, -1, t.shape[-1])[:, start:stop].reshape(batch, -1, t.shape[-1])
+class _Patch:
+    """A patched model's configuration (options, each global block's mode, preset name, process group); nothing of a call."""
+
+    def __init__(self, options: dict, modes: list[str], preset: str, group=None):
+        self.options, self.modes, self.preset, self.group = options, modes, preset, group
+
+    def call(self, agg: nn.Module) -> _Call:
+        o = self.options
+        wanted = o["keyframes"] and o["ratio"] > 1 and o["chunk_size"] is None and "descriptor" in self.modes
+        keyframes = (o["keyframe_every"], o["min_keyframes"], o["keyframe_selector"]) if wanted else None
+        return _Call(list(agg.global_blocks), keyframes, o["frames_per_chunk"], group=self.group)
+
+    def __getstate__(self):
+        """A ProcessGroup cannot be copied or saved: a copy runs single-process (patch it with process_group=...)."""
+        state = dict(self.__dict__)
+        if state["group"] is not None:
+            warnings.warn("copying a model patched with process_group: the copy runs single-process (a ProcessGroup "
+                          "cannot be copied or saved); patch_vggt(copy, process_group=...) splits it again", stacklevel=2)
+            state["group"] = None
+        return state
+
+
+def _view(module: nn.Module, mode: str, options: dict, preset: str) -> nn.Module:
+    """A global block as a private copy (inside copies of its wrappers) whose attention runs with these options, sharing
+    every parameter, submodule and hook with the model's block, which is left as it is."""
+    view = copy.copy(module)  # its own attribute dict; the submodule, parameter and hook dicts are the module's
+    view.__dict__["_modules"] = dict(module._modules)
+    if "attn" in module._modules:
+        _adopt(view, DescriptorBlock)
+        view._modules["attn"] = DescriptorAttention.adopt(copy.copy(module._modules["attn"]), mode=mode,
+                                                          **_module_options(options))
+        view._modules["attn"].preset = preset
+    else:
+        name = _wrapped(module)
+        view._modules[name] = _view(module._modules[name], mode, options, preset)
+    return view
+
+
+# -- patch / unpatch ---------------------------------------------------------------------------------
+
+_NO_GROUP = object()  # process_group not given (None is refused: it is what torch.distributed.group.WORLD is before init)
+
+
+def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO_GROUP, **options) -> nn.Module:
+    """Use descriptor attention in the global blocks of `model` (a VGGT or its Aggregator; also through
+    DataParallel / DistributedDataParallel and torch's checkpoint wrappers).
+
+    preset: "paper" (default), "release" (the official flashvggt.pt) or "release-stream" (the official
+        flashvggt_stream.pt, as the streaming-equivalent training mode); see PRESETS. Explicit options override it.
+    options (DescriptorAttention's, and): ratio, resize ("bilinear" | "nearest" | "area"), keyframe_every,
+        min_keyframes, keyframe_selector, special_tokens, first_frame, keyframes, chunk_size, retain_every (the
+        streaming-equivalent training mode), layers (None = every global block, or the indices that use
+        descriptor attention), other_layers ("dense": plain global attention, or "frame": attention within each
+        frame) and frames_per_chunk (None, or N: every block runs N frames (frame blocks: N rows) at a time).
+    process_group: a torch.distributed group over which one sequence is split: each rank's forward takes its
+        contiguous slice of the frames (ranks in frame order, any sizes >= 1) and returns its own frames'
+        outputs, equal to the single-process forward's.
+
+    Returns `model`, changed in place. Patching a patched model reconfigures it (as if patched fresh with these
+    arguments). Everything is validated before anything changes.
+    """
+    inner = _unwrap(model)
+    agg = get_aggregator(inner)
+    blocks = _targets(agg)
+    opts, modes = resolve_options(preset, options, len(blocks))
+    group = _check_group(process_group)
+    _check_structure(agg)
+    for block in blocks:
+        if not isinstance(block.attn, DescriptorAttention):
+            DescriptorAttention._parts_of(block.attn)  # qkv mapping C to 3C, num_heads, proj: a TypeError otherwise
+    name = "paper" if preset is None else preset
+    unpatch_vggt(model)  # patching twice is patching once
+    agg.__dict__[_STATE] = config = _Patch(opts, modes, name, group)
+    _adopt(agg, DescriptorAggregator)
+    for block, mode in zip(blocks, modes):
+        _adopt(block, DescriptorBlock)
+        DescriptorAttention.adopt(block.attn, mode=mode, **_module_options(opts)).preset = name
+    if group is not None and inner is not agg:
+        inner.register_forward_pre_hook(_reject_query_points, with_kwargs=True)
+        if isinstance(head := inner._modules.get("camera_head"), nn.Module):
+            head.__dict__[_STATE] = config
+            _adopt(head, SplitCameraHead)
+    return model
+
+
+def unpatch_vggt(model: nn.Module) -> nn.Module:
+    """Give the aggregator, the global blocks and their attentions back their classes (the same objects throughout:
+    submodules swapped in while patched, such as PEFT adapters, and hooks stay). A no-op on an unpatched model.
+    Looks through wrappers and torch.compile (a compiled model recompiles on its next call)."""
+    inner = _unwrap(model, "look through")
+    agg = get_aggregator(inner)
+    if agg.__dict__.pop(_STATE, None) is None:
+        return model
+    for block in _targets(agg):
+        DescriptorAttention.restore(block.attn)
+        _restore(block)
+    _restore(agg)
+    if isinstance(head := inner._modules.get("camera_head"), nn.Module) and head.__dict__.pop(_STATE, None) is not None:
+        _restore(head)
+    for hook_id, hook in list(inner._forward_pre_hooks.items()):
+        if hook is _reject_query_points:
+            del inner._forward_pre_hooks[hook_id]
+            inner._forward_pre_hooks_with_kwargs.pop(hook_id, None)
+    return model
+
+
+# -- sequence parallelism: the slices' sizes exchanged, keyframes agreed, the camera head over every frame ---------
+
+def _exchange(group, images) -> SequenceShard:
+    """Every rank's (B, S, H, W), exchanged first: inconsistent slices raise one error on every rank, no hung collective."""
+    world, rank = dist.get_world_size(group), dist.get_rank(group)
+    ok = isinstance(images, Tensor) and images.dim() == 5
+    device = images.device if ok else (torch.device("cuda", torch.cuda.current_device())
+                                       if "nccl" in str(dist.get_backend(group)) else torch.device("cpu"))
+    mine = [1, *images.shape[:2], *images.shape[3:]] if ok else [0, 0, 0, 0, 0]
+    table = torch.empty(world * 5, dtype=torch.long, device=device)
+    dist.all_gather_into_tensor(table, torch.tensor(mine, dtype=torch.long, device=device), group=group)
+    rows = table.view(world, 5).tolist()  # the one host sync: slice sizes are needed on the host
+    if bad := [r for r, row in enumerate(rows) if not row[0]]:
+        raise ValueError(f"ranks {bad} of the sequence-parallel group passed no (B, S, 3, H, W) images tensor")
+    if empty := [r for r, row in enumerate(rows) if row[2] == 0]:
+        raise ValueError(f"every rank of the sequence-parallel group needs at least one frame; ranks {empty} have none")
+    shapes = [tuple(row[i] for i in (1, 3, 4)) for row in rows]
+    if len(set(shapes)) > 1:
+        raise ValueError(f"the ranks' slices must agree in batch size and resolution; got (B, H, W) per rank {shapes}")
+    return SequenceShard(group, rank, tuple(row[2] for row in rows))
+
+
+def _shard_of(group, frames: int, device) -> SequenceShard:
+    """This rank's slice of `frames` frames among the group's (the sizes exchanged)."""
+    counts = torch.empty(dist.get_world_size(group), dtype=torch.long, device=device)
+    dist.all_gather_into_tensor(counts, torch.tensor([frames], dtype=torch.long, device=device), group=group)
+    return SequenceShard(group, dist.get_rank(group), tuple(counts.tolist()))
+
+
+def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> Tensor:
+    """Keyframes for a sequence split across a group: every rank selects on the same gathered features and rank 0's choice
+    is broadcast (one decision whatever the selector). A keyframe_selector is voted on (the built-in k-means cannot fail):
+    a failure on any rank raises the same ValueError on every rank instead of leaving the others waiting in a collective."""
+    group, error = shard.group, None
+    if selector is None:
+        picks = choose_keyframes(means, k)
+    else:
+        try:
+            picks = choose_keyframes(means, k, selector)
+        except Exception as err:  # noqa: BLE001  (reported on every rank below)
+            picks, error = None, f"{type(err).__name__}: {err}"
+        every = torch.empty(len(shard.counts), dtype=torch.long, device=means.device)
+        status = torch.tensor([0 if error is None else 1], dtype=torch.long, device=means.device)
+        dist.all_gather_into_tensor(every, status, group=group)
+        if failed := [r for r, bad in enumerate(every.tolist()) if bad]:  # a host sync, only with a process group
+            messages = [None] * len(shard.counts)
+            dist.all_gather_object(messages, error, group=group)
+            raise ValueError(f"keyframe selection failed on rank(s) {failed} of the sequence-parallel group: "
+                             f"{messages[failed[0]]}")
+    picks = picks.contiguous()
+    dist.broadcast(picks, src=dist.get_global_rank(group, 0), group=group)
+    return picks
+
+
+def _check_group(group):
+    if group is _NO_GROUP:
+        return None
+    if group is None:
+        raise ValueError("process_group=None: that is what torch.distributed.group.WORLD is before init_process_group; call "
+                         "torch.distributed.init_process_group first, or leave process_group out for a single process")
+    if not dist.is_available() or not dist.is_initialized():
+        raise ValueError("process_group was given but torch.distributed is not initialised (call torch.distributed.init_process_group first)")
+    if not isinstance(group, dist.ProcessGroup):
+        raise TypeError("process_group must be a torch.distributed.ProcessGroup (torch.distributed.group.WORLD or one from "
+                        f"torch.distributed.new_group), got {type(group).__name__}")
+    return group
 
 
 class SplitCameraHead:
-    """The camera head of a model patched with a process group: it attends across every frame, so
-    it runs on every rank's camera tokens (all-gathered) and returns this rank's frames' poses."""
+    """Under a process group the camera head runs on every rank's camera tokens (all-gathered) and returns this rank's poses."""
 
     def forward(self, aggregated_tokens_list, *args, **kwargs):
         config = self.__dict__.get(_STATE)
@@ -504,222 +617,24 @@ def _reject_query_points(model, args, kwargs):
         raise ValueError("the tracking head needs every frame: query_points is not supported under a process_group")
 
 
-class _Patch:
-    """A patched model's configuration: the options, each global block's mode, the preset's name,
-    the process group. It holds nothing of any call."""
-
-    def __init__(self, options: dict, modes: list[str], preset: str, group=None):
-        self.options, self.modes, self.preset, self.group = options, modes, preset, group
-
-    def call(self, agg: nn.Module) -> _Call:
-        o = self.options
-        wanted = o["keyframes"] and o["ratio"] > 1 and o["chunk_size"] is None and "descriptor" in self.modes
-        keyframes = (o["keyframe_every"], o["min_keyframes"], o["keyframe_selector"]) if wanted else None
-        return _Call(list(agg.global_blocks), keyframes, o["frames_per_chunk"], group=self.group)
-
-    def __getstate__(self):
-        """A ProcessGroup cannot be copied or saved: a copy of a process-group-patched model is
-        patched without it (single process; patch the copy with process_group=... to split it again)."""
-        state = dict(self.__dict__)
-        if state["group"] is not None:
-            warnings.warn("copying a model patched with process_group: the copy runs single-process (a ProcessGroup "
-                          "cannot be copied or saved); patch_vggt(copy, process_group=...) splits it again", stacklevel=2)
-            state["group"] = None
-        return state
-
-
-def _global_views(agg: nn.Module, options: dict, modes: list[str], preset: str) -> list[nn.Module]:
-    """The global blocks as private copies (inside copies of their wrappers) whose attentions run
-    with these options: they share every parameter, submodule and hook with the model's blocks,
-    which are left as they are (a stream's or infer_vggt's configuration lives in its own copies)."""
-    return [_view(block, mode, options, preset) for block, mode in zip(agg.global_blocks, modes)]
-
-
-def _view(module: nn.Module, mode: str, options: dict, preset: str) -> nn.Module:
-    view = copy.copy(module)  # its own attribute dict; the submodule, parameter and hook dicts are the module's
-    view.__dict__["_modules"] = dict(module._modules)
-    if "attn" in module._modules:
-        _adopt(view, DescriptorBlock)
-        attn = DescriptorAttention.adopt(copy.copy(module._modules["attn"]), mode=mode, **_module_options(options))
-        attn.preset = preset
-        view._modules["attn"] = attn
-    else:
-        name = _wrapped(module)
-        view._modules[name] = _view(module._modules[name], mode, options, preset)
-    return view
-
-
-# -- sequence parallelism: the slices' sizes, exchanged; keyframes agreed ------------------------------------
-
-
-def _exchange(group, images) -> SequenceShard:
-    """Every rank's (B, S, H, W), exchanged before anything else, so that inconsistent slices
-    raise the same error on every rank instead of hanging a collective."""
-    import torch.distributed as dist
-
-    world, rank = dist.get_world_size(group), dist.get_rank(group)
-    ok = isinstance(images, Tensor) and images.dim() == 5
-    device = images.device if ok else _group_device(group)
-    mine = [1, *images.shape[:2], *images.shape[3:]] if ok else [0, 0, 0, 0, 0]
-    table = torch.empty(world * 5, dtype=torch.long, device=device)
-    dist.all_gather_into_tensor(table, torch.tensor(mine, dtype=torch.long, device=device), group=group)
-    rows = table.view(world, 5).tolist()  # the one host sync: slice sizes are needed on the host
-    bad = [r for r, row in enumerate(rows) if not row[0]]
-    if bad:
-        raise ValueError(f"ranks {bad} of the sequence-parallel group passed no (B, S, 3, H, W) images tensor")
-    empty = [r for r, row in enumerate(rows) if row[2] == 0]
-    if empty:
-        raise ValueError(f"every rank of the sequence-parallel group needs at least one frame; ranks {empty} have none")
-    shapes = [tuple(row[i] for i in (1, 3, 4)) for row in rows]
-    if len(set(shapes)) > 1:
-        raise ValueError(f"the ranks' slices must agree in batch size and resolution; got (B, H, W) per rank {shapes}")
-    return SequenceShard(group, rank, tuple(row[2] for row in rows))
-
-
-def _group_device(group) -> torch.device:
-    import torch.distributed as dist
-
-    return torch.device("cuda", torch.cuda.current_device()) if "nccl" in str(dist.get_backend(group)) else torch.device("cpu")
-
-
-def _shard_of(group, frames: int, device) -> SequenceShard:
-    """This rank's slice of `frames` frames among the group's (the sizes exchanged)."""
-    import torch.distributed as dist
-
-    counts = torch.empty(dist.get_world_size(group), dtype=torch.long, device=device)
-    dist.all_gather_into_tensor(counts, torch.tensor([frames], dtype=torch.long, device=device), group=group)
-    return SequenceShard(group, dist.get_rank(group), tuple(counts.tolist()))
-
-
-def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> Tensor:
-    """Keyframes for a sequence split across a group: every rank runs the selection (on the same
-    gathered features), the ranks agree on whether it worked (a failure on one rank raises the
-    same ValueError on every rank instead of leaving the others waiting in a collective), then
-    rank 0's choice is broadcast, so the group takes one decision whatever the selector. (The vote
-    costs one small all-gather, and only with a keyframe_selector.)"""
-    import torch.distributed as dist
-
-    group = shard.group
-    # the built-in k-means is total (any features give k valid frames): only a selector is voted on
-    picks = choose_keyframes(means, k) if selector is None else _voted(lambda: choose_keyframes(means, k, selector), shard, means.device)
-    picks = picks.contiguous()
-    dist.broadcast(picks, src=dist.get_global_rank(group, 0), group=group)
-    return picks
-
-
-def _voted(select, shard: SequenceShard, device: torch.device) -> Tensor:
-    """select() on every rank; if it raised on any, the same ValueError on every rank."""
-    import torch.distributed as dist
-
-    group = shard.group
-    try:
-        picks, error = select(), None
-    except Exception as err:  # noqa: BLE001  (reported on every rank below)
-        picks, error = None, f"{type(err).__name__}: {err}"
-    status = torch.tensor([0 if error is None else 1], dtype=torch.long, device=device)
-    every = torch.empty(len(shard.counts), dtype=torch.long, device=device)
-    dist.all_gather_into_tensor(every, status, group=group)
-    failed = [r for r, bad in enumerate(every.tolist()) if bad]  # a host sync, only with a process group
-    if failed:
-        messages = [None] * len(shard.counts)
-        dist.all_gather_object(messages, error, group=group)
-        raise ValueError(f"keyframe selection failed on rank(s) {failed} of the sequence-parallel group: {messages[failed[0]]}")
-    return picks
-
-
-# -- patch / unpatch ---------------------------------------------------------------------------------
-
-
-_NO_GROUP = object()  # process_group not given (None is refused: it is what torch.distributed.group.WORLD is before init)
-
-
-def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO_GROUP, **options) -> nn.Module:
-    """Use descriptor attention in the global blocks of `model` (a VGGT or its Aggregator; also
-    through DataParallel / DistributedDataParallel and torch's checkpoint wrappers).
-
-    preset: "paper" (default), "release" (the official flashvggt.pt) or "release-stream" (the
-        official flashvggt_stream.pt, here as the streaming-equivalent training mode); see PRESETS.
-        Explicit options override the preset's values.
-    options (DescriptorAttention's, and): ratio, resize ("bilinear" | "nearest" | "area"),
-        keyframe_every, min_keyframes, keyframe_selector, special_tokens, first_frame, keyframes,
-        chunk_size, retain_every (the streaming-equivalent training mode), layers (None = every
-        global block, or the indices that use descriptor attention), other_layers ("dense":
-        plain global attention, or "frame": attention within each frame) and frames_per_chunk
-        (None, or N: every block runs N frames (frame blocks: N rows) at a time).
-    process_group: a torch.distributed group over which one sequence is split: each rank's
-        forward takes its contiguous slice of the frames (ranks in frame order, any sizes >= 1)
-        and returns its own frames' outputs, equal to the single-process forward's.
-
-    Returns `model`, changed in place. Patching a patched model reconfigures it (as if patched
-    fresh with these arguments). Everything is validated before anything changes.
-    """
-    inner = _unwrap(model)
-    agg = get_aggregator(inner)
-    blocks = _targets(agg)
-    opts, modes = resolve_options(preset, options, len(blocks))
-    group = _check_group(process_group)
-    _check_structure(agg)
-    for block in blocks:
-        if not isinstance(block.attn, DescriptorAttention):
-            DescriptorAttention._parts_of(block.attn)  # qkv mapping C to 3C, num_heads, proj: a TypeError otherwise
-    name = "paper" if preset is None else preset
-    unpatch_vggt(model)  # patching twice is patching once
-    config = _Patch(opts, modes, name, group)
-    agg.__dict__[_STATE] = config
-    _adopt(agg, DescriptorAggregator)
-    for block, mode in zip(blocks, modes):
-        _adopt(block, DescriptorBlock)
-        DescriptorAttention.adopt(block.attn, mode=mode, **_module_options(opts)).preset = name
-    head = inner._modules.get("camera_head")
-    if group is not None and inner is not agg:
-        inner.register_forward_pre_hook(_reject_query_points, with_kwargs=True)
-        if isinstance(head, nn.Module):
-            head.__dict__[_STATE] = config
-            _adopt(head, SplitCameraHead)
-    return model
-
-
-def unpatch_vggt(model: nn.Module) -> nn.Module:
-    """Give the aggregator, the global blocks and their attentions back their classes (the same
-    objects throughout: submodules swapped in while patched, such as PEFT adapters, and hooks stay).
-    A no-op on an unpatched model. Looks through wrappers and torch.compile (a compiled model
-    recompiles on its next call)."""
-    inner = _unwrap(model, "look through")
-    agg = get_aggregator(inner)
-    if agg.__dict__.pop(_STATE, None) is None:
-        return model
-    for block in _targets(agg):
-        DescriptorAttention.restore(block.attn)
-        _restore(block)
-    _restore(agg)
-    head = inner._modules.get("camera_head")
-    if isinstance(head, nn.Module) and head.__dict__.pop(_STATE, None) is not None:
-        _restore(head)
-    for hook_id, hook in list(inner._forward_pre_hooks.items()):
-        if hook is _reject_query_points:
-            del inner._forward_pre_hooks[hook_id]
-            inner._forward_pre_hooks_with_kwargs.pop(hook_id, None)
-    return model
-
-
 # -- loading the official checkpoints ------------------------------------------------------------------
+
+_PREFIXES = ("module.", "_orig_mod.", "model.")  # DDP / DataParallel, torch.compile, trainers' wrappers
 
 
 def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) -> list[str]:
     """Load a checkpoint (a path or a state dict) into `model`, as the official FlashVGGT loader does.
 
-    Unwraps {"state_dict": ...} / {"model": ...} to any depth, and strips a prefix that every key
-    carries and the model lacks ("module." from DistributedDataParallel, "_orig_mod." from
-    torch.compile, "model."; warned about), then loads with strict=False. Everything is checked
-    before anything is written: keys the model does not have, shapes, dtype kinds (floating,
-    integer, bool, complex), tensors that cannot be copied (meta, sparse, quantised) raise a
-    ValueError and leave the model as it was; so does a checkpoint that leaves out part of a
-    module it holds (a block, a layer: a checkpoint of another depth or width). Whole top-level
-    modules may be absent: returns their names, which keep their previous weights (for the
-    official checkpoints: the point head and, where the model has one, the track head).
+    Unwraps {"state_dict": ...} / {"model": ...} to any depth, strips a prefix that every key carries and the model
+    lacks ("module." from DDP, "_orig_mod." from torch.compile, "model."; warned about), then loads with strict=False.
+    Everything is checked before anything is written: keys the model lacks, shapes, dtype kinds (floating, integer,
+    bool, complex), tensors that cannot be copied (meta, sparse, quantised), and a checkpoint that leaves out part of a
+    module it holds (a block, a layer: another depth or width) raise a ValueError and leave the model as it was. Whole
+    top-level modules may be absent: returns their names, which keep their previous weights (for the official
+    checkpoints: the point head and, where the model has one, the track head).
 
-    Files are read with weights_only=True (tensors only, never code); weights_only=False unpickles
-    arbitrary objects and is for files you trust. Empty or non-checkpoint files raise ValueError.
+    Files are read with weights_only=True (tensors only, never code); weights_only=False unpickles arbitrary objects
+    and is for files you trust. Empty or non-checkpoint files raise ValueError.
     """
     inner = _unwrap(model, "look through")
     if not isinstance(weights_only, bool):
@@ -730,43 +645,38 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
         state = checkpoint
     else:
         raise TypeError(f"checkpoint must be a path or a state dict, got {type(checkpoint).__name__}")
-    while isinstance(state, Mapping):  # {"model": {"state_dict": ...}, "epoch": ...} and the like
-        nested = [key for key in ("state_dict", "model") if isinstance(state.get(key), Mapping)]
-        if not nested:
-            break
-        state = state[nested[0]]
-    if not isinstance(state, Mapping) or not _is_state_dict(state):
+    while isinstance(state, Mapping) and (nested := [k for k in ("state_dict", "model") if isinstance(state.get(k), Mapping)]):
+        state = state[nested[0]]  # {"model": {"state_dict": ...}, "epoch": ...} and the like
+    # a state dict: string keys and tensors among the values (plain entries beside them, e.g. a "version", are left out below)
+    if not (isinstance(state, Mapping) and all(isinstance(k, str) for k in state)
+            and any(isinstance(v, Tensor) for v in state.values())):
         found = type(state).__name__ if not isinstance(state, Mapping) else f"a mapping with keys {sorted(map(str, state))[:5]}"
-        raise ValueError(
-            f"the checkpoint holds no state dict (a mapping of parameter names to tensors, possibly under "
-            f'"state_dict" or "model"); found {found}'
-        )
+        raise ValueError("the checkpoint holds no state dict (a mapping of parameter names to tensors, possibly under "
+                         f'"state_dict" or "model"); found {found}')
     expected = inner.state_dict()
     state = dict(state)
     extra = sorted(k for k, v in state.items() if not isinstance(v, Tensor)) + sorted(k for k in state if k.endswith("n_averaged") and k not in expected)
     if extra:  # plain entries beside the tensors, and torch.optim.swa_utils.AveragedModel's counter
         warnings.warn(f"load_checkpoint: left out entries that are no parameters of the model: {extra}", stacklevel=2)
         state = {k: v for k, v in state.items() if k not in extra}
-    state, prefix = _strip_prefix(state, expected)
+    prefix = ""  # prefixes every key shares, stripped as often as they repeat (e.g. "module._orig_mod.") while no key matches
+    while not set(state) & set(expected) and (strip := next((p for p in _PREFIXES if all(k.startswith(p) for k in state)), None)):
+        state = {k[len(strip):]: v for k, v in state.items()}
+        prefix += strip
     if prefix:
         warnings.warn(f"load_checkpoint: every key of the checkpoint began with {prefix!r}, which the model lacks; stripped it", stacklevel=2)
-    unexpected = sorted(set(state) - set(expected))
-    if unexpected:
+    if unexpected := sorted(set(state) - set(expected)):
         raise ValueError(f"the checkpoint does not fit this model: {len(unexpected)} unexpected key(s), e.g. {unexpected[:5]}")
-    wrong = [(k, tuple(v.shape), tuple(expected[k].shape)) for k, v in state.items() if v.shape != expected[k].shape]
-    if wrong:
+    if wrong := [(k, tuple(v.shape), tuple(expected[k].shape)) for k, v in state.items() if v.shape != expected[k].shape]:
         raise ValueError(f"the checkpoint does not fit this model: shape mismatch (key, checkpoint, model) {wrong[:5]}")
-    bad = [(k, why) for k, v in state.items() for why in [_uncopyable(v, expected[k])] if why]
-    if bad:
+    if bad := [(k, why) for k, v in state.items() for why in [_uncopyable(v, expected[k])] if why]:
         raise ValueError(f"the checkpoint does not fit this model: {len(bad)} tensor(s) cannot be copied into it, e.g. {bad[:5]}")
     missing = [k for k in expected if k not in state]
     absent = sorted({k.split(".")[0] for k in expected} - {k.split(".")[0] for k in state})  # whole top-level modules
-    partial = [k for k in missing if k.split(".")[0] not in absent]
-    if partial:
-        raise ValueError(
-            f"the checkpoint does not fit this model: it leaves out {len(partial)} parameter(s) of modules it holds, e.g. "
-            f"{partial[:5]} (a checkpoint of a model of another depth or width?); only whole top-level modules may be absent"
-        )
+    if partial := [k for k in missing if k.split(".")[0] not in absent]:
+        raise ValueError(f"the checkpoint does not fit this model: it leaves out {len(partial)} parameter(s) of modules it "
+                         f"holds, e.g. {partial[:5]} (a checkpoint of a model of another depth or width?); only whole top-level "
+                         "modules may be absent")
     inner.load_state_dict(state, strict=False)
     return absent
 
@@ -784,33 +694,10 @@ def _read_checkpoint(path, weights_only: bool):
         raise ValueError(f"cannot read {os.fspath(path)!r} as a torch checkpoint: {type(err).__name__}: {str(err)[:300]}{hint}") from err
 
 
-def _is_state_dict(state: Mapping) -> bool:
-    """String keys and tensors among the values (plain entries beside them, e.g. a "version", are left out later)."""
-    return all(isinstance(k, str) for k in state) and any(isinstance(v, Tensor) for v in state.values())
-
-
-_PREFIXES = ("module.", "_orig_mod.", "model.")  # DDP / DataParallel, torch.compile, trainers' wrappers
-
-
-def _strip_prefix(state: dict, expected: Mapping) -> tuple[dict, str]:
-    """Strip, as often as they repeat, prefixes shared by every key when the model has none of the
-    prefixed keys (e.g. "module._orig_mod."). Returns the state and what was stripped."""
-    stripped = ""
-    while not set(state) & set(expected):
-        prefix = next((p for p in _PREFIXES if all(k.startswith(p) for k in state)), None)
-        if prefix is None:
-            break
-        state = {k[len(prefix):]: v for k, v in state.items()}
-        stripped += prefix
-    return state, stripped
-
-
 def _kind(dtype: torch.dtype) -> str:
     if dtype == torch.bool:
         return "bool"
-    if dtype.is_complex:
-        return "complex"
-    return "floating" if dtype.is_floating_point else "integer"
+    return "complex" if dtype.is_complex else "floating" if dtype.is_floating_point else "integer"
 
 
 def _uncopyable(value: Tensor, target: Tensor) -> str | None:
@@ -828,12 +715,10 @@ def _uncopyable(value: Tensor, target: Tensor) -> str | None:
 
 # -- chunk-recursive streaming ---------------------------------------------------------------------
 
-
 class StreamOutput(dict):
-    """VGGT-style predictions with, as attributes: `cache_bytes`, the memory's size (all global
-    layers) after the chunk (per-chunk outputs) or after the last chunk (the whole stream);
-    `memory_tokens`, the tokens in each global layer's memory then (0 for a frame-local layer);
-    `start`, the index in the whole stream of the first frame these outputs cover; and `state`."""
+    """VGGT-style predictions with, as attributes: `cache_bytes`, the memory's size (all global layers) after the chunk
+    (per-chunk outputs) or after the last chunk (the whole stream); `memory_tokens`, the tokens in each global layer's
+    memory then (0 for a frame-local layer); `start`, the stream's index of the first frame they cover; and `state`."""
 
     cache_bytes: int = 0
     memory_tokens: tuple = ()
@@ -842,19 +727,14 @@ class StreamOutput(dict):
 
     @property
     def state(self) -> dict | None:
-        """A plain dict (tensors, ints, strings, lists) that stream_vggt(..., resume=state)
-        continues from: on the whole stream's result, and on each chunk's predictions the state a
-        stream stopped after that chunk would have (for checkpoints of a stream that never ends)."""
+        """A plain dict (tensors, ints, strings, lists) that stream_vggt(..., resume=state) continues from; on a chunk's
+        predictions, the state of a stream stopped after that chunk (for checkpoints of a stream that never ends)."""
         return None if self._state is None else self._state()
 
 
 def _as_chunks(images, chunk_size: int):
-    """Frames from a tensor or an iterable of chunks, regrouped into chunks of `chunk_size`."""
+    """Frames from a (B, S, 3, H, W) tensor (checked by _stream_chunks) or an iterable of chunks, in chunks of `chunk_size`."""
     if isinstance(images, Tensor):
-        if images.dim() == 4:
-            images = images[None]
-        if images.dim() != 5:
-            raise ValueError(f"images must be (S, 3, H, W), (B, S, 3, H, W) or an iterable of chunks, got shape {tuple(images.shape)}")
         yield from images.split(chunk_size, dim=1)
         return
     if not hasattr(images, "__iter__"):
@@ -885,9 +765,8 @@ _STREAM_STATE = ("flash-descriptor-attn/stream", 1)  # a stream state's format a
 
 
 class _Cameras:
-    """The last layer's camera tokens (B, n, 1, 2C) a stream keeps: every frame's when `keep_all`
-    (for the final pose_enc over the whole stream), and frame 0's and the later frames' (the
-    `window` most recent once a window applies): what a chunk's online camera head sees."""
+    """The last layer's camera tokens (B, n, 1, 2C) a stream keeps: every frame's when `keep_all` (for the final pose_enc),
+    and frame 0's and the later frames' (the `window` most recent once one applies), which a chunk's online camera head sees."""
 
     def __init__(self, window: int | None, keep_all: bool, keep_outputs: bool):
         self.window, self.keep_all, self.keep_outputs, self.bound = window, keep_all, keep_outputs, False
@@ -895,24 +774,18 @@ class _Cameras:
         self.first: Tensor | None = None  # frame 0's, (B, 1, 1, 2C)
         self.recent: Tensor | None = None  # the frames after it, (B, n, 1, 2C): at most `window`
 
-    def context(self) -> list[Tensor]:
-        """What a chunk's online camera head sees before the chunk's own frames."""
-        return [] if self.first is None else [self.first, self.recent]
-
     def add(self, cams: Tensor) -> None:
         if self.keep_all:
             self.all.append(cams)
         if self.first is None:
-            self.first, cams = cams[:, :1], cams[:, 1:]
-            self.recent = cams[:, :0]
+            self.first, self.recent, cams = cams[:, :1], cams[:, 1:1], cams[:, 1:]
         self.recent = self._trim(torch.cat([self.recent, cams], dim=1))
 
     def _trim(self, recent: Tensor) -> Tensor:
         return recent if self.window is None else recent[:, recent.shape[1] - min(recent.shape[1], self.window):]
 
     def bind(self, window: int) -> None:
-        """The memory budget has bound: the window applies from now on and, without keep_outputs,
-        only frame 0's and the window's camera tokens are kept (nothing grows)."""
+        """The budget has bound: the window applies from now; without keep_outputs only frame 0's and the window's are kept."""
         self.window, self.bound = window, True
         if self.recent is not None:
             self.recent = self._trim(self.recent)
@@ -930,8 +803,6 @@ class _Cameras:
 
     def restore(self, state: dict, frames: int, width: int, batch: int, device) -> None:
         """The cameras of a stream state over `frames` frames (checked), moved to `device`."""
-        every, first, recent = (state.get(k) for k in ("every_frame", "first", "recent"))
-
         def checked(name, t, n):
             if not (isinstance(t, Tensor) and t.dim() == 4 and t.shape[0] == batch and t.shape[2] == 1 and t.shape[3] == width
                     and (n is None or t.shape[1] == n)):
@@ -942,15 +813,12 @@ class _Cameras:
         if frames == 0:
             return
         if self.keep_all:
-            if every is None:
-                raise ValueError(
-                    "resume: the state keeps the camera tokens of frame 0 and the pose window only (its stream ran with "
-                    "keep_outputs=False and its memory_budget had bound): a final pose_enc over every frame needs them all; "
-                    "pass keep_outputs=False"
-                )
-            self.all = [checked("every_frame", every, frames)]
-        self.first = checked("first", first, 1)
-        self.recent = checked("recent", recent, None)
+            if state.get("every_frame") is None:
+                raise ValueError("resume: the state keeps the camera tokens of frame 0 and the pose window only (its "
+                                 "stream ran with keep_outputs=False and its memory_budget had bound): a final pose_enc over "
+                                 "every frame needs them all; pass keep_outputs=False")
+            self.all = [checked("every_frame", state.get("every_frame"), frames)]
+        self.first, self.recent = checked("first", state.get("first"), 1), checked("recent", state.get("recent"), None)
         expected = frames - 1 if self.window is None else min(frames - 1, self.window)
         if self.recent.shape[1] != expected:
             raise ValueError(f"resume: the state's camera tokens after frame 0 hold {self.recent.shape[1]} frames, expected {expected}")
@@ -968,11 +836,6 @@ def _check_device(name: str, device):
     return device
 
 
-def _check_optional_int(name: str, value, minimum: int) -> None:
-    if value is not None:
-        _check_int(name, value, minimum)
-
-
 def _check_stream_state(state, settings: dict, model: dict) -> None:
     """A resume= state: its format, and the options and model it came from equal this call's."""
     if not isinstance(state, Mapping):
@@ -980,19 +843,16 @@ def _check_stream_state(state, settings: dict, model: dict) -> None:
     if (state.get("format"), state.get("version")) != _STREAM_STATE:
         raise ValueError(f"resume must be the .state of a stream_vggt result (format {_STREAM_STATE[0]!r}, version "
                          f"{_STREAM_STATE[1]}), got format {state.get('format')!r}, version {state.get('version')!r}")
-    missing = sorted({"options", "model", "input", "frames", "chunks", "pending", "memory", "cameras"} - set(state))
-    if missing:
+    if missing := sorted({"options", "model", "input", "frames", "chunks", "pending", "memory", "cameras"} - set(state)):
         raise ValueError(f"resume: the state lacks {missing}")
     for group, expected in (("model", model), ("options", settings)):  # the model first: another model's layers differ too
         got = state[group] if isinstance(state[group], Mapping) else {}
-        differ = [f"{k}={got.get(k)!r} in the state, {v!r} in this call" for k, v in expected.items() if got.get(k) != v]
-        if differ:
+        if differ := [f"{k}={got.get(k)!r} in the state, {v!r} in this call" for k, v in expected.items() if got.get(k) != v]:
             what = "a stream with other options" if group == "options" else "another model"
             raise ValueError(f"resume: the state is from {what}: " + "; ".join(differ)
                              + (" (pass the options the stream ran with)" if group == "options" else ""))
-    frames, chunks = state["frames"], state["chunks"]
-    _check_int("resume['frames']", frames, 0)
-    _check_int("resume['chunks']", chunks, 0)
+    _check_int("resume['frames']", state["frames"], 0)
+    _check_int("resume['chunks']", state["chunks"], 0)
     if not isinstance(state["memory"], (list, tuple)) or len(state["memory"]) != model["global_layers"]:
         raise ValueError(f"resume: the state's memory must be a list of {model['global_layers']} layers, got {_shape(state['memory'])}")
 
@@ -1015,10 +875,8 @@ def _restore_caches(state, targets: list, modes: list[str], retain_every: int, s
         if (cache.retain_every, cache.store, cache.budget) != expected:
             raise ValueError(f"resume: layer {i}'s memory has (retain_every, store, budget) = "
                              f"{(cache.retain_every, cache.store, cache.budget)}, expected {expected}")
-        attn = block.attn
-        protected = DescriptorCache.protected_length(attn, layout)
-        heads = attn.num_heads
-        per_token = (batch, heads, attn.dim // heads) if store == "kv" else (batch, attn.dim)
+        attn, protected = block.attn, DescriptorCache.protected_length(block.attn, layout)
+        per_token = (batch, attn.num_heads, attn.dim // attn.num_heads) if store == "kv" else (batch, attn.dim)
         t = cache.tensors[0] if cache.tensors else None
         got = None if t is None else (t.shape[0], t.shape[1], t.shape[3]) if store == "kv" else (t.shape[0], t.shape[2])
         if t is not None and (cache.protected != protected or got != per_token):
@@ -1044,48 +902,45 @@ def _after(pending: Tensor, chunks):
         yield chunk
 
 
-def stream_vggt(
-    model: nn.Module,
-    images,
-    *,
-    preset: str | None = None,
-    chunk_size: int | None = None,
-    retain_every: int | None = None,
-    memory_budget: int | None = None,
-    pose_window: int | None = None,
-    resume: dict | None = None,
-    output_device: torch.device | str | None = None,
-    on_chunk=None,
-    query_points: Tensor | None = None,
-    store: str = "tokens",
-    keep_outputs: bool = True,
-    **options,
-) -> StreamOutput:
-    """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global
-    attention reading a per-layer memory of earlier chunks' descriptors.
+def _whole_model(caller: str, model: nn.Module, on_chunk, output_device) -> tuple:
+    """stream_vggt's and infer_vggt's common checks: (the VGGT inside its wrappers, its aggregator, output_device)."""
+    if on_chunk is not None and not callable(on_chunk):
+        raise TypeError(f"on_chunk must be None or a callable (index, predictions), got {type(on_chunk).__name__}")
+    output_device = _check_device("output_device", output_device)
+    inner = _unwrap(model, "look through")
+    agg = get_aggregator(inner)
+    if agg is inner:
+        raise ValueError(f"{caller} needs the whole VGGT model (its heads), got its Aggregator")
+    return inner, agg, output_device
 
-    model: a VGGT, patched or not; neither changed nor reconfigured (the stream runs the loop on
-        private copies of its global blocks, which share every parameter, submodule and hook).
-    images: (S, 3, H, W), (B, S, 3, H, W), or an iterable of chunks (B, s, 3, H, W) of any sizes,
-        regrouped into chunks of `chunk_size` (default the preset's: 10; retain_every 5 for the
-        paper, 1 for "release-stream"). Per chunk and layer the keys/values are [memory, the
-        chunk's units]; the memory starts with frame 0's patches and gains the units of each
-        chunk's frames 0, p, 2p, ... (p = retain_every); no keyframes; frame-local layers keep no
-        memory, dense ones every token; later chunks' frames take the other-frames slot.
-    memory_budget: at most this many tokens in each layer's memory (None: unbounded); frame 0's
-        are never evicted, past the budget the most redundant others go (DescriptorCache.evict).
-    Outputs: the depth and point heads per chunk, to `output_device` (default: the images') and
-        to `on_chunk(index, predictions)` with the chunk's online `pose_enc` (B, s, 9): the camera
-        head over frame 0, the `pose_window` frames before the chunk (default all; POSE_WINDOW
-        once a budget has bound) and the chunk. The result's pose_enc (and pose_enc_list) is the
-        camera head over every frame. What on_chunk receives is its own: changing it in place
-        changes nothing else. keep_outputs=False: per-frame outputs go to on_chunk only.
+
+def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_size: int | None = None,
+                retain_every: int | None = None, memory_budget: int | None = None, pose_window: int | None = None,
+                resume: dict | None = None, output_device: torch.device | str | None = None, on_chunk=None,
+                query_points: Tensor | None = None, store: str = "tokens", keep_outputs: bool = True, **options) -> StreamOutput:
+    """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global attention reading a
+    per-layer memory of earlier chunks' descriptors.
+
+    model: a VGGT, patched or not; neither changed nor reconfigured (the stream runs the loop on private copies of
+        its global blocks, which share every parameter, submodule and hook).
+    images: (S, 3, H, W), (B, S, 3, H, W), or an iterable of chunks (B, s, 3, H, W) of any sizes, regrouped into
+        chunks of `chunk_size` (default the preset's: 10; retain_every 5 for the paper, 1 for "release-stream").
+        Per chunk and layer the keys/values are [memory, the chunk's units]; the memory starts with frame 0's
+        patches and gains the units of each chunk's frames 0, p, 2p, ... (p = retain_every); no keyframes;
+        frame-local layers keep no memory, dense ones every token; later chunks' frames take the other-frames slot.
+    memory_budget: at most this many tokens in each layer's memory (None: unbounded); frame 0's are never evicted,
+        past the budget the most redundant others go (DescriptorCache.evict).
+    Outputs: the depth and point heads per chunk, to `output_device` (default: the images') and to
+        `on_chunk(index, predictions)` with the chunk's online `pose_enc` (B, s, 9): the camera head over frame 0,
+        the `pose_window` frames before the chunk (default all; POSE_WINDOW once a budget has bound) and the chunk.
+        The result's pose_enc (and pose_enc_list) is the camera head over every frame. What on_chunk receives is
+        its own: changing it in place changes nothing else. keep_outputs=False: per-frame outputs go to on_chunk only.
     store: "tokens" (pre-projection tokens, re-projected every chunk) or "kv" (keys/values).
-    resume: the `.state` of an earlier result (or of a chunk's predictions): `images` continue that
-        stream exactly (pass the same options); a pending short last chunk is run again.
+    resume: the `.state` of an earlier result (or of a chunk's predictions): `images` continue that stream exactly
+        (pass the same options); a pending short last chunk is run again.
     options: ratio, resize, layers, other_layers, special_tokens, first_frame (see patch_vggt).
-    Returns a StreamOutput over `images` (`start`: the stream's index of their first frame) with
-    pose_enc over every frame of the stream, cache_bytes, memory_tokens and state.
+    Returns a StreamOutput over `images` (`start`: the stream's index of their first frame) with pose_enc over every
+    frame of the stream, cache_bytes, memory_tokens and state.
     """
     if query_points is not None:
         raise ValueError("stream_vggt does not support the tracking head: query_points must be None")
@@ -1093,29 +948,23 @@ def stream_vggt(
         raise ValueError(f"store must be one of {DescriptorCache.STORES}, got {store!r}")
     if "frames_per_chunk" in options:
         raise TypeError("stream_vggt runs chunk by chunk already (chunk_size): frames_per_chunk is for patch_vggt and infer_vggt")
-    no_keyframes = sorted(set(options) & {"keyframes", "keyframe_every", "min_keyframes", "keyframe_selector"})
-    if no_keyframes:
+    if no_keyframes := sorted(set(options) & {"keyframes", "keyframe_every", "min_keyframes", "keyframe_selector"}):
         raise TypeError(f"stream_vggt uses no keyframes (future frames are unknown); got {no_keyframes}")
-    _check_optional_int("memory_budget", memory_budget, 1)
-    _check_optional_int("pose_window", pose_window, 0)
+    for arg, value, least in (("memory_budget", memory_budget, 1), ("pose_window", pose_window, 0)):
+        if value is not None:
+            _check_int(arg, value, least)
     if not isinstance(keep_outputs, bool):
         raise TypeError(f"keep_outputs must be a bool, got {type(keep_outputs).__name__}")
-    if on_chunk is not None and not callable(on_chunk):
-        raise TypeError(f"on_chunk must be None or a callable (index, predictions), got {type(on_chunk).__name__}")
-    output_device = _check_device("output_device", output_device)
-    inner = _unwrap(model, "look through")
-    agg = get_aggregator(inner)
-    if agg is inner:
-        raise ValueError("stream_vggt needs the whole VGGT model (its heads), got its Aggregator")
+    inner, agg, output_device = _whole_model("stream_vggt", model, on_chunk, output_device)
     blocks = _targets(agg)
-    base = PRESETS.get("paper" if preset is None else preset, {})
+    name = "paper" if preset is None else preset
+    base = PRESETS.get(name, {})
     chunk_size = chunk_size if chunk_size is not None else (base.get("chunk_size") or STREAM_CHUNK_SIZE)
     retain_every = retain_every if retain_every is not None else base.get("retain_every", DescriptorOptions.retain_every)
     _check_int("chunk_size", chunk_size, 1)
     _check_int("retain_every", retain_every, 1)
     opts, modes = resolve_options(preset, {**options, "keyframes": False, "chunk_size": None, "retain_every": retain_every}, len(blocks))
     _check_structure(agg)
-    name = "paper" if preset is None else preset
     settings = {"preset": name, "chunk_size": chunk_size, "retain_every": retain_every, "store": store,
                 "memory_budget": memory_budget, "pose_window": pose_window,
                 **{k: opts[k] for k in ("ratio", "resize", "special_tokens", "first_frame")}, "layers": list(modes)}
@@ -1124,8 +973,8 @@ def stream_vggt(
     if resume is not None:
         _check_stream_state(resume, settings, model_info)
     chunks, total, skip = _stream_chunks(images, None if resume is None else resume["pending"], chunk_size)
-    stream = _Stream(inner, agg, _global_views(agg, opts, modes, name), modes, settings, model_info, output_device, keep_outputs, total,
-                     skip)
+    views = [_view(block, mode, opts, name) for block, mode in zip(agg.global_blocks, modes)]
+    stream = _Stream(inner, agg, views, modes, settings, model_info, output_device, keep_outputs, total, skip)
     with torch.no_grad():
         first = next(chunks, None)
         if first is None:
@@ -1139,8 +988,7 @@ def stream_vggt(
 
 
 def _stream_chunks(images, pending, chunk_size: int):
-    """The chunks of a stream (a resumed one's pending frames first), the number of new frames
-    when known (a tensor: outputs are written in place) and the number of pending frames."""
+    """A stream's chunks (a resumed one's pending frames first), its new frames' count if known (a tensor), pending count."""
     total = None
     if isinstance(images, Tensor):
         images = images[None] if images.dim() == 4 else images
@@ -1159,13 +1007,11 @@ def _stream_chunks(images, pending, chunk_size: int):
 
 
 class _Stream:
-    """One stream_vggt call: the loop over private copies of the global blocks (the stream's
-    options), each layer's memory, the camera tokens kept for the heads, and the outputs."""
+    """One stream_vggt call: the loop over private copies of the global blocks, the layers' memories, cameras, outputs."""
 
     def __init__(self, model, agg, blocks, modes, settings, model_info, output_device, keep_outputs, total, skip):
-        self.model, self.agg, self.blocks, self.modes = model, agg, blocks, modes
+        self.model, self.blocks, self.modes, self.settings, self.model_info = model, blocks, modes, settings, model_info
         self.view = _adopt(copy.copy(agg), DescriptorAggregator)  # the loop, with the aggregator's own hooks; the model untouched
-        self.settings, self.model_info = settings, model_info
         self.chunk_size, self.retain_every = settings["chunk_size"], settings["retain_every"]
         self.store, self.budget, self.pose_window = settings["store"], settings["memory_budget"], settings["pose_window"]
         self.output_device, self.keep_outputs, self.total = output_device, keep_outputs, total
@@ -1173,7 +1019,6 @@ class _Stream:
         self.outputs, self.done, self.saved, self.last = {}, 0, None, None  # done: new frames so far
 
     # -- the memory and the cameras, fresh or resumed --------------------------------------------------
-
     def begin(self, first: Tensor, resume) -> None:
         """Checks that need the first chunk (its shape), then the per-layer memories and cameras."""
         B, _, _, H, W = first.shape
@@ -1217,11 +1062,9 @@ class _Stream:
                   for i, (b, m) in enumerate(zip(self.blocks, self.modes)) if m != "frame"]
         need, layer = max(floors, key=lambda f: f[0], default=(0, None))
         if self.budget < need:
-            raise ValueError(
-                f"memory_budget={self.budget} is smaller than global layer {layer}'s memory after one chunk ({need} tokens: "
-                f"frame 0's anchor and the units a chunk of {self.chunk_size} frames retains at {self.shape['height']}x"
-                f"{self.shape['width']}); pass memory_budget >= {need}"
-            )
+            raise ValueError(f"memory_budget={self.budget} is smaller than global layer {layer}'s memory after one chunk "
+                             f"({need} tokens: frame 0's anchor and the units a chunk of {self.chunk_size} frames retains at "
+                             f"{self.shape['height']}x{self.shape['width']}); pass memory_budget >= {need}")
 
     def bound(self) -> bool:
         """Whether the memory budget has bound (evicted) in any layer."""
@@ -1232,17 +1075,13 @@ class _Stream:
         return self.pose_window if self.pose_window is not None else (POSE_WINDOW if self.bound() else None)
 
     # -- one chunk --------------------------------------------------------------------------------
-
     def step(self, chunk: Tensor) -> StreamOutput:
-        """The chunk through the loop (its layers reading and extending their memories), its dense
-        heads, its online poses; its outputs kept; returns its predictions."""
+        """The chunk through the loop (reading and extending the memories), its heads and online poses: its predictions."""
         s = chunk.shape[1]
         device = self.output_device if self.output_device is not None else chunk.device
         if s < self.chunk_size:  # the last chunk: a resumed stream runs it again with the frames that follow
-            self.saved = ([None if c is None else c.state() for c in self.caches], self.cameras.mark(), chunk.clone(), self.seen,
-                          self.index)
-        call = _Call(self.blocks, caches=self.caches, first=self.seen == 0)
-        tokens, psi = self.view(chunk, _call=call)
+            self.saved = self.snapshot(chunk.clone())
+        tokens, psi = self.view(chunk, _call=_Call(self.blocks, caches=self.caches, first=self.seen == 0))
         cams = tokens[-1][:, :, :1].clone()  # (B, s, 1, 2C): what the camera head reads; a copy, not a view of the layer
         if self.cameras.first is not None and self.cameras.first.dtype != cams.dtype:
             raise ValueError(f"resume: the state's camera tokens are {self.cameras.first.dtype}, this stream's {cams.dtype}")
@@ -1250,15 +1089,15 @@ class _Stream:
             self.cameras.bind(self.window())  # this chunk's retention evicted for the first time
         predictions = StreamOutput(_dense_heads(self.model, tokens, chunk, psi, device))
         del tokens
-        poses = _camera(self.model, torch.cat([*self.cameras.context(), cams], dim=1), len(self.blocks))
+        before = [] if self.cameras.first is None else [self.cameras.first, self.cameras.recent]  # frame 0's, the later ones'
+        poses = _camera(self.model, torch.cat([*before, cams], dim=1), len(self.blocks))
         if poses is not None:  # online: frame 0, the frames before the chunk (or the window), the chunk
             predictions["pose_enc"] = poses[-1][:, -s:].to(device)
         self.cameras.add(cams)
-        predictions.cache_bytes, predictions.memory_tokens, predictions.start = self.memory(), self.sizes(), self.seen
+        predictions.cache_bytes, predictions.memory_tokens, predictions.start = *self.sizes(), self.seen
         self.keep(predictions, s)
         self.seen, self.index = self.seen + s, self.index + 1
-        predictions._state = self.state_after()
-        self.last = predictions._state
+        predictions._state = self.last = self.state_after()
         return predictions
 
     def keep(self, predictions: StreamOutput, s: int) -> None:
@@ -1278,36 +1117,30 @@ class _Stream:
 
     def state_after(self):
         """What `state` gives after this chunk: the stream that stops here (before the chunk, if it is pending)."""
-        if self.saved is not None:
-            memory, mark, pending, frames, chunks = self.saved
-        else:
-            memory, mark, pending, frames, chunks = ([None if c is None else c.state() for c in self.caches], self.cameras.mark(), None,
-                                                     self.seen, self.index)
+        memory, mark, pending, frames, chunks = self.saved if self.saved is not None else self.snapshot(None)
         return functools.partial(_stream_state, self.settings, self.model_info, self.shape,
                                  frames + (0 if pending is None else pending.shape[1]), chunks, pending, memory, self.cameras, mark)
 
-    def memory(self) -> int:
-        return sum(c.nbytes for c in self.caches if c is not None)
+    def snapshot(self, pending: Tensor | None) -> tuple:
+        """(each layer's memory state, the cameras' mark, pending frames, frames seen, chunks run): where a state resumes."""
+        return [None if c is None else c.state() for c in self.caches], self.cameras.mark(), pending, self.seen, self.index
 
-    def sizes(self) -> tuple:
-        return tuple(0 if c is None else len(c) for c in self.caches)
+    def sizes(self) -> tuple[int, tuple]:
+        """(cache_bytes, memory_tokens): the memories' bytes, and each layer's tokens (0 for a frame-local layer)."""
+        return sum(c.nbytes for c in self.caches if c is not None), tuple(0 if c is None else len(c) for c in self.caches)
 
     # -- the end ----------------------------------------------------------------------------------
-
     def result(self) -> StreamOutput:
         if self.done == 0:
             raise ValueError("images held no frames")
         result = StreamOutput()
         if self.cameras.keep_all:
             cam_tokens = torch.cat(self.cameras.all, dim=1)  # (B, S, 1, 2C): every frame of the stream
-            poses = _camera(self.model, cam_tokens, len(self.blocks))
-            if poses is not None:
-                device = self.output_device if self.output_device is not None else cam_tokens.device
-                result["pose_enc"] = poses[-1].to(device)
-                result["pose_enc_list"] = [p.to(device) for p in poses]
+            device = self.output_device if self.output_device is not None else cam_tokens.device
+            result.update(_poses(self.model, cam_tokens, len(self.blocks), device))
         for key, values in self.outputs.items():
             result[key] = values if self.total is not None else values[0] if len(values) == 1 else torch.cat(values, dim=1)
-        result.cache_bytes, result.memory_tokens, result.start = self.memory(), self.sizes(), self.start
+        result.cache_bytes, result.memory_tokens, result.start = *self.sizes(), self.start
         result._state = self.last
         return result
 
@@ -1352,52 +1185,41 @@ def _camera(model: nn.Module, cams: Tensor, depth: int) -> list | None:
     return list(out) if isinstance(out, (list, tuple)) else [out]
 
 
+def _poses(model: nn.Module, cams: Tensor, depth: int, device) -> dict:
+    """pose_enc and pose_enc_list over every frame's camera tokens (B, S, 1, 2C), on `device` ({} without a camera head)."""
+    poses = _camera(model, cams, depth)
+    return {} if poses is None else {"pose_enc": poses[-1].to(device), "pose_enc_list": [p.to(device) for p in poses]}
+
+
 # -- bounded-memory inference: the same loop, layer-major, frames in chunks ---------------------------------
 
 INTERMEDIATES = ("device", "cpu", "recompute")
 
 
-def infer_vggt(
-    model: nn.Module,
-    images: Tensor,
-    *,
-    frames_per_chunk: int = 32,
-    intermediates: str = "device",
-    output_device: torch.device | str | None = None,
-    on_chunk=None,
-    query_points: Tensor | None = None,
-) -> dict:
+def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, intermediates: str = "device",
+               output_device: torch.device | str | None = None, on_chunk=None, query_points: Tensor | None = None) -> dict:
     """One full-context forward of a VGGT model in bounded memory: the predictions of `model(images)`.
 
-    model: a VGGT, patched (with whatever configuration it has) or not (dense global attention);
-        it is neither changed nor reconfigured. images: (S, 3, H, W) or (B, S, 3, H, W), on any
-        device (each chunk is moved to the model's).
-    The loop is layer-major: per layer, the frames in chunks of `frames_per_chunk`, the residual
-    stream (B, S, P, C) updated in place; a global layer first builds its whole key/value set
-    (every frame's unit and the anchors; every token for a dense layer), then each chunk's
-    queries attend to it. The encoder runs per chunk; the depth and point heads per chunk (their
-    outputs go to `output_device`, default the images' device, and to `on_chunk(index,
+    model: a VGGT, patched (with whatever configuration it has) or not (dense global attention); neither changed nor
+        reconfigured. images: (S, 3, H, W) or (B, S, 3, H, W), on any device (each chunk is moved to the model's).
+    The loop is layer-major: per layer, the frames in chunks of `frames_per_chunk`, the residual stream (B, S, P, C)
+    updated in place; a global layer first builds its whole key/value set (every frame's unit and the anchors; every
+    token for a dense layer), then each chunk's queries attend to it. The encoder runs per chunk; the depth and point
+    heads per chunk (their outputs go to `output_device`, default the images' device, and to `on_chunk(index,
     predictions)` as soon as they exist); the camera head once, over every frame.
-    intermediates: where the heads' layer outputs (the cached layers, (B, S, P, 2C) each) live:
-        "device" (where the model is), "cpu" (host memory, pinned on CUDA, moved chunk by chunk),
-        or "recompute" (kept nowhere: a first pass stores each global layer's key/value set
-        before projection, a second pass reruns each chunk through every layer against the
-        stored sets and runs the heads on it: twice the aggregator's compute).
-    Returns a dict with pose_enc, depth, depth_conf, world_points, world_points_conf (those the
-    model has heads for) and images. Runs under torch.no_grad().
+    intermediates: where the heads' layer outputs (the cached layers, (B, S, P, 2C) each) live: "device" (where the
+        model is), "cpu" (host memory, pinned on CUDA, moved chunk by chunk), or "recompute" (kept nowhere: a first
+        pass stores each global layer's key/value set before projection, a second pass reruns each chunk through
+        every layer against the stored sets and runs the heads on it: twice the aggregator's compute).
+    Returns a dict with pose_enc, depth, depth_conf, world_points, world_points_conf (those the model has heads for)
+    and images. Runs under torch.no_grad().
     """
     if query_points is not None:
         raise ValueError("infer_vggt does not support the tracking head: query_points must be None")
     _check_int("frames_per_chunk", frames_per_chunk, 1)
     if intermediates not in INTERMEDIATES:
         raise ValueError(f"intermediates must be one of {INTERMEDIATES}, got {intermediates!r}")
-    if on_chunk is not None and not callable(on_chunk):
-        raise TypeError(f"on_chunk must be None or a callable (index, predictions), got {type(on_chunk).__name__}")
-    output_device = _check_device("output_device", output_device)
-    inner = _unwrap(model, "look through")
-    agg = get_aggregator(inner)
-    if agg is inner:
-        raise ValueError("infer_vggt needs the whole VGGT model (its heads), got its Aggregator")
+    inner, agg, output_device = _whole_model("infer_vggt", model, on_chunk, output_device)
     if not isinstance(images, Tensor) or images.dim() not in (4, 5):
         raise ValueError(f"images must be a (S, 3, H, W) or (B, S, 3, H, W) tensor, got {_shape(images)}")
     images = images[None] if images.dim() == 4 else images
@@ -1415,38 +1237,32 @@ def infer_vggt(
 
 
 class _Inference:
-    """One infer_vggt call: the loop layer-major over private copies of the global blocks (the
-    model's configuration), the residual stream updated in place, and everything it computes."""
+    """One infer_vggt call: the loop layer-major over private copies of the global blocks, the residual stream in place."""
 
     def __init__(self, model, agg, config, images, chunk, mode, output_device, on_chunk):
-        self.model, self.agg, self.images, self.mode, self.on_chunk = model, agg, images, mode, on_chunk
+        self.model, self.agg, self.images, self.mode, self.on_chunk, self.chunk = model, agg, images, mode, on_chunk, chunk
         self.device = agg.camera_token.device
         self.out_device = output_device if output_device is not None else images.device
-        B, S, _, H, W = images.shape
-        p = _patch_size(agg)
-        self.B, self.S = B, S
-        self.layout = FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
+        (B, S, _, H, W), p = images.shape, _patch_size(agg)
+        self.B, self.S, self.layout = B, S, FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
         self.P = self.layout.tokens_per_frame
         self.chunks = [(start, min(start + chunk, S)) for start in range(0, S, chunk)]
-        self.chunk = chunk
         if config is not None:
             opts, modes, preset, self.wanted = config.options, config.modes, config.preset, config.call(agg).keyframes
         else:  # unpatched: dense global attention
             opts, modes, preset, self.wanted = {}, ["dense"] * len(agg.global_blocks), None, None
-        self.blocks = _global_views(agg, opts, modes, preset)
+        self.blocks = [_view(block, mode, opts, preset) for block, mode in zip(agg.global_blocks, modes)]
         for i, view in enumerate(self.blocks):
             if _block(view).attn._forward_pre_hooks or _block(view)._forward_pre_hooks:
                 warnings.warn(f"infer_vggt: global block {i} or its attention has forward pre-hooks: they see each chunk, while "
                               "the layer's key/value set is built from the block's input without them; if they change the "
                               "input, the predictions differ from model(images)", stacklevel=3)
-        self.depth = len(self.blocks)
-        self.keep = sorted(_cached_layers(agg))
-        rows = _positions(agg, B * min(chunk, S), self.layout, self.device)  # (B*chunk, P, 2): every frame has the same positions
-        self.pos_rows = rows
+        self.depth, self.keep = len(self.blocks), sorted(_cached_layers(agg))
+        self.order = [step for steps, _ in _layers(agg) for step in steps]  # (kind, block index) in the aggregator's order
+        rows = self.pos_rows = _positions(agg, B * min(chunk, S), self.layout, self.device)  # (B*chunk, P, 2), alike per frame
         self.pos_all = None if rows is None else rows[:1].expand(B * S, self.P, 2).reshape(B, S * self.P, 2)
 
     # -- pieces ---------------------------------------------------------------------------------
-
     def embed(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
         """The frames' tokens (B, n, P, C) entering the first block and their encoder patch tokens."""
         return _embed(self.agg, self.images[:, start:stop].to(self.device), start == 0)
@@ -1457,20 +1273,18 @@ class _Inference:
         pos = None if self.pos_rows is None else self.pos_rows[: B * n]
         if kind == "frame":
             return self.agg.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
-        arguments = dict(layout=FrameLayout(n, self.layout.height, self.layout.width, self.layout.patch_start_idx))
-        if kv is not None:
-            arguments.update(key_values=kv, frame_offset=start)
+        layout = FrameLayout(n, self.layout.height, self.layout.width, self.layout.patch_start_idx)
+        extra = {} if kv is None else dict(key_values=kv, frame_offset=start)
         pos = None if pos is None else pos.reshape(B, n * P, 2)
-        return self.blocks[i](x.reshape(B, n * P, x.shape[-1]), pos, **arguments).view(B, n, P, -1)
+        return self.blocks[i](x.reshape(B, n * P, x.shape[-1]), pos, layout=layout, **extra).view(B, n, P, -1)
 
     def key_values(self, i: int, x: Tensor, keyframes) -> KeyValues | None:
         """Global layer i's key/value set over the whole residual stream x (B, S, P, C), before projection."""
         block = _block(self.blocks[i])
         if block.attn.mode == "frame":
             return None
-        B, S, P, C = x.shape
-        kv = block.attn.key_values(x.view(B, S * P, C), self.pos_all, self.layout, keyframes=keyframes, norm=block.norm1,
-                                   frames_per_chunk=self.chunk, project=False)
+        kv = block.attn.key_values(x.view(x.shape[0], -1, x.shape[-1]), self.pos_all, self.layout, keyframes=keyframes,
+                                   norm=block.norm1, frames_per_chunk=self.chunk, project=False)
         if _storage_key(kv.tokens) == _storage_key(x):  # never alias the stream updated in place
             kv = kv._replace(tokens=kv.tokens.clone())
         return kv
@@ -1478,14 +1292,7 @@ class _Inference:
     def project(self, i: int, kv: KeyValues | None) -> KeyValues | None:
         return None if kv is None else _block(self.blocks[i]).attn.project_key_values(kv, self.chunk * self.P)
 
-    def layers(self):
-        """(kind, block index, output-list layer) in the aggregator's order."""
-        for blocks, _ in _layers(self.agg):
-            for kind, i in blocks:
-                yield kind, i, i
-
     # -- the run --------------------------------------------------------------------------------
-
     def run(self) -> dict:
         B, S, P = self.B, self.S, self.P
         x, means = None, []
@@ -1501,9 +1308,8 @@ class _Inference:
         recompute = self.mode == "recompute"
         stores = [None] * self.depth  # recompute: each global layer's key/value set, before projection
         kept = {}  # layer -> [frame half, global half]: (B, S, P, C) on the device, (S, B, P, C) on the host
-        cams = None  # (B, S, 1, 2C): the last layer's camera tokens, for the camera head
-        last = self.depth - 1
-        for kind, i, layer in self.layers():
+        cams, last = None, self.depth - 1  # cams (B, S, 1, 2C): the last layer's camera tokens, for the camera head
+        for kind, i in self.order:
             kv = self.key_values(i, x, keyframes) if kind == "global" else None
             if recompute and kind == "global":
                 stores[i] = kv
@@ -1514,10 +1320,12 @@ class _Inference:
                 if y.dtype != x.dtype:
                     x = x.to(y.dtype)
                 x[:, start:stop] = y
-                if not recompute and layer in self.keep:
-                    self.keep_half(kept, layer, half, start, stop, y)
-                if not recompute and layer == last:
-                    cams = self.camera_tokens(cams, half, start, stop, y)
+                if not recompute and i in self.keep:
+                    self.keep_half(kept, i, half, start, stop, y)
+                if not recompute and i == last:  # the camera tokens: this half of cams
+                    if cams is None:
+                        cams = y.new_empty((B, S, 1, 2 * y.shape[-1]))
+                    cams[:, start:stop, :, half * y.shape[-1]:(half + 1) * y.shape[-1]] = y[:, :, :1]
             del kv
         del x
         outputs = {}
@@ -1531,27 +1339,26 @@ class _Inference:
                 tokens_list = [None] * self.depth
                 for layer in self.keep:
                     tokens_list[layer] = self.bring_back(kept[layer], start, stop)
-            self.dense_heads(index, start, stop, tokens_list, outputs)
+            predictions = _dense_heads(self.model, tokens_list, self.images[:, start:stop].to(self.device),
+                                       self.layout.patch_start_idx, self.out_device)
+            for key, value in predictions.items():
+                if key not in outputs:
+                    outputs[key] = value.new_empty((value.shape[0], S, *value.shape[2:]))
+                outputs[key][:, start:stop] = value
+            if self.on_chunk is not None:
+                self.on_chunk(index, predictions)
         del stores, kept
-        result = {}
-        poses = _camera(self.model, cams, self.depth)
-        if poses is not None:
-            result["pose_enc"] = poses[-1].to(self.out_device)
-            result["pose_enc_list"] = [p.to(self.out_device) for p in poses]
-        result.update(outputs)
-        result["images"] = self.images
-        return result
+        return {**_poses(self.model, cams, self.depth, self.out_device), **outputs, "images": self.images}
 
     def keep_half(self, kept: dict, layer: int, half: int, start: int, stop: int, y: Tensor) -> None:
-        halves = kept.setdefault(layer, [None, None])
-        if self.mode == "device":
-            if halves[half] is None:
-                halves[half] = y.new_empty((self.B, self.S, *y.shape[2:]))
+        halves, device = kept.setdefault(layer, [None, None]), self.mode == "device"
+        if halves[half] is None:  # in host memory frame-major, so that a chunk is one contiguous block
+            shape = (self.B, self.S, *y.shape[2:]) if device else (self.S, self.B, *y.shape[2:])
+            halves[half] = y.new_empty(shape) if device else self.host_empty(shape, y.dtype)
+        if device:
             halves[half][:, start:stop] = y
-            return
-        if halves[half] is None:  # host memory, frame-major so that a chunk is one contiguous block
-            halves[half] = self.host_empty((self.S, self.B, *y.shape[2:]), y.dtype)
-        halves[half][start:stop].copy_(y.transpose(0, 1), non_blocking=True)
+        else:
+            halves[half][start:stop].copy_(y.transpose(0, 1), non_blocking=True)
 
     def host_empty(self, shape: tuple, dtype: torch.dtype) -> Tensor:
         """Host memory for intermediates="cpu" (pinned where CUDA copies from it; meta for a meta model)."""
@@ -1563,44 +1370,25 @@ class _Inference:
         """The chunk's layer output cat(frame, global) (B, n, P, 2C) on the device."""
         if self.mode == "device":
             return torch.cat([halves[0][:, start:stop], halves[1][:, start:stop]], dim=-1)
-        parts = [h[start:stop].to(self.device, non_blocking=True).transpose(0, 1) for h in halves]
-        return torch.cat(parts, dim=-1)
-
-    def camera_tokens(self, cams, half: int, start: int, stop: int, y: Tensor) -> Tensor:
-        C = y.shape[-1]
-        if cams is None:
-            cams = y.new_empty((self.B, self.S, 1, 2 * C))
-        cams[:, start:stop, :, half * C:(half + 1) * C] = y[:, :, :1]
-        return cams
+        return torch.cat([h[start:stop].to(self.device, non_blocking=True).transpose(0, 1) for h in halves], dim=-1)
 
     def rerun(self, start: int, stop: int, stores: list) -> tuple[list, Tensor]:
-        """The frames start..stop-1 through every layer against the stored key/value sets: the
-        heads' layer outputs for the chunk and its last layer's camera tokens."""
+        """Frames start..stop-1 through every layer against the stored key/value sets: their heads' inputs and camera tokens."""
         x, _ = self.embed(start, stop)
         tokens_list, halves, cam, last = [None] * self.depth, {}, None, self.depth - 1
-        for kind, i, layer in self.layers():
+        for kind, i in self.order:
             x = self.block(kind, i, x, start, self.project(i, stores[i]) if kind == "global" else None)
-            if layer not in self.keep and layer != last:
+            if i not in self.keep and i != last:
                 continue
-            pair = halves.setdefault(layer, [None, None])
+            pair = halves.setdefault(i, [None, None])
             pair[0 if kind == "frame" else 1] = x
             if pair[0] is not None and pair[1] is not None:
-                full = torch.cat(halves.pop(layer), dim=-1)  # (B, n, P, 2C)
-                if layer in self.keep:
-                    tokens_list[layer] = full
-                if layer == last:
+                full = torch.cat(halves.pop(i), dim=-1)  # (B, n, P, 2C)
+                if i in self.keep:
+                    tokens_list[i] = full
+                if i == last:
                     cam = full[:, :, :1]
         return tokens_list, cam
-
-    def dense_heads(self, index: int, start: int, stop: int, tokens_list: list, outputs: dict) -> None:
-        predictions = _dense_heads(self.model, tokens_list, self.images[:, start:stop].to(self.device), self.layout.patch_start_idx,
-                                   self.out_device)
-        for key, value in predictions.items():
-            if key not in outputs:
-                outputs[key] = value.new_empty((value.shape[0], self.S, *value.shape[2:]))
-            outputs[key][:, start:stop] = value
-        if self.on_chunk is not None:
-            self.on_chunk(index, predictions)
 
 
 def _storage_key(t: Tensor):

@@ -225,3 +225,33 @@ def test_an_aggregator_the_loop_does_not_recognise_is_refused_and_left_alone(rem
         patch_vggt(model)
     assert not is_patched(model) and [type(m) for m in model.modules()] == classes
     assert not any(isinstance(b, DescriptorBlock) for b in agg.global_blocks)
+
+
+def replicate_on_cpu(network, scale: float):
+    """What torch.nn.parallel.replicate makes for a second device, on the CPU: a replica of every
+    module (`_replicate_for_data_parallel`) holding copies of the parameters, here scaled."""
+    replicas = {m: m._replicate_for_data_parallel() for m in network.modules()}
+    for module, replica in replicas.items():
+        for name, child in module._modules.items():
+            replica._modules[name] = None if child is None else replicas[child]
+        for name, p in module._parameters.items():
+            if p is not None:
+                replica._parameters[name] = p.detach() * scale
+    return replicas[network]
+
+
+@pytest.mark.parametrize("name", ["paper", "frames_per_chunk", "release"])
+def test_a_data_parallel_replica_runs_its_own_weights(name):
+    images = make_images(1, 5)
+    model = patch_vggt(make_model(), **OPTIONS[name])
+    expect = run(model, images)
+    replica = replicate_on_cpu(model, 1.01)
+    reference = make_model()
+    with torch.no_grad():
+        for p in reference.parameters():
+            p.mul_(1.01)
+    reference = run(patch_vggt(reference, **OPTIONS[name]), images)
+    got = run(replica, images)
+    assert rel(got["depth"], expect["depth"]) > 1e-4  # the replica's weights, not the original's
+    for key in KEYS:
+        assert rel(got[key], reference[key]) <= 1e-5, key
