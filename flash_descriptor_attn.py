@@ -170,8 +170,7 @@ def _rebuild_adopted(mixin: type, base: type):
 
 def _adopted_from(module) -> type | None:
     """The class a module had before it adopted a mixin, or None."""
-    pair = type(module).__dict__.get("_adopted")
-    return None if pair is None else pair[1]
+    return pair[1] if (pair := type(module).__dict__.get("_adopted")) else None
 
 
 def _adopt(module: nn.Module, mixin: type) -> nn.Module:
@@ -182,8 +181,7 @@ def _adopt(module: nn.Module, mixin: type) -> nn.Module:
 
 
 def _restore(module: nn.Module) -> nn.Module:
-    if _adopted_from(module) is not None:
-        module.__class__ = _adopted_from(module)
+    module.__class__ = _adopted_from(module) or type(module)
     return module
 
 

@@ -23,7 +23,6 @@ and hooks).
 from __future__ import annotations
 
 import contextlib
-import copy
 import functools
 import itertools
 import os
@@ -37,15 +36,11 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 try:  # inside a package: the sibling module; at a project's top level: the top-level module
-    from .flash_descriptor_attn import (
-        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _adopt, _check_int,
-        _restore, _shape, choose_keyframes, gather_frames, num_keyframes,
-    )
+    from .flash_descriptor_attn import (DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues,
+                                        SequenceShard, _adopt, _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes)
 except ImportError:
-    from flash_descriptor_attn import (  # type: ignore[no-redef]
-        DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues, SequenceShard, _adopt, _check_int,
-        _restore, _shape, choose_keyframes, gather_frames, num_keyframes,
-    )
+    from flash_descriptor_attn import (DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues,  # type: ignore
+                                       SequenceShard, _adopt, _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes)
 
 __all__ = ["PRESETS", "patch_vggt", "unpatch_vggt", "stream_vggt", "infer_vggt", "INTERMEDIATES", "load_checkpoint", "resolve_options",
            "StreamOutput", "is_patched", "get_aggregator", "DescriptorAggregator", "DescriptorBlock"]
@@ -242,16 +237,13 @@ def _check_structure(agg: nn.Module) -> None:
 
 
 class _Call(NamedTuple):
-    """What one forward of the loop hands its global blocks besides tokens and positions, made for this call only
-    (never stored): blocks, the global blocks to call (the model's, or a stream's or infer_vggt's private copies);
-    keyframes, (keyframe_every, min_keyframes, selector) or None; caches, a stream's per-layer memories; first,
-    whether the call's frame 0 is the sequence's (slot 0 of the camera/register tokens)."""
+    """What one forward of the loop hands its global blocks besides tokens and positions, made for this call only."""
 
-    blocks: list
-    keyframes: tuple | None = None
+    blocks: list  # the global blocks to call: the model's, or a stream's or infer_vggt's private copies
+    keyframes: tuple | None = None  # (keyframe_every, min_keyframes, selector) to choose them, or None
     frames_per_chunk: int | None = None
-    caches: list | None = None
-    first: bool = True
+    caches: list | None = None  # a stream's per-layer memories
+    first: bool = True  # the call's frame 0 is the sequence's (slot 0 of the camera/register tokens)
     group: object = None
 
 
@@ -276,11 +268,9 @@ def _embed(agg: nn.Module, images: Tensor, first: bool) -> tuple[Tensor, Tensor]
     out = agg.patch_embed(x.reshape(B * S, *x.shape[2:]))
     patches = out["x_norm_patchtokens"] if isinstance(out, dict) else out  # (B*S, h*w, C)
     patches = patches.reshape(B, S, -1, patches.shape[-1])
-
     def slots(token: Tensor) -> Tensor:  # (1, 2, X, C) -> (B, S, X, C)
         others = token[:, 1:2].expand(B, S, *token.shape[2:])
         return torch.cat([token[:, 0:1].expand(B, 1, *token.shape[2:]), others[:, 1:]], dim=1) if first else others
-
     return torch.cat([slots(agg.camera_token), slots(agg.register_token), patches], dim=2), patches
 
 
@@ -341,8 +331,7 @@ def _layers(agg: nn.Module):
 
 
 def _cached_layers(agg: nn.Module) -> set:
-    cached = getattr(agg, "cached_layer_indices", None)
-    return set(range(len(agg.global_blocks))) if cached is None else {int(i) for i in cached}
+    return {int(i) for i in getattr(agg, "cached_layer_indices", None) or range(len(agg.global_blocks))}
 
 
 def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
@@ -390,6 +379,8 @@ class DescriptorBlock:
                 frames_per_chunk: int | None = None, **arguments) -> Tensor:
         if layout is None:
             return super().forward(x, pos=pos)
+        if not isinstance(layout, FrameLayout):
+            raise TypeError(f"layout must be a FrameLayout, got {type(layout).__name__}")
         attn, n = self.attn, layout.frames
         whole = frames_per_chunk is None or n <= frames_per_chunk or arguments.get("cache") is not None
         if not whole and attn._forward_pre_hooks:
@@ -403,10 +394,8 @@ class DescriptorBlock:
         kv = None if attn.mode == "frame" else attn.key_values(x, pos, layout, keyframes=arguments.get("keyframes"),
                                                                shard=shard, norm=self.norm1, frames_per_chunk=frames_per_chunk)
         offset, out = (0 if shard is None else shard.offset), None
-
         def frames(t: Tensor, start: int, stop: int) -> Tensor:  # (B, n*P, c) -> (B, (stop-start)*P, c), a view when B = 1
             return t.reshape(B, n, -1, t.shape[-1])[:, start:stop].reshape(B, -1, t.shape[-1])
-
         for start in range(0, n, frames_per_chunk):
             stop = min(start + frames_per_chunk, n)
             part = FrameLayout(stop - start, layout.height, layout.width, layout.patch_start_idx)
@@ -444,15 +433,21 @@ class _Patch:
         return state
 
 
+def _shallow(module: nn.Module) -> nn.Module:
+    """A copy with its own attribute dict holding the module's (not copy.copy: FSDP2's class runs __init__ in __new__)."""
+    copied = object.__new__(type(module))
+    copied.__dict__.update(module.__dict__)
+    return copied
+
+
 def _view(module: nn.Module, mode: str, options: dict, preset: str) -> nn.Module:
     """A global block as a private copy (inside copies of its wrappers) whose attention runs with these options, sharing
     every parameter, submodule and hook with the model's block, which is left as it is."""
-    view = copy.copy(module)  # its own attribute dict; the submodule, parameter and hook dicts are the module's
-    view.__dict__["_modules"] = dict(module._modules)
+    view = _shallow(module)
+    view.__dict__["_modules"] = dict(module._modules)  # its own submodule dict; the parameter and hook dicts are the module's
     if "attn" in module._modules:
         _adopt(view, DescriptorBlock)
-        view._modules["attn"] = DescriptorAttention.adopt(copy.copy(module._modules["attn"]), mode=mode,
-                                                          **_module_options(options))
+        view._modules["attn"] = DescriptorAttention.adopt(_shallow(module._modules["attn"]), mode=mode, **_module_options(options))
         view._modules["attn"].preset = preset
     else:
         name = _wrapped(module)
@@ -492,6 +487,7 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO
     for block in blocks:
         if not isinstance(block.attn, DescriptorAttention):
             DescriptorAttention._parts_of(block.attn)  # qkv mapping C to 3C, num_heads, proj: a TypeError otherwise
+    _check_own_classes(agg, blocks, patched=is_patched(agg))
     name = "paper" if preset is None else preset
     unpatch_vggt(model)  # patching twice is patching once
     agg.__dict__[_STATE] = config = _Patch(opts, modes, name, group)
@@ -513,8 +509,10 @@ def unpatch_vggt(model: nn.Module) -> nn.Module:
     Looks through wrappers and torch.compile (a compiled model recompiles on its next call)."""
     inner = _unwrap(model, "look through")
     agg = get_aggregator(inner)
-    if agg.__dict__.pop(_STATE, None) is None:
+    if agg.__dict__.get(_STATE) is None:
         return model
+    _check_own_classes(agg, _targets(agg), patched=True)
+    del agg.__dict__[_STATE]
     for block in _targets(agg):
         DescriptorAttention.restore(block.attn)
         _restore(block)
@@ -526,6 +524,18 @@ def unpatch_vggt(model: nn.Module) -> nn.Module:
             del inner._forward_pre_hooks[hook_id]
             inner._forward_pre_hooks_with_kwargs.pop(hook_id, None)
     return model
+
+
+def _check_own_classes(agg: nn.Module, blocks: list, patched: bool) -> None:
+    """Raise, before any change, what another library changed that the loop (the class's forward) or unpatching needs."""
+    for name, module in [("the aggregator", agg)] + [(f"global_blocks[{i}]", b) for i, b in enumerate(blocks)]:
+        if "forward" in module.__dict__:
+            raise ValueError(f"{name} has a forward of its own set on the instance (e.g. accelerate's hooks): the patch drives "
+                             "the class's forward; patch the model before adding such hooks, and remove them before unpatching")
+        for part in (module, module._modules.get("attn")) if patched else ():
+            if isinstance(part, (DescriptorAggregator, DescriptorBlock, DescriptorAttention)) and "_adopted" not in type(part).__dict__:
+                raise ValueError(f"{name}'s class was changed after patching (now {type(part).__name__}: FSDP2's fully_shard or "
+                                 "a parametrization, say): undo that before unpatching or re-patching, or patch after it")
 
 
 # -- sequence parallelism: the slices' sizes exchanged, keyframes agreed, the camera head over every frame ---------
@@ -720,9 +730,7 @@ class StreamOutput(dict):
     (per-chunk outputs) or after the last chunk (the whole stream); `memory_tokens`, the tokens in each global layer's
     memory then (0 for a frame-local layer); `start`, the stream's index of the first frame they cover; and `state`."""
 
-    cache_bytes: int = 0
-    memory_tokens: tuple = ()
-    start: int = 0
+    cache_bytes, memory_tokens, start = 0, (), 0
     _state = None  # makes `state` on demand: a chunk's predictions carry the state after that chunk
 
     @property
@@ -809,7 +817,6 @@ class _Cameras:
                 raise ValueError(f"resume: the state's camera tokens {name!r} must be (batch={batch}, "
                                  f"{'n' if n is None else n}, 1, 2C={width}), got {_shape(t)}")
             return t.to(device)
-
         if frames == 0:
             return
         if self.keep_all:
@@ -1011,7 +1018,7 @@ class _Stream:
 
     def __init__(self, model, agg, blocks, modes, settings, model_info, output_device, keep_outputs, total, skip):
         self.model, self.blocks, self.modes, self.settings, self.model_info = model, blocks, modes, settings, model_info
-        self.view = _adopt(copy.copy(agg), DescriptorAggregator)  # the loop, with the aggregator's own hooks; the model untouched
+        self.view = _adopt(_shallow(agg), DescriptorAggregator)  # the loop, with the aggregator's own hooks; the model untouched
         self.chunk_size, self.retain_every = settings["chunk_size"], settings["retain_every"]
         self.store, self.budget, self.pose_window = settings["store"], settings["memory_budget"], settings["pose_window"]
         self.output_device, self.keep_outputs, self.total = output_device, keep_outputs, total
@@ -1198,21 +1205,17 @@ INTERMEDIATES = ("device", "cpu", "recompute")
 
 def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, intermediates: str = "device",
                output_device: torch.device | str | None = None, on_chunk=None, query_points: Tensor | None = None) -> dict:
-    """One full-context forward of a VGGT model in bounded memory: the predictions of `model(images)`.
+    """One full-context forward of a VGGT model in bounded memory: the predictions (every key) of `model(images)`.
 
-    model: a VGGT, patched (with whatever configuration it has) or not (dense global attention); neither changed nor
-        reconfigured. images: (S, 3, H, W) or (B, S, 3, H, W), on any device (each chunk is moved to the model's).
-    The loop is layer-major: per layer, the frames in chunks of `frames_per_chunk`, the residual stream (B, S, P, C)
-    updated in place; a global layer first builds its whole key/value set (every frame's unit and the anchors; every
-    token for a dense layer), then each chunk's queries attend to it. The encoder runs per chunk; the depth and point
-    heads per chunk (their outputs go to `output_device`, default the images' device, and to `on_chunk(index,
-    predictions)` as soon as they exist); the camera head once, over every frame.
-    intermediates: where the heads' layer outputs (the cached layers, (B, S, P, 2C) each) live: "device" (where the
-        model is), "cpu" (host memory, pinned on CUDA, moved chunk by chunk), or "recompute" (kept nowhere: a first
-        pass stores each global layer's key/value set before projection, a second pass reruns each chunk through
-        every layer against the stored sets and runs the heads on it: twice the aggregator's compute).
-    Returns a dict with pose_enc, depth, depth_conf, world_points, world_points_conf (those the model has heads for)
-    and images. Runs under torch.no_grad().
+    model: a VGGT, patched or not (dense global attention); neither changed nor reconfigured. images: (S, 3, H, W) or
+        (B, S, 3, H, W), on any device (each chunk is moved to the model's). The loop is layer-major: per layer, the
+        frames `frames_per_chunk` at a time against the layer's whole key/value set, the residual stream (B, S, P, C)
+        updated in place; the encoder and the depth and point heads per chunk (outputs to `output_device`, default the
+        images' device, and to `on_chunk(index, predictions)` as they exist), the camera head once over every frame.
+    intermediates: where the heads' layer outputs live: "device", "cpu" (host memory, pinned on CUDA, moved chunk by
+        chunk) or "recompute" (nowhere: pass 1 stores each global layer's key/value set before projection, pass 2
+        reruns each chunk through every layer against them and runs the heads: twice the aggregator's compute).
+    Runs under torch.no_grad().
     """
     if query_points is not None:
         raise ValueError("infer_vggt does not support the tracking head: query_points must be None")

@@ -26,7 +26,7 @@ sys.path[:0] = [HERE, os.path.dirname(HERE)]
 import torch  # noqa: E402
 import torch.distributed as dist  # noqa: E402
 
-from patch_vggt import is_patched, patch_vggt, unpatch_vggt  # noqa: E402
+from patch_vggt import infer_vggt, is_patched, patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
 from reference_vggt import tiny_vggt  # noqa: E402
 
 from conftest import KEYS, rel  # noqa: E402
@@ -250,7 +250,24 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
                 g = mine[name].grad
                 grads.append(g.full_tensor() if hasattr(g, "full_tensor") else g)
                 ref_grads.append(p.grad)
-        return {"grad": grad_error_of(grads, ref_grads), **{f"out_{k}": rel(out[k].detach(), expect[k].detach()) for k in KEYS}}
+        result = {"grad": grad_error_of(grads, ref_grads), **{f"out_{k}": rel(out[k].detach(), expect[k].detach()) for k in KEYS}}
+        # streams and infer_vggt run on (private copies of) sharded global blocks; unpatching a model sharded
+        # after patching is refused, unchanged
+        sharded = patch_vggt(model_and_images(1, 5, torch.float64)[0], ratio=2, keyframe_every=2)
+        for block in sharded.aggregator.global_blocks:
+            fully_shard(block)
+        ref.eval()
+        with torch.no_grad():
+            for name, fn in (("stream", lambda m: stream_vggt(m, images, chunk_size=2)),
+                             ("infer", lambda m: infer_vggt(m, images, frames_per_chunk=2))):
+                got, want = fn(sharded), fn(ref)
+                result[f"{name}_same"] = all(rel(got[k], want[k]) <= 1e-12 for k in KEYS)
+        try:
+            unpatch_vggt(model)
+            result["unpatch"] = "no error"
+        except ValueError as err:
+            result["unpatch"] = "changed after patching" in str(err) and is_patched(model)
+        return result
 
     case("fsdp2", fsdp2)
 

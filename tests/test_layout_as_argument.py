@@ -255,3 +255,41 @@ def test_a_data_parallel_replica_runs_its_own_weights(name):
     assert rel(got["depth"], expect["depth"]) > 1e-4  # the replica's weights, not the original's
     for key in KEYS:
         assert rel(got[key], reference[key]) <= 1e-5, key
+
+
+def test_another_librarys_changes_are_refused_clearly_and_change_nothing():
+    """A forward set on the instance (accelerate's hooks do that) cannot be driven by the loop: refused
+    at patch time. A class swapped after patching (a parametrization, FSDP2) cannot be unpatched:
+    refused, the model still patched and working; swapped before patching, it patches and unpatches."""
+    import functools
+
+    import torch.nn.utils.parametrize as parametrize
+
+    class Same(torch.nn.Module):
+        def forward(self, t):
+            return t
+
+    images = make_images(1, 4)
+    model = make_model()
+    model.aggregator.forward = functools.partial(type(model.aggregator).forward, model.aggregator)
+    with pytest.raises(ValueError, match="forward of its own set on the instance"):
+        patch_vggt(model)
+    assert not is_patched(model) and type(model.aggregator).__name__ == "Aggregator"
+    model = patch_vggt(make_model(), ratio=2)
+    expect = run(model, images)
+    parametrize.register_parametrization(model.aggregator, "camera_token", Same())
+    with pytest.raises(ValueError, match="class was changed after patching"):
+        unpatch_vggt(model)
+    assert is_patched(model) and all(torch.equal(run(model, images)[k], expect[k]) for k in KEYS)
+    model, dense = make_model(), run(make_model(), images)
+    parametrize.register_parametrization(model.aggregator, "camera_token", Same())
+    patch_vggt(model, ratio=2)
+    assert rel(run(model, images)["depth"], expect["depth"]) <= 1e-6
+    unpatch_vggt(model)
+    assert all(torch.equal(run(model, images)[k], dense[k]) for k in KEYS)
+
+
+def test_a_layout_that_is_not_a_frame_layout_is_a_type_error():
+    model = patch_vggt(make_model(), ratio=2)
+    with pytest.raises(TypeError, match="layout must be a FrameLayout"):
+        model.aggregator.global_blocks[0](torch.randn(1, 34, 32), torch.zeros(1, 34, 2, dtype=torch.long), layout=(2, 3, 4, 5))

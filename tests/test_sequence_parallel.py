@@ -123,6 +123,8 @@ def test_fsdp2_fully_shard_around_a_patched_model(reports):
     for world, rank, result in results:
         assert result["grad"] <= 1e-10, result
         assert all(result[f"out_{k}"] <= 1e-12 for k in KEYS), result
+        assert result["stream_same"] and result["infer_same"], result  # stream_vggt / infer_vggt on sharded blocks
+        assert result["unpatch"] is True, result  # sharded after patching: unpatching says so and changes nothing
 
 
 def test_bad_group_type_outside_distributed():
