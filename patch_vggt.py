@@ -549,7 +549,7 @@ def _exchange(group, images) -> SequenceShard:
     mine = [1, *images.shape[:2], *images.shape[3:]] if ok else [0, 0, 0, 0, 0]
     table = torch.empty(world * 5, dtype=torch.long, device=device)
     dist.all_gather_into_tensor(table, torch.tensor(mine, dtype=torch.long, device=device), group=group)
-    rows = table.view(world, 5).tolist()  # the one host sync: slice sizes are needed on the host
+    rows = table.view(world, 5).tolist()  # a host sync, only with a process group: slice sizes are needed on the host
     if bad := [r for r, row in enumerate(rows) if not row[0]]:
         raise ValueError(f"ranks {bad} of the sequence-parallel group passed no (B, S, 3, H, W) images tensor")
     if empty := [r for r, row in enumerate(rows) if row[2] == 0]:

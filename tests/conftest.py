@@ -59,6 +59,12 @@ def assert_close(got, ref, tol=1e-5):
         assert err <= tol, (k, err)
 
 
+def assert_tensors_close(a, b, atol=1e-6, rtol=1e-5):
+    """Same shape and dtype, and allclose (plain allclose: torch.testing.assert_close imports DTensor, about 1 s)."""
+    assert a.shape == b.shape and a.dtype == b.dtype, (a.shape, b.shape, a.dtype, b.dtype)
+    assert torch.allclose(a, b, atol=atol, rtol=rtol), (a - b).abs().max()
+
+
 def rel(a, b):
     return ((a - b).norm() / b.norm().clamp_min(1e-30)).item()
 

@@ -1,8 +1,12 @@
 """Sanity tests for the tiny reference VGGT stand-in."""
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
+
+import conftest
 
 from reference_vggt import (
     VGGT,
@@ -15,23 +19,10 @@ from reference_vggt import (
     tiny_vggt,
 )
 
-KEYS = {"pose_enc", "depth", "depth_conf", "world_points", "world_points_conf", "images"}
-
-
-def _assert_close(a: torch.Tensor, b: torch.Tensor, atol: float = 1e-6, rtol: float = 1e-5) -> None:
-    # plain allclose: torch.testing.assert_close lazily imports DTensor (~1 s)
-    assert a.shape == b.shape and a.dtype == b.dtype, (a.shape, b.shape, a.dtype, b.dtype)
-    assert torch.allclose(a, b, atol=atol, rtol=rtol), (a - b).abs().max()
-
-
-def _model(seed: int = 0, **kw) -> VGGT:
-    torch.manual_seed(seed)
-    return tiny_vggt(**kw).eval()
-
-
-def _images(B: int, S: int, H: int = 42, W: int = 70, seed: int = 1, dtype=torch.float32) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    return torch.rand(B, S, 3, H, W, generator=g, dtype=dtype)
+KEYS = {*conftest.KEYS, "images"}
+_model = functools.partial(conftest.make_model, init_values=0.01)  # the reference's own layer scales
+_images = functools.partial(conftest.make_images, h=3, w=5)  # 42x70 frames
+_assert_close = conftest.assert_tensors_close
 
 
 def _check_shapes(out: dict, B: int, S: int, H: int, W: int) -> None:
@@ -219,7 +210,7 @@ def test_errors():
     with pytest.raises(ValueError):
         m(_images(1, 2), query_points=torch.zeros(1, 4, 2))
     with pytest.raises(ValueError):
-        m(_images(1, 2, H=40))
+        m(torch.rand(1, 2, 3, 40, 70))
     with pytest.raises(ValueError):
         m.aggregator(torch.rand(2, 3, 42, 70))
     with pytest.raises(ValueError):
