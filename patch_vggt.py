@@ -682,7 +682,8 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
     if bad := [(k, why) for k, v in state.items() for why in [_uncopyable(v, expected[k])] if why]:
         raise ValueError(f"the checkpoint does not fit this model: {len(bad)} tensor(s) cannot be copied into it, e.g. {bad[:5]}")
     missing = [k for k in expected if k not in state]
-    absent = sorted({k.split(".")[0] for k in expected} - {k.split(".")[0] for k in state})  # whole top-level modules
+    held = {k.split(".")[0] for k in state}  # whole top-level modules (not a lone parameter) may be absent:
+    absent = sorted(n for n in inner._modules if n not in held and any(k.startswith(n + ".") for k in expected))
     if partial := [k for k in missing if k.split(".")[0] not in absent]:
         raise ValueError(f"the checkpoint does not fit this model: it leaves out {len(partial)} parameter(s) of modules it "
                          f"holds, e.g. {partial[:5]} (a checkpoint of a model of another depth or width?); only whole top-level "

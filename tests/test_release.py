@@ -308,17 +308,21 @@ def test_load_checkpoint_raises_on_a_checkpoint_that_does_not_fit():
         load_checkpoint(target, 3)
 
 
-@pytest.mark.parametrize("case", ["shallower model", "one layer of a head", "one parameter of the aggregator"])
+@pytest.mark.parametrize("case", ["shallower model", "one layer of a head", "one parameter of the aggregator",
+                                  "a top-level parameter of an aggregator"])
 def test_load_checkpoint_refuses_a_checkpoint_that_leaves_out_part_of_a_module(case):
     """Whole top-level modules may be absent (the release has no point head); part of one never is."""
     target = make_model(seed=2, depth=4)
-    before = {k: v.clone() for k, v in target.state_dict().items()}
     if case == "shallower model":  # a depth-3 model's checkpoint: block 3 would keep its old weights
         state = make_model(seed=1, depth=3).state_dict()
+    elif case == "a top-level parameter of an aggregator":  # loaded into the aggregator: camera_token is no module
+        state = {k: v for k, v in make_model(seed=1, depth=4).aggregator.state_dict().items() if k != "camera_token"}
+        target = target.aggregator
     else:
         state = dict(make_model(seed=1, depth=4).state_dict())
         prefix = "camera_head.trunk.0." if case == "one layer of a head" else "aggregator.camera_token"
         state = {k: v for k, v in state.items() if not k.startswith(prefix)}
+    before = {k: v.clone() for k, v in target.state_dict().items()}
     with pytest.raises(ValueError, match="leaves out .* of modules it holds.*another depth or width"):
         load_checkpoint(target, state)
     after = target.state_dict()
