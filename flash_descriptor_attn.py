@@ -49,6 +49,10 @@ def _check_choice(name: str, value, choices: tuple) -> str:
     return value
 
 
+def _wide(dtype: torch.dtype) -> torch.dtype:
+    return torch.promote_types(dtype, torch.float32)
+
+
 def _shape(t) -> object:
     return tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
 
@@ -361,25 +365,41 @@ class DescriptorAttention(nn.Module):
         return max(1, layout.height // self.ratio), max(1, layout.width // self.ratio)
 
     # (2) the resize rule
-    def descriptors(self, patches: Tensor, layout: FrameLayout, nearest: Tensor) -> Tensor:
-        """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C). bilinear (align_corners=False)
-        and area (average pooling) run in float32 for bf16/fp16 (float64 stays) and cast back; nearest selects tokens."""
+    def resize_weights(self, layout: FrameLayout, device=None, dtype=torch.float32) -> tuple[Tensor, Tensor | None]:
+        """(nearest, weights): the h'*w' tokens nearest selects (their positions are the descriptors'), and the
+        (h'*w', h*w) matrix of the bilinear (align_corners=False) or area resize in `dtype` (None for nearest): torch's
+        resize of the identity, computed in float32 (float64 stays), so that the resize is one matmul of the tokens."""
+        h, w = layout.height, layout.width
+        size = self.descriptor_size(layout)
+        grid = torch.arange(h * w, device=device, dtype=torch.float32).view(1, 1, h, w)  # exact below 2**24
+        nearest = F.interpolate(grid, size=size, mode="nearest").view(-1).long()
+        if self.resize == "nearest":
+            return nearest, None
+        eye = torch.eye(h * w, device=device, dtype=_wide(dtype)).view(h * w, 1, h, w)
+        if self.resize == "bilinear":
+            out = F.interpolate(eye, size=size, mode="bilinear", align_corners=False, antialias=False)
+        else:
+            out = F.adaptive_avg_pool2d(eye, size)
+        return nearest, out.reshape(h * w, -1).t().to(dtype)
+
+    def descriptors(self, patches: Tensor, layout: FrameLayout, nearest: Tensor, weights: Tensor | None = None) -> Tensor:
+        """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C). nearest selects tokens;
+        bilinear and area are the matmul with `weights` (resize_weights), accumulated in float32 or wider without a
+        wider copy of the tokens (for bf16/fp16 tokens the weights are rounded to their dtype)."""
         if self.resize == "nearest":
             return patches.index_select(2, nearest)
-        B, S, _, C = patches.shape
-        hd, wd = self.descriptor_size(layout)
-        grid = patches.reshape(B * S, layout.height, layout.width, C).permute(0, 3, 1, 2)  # (B*S, C, h, w)
-        grid = grid.to(torch.promote_types(patches.dtype, torch.float32))
-        if self.resize == "bilinear":
-            desc = F.interpolate(grid, size=(hd, wd), mode="bilinear", align_corners=False, antialias=False)
-        else:
-            desc = F.adaptive_avg_pool2d(grid, (hd, wd))
-        return desc.to(patches.dtype).permute(0, 2, 3, 1).reshape(B, S, hd * wd, C)
+        B, S, hw, C = patches.shape
+        if weights is None:
+            weights = self.resize_weights(layout, patches.device, patches.dtype)[1]
+        desc = torch.bmm(weights.to(patches.dtype).expand(B * S, *weights.shape), patches.reshape(B * S, hw, C))
+        return desc.view(B, S, -1, C)
 
     # (3) frame units: special tokens + descriptors
-    def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> tuple[Tensor, Tensor | None]:
+    def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, resize: tuple | None = None
+                    ) -> tuple[Tensor, Tensor | None]:
         """Each frame's key/value unit before projection, [special tokens, descriptors] (the whole frame at ratio 1):
-        x (B, S*P, C), pos (B, S*P, 2) or None -> (B, S, U, C), (B, S, U, 2) or None; U = psi + h'*w' (or h'*w')."""
+        x (B, S*P, C), pos (B, S*P, 2) or None -> (B, S, U, C), (B, S, U, 2) or None; U = psi + h'*w' (or h'*w').
+        resize: resize_weights(layout, ...) when the caller has them."""
         B, N, C = x.shape
         h, w, psi = layout.height, layout.width, layout.patch_start_idx
         S = N // (psi + h * w)  # layout.frames, or the frames of a chunk of the sequence
@@ -387,14 +407,15 @@ class DescriptorAttention(nn.Module):
         fpos = None if pos is None else pos.reshape(B, S, psi + h * w, 2)
         if self.effective_ratio == 1:
             return frames, fpos
-        grid = torch.arange(h * w, device=x.device, dtype=torch.float32).view(1, 1, h, w)  # exact below 2**24
-        nearest = F.interpolate(grid, size=self.descriptor_size(layout), mode="nearest").view(-1).long()  # (h'*w',) tokens picked
-        desc = self.descriptors(frames[:, :, psi:], layout, nearest)  # (B, S, h'*w', C)
+        nearest, weights = self.resize_weights(layout, x.device, x.dtype) if resize is None else resize
+        desc = self.descriptors(frames[:, :, psi:], layout, nearest, weights)  # (B, S, h'*w', C)
         units = torch.cat([frames[:, :, :psi], desc], dim=2) if self.special_tokens else desc
-        if fpos is None:
-            return units, None
-        dpos = fpos[:, :, psi:].index_select(2, nearest)  # positions: always the nearest tokens'
-        return units, (torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos)
+        return units, None if fpos is None else self._unit_positions(fpos, psi, nearest)
+
+    def _unit_positions(self, fpos: Tensor, psi: int, nearest: Tensor) -> Tensor:
+        """(B, S, P, 2) -> the units' positions (B, S, U, 2): always the nearest tokens'."""
+        dpos = fpos[:, :, psi:].index_select(2, nearest)
+        return torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos
 
     # (4) anchors: frame 0 and the keyframes at full resolution
     def _anchor_list(self, batch: int, device, keyframes: Tensor | None) -> Tensor | None:
@@ -463,24 +484,22 @@ class DescriptorAttention(nn.Module):
         k_count = num_keyframes(total, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
         choose = not streaming and self.effective_ratio > 1 and keyframes is None and k_count > 0
         frames = x.reshape(B, n, P, C)
-        fpos = None if pos is None else pos.reshape(B, n, P, 2)
-        units, upos, means = None, None, []
+        resize = None if self.effective_ratio == 1 else self.resize_weights(layout, x.device, x.dtype)  # once, not per chunk
+        upos = None if pos is None else pos.reshape(B, n, P, 2)
+        upos = upos if upos is None or resize is None else self._unit_positions(upos, psi, resize[0])
+        units, means = None, []
         for start, stop in bounds:
             part = frames[:, start:stop].reshape(B, (stop - start) * P, C)
             part = part if norm is None else norm(part)
-            ppos = None if fpos is None else fpos[:, start:stop].reshape(B, (stop - start) * P, 2)
-            u, up = self.frame_units(part, ppos, layout)  # (frame_units reads the chunk's frames off its shape)
-            if choose:  # keyframe features: the per-frame mean of the attention input's patch tokens
-                means.append(part.reshape(B, stop - start, P, C)[:, :, psi:].mean(dim=2).detach())
+            u, _ = self.frame_units(part, None, layout, resize)  # (frame_units reads the chunk's frames off its shape)
+            if choose:  # keyframe features: the per-frame mean of the attention input's patch tokens, in float32 or wider
+                means.append(part.reshape(B, stop - start, P, C)[:, :, psi:].detach().mean(dim=2, dtype=_wide(x.dtype)))
             if len(bounds) == 1:
-                units, upos = u, up
+                units = u
                 continue
             if units is None:  # one buffer for the whole sequence's units, filled chunk by chunk
                 units = u.new_empty((B, n, *u.shape[2:]))
-                upos = None if up is None else up.new_empty((B, n, *up.shape[2:]))
             units[:, start:stop] = u
-            if up is not None:
-                upos[:, start:stop] = up
         U = units.shape[2]
         units, upos = gather_frames(units, shard), (None if upos is None else gather_frames(upos, shard))
         tokens, tpos = units.reshape(B, total * U, C), None if upos is None else upos.reshape(B, total * U, 2)

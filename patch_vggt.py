@@ -284,9 +284,66 @@ def _positions(agg: nn.Module, n: int, layout: FrameLayout, device) -> Tensor | 
     return torch.cat([grid.new_zeros(n, layout.patch_start_idx, 2), grid + 1], dim=1)
 
 
+class _FrameRotation(nn.Module):
+    """The model's rotary embedding, for the chunked modes, whose queries and keys are one frame's positions repeated:
+    `positions` (n, P, 2) (frame-tiled, as _positions makes them). The rope is called once per dtype, on a basis of
+    every (position, channel); a call on a view of `positions` (frame-aligned) applies the per-position linear map it
+    gave, one batched matmul (a rotation is linear in the tokens). Any other call goes to the rope as it is. Made per
+    forward: its maps are that call's."""
+
+    def __init__(self, rope: nn.Module, positions: Tensor):
+        super().__init__()
+        self.rope, self.positions, self.key, self.maps = rope, positions, _storage_key(positions), {}
+
+    def _tiled(self, positions) -> bool:
+        P2 = 2 * self.positions.shape[1]
+        return (not torch.compiler.is_compiling() and isinstance(positions, Tensor) and positions.dim() == 3
+                and self.key is not None and _storage_key(positions) == self.key and positions.stride()[1:] == (2, 1)
+                and positions.shape[1] % (P2 // 2) == 0 and positions.stride(0) % P2 == 0
+                and (positions.storage_offset() - self.positions.storage_offset()) % P2 == 0)
+
+    def forward(self, tokens: Tensor, positions: Tensor) -> Tensor:
+        if not self._tiled(positions) or tokens.dim() != 4:
+            return self.rope(tokens, positions)
+        (B, H, N, D), P = tokens.shape, self.positions.shape[1]
+        if (tokens.dtype, D) not in self.maps:  # (P, D, D): row j of map[p] is the rope of e_j at position p
+            basis = torch.eye(D, dtype=tokens.dtype, device=tokens.device).repeat(P, 1)
+            rotated = self.rope(basis[None, None], self.positions[0].repeat_interleave(D, dim=0)[None])
+            self.maps[tokens.dtype, D] = rotated.reshape(P, D, D)
+        rows = tokens.reshape(B * H * (N // P), P, D).transpose(0, 1)  # (P, B*H*n, D)
+        return torch.bmm(rows, self.maps[tokens.dtype, D]).transpose(0, 1).reshape(B, H, N, D)
+
+
+def _rotated(module: nn.Module, rotations: dict) -> nn.Module:
+    """A private copy of a block (inside copies of its wrappers) whose attention's rope is its _FrameRotation, sharing
+    everything else (parameters, submodules, hooks) with the block; the block itself if its attention has no rope."""
+    if "attn" not in module._modules:
+        name = _wrapped(module)
+        inner = None if name is None else _rotated(module._modules[name], rotations)
+        if inner is None or inner is module._modules[name]:
+            return module
+        view = _shallow(module)
+        view.__dict__["_modules"] = {**module._modules, name: inner}
+        return view
+    rope = getattr(module._modules["attn"], "rope", None)
+    if id(rope) not in rotations:
+        return module
+    view, attn = _shallow(module), _shallow(module._modules["attn"])
+    attn.__dict__["_modules"] = {**attn._modules, "rope": rotations[id(rope)]}
+    view.__dict__["_modules"] = {**module._modules, "attn": attn}
+    return view
+
+
+def _rotations(agg: nn.Module, positions: Tensor | None) -> dict:
+    """id(rope) -> its _FrameRotation for the frame and global blocks' ropes (none without positions)."""
+    ropes = {id(r): r for b in [*agg.frame_blocks, *agg.global_blocks] if (r := getattr(_block(b).attn, "rope", None)) is not None}
+    return {} if positions is None else {k: _FrameRotation(r, positions) for k, r in ropes.items()}
+
+
 def _features(patches: Tensor) -> Tensor:
-    """Keyframe features: the per-frame mean of the encoder's patch tokens (B, n, h*w, C) -> (B, n, C), in float32 or wider."""
-    return patches.detach().to(torch.promote_types(patches.dtype, torch.float32)).mean(dim=2)
+    """Keyframe features: the per-frame mean of the encoder's patch tokens (B, n, h*w, C) -> (B, n, C), accumulated and
+    returned in float32 or wider (no wider copy of the tokens)."""
+    return patches.detach().mean(dim=2, dtype=torch.promote_types(patches.dtype, torch.float32))
 
 
 def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
@@ -345,15 +402,19 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
     C = tokens.shape[-1]
     x, gpos = tokens.reshape(B * S, P, C), None if pos is None else pos.reshape(B, S * P, 2)
     arguments = dict(layout=layout, keyframes=keyframes, shard=shard, frames_per_chunk=call.frames_per_chunk)
+    frame_blocks, global_blocks = list(agg.frame_blocks), call.blocks
+    if call.frames_per_chunk is not None and call.frames_per_chunk < S and not torch.compiler.is_compiling():  # rope work once
+        rotations = _rotations(agg, pos)
+        frame_blocks, global_blocks = [_rotated(b, rotations) for b in frame_blocks], [_rotated(b, rotations) for b in global_blocks]
     cached, outputs = _cached_layers(agg), []
     for blocks, completed in _layers(agg):
         kept = {"frame": [], "global": []}
         for kind, i in blocks:
             if kind == "frame":
-                x = _rows(agg, agg.frame_blocks[i], x.reshape(B * S, P, C), pos, call.frames_per_chunk)
+                x = _rows(agg, frame_blocks[i], x.reshape(B * S, P, C), pos, call.frames_per_chunk)
             else:
                 cache = None if call.caches is None else call.caches[i]
-                x = _run(agg, call.blocks[i], x.reshape(B, S * P, C), gpos, {**arguments, "cache": cache})
+                x = _run(agg, global_blocks[i], x.reshape(B, S * P, C), gpos, {**arguments, "cache": cache})
             kept[kind].append(x.view(B, S, P, C))
         for j, layer in enumerate(completed):
             outputs.append(torch.cat([kept["frame"][j], kept["global"][j]], dim=-1) if layer in cached else None)
@@ -732,13 +793,19 @@ class StreamOutput(dict):
     memory then (0 for a frame-local layer); `start`, the stream's index of the first frame they cover; and `state`."""
 
     cache_bytes, memory_tokens, start = 0, (), 0
-    _state = None  # makes `state` on demand: a chunk's predictions carry the state after that chunk
+    _state = None  # makes `state` on demand (holding nothing of a chunk once on_chunk has returned)
 
     @property
     def state(self) -> dict | None:
         """A plain dict (tensors, ints, strings, lists) that stream_vggt(..., resume=state) continues from; on a chunk's
-        predictions, the state of a stream stopped after that chunk (for checkpoints of a stream that never ends)."""
+        predictions, while on_chunk runs, the state of a stream stopped after that chunk (checkpoints of an endless
+        stream). Kept predictions do not keep their chunk's memory alive: after on_chunk returns, asking raises."""
         return None if self._state is None else self._state()
+
+
+def _state_gone() -> dict:
+    raise ValueError("a chunk's predictions give their .state only while on_chunk runs (kept, they would keep every "
+                     "chunk's memory alive): take pred.state inside on_chunk, or the result's .state at the end")
 
 
 def _as_chunks(images, chunk_size: int):
@@ -991,7 +1058,11 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
         for chunk in itertools.chain([first], chunks):
             predictions = stream.step(chunk)
             if on_chunk is not None:
-                on_chunk(stream.index - 1, predictions)
+                predictions._state = stream.state
+                try:
+                    on_chunk(stream.index - 1, predictions)
+                finally:
+                    predictions._state = _state_gone
         return stream.result()
 
 
@@ -1024,7 +1095,7 @@ class _Stream:
         self.store, self.budget, self.pose_window = settings["store"], settings["memory_budget"], settings["pose_window"]
         self.output_device, self.keep_outputs, self.total = output_device, keep_outputs, total
         self.skip = skip  # pending frames of a resumed stream, run again: reported by the stream that stopped
-        self.outputs, self.done, self.saved, self.last = {}, 0, None, None  # done: new frames so far
+        self.outputs, self.done, self.saved = {}, 0, None  # done: new frames so far; saved: before a short last chunk
 
     # -- the memory and the cameras, fresh or resumed --------------------------------------------------
     def begin(self, first: Tensor, resume) -> None:
@@ -1105,7 +1176,6 @@ class _Stream:
         predictions.cache_bytes, predictions.memory_tokens, predictions.start = *self.sizes(), self.seen
         self.keep(predictions, s)
         self.seen, self.index = self.seen + s, self.index + 1
-        predictions._state = self.last = self.state_after()
         return predictions
 
     def keep(self, predictions: StreamOutput, s: int) -> None:
@@ -1123,11 +1193,12 @@ class _Stream:
             self.outputs[key][:, self.done:self.done + value.shape[1]] = value
         self.skip, self.done = self.skip - drop, self.done + s - drop
 
-    def state_after(self):
-        """What `state` gives after this chunk: the stream that stops here (before the chunk, if it is pending)."""
+    def state(self) -> dict:
+        """The state of the stream stopped after the chunk just run (before it, if it is pending), from what the stream
+        holds now: nothing is kept per chunk to make it."""
         memory, mark, pending, frames, chunks = self.saved if self.saved is not None else self.snapshot(None)
-        return functools.partial(_stream_state, self.settings, self.model_info, self.shape,
-                                 frames + (0 if pending is None else pending.shape[1]), chunks, pending, memory, self.cameras, mark)
+        return _stream_state(self.settings, self.model_info, self.shape, frames + (0 if pending is None else pending.shape[1]),
+                             chunks, pending, memory, self.cameras, mark)
 
     def snapshot(self, pending: Tensor | None) -> tuple:
         """(each layer's memory state, the cameras' mark, pending frames, frames seen, chunks run): where a state resumes."""
@@ -1149,7 +1220,7 @@ class _Stream:
         for key, values in self.outputs.items():
             result[key] = values if self.total is not None else values[0] if len(values) == 1 else torch.cat(values, dim=1)
         result.cache_bytes, result.memory_tokens, result.start = *self.sizes(), self.start
-        result._state = self.last
+        result._state = self.state
         return result
 
 
@@ -1263,8 +1334,11 @@ class _Inference:
                               "input, the predictions differ from model(images)", stacklevel=3)
         self.depth, self.keep = len(self.blocks), sorted(_cached_layers(agg))
         self.order = [step for steps, _ in _layers(agg) for step in steps]  # (kind, block index) in the aggregator's order
-        rows = self.pos_rows = _positions(agg, B * min(chunk, S), self.layout, self.device)  # (B*chunk, P, 2), alike per frame
-        self.pos_all = None if rows is None else rows[:1].expand(B * S, self.P, 2).reshape(B, S * self.P, 2)
+        rows = self.pos_rows = _positions(agg, B * S, self.layout, self.device)  # (B*S, P, 2), alike per frame
+        self.pos_all = None if rows is None else rows.view(B, S * self.P, 2)
+        rotations = _rotations(agg, rows) if len(self.chunks) > 1 else {}  # chunks: the rope's work once per call
+        self.frame_blocks = [_rotated(b, rotations) for b in agg.frame_blocks]
+        self.blocks = [_rotated(b, rotations) for b in self.blocks]
 
     # -- pieces ---------------------------------------------------------------------------------
     def embed(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
@@ -1276,7 +1350,7 @@ class _Inference:
         B, n, P = x.shape[0], x.shape[1], self.P
         pos = None if self.pos_rows is None else self.pos_rows[: B * n]
         if kind == "frame":
-            return self.agg.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
+            return self.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
         layout = FrameLayout(n, self.layout.height, self.layout.width, self.layout.patch_start_idx)
         extra = {} if kv is None else dict(key_values=kv, frame_offset=start)
         pos = None if pos is None else pos.reshape(B, n * P, 2)

@@ -115,13 +115,14 @@ def breakdown(counts: dict, model: torch.nn.Module) -> dict:
 
 
 def analytic(cfg: dict, S: int, H: int, W: int, *, modes=None, ratio: int = 4, keyframe_every: int = 200,
-             min_keyframes: int = 1, psi: int = 5) -> dict:
+             min_keyframes: int = 1, psi: int = 5, resize: str = "bilinear") -> dict:
     """Closed-form matmul/conv FLOPs of encoder, frame blocks and global blocks (heads excluded).
 
     modes: each global block's mode ("dense", "frame" or "descriptor"; None: all dense).
     Per block and token: qkv 6C^2, proj 2C^2, MLP 16C^2 (mlp_ratio 4) -> 24C^2; attention 4 n C
     per query over n keys. Dense: n = N = S*P keys; frame-local: n = P (own frame); descriptor: q
-    and proj on N queries, k/v (4C^2) on the L key/value tokens, n = L = S*(psi + h'w') + (1 + k)*hw.
+    and proj on N queries, k/v (4C^2) on the L key/value tokens, n = L = S*(psi + h'w') + (1 + k)*hw;
+    a bilinear or area resize is a (h'w', hw) matmul per frame and channel (2 S h'w' hw C, counted with attention).
     """
     C, depth, p = cfg["embed_dim"], cfg["depth"], cfg["patch_size"]
     modes = modes or ["dense"] * depth
@@ -141,6 +142,8 @@ def analytic(cfg: dict, S: int, H: int, W: int, *, modes=None, ratio: int = 4, k
         kv_tokens = L if mode == "descriptor" else N  # k/v projected on these
         proj += N * 4 * C * C + kv_tokens * 4 * C * C  # q + out on N, k + v
         attn += 4 * N * keys * C
+        if mode == "descriptor" and resize != "nearest" and ratio > 1:
+            attn += 2 * S * max(1, h // ratio) * max(1, w // ratio) * hw * C
     mlp = depth * N * 2 * m * C * C
     return dict(encoder=enc, frame_blocks=frame, global_proj=proj, global_attn=attn, global_mlp=mlp,
                 kv_len=L if "descriptor" in modes else N, total=enc + frame + proj + attn + mlp)
@@ -200,7 +203,8 @@ def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 2
                     v for i, m in enumerate(modes) if m == mode
                     for op, v in counts.get(f"{type(model).__name__}.aggregator.global_blocks.{i}.attn", {}).items() if _is_attention_op(op))
             first = next((a for a in attns if getattr(a, "mode", None) == "descriptor"), None)
-            opts = dict(ratio=first.ratio, keyframe_every=first.keyframe_every, min_keyframes=first.min_keyframes) if first else {}
+            opts = dict(ratio=first.ratio, keyframe_every=first.keyframe_every, min_keyframes=first.min_keyframes,
+                        resize=first.resize) if first else {}
             ana = analytic(cfg, S, H, W, modes=modes, **opts)
             row[f"{name}_analytic"] = ana["total"]
             row[f"{name}_kv_len"] = ana["kv_len"]
