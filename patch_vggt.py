@@ -1050,20 +1050,24 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
     chunks, total, skip = _stream_chunks(images, None if resume is None else resume["pending"], chunk_size)
     views = [_view(block, mode, opts, name) for block, mode in zip(agg.global_blocks, modes)]
     stream = _Stream(inner, agg, views, modes, settings, model_info, output_device, keep_outputs, total, skip)
-    with torch.no_grad():
-        first = next(chunks, None)
-        if first is None:
-            raise ValueError("images held no frames")
-        stream.begin(first, resume)
-        for chunk in itertools.chain([first], chunks):
-            predictions = stream.step(chunk)
-            if on_chunk is not None:
-                predictions._state = stream.state
-                try:
-                    on_chunk(stream.index - 1, predictions)
-                finally:
-                    predictions._state = _state_gone
-        return stream.result()
+    try:
+        with torch.no_grad():
+            first = next(chunks, None)
+            if first is None:
+                raise ValueError("images held no frames")
+            stream.begin(first, resume)
+            for chunk in itertools.chain([first], chunks):
+                predictions = stream.step(chunk)
+                if on_chunk is not None:  # its own copies, on the output device
+                    predictions = stream.moved(predictions, chunk.device)
+                    predictions._state = stream.state
+                    try:
+                        on_chunk(stream.index - 1, predictions)
+                    finally:
+                        predictions._state = _state_gone
+            return stream.result()
+    finally:
+        stream.copies.finish()
 
 
 def _stream_chunks(images, pending, chunk_size: int):
@@ -1096,6 +1100,7 @@ class _Stream:
         self.output_device, self.keep_outputs, self.total = output_device, keep_outputs, total
         self.skip = skip  # pending frames of a resumed stream, run again: reported by the stream that stopped
         self.outputs, self.done, self.saved = {}, 0, None  # done: new frames so far; saved: before a short last chunk
+        self.copies = _Copies(agg.camera_token.device)
 
     # -- the memory and the cameras, fresh or resumed --------------------------------------------------
     def begin(self, first: Tensor, resume) -> None:
@@ -1157,7 +1162,6 @@ class _Stream:
     def step(self, chunk: Tensor) -> StreamOutput:
         """The chunk through the loop (reading and extending the memories), its heads and online poses: its predictions."""
         s = chunk.shape[1]
-        device = self.output_device if self.output_device is not None else chunk.device
         if s < self.chunk_size:  # the last chunk: a resumed stream runs it again with the frames that follow
             self.saved = self.snapshot(chunk.clone())
         tokens, psi = self.view(chunk, _call=_Call(self.blocks, caches=self.caches, first=self.seen == 0))
@@ -1166,32 +1170,42 @@ class _Stream:
             raise ValueError(f"resume: the state's camera tokens are {self.cameras.first.dtype}, this stream's {cams.dtype}")
         if not self.cameras.bound and self.bound():
             self.cameras.bind(self.window())  # this chunk's retention evicted for the first time
-        predictions = StreamOutput(_dense_heads(self.model, tokens, chunk, psi, device))
+        predictions = StreamOutput(_dense_heads(self.model, tokens, chunk, psi))  # on the device: moved by keep / moved
         del tokens
         before = [] if self.cameras.first is None else [self.cameras.first, self.cameras.recent]  # frame 0's, the later ones'
         poses = _camera(self.model, torch.cat([*before, cams], dim=1), len(self.blocks))
         if poses is not None:  # online: frame 0, the frames before the chunk (or the window), the chunk
-            predictions["pose_enc"] = poses[-1][:, -s:].to(device)
+            predictions["pose_enc"] = poses[-1][:, -s:]
         self.cameras.add(cams)
         predictions.cache_bytes, predictions.memory_tokens, predictions.start = *self.sizes(), self.seen
-        self.keep(predictions, s)
+        self.keep(predictions, s, chunk.device)
         self.seen, self.index = self.seen + s, self.index + 1
         return predictions
 
-    def keep(self, predictions: StreamOutput, s: int) -> None:
-        """The chunk's per-frame outputs into the result (copies: the result never aliases what on_chunk gets)."""
-        drop = min(self.skip, s)  # pending frames run again: not this call's outputs
+    def keep(self, predictions: StreamOutput, s: int, device) -> None:
+        """The chunk's per-frame outputs into the result, on the output device (copies: the result never aliases what
+        on_chunk gets; to the host without blocking)."""
+        drop, device = min(self.skip, s), self.output_device or device  # pending frames run again: not this call's outputs
         for key, value in (predictions.items() if self.keep_outputs else ()):
             value = value[:, drop:]
             if key == "pose_enc" or value.shape[1] == 0:  # the whole stream's pose_enc comes at the end
                 continue
             if self.total is None:  # frames of unknown number: concatenated at the end
-                self.outputs.setdefault(key, []).append(value.clone())
+                moved = self.copies.to(value, device)
+                self.outputs.setdefault(key, []).append(moved.clone() if moved is value else moved)
                 continue
             if key not in self.outputs:  # known number: written in place, no second copy
-                self.outputs[key] = value.new_empty((value.shape[0], self.total, *value.shape[2:]))
-            self.outputs[key][:, self.done:self.done + value.shape[1]] = value
+                shape, host = (value.shape[0], self.total, *value.shape[2:]), self.copies.cuda and torch.device(device).type == "cpu"
+                self.outputs[key] = self.copies.host(shape, value.dtype) if host else value.new_empty(shape, device=device)
+            self.copies.download(value, self.outputs[key][:, self.done:self.done + value.shape[1]])
         self.skip, self.done = self.skip - drop, self.done + s - drop
+
+    def moved(self, predictions: StreamOutput, device) -> StreamOutput:
+        """The chunk's predictions on the output device, for on_chunk (the copies to the host waited for)."""
+        out = StreamOutput({k: self.copies.to(v, self.output_device or device) for k, v in predictions.items()})
+        out.cache_bytes, out.memory_tokens, out.start = predictions.cache_bytes, predictions.memory_tokens, predictions.start
+        self.copies.wait()
+        return out
 
     def state(self) -> dict:
         """The state of the stream stopped after the chunk just run (before it, if it is pending), from what the stream
@@ -1216,7 +1230,7 @@ class _Stream:
         if self.cameras.keep_all:
             cam_tokens = torch.cat(self.cameras.all, dim=1)  # (B, S, 1, 2C): every frame of the stream
             device = self.output_device if self.output_device is not None else cam_tokens.device
-            result.update(_poses(self.model, cam_tokens, len(self.blocks), device))
+            result.update(_poses(self.model, cam_tokens, len(self.blocks), self.copies, device))
         for key, values in self.outputs.items():
             result[key] = values if self.total is not None else values[0] if len(values) == 1 else torch.cat(values, dim=1)
         result.cache_bytes, result.memory_tokens, result.start = *self.sizes(), self.start
@@ -1241,15 +1255,15 @@ def _heads_autocast(device: torch.device):
     return torch.autocast("cuda", enabled=False) if device.type == "cuda" else contextlib.nullcontext()
 
 
-def _dense_heads(model: nn.Module, tokens_list: list, images: Tensor, psi: int, device) -> dict:
-    """The per-frame heads (depth, points) on these frames' layer outputs, their outputs moved to `device`."""
+def _dense_heads(model: nn.Module, tokens_list: list, images: Tensor, psi: int) -> dict:
+    """The per-frame heads (depth, points) on these frames' layer outputs."""
     out = {}
     with _heads_autocast(images.device):
         for name, keys in _DENSE_HEADS:
             head = getattr(model, name, None)
             if head is not None:
                 pred, conf = head(tokens_list, images=images, patch_start_idx=psi)
-                out[keys[0]], out[keys[1]] = pred.to(device), conf.to(device)
+                out[keys[0]], out[keys[1]] = pred, conf
     return out
 
 
@@ -1264,10 +1278,104 @@ def _camera(model: nn.Module, cams: Tensor, depth: int) -> list | None:
     return list(out) if isinstance(out, (list, tuple)) else [out]
 
 
-def _poses(model: nn.Module, cams: Tensor, depth: int, device) -> dict:
-    """pose_enc and pose_enc_list over every frame's camera tokens (B, S, 1, 2C), on `device` ({} without a camera head)."""
+def _poses(model: nn.Module, cams: Tensor, depth: int, copies: _Copies, device) -> dict:
+    """pose_enc and pose_enc_list over every frame's camera tokens (B, S, 1, 2C), to `device` through `copies` ({} without a
+    camera head)."""
     poses = _camera(model, cams, depth)
-    return {} if poses is None else {"pose_enc": poses[-1].to(device), "pose_enc_list": [p.to(device) for p in poses]}
+    return {} if poses is None else {"pose_enc": copies.to(poses[-1], device), "pose_enc_list": [copies.to(p, device) for p in poses]}
+
+
+# -- copies between host and device ---------------------------------------------------------------------------
+
+class _Copies:
+    """One call's copies between the host and `device`. On CUDA they run on a side stream, ordered by events, so that
+    they overlap compute: uploads from page-locked memory, issued a chunk ahead (`ahead`); downloads into host buffers
+    the library page-locks at their exact size (`host`, cudaHostRegister: no power-of-two rounding, no pinned cache)
+    and releases in `finish`, which also waits, once, for the copies to the host. Elsewhere plain copies, in order."""
+
+    def __init__(self, device: torch.device):
+        self.device, self.cuda = device, device.type == "cuda" and torch.cuda.is_available()
+        self.side = torch.cuda.Stream(device) if self.cuda else None
+        self.registered: list[Tensor] = []
+        self.pending = False  # copies to the host issued and not waited for
+
+    def host(self, shape: tuple, dtype: torch.dtype) -> Tensor:
+        """An exact-size host buffer (page-locked on CUDA until `finish`; meta for a meta model)."""
+        if self.device.type == "meta":
+            return torch.empty(shape, dtype=dtype, device="meta")
+        t = torch.empty(shape, dtype=dtype)
+        if self.cuda and t.numel() and torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.numel() * t.element_size(), 0) == 0:
+            self.registered.append(t)
+        return t
+
+    def upload(self, t: Tensor) -> Tensor:
+        """t on the device; on CUDA from page-locked memory, on the current (side) stream."""
+        if not self.cuda or t.device.type != "cpu":
+            return t.to(self.device)
+        if not t.is_pinned():
+            t = torch.empty(t.shape, dtype=t.dtype, pin_memory=True).copy_(t)
+        return t.to(self.device, non_blocking=True)
+
+    def ahead(self, load, bounds):
+        """load(start, stop) of each chunk in order (on the side stream on CUDA), the next chunk's issued before this one is
+        handed out, and the compute stream waiting for this one's copies only."""
+        pending = None
+        for bound in [*bounds, None]:
+            issued = None
+            if bound is not None and not self.cuda:
+                issued = (load(*bound), None)
+            elif bound is not None:
+                with torch.cuda.stream(self.side):
+                    issued = (load(*bound), torch.cuda.Event())
+                    issued[1].record(self.side)
+            if pending is not None:
+                yield self._ready(*pending)
+            pending = issued
+
+    def _ready(self, out, event):
+        if event is not None:
+            current = torch.cuda.current_stream(self.device)
+            current.wait_event(event)
+            for t in (out if isinstance(out, (list, tuple)) else [out]):
+                if isinstance(t, Tensor) and t.is_cuda:
+                    t.record_stream(current)  # made on the side stream, used on this one
+        return out
+
+    def download(self, value: Tensor, out: Tensor) -> None:
+        """out (host) <- value (device): on CUDA after the compute so far, without blocking."""
+        if not self.cuda or value.device.type != "cuda" or out.device.type != "cpu":
+            out.copy_(value)
+            return
+        self.side.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(self.side):
+            out.copy_(value, non_blocking=True)
+        value.record_stream(self.side)
+        self.pending = True
+
+    def to(self, value: Tensor, device) -> Tensor:
+        """value on `device`: to the host into page-locked memory without blocking (valid after `wait`)."""
+        if not (self.cuda and value.device.type == "cuda" and torch.device(device).type == "cpu"):
+            return value.to(device)
+        out = torch.empty(value.shape, dtype=value.dtype, pin_memory=True)
+        self.download(value, out)
+        return out
+
+    def wait(self) -> None:
+        """The host waits for the copies to the host issued so far (one event; nothing to wait for: no wait)."""
+        if self.pending:
+            event = torch.cuda.Event()
+            event.record(self.side)
+            event.synchronize()
+            self.pending = False
+
+    def finish(self) -> None:
+        """Wait for the copies, then give the page-locked host buffers back as ordinary memory."""
+        if self.registered:
+            self.pending = True
+        self.wait()
+        for t in self.registered:
+            torch.cuda.cudart().cudaHostUnregister(t.data_ptr())
+        self.registered = []
 
 
 # -- bounded-memory inference: the same loop, layer-major, frames in chunks ---------------------------------
@@ -1307,8 +1415,12 @@ def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, 
     config = agg.__dict__.get(_STATE)
     if config is not None and config.group is not None:
         raise ValueError("infer_vggt runs in one process: this model is patched with a process_group (patch it without one)")
-    with torch.no_grad():
-        return _Inference(inner, agg, config, images, frames_per_chunk, intermediates, output_device, on_chunk).run()
+    run = _Inference(inner, agg, config, images, frames_per_chunk, intermediates, output_device, on_chunk)
+    try:
+        with torch.no_grad():
+            return run.run()
+    finally:
+        run.copies.finish()  # (the copies to the host complete, page-locked memory given back)
 
 
 class _Inference:
@@ -1318,6 +1430,7 @@ class _Inference:
         self.model, self.agg, self.images, self.mode, self.on_chunk, self.chunk = model, agg, images, mode, on_chunk, chunk
         self.device = agg.camera_token.device
         self.out_device = output_device if output_device is not None else images.device
+        self.copies = _Copies(self.device)
         (B, S, _, H, W), p = images.shape, _patch_size(agg)
         self.B, self.S, self.layout = B, S, FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
         self.P = self.layout.tokens_per_frame
@@ -1341,9 +1454,8 @@ class _Inference:
         self.blocks = [_rotated(b, rotations) for b in self.blocks]
 
     # -- pieces ---------------------------------------------------------------------------------
-    def embed(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
-        """The frames' tokens (B, n, P, C) entering the first block and their encoder patch tokens."""
-        return _embed(self.agg, self.images[:, start:stop].to(self.device), start == 0)
+    def upload(self, start: int, stop: int) -> Tensor:
+        return self.copies.upload(self.images[:, start:stop])
 
     def block(self, kind: str, i: int, x: Tensor, start: int, kv: KeyValues | None) -> Tensor:
         """Block i of `kind` on the frames start.. of the sequence, x (B, n, P, C) -> (B, n, P, C')."""
@@ -1374,8 +1486,8 @@ class _Inference:
     def run(self) -> dict:
         B, S, P = self.B, self.S, self.P
         x, means = None, []
-        for start, stop in self.chunks:  # the encoder, per chunk, into the residual stream
-            tokens, patches = self.embed(start, stop)
+        for (start, stop), images in zip(self.chunks, self.copies.ahead(self.upload, self.chunks)):  # the encoder, per chunk
+            tokens, patches = _embed(self.agg, images, start == 0)
             if x is None:
                 x = tokens.new_empty((B, S, P, tokens.shape[-1]))
             x[:, start:stop] = tokens
@@ -1406,53 +1518,56 @@ class _Inference:
                     cams[:, start:stop, :, half * y.shape[-1]:(half + 1) * y.shape[-1]] = y[:, :, :1]
             del kv
         del x
-        outputs = {}
-        for index, (start, stop) in enumerate(self.chunks):
+        outputs, host = {}, self.copies.cuda and torch.device(self.out_device).type == "cpu"
+        def load(a: int, b: int) -> tuple:  # on the side stream: the images, and the layer outputs from the host ("cpu")
+            return self.upload(a, b), [self.bring_back(kept[i], a, b) for i in self.keep] if self.mode == "cpu" else None
+        for index, ((start, stop), (images, kept_layers)) in enumerate(zip(self.chunks, self.copies.ahead(load, self.chunks))):
             if recompute:
-                tokens_list, cam = self.rerun(start, stop, stores)
+                tokens_list, cam = self.rerun(images, start, stores)
                 if cams is None:
                     cams = cam.new_empty((B, S, *cam.shape[2:]))
                 cams[:, start:stop] = cam
             else:
                 tokens_list = [None] * self.depth
-                for layer in self.keep:
-                    tokens_list[layer] = self.bring_back(kept[layer], start, stop)
-            predictions = _dense_heads(self.model, tokens_list, self.images[:, start:stop].to(self.device),
-                                       self.layout.patch_start_idx, self.out_device)
-            for key, value in predictions.items():
+                kept_layers = kept_layers or [self.bring_back(kept[i], start, stop) for i in self.keep]
+                for layer, tokens in zip(self.keep, kept_layers):
+                    tokens_list[layer] = tokens
+            predictions = _dense_heads(self.model, tokens_list, images, self.layout.patch_start_idx)
+            for key, value in predictions.items():  # to the outputs (on the host: page-locked, without blocking)
                 if key not in outputs:
-                    outputs[key] = value.new_empty((value.shape[0], S, *value.shape[2:]))
-                outputs[key][:, start:stop] = value
-            if self.on_chunk is not None:
-                self.on_chunk(index, predictions)
+                    shape = (value.shape[0], S, *value.shape[2:])
+                    outputs[key] = self.copies.host(shape, value.dtype) if host else value.new_empty(shape, device=self.out_device)
+                self.copies.download(value, outputs[key][:, start:stop])
+            if self.on_chunk is not None:  # its own copies, on the output device
+                if host:
+                    self.copies.wait()
+                    own = {k: outputs[k][:, start:stop].clone() for k in predictions}
+                else:
+                    own = {k: v.to(self.out_device) for k, v in predictions.items()}
+                self.on_chunk(index, own)
         del stores, kept
-        return {**_poses(self.model, cams, self.depth, self.out_device), **outputs, "images": self.images}
+        return {**_poses(self.model, cams, self.depth, self.copies, self.out_device), **outputs, "images": self.images}
 
     def keep_half(self, kept: dict, layer: int, half: int, start: int, stop: int, y: Tensor) -> None:
         halves, device = kept.setdefault(layer, [None, None]), self.mode == "device"
         if halves[half] is None:  # in host memory frame-major, so that a chunk is one contiguous block
             shape = (self.B, self.S, *y.shape[2:]) if device else (self.S, self.B, *y.shape[2:])
-            halves[half] = y.new_empty(shape) if device else self.host_empty(shape, y.dtype)
+            halves[half] = y.new_empty(shape) if device else self.copies.host(shape, y.dtype)
         if device:
             halves[half][:, start:stop] = y
         else:
-            halves[half][start:stop].copy_(y.transpose(0, 1), non_blocking=True)
-
-    def host_empty(self, shape: tuple, dtype: torch.dtype) -> Tensor:
-        """Host memory for intermediates="cpu" (pinned where CUDA copies from it; meta for a meta model)."""
-        if self.device.type == "meta":
-            return torch.empty(shape, dtype=dtype, device="meta")
-        return torch.empty(shape, dtype=dtype, device="cpu", pin_memory=self.device.type == "cuda")
+            self.copies.download(y.transpose(0, 1), halves[half][start:stop])
 
     def bring_back(self, halves: list, start: int, stop: int) -> Tensor:
         """The chunk's layer output cat(frame, global) (B, n, P, 2C) on the device."""
         if self.mode == "device":
             return torch.cat([halves[0][:, start:stop], halves[1][:, start:stop]], dim=-1)
-        return torch.cat([h[start:stop].to(self.device, non_blocking=True).transpose(0, 1) for h in halves], dim=-1)
+        return torch.cat([self.copies.upload(h[start:stop]).transpose(0, 1) for h in halves], dim=-1)
 
-    def rerun(self, start: int, stop: int, stores: list) -> tuple[list, Tensor]:
-        """Frames start..stop-1 through every layer against the stored key/value sets: their heads' inputs and camera tokens."""
-        x, _ = self.embed(start, stop)
+    def rerun(self, images: Tensor, start: int, stores: list) -> tuple[list, Tensor]:
+        """The frames `images` (from `start`) through every layer against the stored key/value sets: their heads' inputs
+        and camera tokens."""
+        x, _ = _embed(self.agg, images, start == 0)
         tokens_list, halves, cam, last = [None] * self.depth, {}, None, self.depth - 1
         for kind, i in self.order:
             x = self.block(kind, i, x, start, self.project(i, stores[i]) if kind == "global" else None)

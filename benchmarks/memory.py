@@ -62,7 +62,7 @@ def count(model, images, variant: str, preset: str, chunk: int, device) -> dict:
         fn = lambda: pv.infer_vggt(model, images, frames_per_chunk=chunk, intermediates=mode)  # noqa: E731
     else:
         fn = lambda: model(images)  # noqa: E731
-    original = pv._Inference.host_empty
+    original = pv._Copies.host
     live = {}
 
     def host_empty(self, shape, dtype):  # infer-cpu: host memory, made outside the count (not device memory)
@@ -72,11 +72,11 @@ def count(model, images, variant: str, preset: str, chunk: int, device) -> dict:
         live["mode"].exclude(t)
         return t
 
-    pv._Inference.host_empty = host_empty
+    pv._Copies.host = host_empty
     try:
         result = _memory.measure(fn, resident, on_mode=lambda m: live.__setitem__("mode", m))
     finally:
-        pv._Inference.host_empty = original
+        pv._Copies.host = original
         pv.unpatch_vggt(model)
     result["host"] = host["bytes"]
     return result
