@@ -754,25 +754,24 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     return torch.stack(columns, dim=1).sort(dim=1).values + 1  # back to frame indices 1..S-1
 
 
-def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False) -> Tensor:
-    """Shape and dtype always; values (range; with anchors=True no frame 0, distinct): a ValueError on CPU in eager mode
-    (no sync), else an async device-side assertion; under torch.compile a bad index fails in the per-item gather."""
+def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False,
+                     host: bool = False) -> Tensor:
+    """Shape and dtype always; values (range; with anchors=True no frame 0, distinct), in eager mode, as a ValueError: of
+    CPU keyframes (no sync), and with host=True of device keyframes too, copied to the host (one sync: where they are
+    chosen, once a forward, not in every layer). Unchecked device keyframes with a bad index fail in the gather."""
     if not isinstance(keyframes, Tensor) or keyframes.dim() != 2 or keyframes.shape[0] != batch:
         raise ValueError(f"{name} must be a (B, k) = ({batch}, k) long tensor, got {_shape(keyframes)}")
     if keyframes.dtype not in (torch.long, torch.int32):
         raise ValueError(f"{name} must be an integer (long) tensor, got {keyframes.dtype}")
-    first = 1 if anchors else 0
-    if keyframes.device.type == "cpu" and keyframes.numel() and not torch.compiler.is_compiling():
-        lo, hi = int(keyframes.min()), int(keyframes.max())
+    first, values = 1 if anchors else 0, keyframes
+    if values.device.type not in ("cpu", "meta") and host and values.numel() and not torch.compiler.is_compiling():
+        values = values.cpu()
+    if values.device.type == "cpu" and values.numel() and not torch.compiler.is_compiling():
+        lo, hi = int(values.min()), int(values.max())
         if lo < first or hi >= frames:
             raise ValueError(f"{name} must lie in [{first}, S) = [{first}, {frames}), got values in [{lo}, {hi}]")
-        if anchors and bool((keyframes.sort(dim=1).values.diff(dim=1) == 0).any()):
-            raise ValueError(f"{name} must be distinct within each batch item, got {keyframes.tolist()}")
-    elif keyframes.device.type != "meta" and keyframes.numel() and not torch.compiler.is_compiling():
-        ok = ((keyframes >= first) & (keyframes < frames)).all()
-        if anchors:
-            ok = ok & (keyframes.sort(dim=1).values.diff(dim=1) != 0).all()
-        torch._assert_async(ok, f"{name} out of range or repeated")  # no host sync: fails on the device
+        if anchors and bool((values.sort(dim=1).values.diff(dim=1) == 0).any()):
+            raise ValueError(f"{name} must be distinct within each batch item, got {values.tolist()}")
     return keyframes.long()
 
 
@@ -786,7 +785,7 @@ def choose_keyframes(frame_features: Tensor, k: int, selector=None) -> Tensor | 
         return select_keyframes(frame_features, k)
     with torch.no_grad():
         picks = selector(frame_features.detach(), k)
-    picks = _check_keyframes(picks, B, S, name="keyframe_selector output", anchors=True)
+    picks = _check_keyframes(picks, B, S, name="keyframe_selector output", anchors=True, host=True)
     if picks.shape[1] != k:
         raise ValueError(f"keyframe_selector must return (B, k) = ({B}, {k}) frame indices, got {tuple(picks.shape)}")
     return picks.to(frame_features.device)

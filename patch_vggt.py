@@ -1288,90 +1288,92 @@ def _poses(model: nn.Module, cams: Tensor, depth: int, copies: _Copies, device) 
 # -- copies between host and device ---------------------------------------------------------------------------
 
 class _Copies:
-    """One call's copies between the host and `device`. On CUDA they run on a side stream, ordered by events, so that
-    they overlap compute: uploads from page-locked memory, issued a chunk ahead (`ahead`); downloads into host buffers
-    the library page-locks at their exact size (`host`, cudaHostRegister: no power-of-two rounding, no pinned cache)
-    and releases in `finish`, which also waits, once, for the copies to the host. Elsewhere plain copies, in order."""
+    """One call's copies between the host and `device`. On CUDA they do not block and run on a side stream, ordered by
+    events, so that they overlap compute: uploads from page-locked memory, issued a chunk ahead (`ahead`); downloads
+    into host buffers the library page-locks at their exact size (`host`, cudaHostRegister: no power-of-two rounding, no
+    pinned cache) and releases in `finish`, which waits, once, for the copies to the host. Elsewhere plain copies.
+    (Emulated CUDA, fake tensors without a GPU: the same copies, without streams.)"""
 
     def __init__(self, device: torch.device):
-        self.device, self.cuda = device, device.type == "cuda" and torch.cuda.is_available()
-        self.side = torch.cuda.Stream(device) if self.cuda else None
+        self.device, self.cuda = device, device.type == "cuda"
+        self.side = torch.cuda.Stream(device) if self.cuda and torch.cuda.is_available() else None
         self.registered: list[Tensor] = []
         self.pending = False  # copies to the host issued and not waited for
+
+    def _stream(self):
+        return contextlib.nullcontext() if self.side is None else torch.cuda.stream(self.side)
 
     def host(self, shape: tuple, dtype: torch.dtype) -> Tensor:
         """An exact-size host buffer (page-locked on CUDA until `finish`; meta for a meta model)."""
         if self.device.type == "meta":
             return torch.empty(shape, dtype=dtype, device="meta")
         t = torch.empty(shape, dtype=dtype)
-        if self.cuda and t.numel() and torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.numel() * t.element_size(), 0) == 0:
+        if self.side is not None and t.numel() and not torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.nbytes, 0):
             self.registered.append(t)
         return t
 
     def upload(self, t: Tensor) -> Tensor:
-        """t on the device; on CUDA from page-locked memory, on the current (side) stream."""
+        """t on the device; from the host on CUDA through page-locked memory, without blocking."""
         if not self.cuda or t.device.type != "cpu":
             return t.to(self.device)
-        if not t.is_pinned():
+        if self.side is not None and not t.is_pinned():
             t = torch.empty(t.shape, dtype=t.dtype, pin_memory=True).copy_(t)
         return t.to(self.device, non_blocking=True)
 
     def ahead(self, load, bounds):
-        """load(start, stop) of each chunk in order (on the side stream on CUDA), the next chunk's issued before this one is
-        handed out, and the compute stream waiting for this one's copies only."""
+        """load(start, stop) of each chunk in order (on the side stream), the next chunk's issued before this one is handed
+        out, the compute stream waiting for this one's copies only."""
         pending = None
         for bound in [*bounds, None]:
             issued = None
-            if bound is not None and not self.cuda:
-                issued = (load(*bound), None)
-            elif bound is not None:
-                with torch.cuda.stream(self.side):
-                    issued = (load(*bound), torch.cuda.Event())
-                    issued[1].record(self.side)
+            if bound is not None:
+                with self._stream():
+                    issued = (load(*bound), None if self.side is None else torch.cuda.Event())
+                    if issued[1] is not None:
+                        issued[1].record(self.side)
             if pending is not None:
-                yield self._ready(*pending)
+                out, event = pending
+                if event is not None:
+                    current = torch.cuda.current_stream(self.device)
+                    current.wait_event(event)
+                    for t in (out if isinstance(out, (list, tuple)) else [out]):
+                        for u in (t if isinstance(t, list) else [t]):
+                            if isinstance(u, Tensor) and u.is_cuda:
+                                u.record_stream(current)  # made on the side stream, used on this one
+                yield out
             pending = issued
 
-    def _ready(self, out, event):
-        if event is not None:
-            current = torch.cuda.current_stream(self.device)
-            current.wait_event(event)
-            for t in (out if isinstance(out, (list, tuple)) else [out]):
-                if isinstance(t, Tensor) and t.is_cuda:
-                    t.record_stream(current)  # made on the side stream, used on this one
-        return out
-
     def download(self, value: Tensor, out: Tensor) -> None:
-        """out (host) <- value (device): on CUDA after the compute so far, without blocking."""
-        if not self.cuda or value.device.type != "cuda" or out.device.type != "cpu":
+        """out (host) <- value (device): on CUDA after the compute so far, without blocking (valid after `wait`)."""
+        if not (self.cuda and value.device.type == "cuda" and out.device.type == "cpu"):
             out.copy_(value)
             return
-        self.side.wait_stream(torch.cuda.current_stream(self.device))
-        with torch.cuda.stream(self.side):
+        if self.side is not None:
+            self.side.wait_stream(torch.cuda.current_stream(self.device))
+            value.record_stream(self.side)
+        with self._stream():
             out.copy_(value, non_blocking=True)
-        value.record_stream(self.side)
         self.pending = True
 
     def to(self, value: Tensor, device) -> Tensor:
-        """value on `device`: to the host into page-locked memory without blocking (valid after `wait`)."""
+        """value on `device`: to the host through page-locked memory, without blocking (valid after `wait`)."""
         if not (self.cuda and value.device.type == "cuda" and torch.device(device).type == "cpu"):
             return value.to(device)
-        out = torch.empty(value.shape, dtype=value.dtype, pin_memory=True)
+        out = torch.empty(value.shape, dtype=value.dtype, pin_memory=self.side is not None)
         self.download(value, out)
         return out
 
     def wait(self) -> None:
-        """The host waits for the copies to the host issued so far (one event; nothing to wait for: no wait)."""
-        if self.pending:
+        """The host waits for the copies to the host issued so far: one event (none issued: no wait)."""
+        if self.pending and self.side is not None:
             event = torch.cuda.Event()
             event.record(self.side)
             event.synchronize()
-            self.pending = False
+        self.pending = False
 
     def finish(self) -> None:
         """Wait for the copies, then give the page-locked host buffers back as ordinary memory."""
-        if self.registered:
-            self.pending = True
+        self.pending = self.pending or bool(self.registered)
         self.wait()
         for t in self.registered:
             torch.cuda.cudart().cudaHostUnregister(t.data_ptr())

@@ -1,6 +1,6 @@
 """GPU benchmark: dense vs descriptor attention on the VGGT-1B-sized reference model, in bf16.
 
-For S = 100, 200, 400 frames at 392x518 and each variant -- dense; patched = the paper's preset,
+For S = 200, 400, 1000 frames at 392x518 and each variant -- dense; patched = the paper's preset,
 patch_vggt(model, ratio=4, keyframe_every=200); release = patch_vggt(model, preset="release") (the
 official flashvggt.pt); release-stream = stream_vggt(model, images, preset="release-stream") (the
 official flashvggt_stream.pt: chunks of 10, a memory in layers 9..19); and in bounded memory, with
@@ -11,6 +11,17 @@ with unpatch_vggt; the stream and infer_vggt leave the model as it is) it times 
 (no_grad, eval, random weights) with CUDA events after a warm-up and records
 torch.cuda.max_memory_allocated (peak stats reset per measurement, after the warm-up; the peak
 includes the weights and the input). One JSON line per measurement on stdout, progress on stderr.
+
+--check (the first run on a GPU): SDPA pinned to the flash and memory-efficient kernels
+(torch.nn.attention.sdpa_kernel) for every forward: a refused kernel is an error, never a silent
+fall-back to the math kernel; and before timing, one forward of each variant at the warm-up size
+under torch.cuda.set_sync_debug_mode("error") (a host sync in the forward is an error), reporting
+the RoPE calls per forward (rope_calls): each one a host sync with upstream's RoPE, which reads
+int(positions.max()). The warm-up size (--warmup-frames, default 2 * --chunk + 1) runs chunking and
+k-means. Each record has time, peak device memory and the peak page-locked host memory (the
+library's own buffers and PyTorch's pinned allocator); --out PATH writes every record as one JSON.
+
+    python benchmarks/gpu.py --check --out gpu.json   # the first GPU run: under 8 minutes on one H100
 
 Precision: --precision bf16 (default) casts the model with model.to(torch.bfloat16) and feeds
 bf16 images (weights 2 bytes a parameter; attention runs in bf16, so SDPA can use its flash
@@ -25,7 +36,7 @@ over --long seconds gets no warm-up of its own (the shapes before it warmed the 
 says warmup=0). Repeats: as many as fit in --per-measurement seconds, at most --repeats, at least
 one. Out of memory: reported as status "oom"; that variant is then skipped at larger S.
 
-    python benchmarks/gpu.py                         # H100, S = 100 200 400 at 392x518
+    python benchmarks/gpu.py                         # H100, S = 200 400 1000 at 392x518
     python benchmarks/gpu.py --meta-estimate         # also the meta-device peak-memory count (benchmarks/_memory.py)
     python benchmarks/gpu.py --device cpu --tiny     # smoke test: tiny model, 2 and 4 frames, seconds
 """
@@ -33,6 +44,7 @@ one. Out of memory: reported as status "oom"; that variant is then skipped at la
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import math
@@ -57,8 +69,68 @@ def log(msg: str) -> None:
     print(f"[gpu.py {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
+RECORDS: list = []  # every record emitted (for --out)
+
+
 def emit(record: dict) -> None:
+    RECORDS.append(record)
     print(json.dumps(record), flush=True)
+
+
+class PinnedHost:
+    """Peak page-locked host memory of a measurement: the library's exact-size buffers (patch_vggt._Copies.host, tallied
+    while they live) plus PyTorch's pinned allocator (torch.cuda.host_memory_stats, where this torch has it)."""
+
+    def __init__(self):
+        import patch_vggt
+
+        self.live = self.peak = 0
+        original, tally = patch_vggt._Copies.host, self
+
+        def host(copies, shape, dtype):
+            t = original(copies, shape, dtype)
+            if copies.cuda:
+                n = t.numel() * t.element_size()
+                tally.live += n
+                tally.peak = max(tally.peak, tally.live)
+                finish = copies.finish
+
+                def finished():
+                    finish()
+                    tally.live -= n
+                copies.finish = finished
+            return t
+        patch_vggt._Copies.host = host
+
+    def reset(self) -> None:
+        self.peak = self.live
+        if hasattr(torch.cuda, "reset_host_memory_stats") and torch.cuda.is_available():
+            torch.cuda.reset_host_memory_stats()
+
+    def bytes(self) -> int:
+        stats = torch.cuda.host_memory_stats() if hasattr(torch.cuda, "host_memory_stats") and torch.cuda.is_available() else {}
+        return self.peak + int(stats.get("allocated_bytes.peak", stats.get("allocated_bytes.all.peak", 0)) or 0)
+
+
+def attention_kernels(cuda: bool, check: bool):
+    """SDPA pinned to the flash and memory-efficient kernels (--check on CUDA): a refused kernel raises."""
+    if not (cuda and check):
+        return contextlib.nullcontext()
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    return sdpa_kernel([SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION])
+
+
+@contextlib.contextmanager
+def sync_errors(cuda: bool):
+    """torch.cuda.set_sync_debug_mode("error") for the block (CUDA): a host sync raises."""
+    if cuda:
+        torch.cuda.set_sync_debug_mode("error")
+    try:
+        yield
+    finally:
+        if cuda:
+            torch.cuda.set_sync_debug_mode(0)
 
 
 def first_line(err: BaseException, limit: int = 500) -> str:
@@ -95,7 +167,7 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda", help="cuda, cuda:N or cpu (default cuda)")
     ap.add_argument("--tiny", action="store_true", help="tiny model (C=64, depth 2, 112x112) for smoke tests")
-    ap.add_argument("--frames", type=int, nargs="+", default=None, help="default 100 200 400 (tiny: 2 4)")
+    ap.add_argument("--frames", type=int, nargs="+", default=None, help="default 200 400 1000 (tiny: 2 4)")
     ap.add_argument("--height", type=int, default=None, help="default 392 (tiny: 112)")
     ap.add_argument("--width", type=int, default=None, help="default 518 (tiny: 112)")
     ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=["patched", "release", "release-stream", *CHUNKED, "dense"],
@@ -106,6 +178,9 @@ def parse_args(argv=None):
     ap.add_argument("--ratio", type=int, default=4)
     ap.add_argument("--keyframe-every", type=int, default=200)
     ap.add_argument("--warmup", type=int, default=1, help="warm-up forwards per measurement (default 1)")
+    ap.add_argument("--warmup-frames", type=int, default=None, help="frames of the first warm-up (default 2 * --chunk + 1)")
+    ap.add_argument("--check", action="store_true", help="SDPA pinned to flash / memory-efficient; sync-debug forwards first")
+    ap.add_argument("--out", default=None, help="also write every record to this file as one JSON list")
     ap.add_argument("--repeats", type=int, default=3, help="at most this many timed forwards per measurement")
     ap.add_argument("--per-measurement", type=float, default=60.0, help="seconds of timed forwards to aim for per measurement")
     ap.add_argument("--budget", type=float, default=360.0, help="seconds for all measurements (default 360)")
@@ -116,15 +191,16 @@ def parse_args(argv=None):
     ap.add_argument("--fail-at", default=None, help=argparse.SUPPRESS)  # "variant:frames": raise an OOM there (tests)
     args = ap.parse_args(argv)
     H0, W0 = _common.TINY_IMAGE if args.tiny else _common.VGGT_1B_IMAGE
-    args.frames = args.frames or ([2, 4] if args.tiny else [100, 200, 400])
+    args.frames = args.frames or ([2, 4] if args.tiny else [200, 400, 1000])
     args.height = args.height or H0
     args.width = args.width or W0
     if any(s < 1 for s in args.frames):
         ap.error(f"--frames must be >= 1, got {args.frames}")
     if args.height % 14 or args.width % 14 or args.height < 14 or args.width < 14:
         ap.error(f"--height and --width must be positive multiples of the patch size 14, got {args.height}x{args.width}")
-    if args.warmup < 0 or args.repeats < 1 or args.ratio < 1 or args.keyframe_every < 1 or args.chunk < 1:
-        ap.error("need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1, --chunk >= 1")
+    args.warmup_frames = args.warmup_frames or 2 * args.chunk + 1
+    if args.warmup < 0 or args.repeats < 1 or args.ratio < 1 or args.keyframe_every < 1 or args.chunk < 1 or args.warmup_frames < 1:
+        ap.error("need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1, --chunk >= 1, --warmup-frames >= 1")
     if args.budget < 0 or args.per_measurement <= 0:
         ap.error("need --budget >= 0 and --per-measurement > 0")
     if args.threads is not None and args.threads < 1:
@@ -237,11 +313,15 @@ def main(argv=None) -> int:
     use_amp = args.precision == "autocast"
 
     current = {"variant": "dense"}
+    pinned, ropes = PinnedHost(), [0]
+    for m in model.modules():
+        if type(m).__name__ == "RotaryPositionEmbedding2D":
+            m.register_forward_pre_hook(lambda *a: ropes.__setitem__(0, ropes[0] + 1))
 
     def forward(images):
         variant = current["variant"]
         options = _common.preset_options("release-stream", len(model.aggregator.global_blocks))
-        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp), attention_kernels(cuda, args.check):
             if variant == "release-stream":
                 out = stream_vggt(model, images, **options)
             elif variant.startswith("infer-"):
@@ -254,11 +334,22 @@ def main(argv=None) -> int:
         apply_variant(model, variant, args)
         current["variant"] = variant
 
-    # one tiny forward per variant: CUDA context, cuBLAS handles, lazily loaded kernels
+    # one forward per variant that runs chunking and k-means: CUDA context, cuBLAS handles, lazily loaded kernels;
+    # with --check under sync debugging (then each variant's RoPE calls: upstream's RoPE syncs at each)
+    checks = {}
     try:
-        small = torch.rand(1, 2, 3, H, W, device=device, dtype=dtype)
+        small = torch.rand(1, args.warmup_frames, 3, H, W, device=device, dtype=dtype)
         for variant in args.variants:
             set_variant(variant)
+            ropes[0] = 0
+            if args.check:
+                try:
+                    with sync_errors(cuda):
+                        forward(small)
+                    checks[variant] = dict(sync_check="ok", rope_calls=ropes[0], check_frames=args.warmup_frames)
+                except Exception as err:  # noqa: BLE001  (a sync, or a refused kernel: the record says which)
+                    checks[variant] = dict(sync_check=first_line(err), rope_calls=None, check_frames=args.warmup_frames)
+                    log(f"check {variant}: {first_line(err)}")
             forward(small)
         del small
     except Exception as err:  # noqa: BLE001
@@ -274,7 +365,8 @@ def main(argv=None) -> int:
             set_variant(variant)
             rec = dict(base, variant=variant, frames=S, tokens=S * (model.aggregator.patch_start_idx + g[0] * g[1]),
                        kv_len=None, time_ms=None, time_ms_all=[], repeats=0, warmup=0, weights_bytes=weights,
-                       max_memory_allocated_bytes=None, max_memory_reserved_bytes=None)
+                       max_memory_allocated_bytes=None, max_memory_reserved_bytes=None, pinned_host_peak_bytes=None,
+                       sdpa_pinned=bool(cuda and args.check), **checks.get(variant, {}))
             layout = FrameLayout(S, g[0], g[1], model.aggregator.patch_start_idx)
             rec["kv_len"] = kv_length(model, variant, layout, args)
             rec["preset"] = {"dense": None, "release": "release", "release-stream": "release-stream"}.get(variant, "paper")
@@ -316,6 +408,7 @@ def main(argv=None) -> int:
                 if cuda:
                     torch.cuda.synchronize()
                     torch.cuda.reset_peak_memory_stats(device)
+                pinned.reset()
                 times = [timer(lambda: forward(images))]
                 fit = args.per_measurement / times[0]
                 left = args.budget - (time.perf_counter() - t_bench)
@@ -326,6 +419,7 @@ def main(argv=None) -> int:
                 if cuda:
                     rec["max_memory_allocated_bytes"] = torch.cuda.max_memory_allocated(device)
                     rec["max_memory_reserved_bytes"] = torch.cuda.max_memory_reserved(device)
+                    rec["pinned_host_peak_bytes"] = pinned.bytes()
                 last[variant] = (S, statistics.median(times))
             except Exception as err:  # noqa: BLE001  (report it and go on with the next measurement)
                 failed[variant] = S
@@ -341,7 +435,11 @@ def main(argv=None) -> int:
             emit(rec)
     unpatch_vggt(model)
     log(f"done in {time.perf_counter() - t_start:.0f} s")
-    return 1 if errors else 0
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(RECORDS, f, indent=1)
+    failed_checks = [v for v, c in checks.items() if c["sync_check"] != "ok"]
+    return 1 if errors or failed_checks else 0
 
 
 if __name__ == "__main__":
