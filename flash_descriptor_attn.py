@@ -395,27 +395,37 @@ class DescriptorAttention(nn.Module):
         return desc.view(B, S, -1, C)
 
     # (3) frame units: special tokens + descriptors
-    def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, resize: tuple | None = None
+    def unit_map(self, layout: FrameLayout, device=None, dtype=torch.float32) -> tuple[Tensor, Tensor | None]:
+        """(take, weights): the U frame tokens whose positions a unit's are (and, with nearest, its tokens), and the
+        (U, P) matrix that makes a unit from its frame: identity rows for the special tokens, resize_weights for the
+        descriptors (None for nearest). One op makes every frame's unit."""
+        psi, P = layout.patch_start_idx, layout.tokens_per_frame
+        nearest, weights = self.resize_weights(layout, device, dtype)
+        take = torch.cat([torch.arange(psi if self.special_tokens else 0, device=device), nearest + psi])
+        if weights is not None:
+            weights = F.pad(weights, (psi, 0))  # (h'*w', P): no weight on the special tokens
+            if self.special_tokens:
+                weights = torch.cat([torch.eye(psi, P, dtype=dtype, device=device), weights])
+        return take, weights
+
+    def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, units: tuple | None = None
                     ) -> tuple[Tensor, Tensor | None]:
         """Each frame's key/value unit before projection, [special tokens, descriptors] (the whole frame at ratio 1):
         x (B, S*P, C), pos (B, S*P, 2) or None -> (B, S, U, C), (B, S, U, 2) or None; U = psi + h'*w' (or h'*w').
-        resize: resize_weights(layout, ...) when the caller has them."""
+        units: unit_map(layout, ...) when the caller has it."""
         B, N, C = x.shape
-        h, w, psi = layout.height, layout.width, layout.patch_start_idx
-        S = N // (psi + h * w)  # layout.frames, or the frames of a chunk of the sequence
-        frames = x.reshape(B, S, psi + h * w, C)
-        fpos = None if pos is None else pos.reshape(B, S, psi + h * w, 2)
+        P = layout.tokens_per_frame
+        S = N // P  # layout.frames, or the frames of a chunk of the sequence
+        frames = x.reshape(B, S, P, C)
+        fpos = None if pos is None else pos.reshape(B, S, P, 2)
         if self.effective_ratio == 1:
             return frames, fpos
-        nearest, weights = self.resize_weights(layout, x.device, x.dtype) if resize is None else resize
-        desc = self.descriptors(frames[:, :, psi:], layout, nearest, weights)  # (B, S, h'*w', C)
-        units = torch.cat([frames[:, :, :psi], desc], dim=2) if self.special_tokens else desc
-        return units, None if fpos is None else self._unit_positions(fpos, psi, nearest)
-
-    def _unit_positions(self, fpos: Tensor, psi: int, nearest: Tensor) -> Tensor:
-        """(B, S, P, 2) -> the units' positions (B, S, U, 2): always the nearest tokens'."""
-        dpos = fpos[:, :, psi:].index_select(2, nearest)
-        return torch.cat([fpos[:, :, :psi], dpos], dim=2) if self.special_tokens else dpos
+        take, weights = self.unit_map(layout, x.device, x.dtype) if units is None else units
+        if weights is None:
+            out = frames.index_select(2, take)
+        else:
+            out = torch.bmm(weights.to(x.dtype).expand(B * S, *weights.shape), frames.reshape(B * S, P, C)).view(B, S, -1, C)
+        return out, None if fpos is None else fpos.index_select(2, take)
 
     # (4) anchors: frame 0 and the keyframes at full resolution
     def _anchor_list(self, batch: int, device, keyframes: Tensor | None) -> Tensor | None:
@@ -484,14 +494,14 @@ class DescriptorAttention(nn.Module):
         k_count = num_keyframes(total, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
         choose = not streaming and self.effective_ratio > 1 and keyframes is None and k_count > 0
         frames = x.reshape(B, n, P, C)
-        resize = None if self.effective_ratio == 1 else self.resize_weights(layout, x.device, x.dtype)  # once, not per chunk
+        units_map = None if self.effective_ratio == 1 else self.unit_map(layout, x.device, x.dtype)  # once, not per chunk
         upos = None if pos is None else pos.reshape(B, n, P, 2)
-        upos = upos if upos is None or resize is None else self._unit_positions(upos, psi, resize[0])
+        upos = upos if upos is None or units_map is None else upos.index_select(2, units_map[0])
         units, means = None, []
         for start, stop in bounds:
             part = frames[:, start:stop].reshape(B, (stop - start) * P, C)
             part = part if norm is None else norm(part)
-            u, _ = self.frame_units(part, None, layout, resize)  # (frame_units reads the chunk's frames off its shape)
+            u, _ = self.frame_units(part, None, layout, units_map)  # (frame_units reads the chunk's frames off its shape)
             if choose:  # keyframe features: the per-frame mean of the attention input's patch tokens, in float32 or wider
                 means.append(part.reshape(B, stop - start, P, C)[:, :, psi:].detach().mean(dim=2, dtype=_wide(x.dtype)))
             if len(bounds) == 1:

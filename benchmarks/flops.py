@@ -122,7 +122,7 @@ def analytic(cfg: dict, S: int, H: int, W: int, *, modes=None, ratio: int = 4, k
     Per block and token: qkv 6C^2, proj 2C^2, MLP 16C^2 (mlp_ratio 4) -> 24C^2; attention 4 n C
     per query over n keys. Dense: n = N = S*P keys; frame-local: n = P (own frame); descriptor: q
     and proj on N queries, k/v (4C^2) on the L key/value tokens, n = L = S*(psi + h'w') + (1 + k)*hw;
-    a bilinear or area resize is a (h'w', hw) matmul per frame and channel (2 S h'w' hw C, counted with attention).
+    a bilinear or area resize makes the units with a (U, P) matmul per frame (2 S U P C, counted with attention).
     """
     C, depth, p = cfg["embed_dim"], cfg["depth"], cfg["patch_size"]
     modes = modes or ["dense"] * depth
@@ -142,8 +142,8 @@ def analytic(cfg: dict, S: int, H: int, W: int, *, modes=None, ratio: int = 4, k
         kv_tokens = L if mode == "descriptor" else N  # k/v projected on these
         proj += N * 4 * C * C + kv_tokens * 4 * C * C  # q + out on N, k + v
         attn += 4 * N * keys * C
-        if mode == "descriptor" and resize != "nearest" and ratio > 1:
-            attn += 2 * S * max(1, h // ratio) * max(1, w // ratio) * hw * C
+        if mode == "descriptor" and resize != "nearest" and ratio > 1:  # the unit matrix (U, P) on every frame
+            attn += 2 * S * (psi + max(1, h // ratio) * max(1, w // ratio)) * P * C
     mlp = depth * N * 2 * m * C * C
     return dict(encoder=enc, frame_blocks=frame, global_proj=proj, global_attn=attn, global_mlp=mlp,
                 kv_len=L if "descriptor" in modes else N, total=enc + frame + proj + attn + mlp)

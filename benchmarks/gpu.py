@@ -17,9 +17,10 @@ includes the weights and the input). One JSON line per measurement on stdout, pr
 fall-back to the math kernel; and before timing, one forward of each variant at the warm-up size
 under torch.cuda.set_sync_debug_mode("error") (a host sync in the forward is an error), reporting
 the RoPE calls per forward (rope_calls): each one a host sync with upstream's RoPE, which reads
-int(positions.max()). The warm-up size (--warmup-frames, default 2 * --chunk + 1) runs chunking and
-k-means. Each record has time, peak device memory and the peak page-locked host memory (the
-library's own buffers and PyTorch's pinned allocator); --out PATH writes every record as one JSON.
+int(positions.max()). The warm-up size (--warmup-frames, default max(2 * --chunk + 1,
+--keyframe-every)) runs chunking and k-means. Each record has time, peak device memory and the peak
+page-locked host memory (the library's own buffers and PyTorch's pinned allocator); --out PATH
+writes every record as one JSON.
 
     python benchmarks/gpu.py --check --out gpu.json   # the first GPU run: under 8 minutes on one H100
 
@@ -178,7 +179,7 @@ def parse_args(argv=None):
     ap.add_argument("--ratio", type=int, default=4)
     ap.add_argument("--keyframe-every", type=int, default=200)
     ap.add_argument("--warmup", type=int, default=1, help="warm-up forwards per measurement (default 1)")
-    ap.add_argument("--warmup-frames", type=int, default=None, help="frames of the first warm-up (default 2 * --chunk + 1)")
+    ap.add_argument("--warmup-frames", type=int, default=None, help="frames of the first warm-up (default max(2 * --chunk + 1, --keyframe-every))")
     ap.add_argument("--check", action="store_true", help="SDPA pinned to flash / memory-efficient; sync-debug forwards first")
     ap.add_argument("--out", default=None, help="also write every record to this file as one JSON list")
     ap.add_argument("--repeats", type=int, default=3, help="at most this many timed forwards per measurement")
@@ -198,7 +199,7 @@ def parse_args(argv=None):
         ap.error(f"--frames must be >= 1, got {args.frames}")
     if args.height % 14 or args.width % 14 or args.height < 14 or args.width < 14:
         ap.error(f"--height and --width must be positive multiples of the patch size 14, got {args.height}x{args.width}")
-    args.warmup_frames = args.warmup_frames or 2 * args.chunk + 1
+    args.warmup_frames = args.warmup_frames or max(2 * args.chunk + 1, args.keyframe_every)  # chunks, and k-means
     if args.warmup < 0 or args.repeats < 1 or args.ratio < 1 or args.keyframe_every < 1 or args.chunk < 1 or args.warmup_frames < 1:
         ap.error("need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1, --chunk >= 1, --warmup-frames >= 1")
     if args.budget < 0 or args.per_measurement <= 0:
@@ -351,6 +352,17 @@ def main(argv=None) -> int:
                     checks[variant] = dict(sync_check=first_line(err), rope_calls=None, check_frames=args.warmup_frames)
                     log(f"check {variant}: {first_line(err)}")
             forward(small)
+        if args.check:  # a bad user-given keyframe index: a ValueError from the host check, not a device assert
+            unpatch_vggt(model)
+            patch_vggt(model, ratio=args.ratio, keyframe_every=1, keyframe_selector=lambda f, k: torch.full(
+                (f.shape[0], k), f.shape[1], dtype=torch.long, device=f.device))
+            try:
+                forward(small)
+                checks["bad keyframe"] = "not refused"
+            except ValueError as err:
+                checks["bad keyframe"] = "ok" if "keyframe_selector output must lie in" in str(err) else first_line(err)
+            log(f"check bad keyframe: {checks['bad keyframe']}")
+            emit(dict(base, status="check", variant="bad keyframe", keyframe_check=checks.pop("bad keyframe")))
         del small
     except Exception as err:  # noqa: BLE001
         emit(dict(base, status="oom" if is_oom(err) else "error", error=f"initial warm-up: {first_line(err)}"))
@@ -439,6 +451,7 @@ def main(argv=None) -> int:
         with open(args.out, "w") as f:
             json.dump(RECORDS, f, indent=1)
     failed_checks = [v for v, c in checks.items() if c["sync_check"] != "ok"]
+    failed_checks += [r for r in RECORDS if r.get("keyframe_check", "ok") != "ok"]
     return 1 if errors or failed_checks else 0
 
 

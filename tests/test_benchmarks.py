@@ -31,7 +31,7 @@ PRECISION = "bf16" if CPU_BF16_SDPA else "fp32"
 EXPECTED_KEYS = {
     "bench", "status", "model", "variant", "frames", "height", "width", "tokens", "kv_len", "device",
     "device_name", "precision", "dtype", "threads", "time_ms", "time_ms_all", "repeats", "warmup",
-    "weights_bytes", "max_memory_allocated_bytes", "max_memory_reserved_bytes", "torch",
+    "weights_bytes", "max_memory_allocated_bytes", "max_memory_reserved_bytes", "torch", "pinned_host_peak_bytes", "sdpa_pinned",
 }
 
 
@@ -142,6 +142,26 @@ def test_gpu_reports_out_of_memory_and_skips_that_variant_at_larger_frames():
     assert "out of memory" in oom["error"] and oom["time_ms"] is None
     for r in records:
         assert EXPECTED_KEYS <= r.keys()
+
+
+def test_gpu_check_runs_a_warm_up_with_chunks_and_keyframes_and_writes_one_json(tmp_path, monkeypatch):
+    """--check on CPU: the check forward of each variant at the warm-up size (sync debugging and the SDPA pin are
+    CUDA's), its RoPE calls, and every record in --out; the warm-up size runs chunking and k-means."""
+    import flash_descriptor_attn
+
+    chosen = []
+    original = flash_descriptor_attn.select_keyframes
+    monkeypatch.setattr(flash_descriptor_attn, "select_keyframes", lambda f, k, *a: (chosen.append(f.shape[1]), original(f, k, *a))[1])
+    out = tmp_path / "gpu.json"
+    rc, records = _run_gpu_main(["--device", "cpu", "--tiny", "--threads", "1", "--frames", "2", "--warmup", "0", "--repeats", "1",
+                                 "--chunk", "2", "--keyframe-every", "2", "--check", "--out", str(out), "--precision", "fp32"])
+    assert rc == 0
+    assert json.loads(out.read_text()) == records and len(records) == 9
+    assert records[0]["variant"] == "bad keyframe" and records[0]["keyframe_check"] == "ok"
+    for r in records[1:]:
+        assert r["sync_check"] == "ok" and r["check_frames"] == 5 and r["sdpa_pinned"] is False
+        assert r["rope_calls"] > 0 and r["pinned_host_peak_bytes"] is None  # (no CUDA: no page-locked memory)
+    assert 5 in chosen  # k-means ran at the warm-up size (2 * chunk + 1 frames, 2 keyframes)
 
 
 def test_gpu_meta_estimate_is_the_shared_count():
