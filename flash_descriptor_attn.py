@@ -1,16 +1,11 @@
 """Compressed descriptor attention (FlashVGGT, sec. 3.2) as a drop-in for VGGT's global attention.
 
-VGGT's global attention is dense self-attention over every token of every frame: O((S*P)^2). Descriptor attention
-keeps every token as a query but attends to a compact key/value set, gathered before the key/value projection:
-(a) per frame, its special tokens (camera + registers) and its h x w patch grid resized to (max(1, h // r),
-max(1, w // r)) descriptors (bilinear as in the paper, nearest as in the official release, or area pooling);
-(b) anchor frames at full resolution (patch tokens only): frame 0, which defines the world frame, and k-means
-keyframes (one every `keyframe_every` frames). A layer can also be dense (mode="dense") or frame-local ("frame").
-Streaming (sec. 3.3): a `DescriptorCache` per layer keeps earlier chunks' descriptors (M_t = [M_{t-1}, D_t[::p]]);
-`chunk_size`/`retain_every` give one forward the key/value sets streaming gives each frame. A `SequenceShard` names
-this process's slice of the frames. The module has exactly the parameters of VGGT's `Attention` (queries: qkv's first
-C channels, keys/values the last 2C) and loads its checkpoints; qkv and proj are called as modules (LoRA, quantised,
-FP8 layers take part). With ratio=1 the output equals dense attention. Depends on torch only: copy this file.
+VGGT's global attention is dense over every token of every frame: O((S*P)^2). Descriptor attention keeps every token as
+a query but attends to a compact key/value set, gathered before the key/value projection: per frame its special tokens and
+its patch grid resized r times smaller (descriptors), and frame 0's (the world frame's) and k-means keyframes' patch
+tokens at full resolution (`DescriptorAttention`). Streaming (sec. 3.3): `DescriptorCache`; sequence parallelism:
+`SequenceShard`. Exactly the parameters of VGGT's `Attention` (queries: qkv's first C channels, keys/values the last 2C);
+qkv, proj called as modules (LoRA, quantised, FP8 take part). ratio=1 is dense attention. Torch only: copy this file.
 """
 
 from __future__ import annotations
@@ -61,7 +56,6 @@ def _shape(t) -> object:
 class FrameLayout:
     """How a sequence (B, S*P, C) splits into frames: frames S (with a shard, this process's), the patch grid height x
     width, and patch_start_idx special tokens (camera + registers, 5 in VGGT) before each frame's h*w patch tokens."""
-
     frames: int
     height: int
     width: int
@@ -72,19 +66,14 @@ class FrameLayout:
             _check_int(f"FrameLayout.{name}", getattr(self, name), minimum)
 
     @property
-    def tokens_per_frame(self) -> int:
-        """P = patch_start_idx + height * width."""
+    def tokens_per_frame(self) -> int:  # P
         return self.patch_start_idx + self.height * self.width
 
 
 # -- the options: one definition, with the paper's values as defaults -----------------------------------
-
-
 @dataclass(frozen=True)
 class DescriptorOptions:
-    """Descriptor attention's options with the paper's defaults (read by `DescriptorAttention`, `patch_vggt`'s presets
-    and `stream_vggt`), validated when made: a ValueError/TypeError naming the option. Meanings: `DescriptorAttention`."""
-
+    """DescriptorAttention's options (meanings there), the paper's values as defaults; checked when made (errors name them)."""
     mode: str = "descriptor"
     ratio: int = 4
     resize: str = "bilinear"
@@ -109,8 +98,7 @@ class DescriptorOptions:
             _check_int("chunk_size", self.chunk_size, 1)
         _check_int("retain_every", self.retain_every, 1)
         for flag in ("special_tokens", "first_frame", "keyframes"):
-            value = getattr(self, flag)
-            if not isinstance(value, bool):
+            if not isinstance(value := getattr(self, flag), bool):
                 raise TypeError(f"{flag} must be a bool, got {type(value).__name__} {value!r}")
 
     @classmethod
@@ -124,22 +112,16 @@ class DescriptorOptions:
 def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> int:
     """k = min(S // keyframe_every, S - 1), or 0 when S // keyframe_every < min_keyframes (1: the paper, one keyframe
     per `keyframe_every` frames, never frame 0; 2: the official release, none until there are two)."""
-    k = frames // keyframe_every
-    return 0 if k < min_keyframes else min(k, frames - 1)
+    return 0 if (k := frames // keyframe_every) < min_keyframes else min(k, frames - 1)
 
 
 # -- a layer's key/value set, built once per forward and attended a chunk of queries at a time --------
-
-
 class KeyValues(NamedTuple):
-    """One global layer's key/value set for one forward (`DescriptorAttention.key_values`), which the queries of any
-    frames attend to, a chunk at a time. tokens, pos: the set before projection, (B, L, C), (B, L, 2) or None; k, v:
-    projected, normed, rotated, (B, heads, L, D) (None until `project_key_values`); frames, unit: S, U; grid: the
-    frames' (height, width, patch_start_idx), which the queries' layout must share; anchor: None for one-forward
-    attention ([every frame's unit, frame 0's patches, the keyframes' patches]), with chunk_size set the number of
-    anchor tokens (frame 0's patches) that come first, then the S units in frame order. (A named tuple: torch.compile
-    builds it inside a compiled region on every supported torch.)"""
-
+    """A global layer's key/value set for one forward (`DescriptorAttention.key_values`), attended by any frames' queries, a
+    chunk at a time. tokens, pos: before projection, (B, L, C), (B, L, 2) or None; k, v: projected, normed, rotated, (B,
+    heads, L, D) (None until `project_key_values`); frames, unit: S, U; grid: (height, width, patch_start_idx), which the
+    queries' layout must share; anchor: None for one-forward attention ([every unit, frame 0's and the keyframes' patches]),
+    with chunk_size the count of anchor tokens (frame 0's patches) before the S units (a NamedTuple: torch.compile builds it)."""
     tokens: Tensor | None
     pos: Tensor | None
     k: Tensor | None
@@ -151,7 +133,6 @@ class KeyValues(NamedTuple):
 
 
 # -- adopting a module in place: its class swapped for one that derives from a mixin and its own ------------
-
 _ADOPTED: dict = {}  # (mixin, class) -> the class of the two, made once
 
 
@@ -163,13 +144,11 @@ def _adopted_class(mixin: type, base: type) -> type:
 
 
 def _reduce_adopted(self, protocol):
-    """Copies and pickles of an adopted module rebuild its class from the two it derives from (by name)."""
-    return _rebuild_adopted, type(self)._adopted, self.__dict__
+    return _rebuild_adopted, type(self)._adopted, self.__dict__  # copies, pickles: the class rebuilt from the two (by name)
 
 
 def _rebuild_adopted(mixin: type, base: type):
-    cls = _adopted_class(mixin, base)
-    return cls.__new__(cls)
+    return (cls := _adopted_class(mixin, base)).__new__(cls)
 
 
 def _adopted_from(module) -> type | None:
@@ -190,31 +169,21 @@ def _restore(module: nn.Module) -> nn.Module:
 
 
 # -- the attention ------------------------------------------------------------------------------------
-
-
 class DescriptorAttention(nn.Module):
     """Global attention from every token to compressed descriptors plus full-resolution anchors.
 
-    Constructor arguments (and submodule names: qkv, q_norm, k_norm, attn_drop, proj, proj_drop, rope) mirror
-    VGGT's Attention, so state dicts are interchangeable. Keyword-only options:
-
+    Constructor arguments (and submodule names: qkv, q_norm, k_norm, attn_drop, proj, proj_drop, rope) mirror VGGT's
+    Attention, so state dicts are interchangeable. Keyword-only options:
     mode: "descriptor" (default), "dense" (plain global attention), or "frame" (within each frame, this layer's weights).
     ratio: r >= 1; each frame's h x w patch grid becomes (max(1, h//r), max(1, w//r)) descriptors; 1: dense attention.
-    resize: "bilinear" (the paper; align_corners=False, in float32), "nearest" (the tokens F.interpolate
-        (mode="nearest") selects: the official release), "area" (average pooling). Descriptor positions are
-        always the nearest tokens' positions.
-    keyframe_every, min_keyframes: k = min(S // keyframe_every, S - 1) k-means keyframes, none when
-        S // keyframe_every < min_keyframes (1: the paper; 2: the official release).
-    keyframe_selector: None (k-means, `select_keyframes`) or callable(frame_features (B, S, C), k) -> (B, k) long,
-        distinct frames in 1..S-1 (checked).
-    special_tokens: keep every frame's camera + register tokens; first_frame, keyframes: keep frame 0's / the
-        keyframes' patch tokens at full resolution.
-    chunk_size, retain_every: the streaming-equivalent training mode (chunk_size=None: off): each query frame sees
-        what chunk-recursive inference (`DescriptorCache`) gives it: frame 0's patches, the units of frames 0, p,
-        2p, ... of every earlier chunk of c frames, and all units of its own chunk; no keyframes. c = p = 1 is the
-        paper's causal stage. A dense layer here (and in streaming) keeps every earlier token (r = p = 1).
-    """
-
+    resize: "bilinear" (the paper; align_corners=False, in float32), "nearest" (the tokens F.interpolate(mode="nearest")
+        selects: the official release), "area" (average pooling). Descriptors sit at the nearest tokens' positions.
+    keyframe_every, min_keyframes: `num_keyframes` k-means keyframes (min_keyframes 1: the paper; 2: the official release).
+    keyframe_selector: None (k-means) or callable(frame_features (B, S, C), k) -> (B, k) distinct frames in 1..S-1, checked.
+    special_tokens: keep each frame's camera + register tokens; first_frame, keyframes: frame 0's / keyframes' full patches.
+    chunk_size, retain_every: the streaming-equivalent training mode (None: off): a query frame sees what `DescriptorCache`
+        gives it: frame 0's patches, the units of frames 0, p, 2p, ... of each earlier chunk of c frames, all units of its
+        own chunk; no keyframes (c = p = 1: the paper's causal stage). Dense layers keep every earlier token (r = p = 1)."""
     OPTIONS = DescriptorOptions.names()
     DEFAULTS = DescriptorOptions().as_dict()  # the paper's
     preset: str | None = None  # the patch_vggt preset these options came from (shown by extra_repr)
@@ -240,19 +209,16 @@ class DescriptorAttention(nn.Module):
         self.configure(**opts)
 
     # -- construction -------------------------------------------------------------------------
-
     @classmethod
     def check_options(cls, **options) -> dict:
         """Validate descriptor options; returns them with defaults filled in. Raises before any change."""
-        unknown = sorted(set(options) - set(cls.OPTIONS))
-        if unknown:
+        if unknown := sorted(set(options) - set(cls.OPTIONS)):
             raise TypeError(f"unknown DescriptorAttention option(s) {unknown}; expected a subset of {list(cls.OPTIONS)}")
         return DescriptorOptions(**options).as_dict()  # defaults filled in, every value checked
 
     def configure(self, **options) -> DescriptorAttention:
         """Change options in place (validated first); unspecified ones keep their current value."""
-        current = {name: getattr(self, name) for name in self.OPTIONS if hasattr(self, name)}
-        opts = self.check_options(**{**current, **options})
+        opts = self.check_options(**{**{n: getattr(self, n) for n in self.OPTIONS if hasattr(self, n)}, **options})
         for name, value in opts.items():
             setattr(self, name, value)
         self.preset = None  # changed by hand: no longer a preset's options (patch_vggt sets it again)
@@ -269,33 +235,28 @@ class DescriptorAttention(nn.Module):
         missing = [n for n in ("num_heads", "qkv", "proj") if not hasattr(attn, n)]
         if not isinstance(attn, nn.Module) or missing:
             raise TypeError(f"expected a VGGT-style Attention module with num_heads, qkv, proj; got {type(attn).__name__} (missing {missing})")
-        qkv = attn.qkv
-        if not isinstance(qkv, nn.Module):
+        if not isinstance(qkv := attn.qkv, nn.Module):
             raise TypeError(f"expected attn.qkv to be a module mapping C to 3C channels, got {type(qkv).__name__}")
         dim, c_out = getattr(qkv, "in_features", None), getattr(qkv, "out_features", None)
         if not (isinstance(dim, int) and isinstance(c_out, int)):
-            weight = getattr(qkv, "weight", None)
-            if isinstance(weight, Tensor) and weight.dim() == 2:
+            if isinstance(weight := getattr(qkv, "weight", None), Tensor) and weight.dim() == 2:
                 c_out, dim = weight.shape
         if not (isinstance(dim, int) and isinstance(c_out, int)) or dim < 1 or c_out != 3 * dim:
             raise TypeError(f"expected attn.qkv to map C to 3C channels (in_features/out_features or a (3C, C) weight), got "
                             f"{type(qkv).__name__} with in={dim}, out={c_out}")
-        head_dim = getattr(attn, "head_dim", dim // attn.num_heads)
-        if attn.num_heads * head_dim != dim:
+        if attn.num_heads * (head_dim := getattr(attn, "head_dim", dim // attn.num_heads)) != dim:
             raise TypeError(f"expected num_heads * head_dim = C = {dim}, got {attn.num_heads} * {head_dim}")
         return dict(dim=dim, head_dim=head_dim, scale=getattr(attn, "scale", head_dim**-0.5), fused_attn=getattr(attn, "fused_attn", True))
 
     def _take_parts(self, parts: dict) -> list[str]:
         """Set the attributes descriptor attention needs and `self` lacks; returns their names. Missing q_norm, k_norm,
         attn_drop, proj_drop, rope get stateless stand-ins outside the submodule dict (the state dict is unchanged)."""
-        added = []
-        stand_ins = dict(q_norm=nn.Identity, k_norm=nn.Identity, attn_drop=lambda: nn.Dropout(0.0), proj_drop=lambda: nn.Dropout(0.0),
-                         rope=lambda: None)
+        added, stand_ins = [], dict(q_norm=nn.Identity, k_norm=nn.Identity, attn_drop=lambda: nn.Dropout(0.0),
+                                    proj_drop=lambda: nn.Dropout(0.0), rope=lambda: None)
         for name, value in (*parts.items(), *((n, None) for n in stand_ins)):
-            if name in self.__dict__ or name in self._modules:
-                continue
-            object.__setattr__(self, name, stand_ins[name]() if name in stand_ins else value)
-            added.append(name)
+            if name not in self.__dict__ and name not in self._modules:
+                object.__setattr__(self, name, stand_ins[name]() if name in stand_ins else value)
+                added.append(name)
         return added
 
     @classmethod
@@ -317,18 +278,16 @@ class DescriptorAttention(nn.Module):
 
     @classmethod
     def adopt(cls, attn: nn.Module, **options) -> nn.Module:
-        """Make `attn` itself a descriptor attention, in place, and return it: its class becomes one deriving from
-        DescriptorAttention and its own (made once per class), so submodules (also PEFT's later), parameters, state-dict
-        keys, hooks stay its own; `restore(attn)` undoes it. A DescriptorAttention already is reconfigured (options
-        not given take the defaults). Everything is checked before anything changes."""
+        """Make `attn` itself a descriptor attention in place (all checked first) and return it: its class becomes one deriving
+        from DescriptorAttention and its own (made once per class): submodules (also PEFT's later), parameters, state-dict
+        keys, hooks stay its own; `restore(attn)` undoes it. A DescriptorAttention is reconfigured (unset options: defaults)."""
         if isinstance(attn, DescriptorAttention):
             return attn.configure(**{**cls.DEFAULTS, **cls.check_options(**options)})
         parts, opts = cls._parts_of(attn), cls.check_options(**options)
         _adopt(attn, cls)
         added = attn._take_parts(parts)
         attn.__dict__["_adopted_attributes"] = (*added, *(n for n in (*cls.OPTIONS, "preset") if n not in attn.__dict__))
-        attn.configure(**opts)
-        return attn
+        return attn.configure(**opts)
 
     @staticmethod
     def restore(attn: nn.Module) -> nn.Module:
@@ -353,7 +312,6 @@ class DescriptorAttention(nn.Module):
         return text + f", fused_attn={self.fused_attn}"
 
     # -- the key/value set, in the paper's order (sec. 3.2) ------------------------------------------
-
     # (1) descriptor size: what one frame's patch grid becomes
     @property
     def effective_ratio(self) -> int:
@@ -369,36 +327,31 @@ class DescriptorAttention(nn.Module):
         """(nearest, weights): the h'*w' tokens nearest selects (their positions are the descriptors'), and the
         (h'*w', h*w) matrix of the bilinear (align_corners=False) or area resize in `dtype` (None for nearest): torch's
         resize of the identity, computed in float32 (float64 stays), so that the resize is one matmul of the tokens."""
-        h, w = layout.height, layout.width
-        size = self.descriptor_size(layout)
+        (h, w), size = (layout.height, layout.width), self.descriptor_size(layout)
         grid = torch.arange(h * w, device=device, dtype=torch.float32).view(1, 1, h, w)  # exact below 2**24
         nearest = F.interpolate(grid, size=size, mode="nearest").view(-1).long()
         if self.resize == "nearest":
             return nearest, None
         eye = torch.eye(h * w, device=device, dtype=_wide(dtype)).view(h * w, 1, h, w)
-        if self.resize == "bilinear":
-            out = F.interpolate(eye, size=size, mode="bilinear", align_corners=False, antialias=False)
-        else:
-            out = F.adaptive_avg_pool2d(eye, size)
+        out = (F.interpolate(eye, size=size, mode="bilinear", align_corners=False, antialias=False) if self.resize == "bilinear"
+               else F.adaptive_avg_pool2d(eye, size))
         return nearest, out.reshape(h * w, -1).t().to(dtype)
 
     def descriptors(self, patches: Tensor, layout: FrameLayout, nearest: Tensor, weights: Tensor | None = None) -> Tensor:
-        """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C). nearest selects tokens;
-        bilinear and area are the matmul with `weights` (resize_weights), accumulated in float32 or wider without a
-        wider copy of the tokens (for bf16/fp16 tokens the weights are rounded to their dtype)."""
+        """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C) (also frames (B, S, P, C) -> units
+        with unit_map's matrix). nearest selects tokens; bilinear and area are the matmul with `weights` (resize_weights),
+        accumulated in float32 or wider without a wider copy of the tokens (bf16/fp16 tokens: weights rounded to theirs)."""
         if self.resize == "nearest":
             return patches.index_select(2, nearest)
         B, S, hw, C = patches.shape
         if weights is None:
             weights = self.resize_weights(layout, patches.device, patches.dtype)[1]
-        desc = torch.bmm(weights.to(patches.dtype).expand(B * S, *weights.shape), patches.reshape(B * S, hw, C))
-        return desc.view(B, S, -1, C)
+        return torch.bmm(weights.to(patches.dtype).expand(B * S, *weights.shape), patches.reshape(B * S, hw, C)).view(B, S, -1, C)
 
     # (3) frame units: special tokens + descriptors
     def unit_map(self, layout: FrameLayout, device=None, dtype=torch.float32) -> tuple[Tensor, Tensor | None]:
-        """(take, weights): the U frame tokens whose positions a unit's are (and, with nearest, its tokens), and the
-        (U, P) matrix that makes a unit from its frame: identity rows for the special tokens, resize_weights for the
-        descriptors (None for nearest). One op makes every frame's unit."""
+        """(take, weights): the U frame tokens whose positions a unit's are (nearest: its tokens), and the (U, P) matrix making
+        a unit of its frame (identity rows for special tokens, resize_weights; None for nearest): one op makes every unit."""
         psi, P = layout.patch_start_idx, layout.tokens_per_frame
         nearest, weights = self.resize_weights(layout, device, dtype)
         take = torch.cat([torch.arange(psi if self.special_tokens else 0, device=device), nearest + psi])
@@ -410,22 +363,15 @@ class DescriptorAttention(nn.Module):
 
     def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, units: tuple | None = None
                     ) -> tuple[Tensor, Tensor | None]:
-        """Each frame's key/value unit before projection, [special tokens, descriptors] (the whole frame at ratio 1):
-        x (B, S*P, C), pos (B, S*P, 2) or None -> (B, S, U, C), (B, S, U, 2) or None; U = psi + h'*w' (or h'*w').
-        units: unit_map(layout, ...) when the caller has it."""
-        B, N, C = x.shape
-        P = layout.tokens_per_frame
+        """Each frame's key/value unit before projection, [special tokens, descriptors] (ratio 1: the whole frame): x (B, S*P, C),
+        pos (B, S*P, 2) or None -> (B, S, U, C), (B, S, U, 2) or None; U = psi + h'*w' (or h'*w'); units: unit_map's if known."""
+        (B, N, C), P = x.shape, layout.tokens_per_frame
         S = N // P  # layout.frames, or the frames of a chunk of the sequence
-        frames = x.reshape(B, S, P, C)
-        fpos = None if pos is None else pos.reshape(B, S, P, 2)
+        frames, fpos = x.reshape(B, S, P, C), None if pos is None else pos.reshape(B, S, P, 2)
         if self.effective_ratio == 1:
             return frames, fpos
         take, weights = self.unit_map(layout, x.device, x.dtype) if units is None else units
-        if weights is None:
-            out = frames.index_select(2, take)
-        else:
-            out = torch.bmm(weights.to(x.dtype).expand(B * S, *weights.shape), frames.reshape(B * S, P, C)).view(B, S, -1, C)
-        return out, None if fpos is None else fpos.index_select(2, take)
+        return self.descriptors(frames, layout, take, weights), None if fpos is None else fpos.index_select(2, take)
 
     # (4) anchors: frame 0 and the keyframes at full resolution
     def _anchor_list(self, batch: int, device, keyframes: Tensor | None) -> Tensor | None:
@@ -445,34 +391,28 @@ class DescriptorAttention(nn.Module):
         item (a bad index fails). With a shard `frames` index the sequence, each sent by its rank; norm: applied first."""
         B, _, C = x.shape
         n, psi, hw = layout.frames, layout.patch_start_idx, layout.height * layout.width
-        a = frames.shape[1]
-        index, mine = frames, None
+        a, index, mine = frames.shape[1], frames, None
         if shard is not None:  # the owner's local index; a bad value stays out of range everywhere
             local = frames - shard.offset
-            mine = (local >= 0) & (local < n)
-            valid = (frames >= 0) & (frames < shard.total)
+            mine, valid = (local >= 0) & (local < n), (frames >= 0) & (frames < shard.total)
             index = torch.where(mine, local, torch.where(valid, torch.zeros_like(frames), frames))
         index = torch.where(index < 0, torch.full_like(index, n), index)  # negatives must fail, not wrap (inductor wraps)
-
         def take(t: Tensor, norm=None) -> Tensor:  # (B, n*P, c) -> (B, a*h*w, c)
             patches = t.reshape(B, n, psi + hw, t.shape[-1])[:, :, psi:]
             out = patches.gather(1, index[:, :, None, None].expand(B, a, hw, t.shape[-1]))
             if norm is not None:
                 out = norm(out.reshape(B, a * hw, t.shape[-1])).reshape(out.shape)
             return (out if mine is None else _from_owner(out, mine, shard)).reshape(B, a * hw, t.shape[-1])
-
         return take(x, norm), (None if pos is None else take(pos))
 
     # (5) the key/value set of a layer
     def key_values(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, *, keyframes: Tensor | None = None,
                    shard: SequenceShard | None = None, norm=None, frames_per_chunk: int | None = None,
                    project: bool = True) -> KeyValues:
-        """This layer's whole key/value set, built `frames_per_chunk` frames at a time. x: (B, n*P, C), the block's
-        input (with `norm`, the block's norm1, applied here chunk by chunk) or the attention's input (norm=None); pos,
-        layout, keyframes, shard as in `forward`. The set is exactly the one `forward` attends to: every frame's unit
-        (from every rank with a shard), frame 0's and the keyframes' patches (chosen from norm(x) when keyframes is
-        None), or with chunk_size frame 0's patches, then the units. Nothing of x's size is allocated beyond one chunk
-        (but for a dense layer: whole-frame units). project=False leaves k, v None."""
+        """This layer's whole key/value set (k, v None with project=False), built `frames_per_chunk` frames at a time, x (B,
+        n*P, C) the block's input (`norm`: its norm1, applied here) or the attention's; the rest as in `forward`. The set
+        `forward` attends to: every (rank's) frame's unit, frame 0's and the keyframes' patches (chosen from norm(x) if not
+        given), or with chunk_size frame 0's patches first; no x-sized buffer beyond a chunk (dense layers: whole frames)."""
         if self.mode == "frame":
             raise ValueError("a frame-local layer (mode='frame') has no global key/value set")
         _check_inputs(self, x, pos, layout, keyframes, None, shard)
@@ -485,12 +425,10 @@ class DescriptorAttention(nn.Module):
 
     def _key_values(self, x, pos, layout, *, keyframes=None, shard=None, norm=None, frames_per_chunk=None, project=True) -> KeyValues:
         """key_values without the checks of its inputs (forward has made them)."""
-        B, N, C = x.shape
-        n, P, psi = layout.frames, layout.tokens_per_frame, layout.patch_start_idx
+        (B, _, C), n, P, psi = x.shape, layout.frames, layout.tokens_per_frame, layout.patch_start_idx
         whole = frames_per_chunk is None  # (no loop over a frame count that torch.compile keeps symbolic)
         bounds = [(0, n)] if whole else [(a, min(a + frames_per_chunk, n)) for a in range(0, n, frames_per_chunk)]
-        total = n if shard is None else shard.total
-        streaming = self.chunk_size is not None
+        total, streaming = n if shard is None else shard.total, self.chunk_size is not None
         k_count = num_keyframes(total, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
         choose = not streaming and self.effective_ratio > 1 and keyframes is None and k_count > 0
         frames = x.reshape(B, n, P, C)
@@ -516,20 +454,17 @@ class DescriptorAttention(nn.Module):
         if choose:  # (never when streaming: no keyframes)
             means = torch.cat(means, dim=1) if len(means) > 1 else means[0]
             keyframes = choose_keyframes(gather_frames(means, shard), k_count, self.keyframe_selector)
-        anchors = self._anchor_list(B, x.device, None if streaming else keyframes)
-        count = 0
+        anchors, count = self._anchor_list(B, x.device, None if streaming else keyframes), 0
         if anchors is not None:
             a_tok, a_pos = self.anchor_tokens(x, pos, layout, anchors, shard, norm=norm)
             count = a_tok.shape[1]
             first, second = ((a_tok, tokens), (a_pos, tpos)) if streaming else ((tokens, a_tok), (tpos, a_pos))
-            tokens = torch.cat(first, dim=1)
-            tpos = None if pos is None else torch.cat(second, dim=1)
+            tokens, tpos = torch.cat(first, dim=1), None if pos is None else torch.cat(second, dim=1)
         kv = KeyValues(tokens, tpos, None, None, total, U, count if streaming else None, (layout.height, layout.width, psi))
         return self.project_key_values(kv, None if whole else frames_per_chunk * P) if project else kv
 
     def project_key_values(self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False) -> KeyValues:
-        """kv with its keys and values projected (qkv's last 2C channels, k_norm, rope), `piece` tokens at a time
-        (None: all at once); keep_tokens=False drops the pre-projection tokens."""
+        """kv, k and v projected (qkv's last 2C, k_norm, rope) `piece` tokens at a time (None: all); tokens kept if keep_tokens."""
         tokens, tpos = kv.tokens, kv.pos
         if tokens is None:
             raise ValueError("KeyValues without tokens: it is projected already (k, v) or empty")
@@ -546,13 +481,11 @@ class DescriptorAttention(nn.Module):
         kept = (tokens, tpos) if keep_tokens else (None, None)
         return KeyValues(*kept, k, v, kv.frames, kv.unit, kv.anchor, kv.grid)  # (not _replace: torch 2.3.1 cannot compile it)
 
-    # counting
     def unit_length(self, layout: FrameLayout) -> int:
         """Tokens in one frame's key/value unit: psi + h'*w' (h'*w' without special tokens; P at ratio 1)."""
         if self.effective_ratio == 1:
             return layout.tokens_per_frame
-        hd, wd = self.descriptor_size(layout)
-        return (layout.patch_start_idx if self.special_tokens else 0) + hd * wd
+        return (layout.patch_start_idx if self.special_tokens else 0) + math.prod(self.descriptor_size(layout))
 
     def kv_length(self, layout: FrameLayout, total_frames: int | None = None) -> int:
         """Key/value tokens a query sees for `layout` (or `total_frames` frames, split across processes): every unit plus
@@ -572,7 +505,6 @@ class DescriptorAttention(nn.Module):
         return S * U + (int(self.first_frame) + k) * hw
 
     # -- projections and attention ----------------------------------------------------------------
-
     def _project(self, x: Tensor, rows: slice) -> Tensor:
         """qkv(x)'s output channels `rows`. A plain nn.Linear (exactly that type, no hooks of its own: pruning and
         old-style weight_norm recompute the weight in a pre-hook) projects only those rows of its weight; anything else
@@ -645,21 +577,18 @@ class DescriptorAttention(nn.Module):
 
     def frame_attention(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> Tensor:
         """Each frame's tokens attend to their own frame only: (B, S*P, C) viewed as (B*S, P, C)."""
-        B, N, C = x.shape
-        S, P = layout.frames, layout.tokens_per_frame
+        (B, N, C), S, P = x.shape, layout.frames, layout.tokens_per_frame
         fpos = None if pos is None else pos.reshape(B * S, P, 2)
         return self.full_attention(x.reshape(B * S, P, C), fpos).reshape(B, N, C)
 
     # -- forward -----------------------------------------------------------------------------
-
     def forward(self, x: Tensor, pos: Tensor | None = None, *, layout: FrameLayout | None = None, keyframes: Tensor | None = None,
                 cache: DescriptorCache | None = None, shard: SequenceShard | None = None, key_values: KeyValues | None = None,
                 frame_offset: int = 0) -> Tensor:
-        """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer (y, x) or None; layout:
-        the FrameLayout of x; keyframes: (B, k) frame indices, or None to choose them from x (per-frame mean of patch
-        tokens); cache: a DescriptorCache, x being the next chunk of chunk-recursive inference (the cache is updated);
-        shard: x holds this process's frames of a sequence split across a process group; key_values: the layer's set
-        for the whole sequence (`key_values`), x holding its frames frame_offset .. frame_offset + layout.frames - 1."""
+        """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer (y, x) or None; layout: the
+        FrameLayout of x; keyframes: (B, k) frame indices, or None to choose them from x (per-frame mean of patch tokens);
+        cache: a DescriptorCache (updated), x the next chunk of chunk-recursive inference; shard: x is this process's frames
+        of a sequence split across a group; key_values: the layer's whole set (`key_values`), x its frames from frame_offset."""
         _check_inputs(self, x, pos, layout, keyframes, cache, shard, key_values, frame_offset)
         if self.mode == "frame":  # local: no memory, no communication
             return self.frame_attention(x, pos, layout)
@@ -681,11 +610,8 @@ class DescriptorAttention(nn.Module):
 
 
 # -- keyframes: deterministic, tie-tolerant k-means ---------------------------------------------------
-
-
 def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
-    """The first index along `dim` whose value is within `tol` of the minimum: near ties go to the lower index.
-    _argmin(-d) is the tie-tolerant argmax (negation is exact)."""
+    """The first index along `dim` within `tol` of the minimum (near ties: the lower index); _argmin(-d): tie-tolerant argmax."""
     n = d.shape[dim]
     shape = [1] * d.dim()
     shape[dim] = n
@@ -694,13 +620,11 @@ def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
 
 
 def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) -> Tensor:
-    """Pick k representative frames by k-means over per-frame features (B, S, C), e.g. the per-frame mean of the
-    encoder's patch tokens. Returns (B, k) long, sorted: k distinct frames in 1..S-1 (frame 0, an anchor already, is
-    left out). A cluster is represented by its member nearest the centre; an empty one by the unchosen frame farthest
-    from its own centre. NaN/Inf frames sit at the mean of the others. Decided by the data, not by rounding: features
-    centred and scaled to unit RMS norm, distances in float64 (float32 on MPS), distances within TIE_TOLERANCE of the
-    best tied and resolved by the lower index. Deterministic (farthest-point initialisation, `iters` Lloyd steps): no
-    global RNG, no host synchronisation, no gradient."""
+    """k representative frames by k-means over per-frame features (B, S, C), e.g. the per-frame mean of the encoder's patch
+    tokens: (B, k) long, sorted, distinct frames in 1..S-1 (frame 0 is an anchor already). A cluster's representative: its
+    member nearest the centre (empty: the unchosen frame farthest from its own centre); NaN/Inf frames sit at the others'
+    mean. Not decided by rounding: features centred, unit RMS norm, float64 distances (MPS: float32), within TIE_TOLERANCE
+    tied (lower index wins). Deterministic (farthest-point start, `iters` Lloyd steps): no RNG, no host sync, no gradient."""
     if not isinstance(frame_features, Tensor) or frame_features.dim() != 3:
         raise ValueError(f"frame_features must be a (B, S, C) tensor, got {_shape(frame_features)}")
     if not frame_features.is_floating_point():
@@ -713,11 +637,9 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     device = frame_features.device
     if k == 0:
         return torch.zeros(B, 0, dtype=torch.long, device=device)
-
     work = torch.float32 if device.type == "mps" else torch.float64
     x = frame_features.detach()[:, 1:].to(work)  # (B, M, C) candidates: frames 1..S-1
-    # total on any input: a frame with a NaN/Inf feature sits at the mean of the finite frames
-    finite = torch.isfinite(x).all(-1, keepdim=True)  # (B, M, 1)
+    finite = torch.isfinite(x).all(-1, keepdim=True)  # (B, M, 1); total on any input: NaN/Inf frames sit at the finite mean
     x = torch.where(finite, x, torch.zeros_like(x))
     mean = x.sum(dim=1, keepdim=True) / finite.sum(dim=1, keepdim=True).clamp_min(1)
     x = torch.where(finite, x - mean, torch.zeros_like(x))
@@ -725,10 +647,8 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     x = x / spread.sqrt().clamp_min(torch.finfo(work).tiny)[:, None, None]  # unit mean squared norm: scale-free
     x2 = (x * x).sum(-1)  # (B, M)
     M, tol = x.shape[1], TIE_TOLERANCE
-
     def dist(c: Tensor) -> Tensor:  # (B, k', C) -> (B, M, k') Euclidean distances
         return (x2[:, :, None] - 2 * x @ c.transpose(1, 2) + (c * c).sum(-1)[:, None, :]).clamp_min(0).sqrt()
-
     def pick(index: Tensor) -> Tensor:  # (B,) -> (B, 1, C)
         return x.gather(1, index[:, None, None].expand(-1, 1, x.shape[2]))
 
@@ -737,8 +657,7 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     nearest = dist(centres)[:, :, 0]  # (B, M)
     for _ in range(k - 1):
         c = pick(_argmin(-nearest, 1, tol))
-        centres = torch.cat([centres, c], dim=1)
-        nearest = torch.minimum(nearest, dist(c)[:, :, 0])
+        centres, nearest = torch.cat([centres, c], dim=1), torch.minimum(nearest, dist(c)[:, :, 0])
 
     for _ in range(iters):  # Lloyd; an empty cluster keeps its centre
         onehot = (_argmin(dist(centres), 2, tol)[..., None] == torch.arange(k, device=device)).to(x.dtype)  # (B, M, k)
@@ -803,14 +722,12 @@ def choose_keyframes(frame_features: Tensor, k: int, selector=None) -> Tensor | 
 
 class DescriptorCache:
     """The memory M_t of chunk-recursive inference for one global layer (paper sec. 3.3), passed as `cache=` to
-    DescriptorAttention.forward once per chunk, in order. A chunk's keys/values are [memory, its units]; then the
-    memory gains the units of its frames 0, p, 2p, ... (p = retain_every: M_t = [M_{t-1}, D_t[::p]]) and, on the
-    first chunk, frame 0's full-resolution patches (the anchor, first). No keyframes: future frames are unknown.
-    store="tokens" (default) keeps pre-projection tokens and positions (C numbers a token, re-projected every chunk);
-    store="kv" keeps projected, normed, rotated keys and values (2C numbers a token). budget: at most this many
-    tokens (None: no bound); frame 0's patches and unit are never evicted, past the budget the most redundant others
-    are dropped (`evict`). It must hold the first chunk's memory (`smallest_budget`)."""
-
+    DescriptorAttention.forward once per chunk, in order. A chunk's keys/values are [memory, its units]; then the memory
+    gains the units of its frames 0, p, 2p, ... (p = retain_every: M_t = [M_{t-1}, D_t[::p]]) and, on the first chunk,
+    frame 0's full-resolution patches (the anchor, first). No keyframes: future frames are unknown. store="tokens"
+    (default) keeps pre-projection tokens and positions (C numbers a token, re-projected every chunk), "kv" projected,
+    normed, rotated keys and values (2C numbers a token). budget: at most this many tokens (None: no bound); frame 0's
+    patches and unit are never evicted, past it the most redundant others are (`evict`); at least `smallest_budget`."""
     STORES = ("kv", "tokens")
 
     def __init__(self, retain_every: int = 5, store: str = "tokens", budget: int | None = None) -> None:
@@ -819,22 +736,19 @@ class DescriptorCache:
         if budget is not None:
             _check_int("budget", budget, 1)
         self.retain_every, self.store, self.budget = retain_every, store, budget
-        self.frames = 0  # frames seen so far
-        self.protected = 0  # tokens at the front of the memory that are never evicted (frame 0's)
-        self.evictions = 0  # chunks after which the budget bound
+        # frames seen so far; tokens at the front of the memory never evicted (frame 0's); chunks after which the budget bound
+        self.frames, self.protected, self.evictions = 0, 0, 0
         self.tensors: list[Tensor] = []  # [k, v] (B, H, M, D) or [tokens (B, M, C), pos (B, M, 2)]
         self._shape: tuple | None = None  # (B, height, width, patch_start_idx) of the first chunk
 
     @staticmethod
     def protected_length(attn, layout: FrameLayout) -> int:
         """The tokens of frame 0 that layer `attn`'s memory never evicts: its patches (if kept as anchor) and its unit."""
-        anchor = layout.height * layout.width if attn.first_frame and attn.effective_ratio > 1 else 0
-        return anchor + attn.unit_length(layout)
+        return (layout.height * layout.width if attn.first_frame and attn.effective_ratio > 1 else 0) + attn.unit_length(layout)
 
     @staticmethod
     def smallest_budget(attn, layout: FrameLayout, chunk_size: int, retain_every: int) -> int:
-        """The memory after a first chunk of `chunk_size` frames in layer `attn` (frame 0's tokens and the units of
-        frames p, 2p, ...): the smallest budget a stream with these settings can keep."""
+        """The least budget: `attn`'s memory after a first chunk of `chunk_size` frames (frame 0's tokens, frames p, 2p, ...'s)."""
         later = len(range(0, chunk_size, retain_every)) - 1
         return DescriptorCache.protected_length(attn, layout) + later * attn.unit_length(layout)
 
@@ -847,12 +761,10 @@ class DescriptorCache:
                              f"got {shape}")
 
     def step(self, project, units: Tensor, upos: Tensor | None, anchor: tuple | None) -> tuple[Tensor, Tensor]:
-        """One chunk, in order: returns its keys/values (B, heads, L, D), [memory, `anchor` (frame 0's patches, on the
-        first chunk), the chunk's units]; then retains the anchor and the units of frames 0, p, 2p, ..., counts the
-        frames and evicts down to the budget. project: (tokens (B, L, C), pos (B, L, 2) or None) -> (k, v), the
-        layer's key/value projection; units (B, s, U, C), upos (B, s, U, 2) or None; anchor (tokens, pos) or None."""
-        B, s, U, C = units.shape
-        p = self.retain_every
+        """One chunk, in order: its keys/values (B, heads, L, D) of [memory, `anchor` (frame 0's patches, first chunk only),
+        its units]; then retains the anchor and the units of frames 0, p, 2p, ..., counts frames, evicts to the budget.
+        project: the layer's (tokens (B, L, C), pos or None) -> (k, v); units (B, s, U, C), upos or None; anchor (tokens, pos)."""
+        (B, s, U, C), p = units.shape, self.retain_every
         new = [] if anchor is None else [anchor]
         before = len(self) + sum(t[0].shape[1] for t in new)  # memory and anchor, ahead of the units in k
         retained = len(range(0, s, p))  # frames 0, p, 2p, ... of the chunk
@@ -895,10 +807,10 @@ class DescriptorCache:
         self.tensors = [torch.cat([*old, *new], dim=2 if self.store == "kv" else 1) for old, new in zip(olds, groups)]
 
     def evict(self, keys: Tensor) -> None:
-        """Keep `budget` tokens: the protected ones and the least redundant others (candidates). keys (B, heads, M, D):
-        the memory's keys as attended (normed, rotated). Redundancy: the cosine similarity of a candidate's normalised
-        key to the normalised mean of the candidates' normalised keys, averaged over heads (both stores drop the same
-        tokens); the lowest `budget - protected` are kept (ties: the earlier), in memory order. No attention weights."""
+        """Keep `budget` tokens: the protected ones and the least redundant others. keys (B, heads, M, D): the memory's keys
+        as attended. Redundancy: the cosine of a candidate's normalised key and the normalised mean of the candidates' ones,
+        averaged over heads (both stores drop alike; no attention weights); the lowest `budget - protected` stay (ties: the
+        earlier), in memory order."""
         if self.budget is None:
             raise ValueError("evict keeps `budget` tokens: this cache has budget=None")
         B, P = keys.shape[0], self.protected
@@ -914,7 +826,6 @@ class DescriptorCache:
         self.evictions += 1
 
     # -- the memory as data: what a stream keeps to resume ----------------------------------------
-
     def state(self) -> dict:
         """The memory as a plain dict (tensors, ints, strings): `DescriptorCache.from_state` rebuilds it."""
         return {"store": self.store, "retain_every": self.retain_every, "budget": self.budget, "frames": self.frames,
@@ -961,8 +872,7 @@ class DescriptorCache:
             raise ValueError(f"the memory holds {self.tensors[0].dtype} {what} but this chunk's are {new.dtype} "
                              "(a state from a model or autocast of another dtype?)")
 
-    def __len__(self) -> int:
-        """Tokens in the memory."""
+    def __len__(self) -> int:  # tokens in the memory
         return self.tensors[0].shape[2 if self.store == "kv" else 1] if self.tensors else 0
 
     @property
@@ -971,34 +881,21 @@ class DescriptorCache:
 
 
 # -- sequence parallelism: the processes of a group hold contiguous slices of the frames -------------
-
-
 @dataclass(frozen=True, eq=False)
 class SequenceShard:
     """This process's contiguous slice of a sequence split across a torch.distributed `group` whose ranks hold the
     frames in rank order: `rank`, this process's rank; `counts`, the frames each rank holds (Python ints >= 1)."""
-
     group: object
     rank: int
     counts: tuple
-
-    @property
-    def offset(self) -> int:
-        return sum(self.counts[: self.rank])
-
-    @property
-    def frames(self) -> int:
-        return self.counts[self.rank]
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts)
+    offset = property(lambda self: sum(self.counts[: self.rank]))  # the sequence's index of this rank's first frame
+    frames = property(lambda self: self.counts[self.rank])  # this rank's frame count
+    total = property(lambda self: sum(self.counts))  # the sequence's frame count
 
 
 def _all_gather(x: Tensor, shard: SequenceShard) -> Tensor:
     """(n, ...) on every rank -> (S, ...): each rank's rows in rank order (padded to equal sizes)."""
-    most = max(shard.counts)
-    x = x.contiguous()
+    most, x = max(shard.counts), x.contiguous()
     if x.shape[0] < most:
         x = torch.cat([x, x.new_zeros(most - x.shape[0], *x.shape[1:])])
     out = x.new_empty(len(shard.counts) * most, *x.shape[1:])
@@ -1008,7 +905,6 @@ def _all_gather(x: Tensor, shard: SequenceShard) -> Tensor:
 
 class _GatherFrames(torch.autograd.Function):
     """All-gather along the frame axis; backward: reduce-scatter (each rank gets the sum over ranks of its frames' gradient)."""
-
     @staticmethod
     def forward(ctx, x: Tensor, shard: SequenceShard) -> Tensor:
         ctx.shard = shard
@@ -1025,7 +921,6 @@ class _GatherFrames(torch.autograd.Function):
 
 class _AllReduceSum(torch.autograd.Function):
     """Sum over the ranks of a group; backward: the sum over ranks of the gradient."""
-
     @staticmethod
     def forward(ctx, x: Tensor, group) -> Tensor:
         ctx.group = group
@@ -1041,13 +936,12 @@ class _AllReduceSum(torch.autograd.Function):
 
 
 def gather_frames(x: Tensor, shard: SequenceShard | None, dim: int = 1) -> Tensor:
-    """Every rank's frames along `dim`, in rank order: (.., n, ..) -> (.., S, ..). Differentiable for floating-point
-    tensors (backward: reduce-scatter). The identity when shard is None."""
+    """Every rank's frames along `dim` in rank order, (.., n, ..) -> (.., S, ..); differentiable for floats (backward:
+    reduce-scatter); x itself when shard is None."""
     if shard is None:
         return x
     moved = x.movedim(dim, 0)
-    out = _GatherFrames.apply(moved, shard) if x.is_floating_point() else _all_gather(moved, shard)
-    return out.movedim(0, dim)
+    return (_GatherFrames.apply(moved, shard) if x.is_floating_point() else _all_gather(moved, shard)).movedim(0, dim)
 
 
 def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
@@ -1061,8 +955,6 @@ def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
 
 
 # -- input validation ---------------------------------------------------------------------------------
-
-
 def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None, frame_offset=0) -> None:
     """DescriptorAttention.forward's (and key_values') inputs: a clear ValueError/TypeError for each."""
     if not isinstance(x, Tensor) or x.dim() != 3:
@@ -1081,11 +973,10 @@ def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None
     if pos is None:
         if attn.rope is not None:
             raise ValueError("pos must be given (B, S*P, 2) integer positions when rope is set, got None")
-    else:
-        if not isinstance(pos, Tensor) or tuple(pos.shape) != (B, N, 2):
-            raise ValueError(f"pos must have shape (B, S*P, 2) = {(B, N, 2)}, got {_shape(pos)}")
-        if pos.dtype.is_floating_point or pos.dtype.is_complex or pos.dtype == torch.bool:
-            raise ValueError(f"pos must have an integer dtype (positions index the RoPE table), got {pos.dtype}")
+    elif not isinstance(pos, Tensor) or tuple(pos.shape) != (B, N, 2):
+        raise ValueError(f"pos must have shape (B, S*P, 2) = {(B, N, 2)}, got {_shape(pos)}")
+    elif pos.dtype.is_floating_point or pos.dtype.is_complex or pos.dtype == torch.bool:
+        raise ValueError(f"pos must have an integer dtype (positions index the RoPE table), got {pos.dtype}")
     if shard is not None:
         if not isinstance(shard, SequenceShard):
             raise TypeError(f"shard must be a SequenceShard, got {type(shard).__name__}")

@@ -9,15 +9,12 @@
     out = infer_vggt(model, images, frames_per_chunk=32)           # one forward in bounded memory
 
 The patch runs the aggregator's loop itself, so the frame layout (S, h = H // patch_size, w = W // patch_size,
-patch_start_idx) and the call's keyframes (k-means over the per-frame mean of the encoder's patch tokens, once per
-forward) are known there and reach every global block as arguments: x + ls1(attn(norm1(x), pos, layout=...,
-keyframes=...)) + ls2(mlp(norm2(x))), in training through checkpoint(partial(block, layout=..., ...), x, pos).
-No state of a call is stored anywhere.
-
-Only the model you pass is changed, in place: the aggregator, each global block and its attention keep their identity,
-submodules, parameters, hooks and state-dict keys, and take a class derived from their own (restored by `unpatch_vggt`).
-`stream_vggt` and `infer_vggt` run the same loop on private copies of the global blocks (sharing parameters, submodules
-and hooks).
+patch_start_idx) and the call's keyframes (k-means over the per-frame mean of the encoder's patch tokens, once a forward)
+reach every global block as arguments: x + ls1(attn(norm1(x), pos, layout=..., keyframes=...)) + ls2(mlp(norm2(x))), in
+training through checkpoint(partial(block, layout=..., ...), x, pos); no state of a call is stored. Only the model passed
+is changed, in place: aggregator, global blocks and attentions keep identity, submodules, parameters, hooks, state-dict keys
+and take a class derived from their own (`unpatch_vggt` restores it). `stream_vggt` and `infer_vggt` run the same loop on
+private copies of the global blocks (sharing parameters, submodules and hooks).
 """
 
 from __future__ import annotations
@@ -47,10 +44,11 @@ __all__ = ["PRESETS", "patch_vggt", "unpatch_vggt", "stream_vggt", "infer_vggt",
 
 
 # -- presets ---------------------------------------------------------------------------------------
-
 _RELEASE_LAYERS = tuple(range(9, 20))  # global blocks 9..19 (0-based) of VGGT's 24
 _MODEL_DEFAULTS = dict(layers=None, other_layers="dense", frames_per_chunk=None)  # options of the model, not of one layer
 STREAM_CHUNK_SIZE = 10  # stream_vggt's chunks when neither the call nor the preset says (the release's demo)
+POSE_WINDOW = 64  # once a memory budget has bound: the recent frames a chunk's online camera head sees besides frame 0
+_STREAM_STATE = ("flash-descriptor-attn/stream", 1)  # a stream state's format and version
 
 
 def _preset(options: DescriptorOptions, **model) -> dict:
@@ -91,8 +89,7 @@ def _check_layers(layers, depth: int):
 
 
 def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict, list[str]]:
-    """A preset's options overridden by explicit ones, validated for a model with `depth` global
-    blocks; returns (options, the mode of each global block). Raises before anything changes."""
+    """A preset's options overridden by explicit ones, checked for `depth` global blocks: (options, each global block's mode)."""
     name = "paper" if preset is None else preset
     if not isinstance(name, str) or name not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
@@ -101,9 +98,8 @@ def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict
     defaults = {k: v for k, v in DescriptorAttention.DEFAULTS.items() if k != "mode"}
     opts = {**defaults, **_MODEL_DEFAULTS, **PRESETS[name], **options}
     if "layers" not in options and name in _PRESET_DEPTH and depth != _PRESET_DEPTH[name]:
-        raise ValueError(f"preset {name!r} selects global blocks {list(PRESETS[name]['layers'])} of a "
-                         f"{_PRESET_DEPTH[name]}-layer VGGT, but this model has {depth} global blocks; pass layers=... to choose "
-                         "its descriptor layers")
+        raise ValueError(f"preset {name!r} selects global blocks {list(PRESETS[name]['layers'])} of a {_PRESET_DEPTH[name]}"
+                         f"-layer VGGT, but this model has {depth} global blocks; pass layers=... to choose its descriptor layers")
     opts["layers"] = _check_layers(opts["layers"], depth)
     if opts["frames_per_chunk"] is not None:
         _check_int("frames_per_chunk", opts["frames_per_chunk"], 1)
@@ -111,8 +107,7 @@ def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict
         raise ValueError(f"other_layers must be one of {_OTHER_LAYERS}, got {opts['other_layers']!r}")
     opts.update(DescriptorAttention.check_options(**_module_options(opts)))
     opts.pop("mode")
-    layers = opts["layers"]
-    return opts, ["descriptor" if layers is None or i in layers else opts["other_layers"] for i in range(depth)]
+    return opts, ["descriptor" if opts["layers"] is None or i in opts["layers"] else opts["other_layers"] for i in range(depth)]
 
 
 def _module_options(opts: dict) -> dict:
@@ -120,14 +115,13 @@ def _module_options(opts: dict) -> dict:
 
 
 # -- finding the model -------------------------------------------------------------------------------
-
 _WRAPPED = ("_checkpoint_wrapped_module", "_fsdp_wrapped_module", "module")  # where wrappers keep the module they wrap
 _MODEL_WRAPPED = _WRAPPED + ("base_model", "model")  # also PEFT's PeftModel -> LoraModel -> the model
+_STATE = "_flash_descriptor_state"  # attribute of a patched aggregator (and camera head): its _Patch (not in the state dict)
 
 
 def _inside(module: nn.Module, *names: str, through: tuple = _WRAPPED) -> nn.Module:
-    """The module inside wrappers (CheckpointWrapper / OffloadWrapper, FSDP1, (Distributed)DataParallel, any `.module`
-    wrapper) that has one of `names` in its own `_modules` (wrappers forward attribute reads to what they wrap)."""
+    """The module in wrappers (Checkpoint/OffloadWrapper, FSDP1, (D)DP, any `.module`) with one of `names` in its `_modules`."""
     while not any(n in module._modules for n in names) and (name := _wrapped(module, through)) is not None:
         module = module._modules[name]
     return module
@@ -139,8 +133,7 @@ def _wrapped(module: nn.Module, through: tuple = _WRAPPED) -> str | None:
 
 
 def _unwrap(model: nn.Module, compiled: str = "reject") -> nn.Module:
-    """The VGGT (or Aggregator) inside its wrappers. compiled="reject" (patching) refuses a torch.compile'd
-    module; "look through" reads its `._orig_mod` (inspecting, unpatching, streaming, loading)."""
+    """The VGGT (or Aggregator) inside its wrappers; a torch.compile'd module: refused (compiled="reject") or its `._orig_mod`."""
     if not isinstance(model, nn.Module):
         raise TypeError(f"expected a VGGT model or its Aggregator (an nn.Module), got {type(model).__name__}")
     inner = model
@@ -154,8 +147,7 @@ def _unwrap(model: nn.Module, compiled: str = "reject") -> nn.Module:
 
 
 def get_aggregator(model: nn.Module) -> nn.Module:
-    """The VGGT aggregator: `model.aggregator`, or `model` itself if it has `global_blocks` (wrappers such as
-    DistributedDataParallel or torch's checkpoint wrappers, and torch.compile, are looked through)."""
+    """`model.aggregator`, or `model` if it has `global_blocks`, through wrappers (DDP, checkpoint wrappers) and torch.compile."""
     inner = _unwrap(model, "look through")
     if isinstance(agg := inner._modules.get("aggregator"), nn.Module):
         return _inside(agg, "global_blocks")
@@ -163,9 +155,6 @@ def get_aggregator(model: nn.Module) -> nn.Module:
         return inner
     raise ValueError("expected a VGGT model (with .aggregator) or an Aggregator (with .global_blocks), "
                      f"got {type(model).__name__} with neither")
-
-
-_STATE = "_flash_descriptor_state"  # attribute of a patched aggregator (and camera head): its _Patch (not in the state dict)
 
 
 def is_patched(model: nn.Module) -> bool:
@@ -190,8 +179,7 @@ def _block(block: nn.Module) -> nn.Module:
 
 def _targets(agg: nn.Module) -> list[nn.Module]:
     """The global blocks (inside their wrappers): the modules whose .attn is patched and whose hooks run."""
-    blocks = getattr(agg, "global_blocks", None)
-    if not isinstance(blocks, (nn.ModuleList, list, tuple)) or len(blocks) == 0:
+    if not isinstance(blocks := getattr(agg, "global_blocks", None), (nn.ModuleList, list, tuple)) or len(blocks) == 0:
         raise ValueError(f"expected aggregator.global_blocks to be a non-empty ModuleList of blocks with .attn, got {blocks!r}")
     inner = [_block(b) for b in blocks]
     for i, block in enumerate(inner):
@@ -201,7 +189,6 @@ def _targets(agg: nn.Module) -> list[nn.Module]:
 
 
 # -- the loop: the aggregator's forward, the layout handed to each global block as an argument ---------------
-
 _BLOCK_PARTS = ("norm1", "attn", "ls1", "norm2", "mlp", "ls2")  # VGGT's Block: x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))
 
 
@@ -209,8 +196,7 @@ def _check_structure(agg: nn.Module) -> None:
     """What the loop reads of the aggregator (upstream VGGT's names): a ValueError naming what is missing, before any change."""
     if not isinstance(getattr(agg, "patch_embed", None), nn.Module):
         raise ValueError("expected the aggregator to have a patch_embed module (the encoder)")
-    psi = getattr(agg, "patch_start_idx", None)
-    if isinstance(psi, bool) or not isinstance(psi, int):
+    if isinstance(psi := getattr(agg, "patch_start_idx", None), bool) or not isinstance(psi, int):
         raise ValueError(f"expected aggregator.patch_start_idx to be an int, got {psi!r}")
     _patch_size(agg)
     for name in ("_resnet_mean", "_resnet_std"):
@@ -238,7 +224,6 @@ def _check_structure(agg: nn.Module) -> None:
 
 class _Call(NamedTuple):
     """What one forward of the loop hands its global blocks besides tokens and positions, made for this call only."""
-
     blocks: list  # the global blocks to call: the model's, or a stream's or infer_vggt's private copies
     keyframes: tuple | None = None  # (keyframe_every, min_keyframes, selector) to choose them, or None
     frames_per_chunk: int | None = None
@@ -279,18 +264,13 @@ def _positions(agg: nn.Module, n: int, layout: FrameLayout, device) -> Tensor | 
     if getattr(agg, "rope", None) is None:
         return None
     grid = agg.position_getter(n, layout.height, layout.width, device=device)  # (n, h*w, 2)
-    if layout.patch_start_idx == 0:
-        return grid
-    return torch.cat([grid.new_zeros(n, layout.patch_start_idx, 2), grid + 1], dim=1)
+    return grid if layout.patch_start_idx == 0 else torch.cat([grid.new_zeros(n, layout.patch_start_idx, 2), grid + 1], dim=1)
 
 
 class _FrameRotation(nn.Module):
-    """The model's rotary embedding, for the chunked modes, whose queries and keys are one frame's positions repeated:
-    `positions` (n, P, 2) (frame-tiled, as _positions makes them). The rope is called once per dtype, on a basis of
-    every (position, channel); a call on a view of `positions` (frame-aligned) applies the per-position linear map it
-    gave, one batched matmul (a rotation is linear in the tokens). Any other call goes to the rope as it is. Made per
-    forward: its maps are that call's."""
-
+    """The model's rope for the chunked modes (queries and keys: one frame's positions repeated): `positions` (n, P, 2),
+    frame-tiled as _positions makes them. The rope is called once per dtype on a basis of every (position, channel); a call on a
+    frame-aligned view of `positions` applies that linear map per position (one bmm), others go to the rope. Made per forward."""
     def __init__(self, rope: nn.Module, positions: Tensor):
         super().__init__()
         self.rope, self.positions, self.key, self.maps = rope, positions, _storage_key(positions), {}
@@ -315,23 +295,14 @@ class _FrameRotation(nn.Module):
 
 
 def _rotated(module: nn.Module, rotations: dict) -> nn.Module:
-    """A private copy of a block (inside copies of its wrappers) whose attention's rope is its _FrameRotation, sharing
-    everything else (parameters, submodules, hooks) with the block; the block itself if its attention has no rope."""
+    """A copy of a block (in copies of its wrappers) whose attention's rope is its _FrameRotation, all else shared; or the block."""
     if "attn" not in module._modules:
         name = _wrapped(module)
         inner = None if name is None else _rotated(module._modules[name], rotations)
-        if inner is None or inner is module._modules[name]:
-            return module
-        view = _shallow(module)
-        view.__dict__["_modules"] = {**module._modules, name: inner}
-        return view
-    rope = getattr(module._modules["attn"], "rope", None)
-    if id(rope) not in rotations:
+        return module if inner is None or inner is module._modules[name] else _replaced(module, name, inner)
+    if id(rope := getattr(module._modules["attn"], "rope", None)) not in rotations:
         return module
-    view, attn = _shallow(module), _shallow(module._modules["attn"])
-    attn.__dict__["_modules"] = {**attn._modules, "rope": rotations[id(rope)]}
-    view.__dict__["_modules"] = {**module._modules, "attn": attn}
-    return view
+    return _replaced(module, "attn", _replaced(module._modules["attn"], "rope", rotations[id(rope)]))
 
 
 def _rotations(agg: nn.Module, positions: Tensor | None) -> dict:
@@ -341,8 +312,7 @@ def _rotations(agg: nn.Module, positions: Tensor | None) -> dict:
 
 
 def _features(patches: Tensor) -> Tensor:
-    """Keyframe features: the per-frame mean of the encoder's patch tokens (B, n, h*w, C) -> (B, n, C), accumulated and
-    returned in float32 or wider (no wider copy of the tokens)."""
+    """Keyframe features (B, n, C): the per-frame mean of patch tokens (B, n, h*w, C), in float32 or wider (no wider copy)."""
     return patches.detach().mean(dim=2, dtype=torch.promote_types(patches.dtype, torch.float32))
 
 
@@ -351,8 +321,7 @@ def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard 
     if wanted is None:
         return None
     every, least, selector = wanted
-    k = num_keyframes(means.shape[1] if shard is None else shard.total, every, least)
-    if k == 0:
+    if (k := num_keyframes(means.shape[1] if shard is None else shard.total, every, least)) == 0:
         return None
     means = gather_frames(means, shard)
     return choose_keyframes(means, k, selector) if shard is None else _agreed_keyframes(means, k, selector, shard)
@@ -398,8 +367,7 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
     tokens, patches = _embed(agg, images, call.first and (shard is None or shard.offset == 0))
     keyframes = _keyframes(call.keyframes, None if call.keyframes is None else _features(patches), shard)
     del patches
-    pos = _positions(agg, B * S, layout, images.device)
-    C = tokens.shape[-1]
+    pos, C = _positions(agg, B * S, layout, images.device), tokens.shape[-1]
     x, gpos = tokens.reshape(B * S, P, C), None if pos is None else pos.reshape(B, S * P, 2)
     arguments = dict(layout=layout, keyframes=keyframes, shard=shard, frames_per_chunk=call.frames_per_chunk)
     frame_blocks, global_blocks = list(agg.frame_blocks), call.blocks
@@ -422,20 +390,16 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
 
 
 # -- the modules the patch adopts: each keeps its identity and takes a class derived from its own ----------
-
 class DescriptorAggregator:
     """The aggregator of a patched model: its forward is the loop above (`_aggregate`)."""
-
     def forward(self, images: Tensor, *, _call: _Call | None = None):
         return _aggregate(self, images, getattr(self, _STATE).call(self) if _call is None else _call)
 
 
 class DescriptorBlock:
-    """A global block that takes the call's layout (and keyframes, stream memory, sequence shard) as arguments and
-    hands them to its attention: x + ls1(attn(norm1(x), pos, **arguments)) + ls2(mlp(norm2(x))), through its own
-    modules. frames_per_chunk: its frames N at a time (the layer's whole key/value set built first, from norm1 of
-    every frame). Called without a layout it is the block it was (its attention then asks for one)."""
-
+    """A global block that hands the call's layout (keyframes, stream memory, sequence shard) to its attention, through its
+    own modules: x + ls1(attn(norm1(x), pos, **arguments)) + ls2(mlp(norm2(x))). frames_per_chunk: N frames at a time (the
+    layer's whole key/value set built first, from norm1 of every frame). Called without a layout it is the block it was."""
     def forward(self, x: Tensor, pos: Tensor | None = None, *, layout: FrameLayout | None = None,
                 frames_per_chunk: int | None = None, **arguments) -> Tensor:
         if layout is None:
@@ -474,7 +438,6 @@ class DescriptorBlock:
 
 class _Patch:
     """A patched model's configuration (options, each global block's mode, preset name, process group); nothing of a call."""
-
     def __init__(self, options: dict, modes: list[str], preset: str, group=None):
         self.options, self.modes, self.preset, self.group = options, modes, preset, group
 
@@ -501,44 +464,41 @@ def _shallow(module: nn.Module) -> nn.Module:
     return copied
 
 
-def _view(module: nn.Module, mode: str, options: dict, preset: str) -> nn.Module:
-    """A global block as a private copy (inside copies of its wrappers) whose attention runs with these options, sharing
-    every parameter, submodule and hook with the model's block, which is left as it is."""
+def _replaced(module: nn.Module, name: str, child: nn.Module) -> nn.Module:
+    """A shallow copy of `module` with its own submodule dict, in which `name` is `child` (parameters, hooks shared)."""
     view = _shallow(module)
-    view.__dict__["_modules"] = dict(module._modules)  # its own submodule dict; the parameter and hook dicts are the module's
-    if "attn" in module._modules:
-        _adopt(view, DescriptorBlock)
-        view._modules["attn"] = DescriptorAttention.adopt(_shallow(module._modules["attn"]), mode=mode, **_module_options(options))
-        view._modules["attn"].preset = preset
-    else:
-        name = _wrapped(module)
-        view._modules[name] = _view(module._modules[name], mode, options, preset)
+    view.__dict__["_modules"] = {**module._modules, name: child}
     return view
 
 
-# -- patch / unpatch ---------------------------------------------------------------------------------
+def _view(module: nn.Module, mode: str, options: dict, preset: str) -> nn.Module:
+    """A private copy of a global block (in copies of its wrappers) whose attention runs with these options, all else shared."""
+    if "attn" not in module._modules:
+        name = _wrapped(module)
+        return _replaced(module, name, _view(module._modules[name], mode, options, preset))
+    attn = DescriptorAttention.adopt(_shallow(module._modules["attn"]), mode=mode, **_module_options(options))
+    attn.preset = preset
+    return _adopt(_replaced(module, "attn", attn), DescriptorBlock)
 
+
+# -- patch / unpatch ---------------------------------------------------------------------------------
 _NO_GROUP = object()  # process_group not given (None is refused: it is what torch.distributed.group.WORLD is before init)
 
 
 def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO_GROUP, **options) -> nn.Module:
-    """Use descriptor attention in the global blocks of `model` (a VGGT or its Aggregator; also through
-    DataParallel / DistributedDataParallel and torch's checkpoint wrappers).
+    """Use descriptor attention in the global blocks of `model` (a VGGT or its Aggregator; also through DataParallel /
+    DistributedDataParallel and torch's checkpoint wrappers). Returns `model`, changed in place; patching a patched model
+    reconfigures it (as if patched fresh with these arguments). Everything is validated before anything changes.
 
     preset: "paper" (default), "release" (the official flashvggt.pt) or "release-stream" (the official
         flashvggt_stream.pt, as the streaming-equivalent training mode); see PRESETS. Explicit options override it.
-    options (DescriptorAttention's, and): ratio, resize ("bilinear" | "nearest" | "area"), keyframe_every,
-        min_keyframes, keyframe_selector, special_tokens, first_frame, keyframes, chunk_size, retain_every (the
-        streaming-equivalent training mode), layers (None = every global block, or the indices that use
-        descriptor attention), other_layers ("dense": plain global attention, or "frame": attention within each
-        frame) and frames_per_chunk (None, or N: every block runs N frames (frame blocks: N rows) at a time).
-    process_group: a torch.distributed group over which one sequence is split: each rank's forward takes its
-        contiguous slice of the frames (ranks in frame order, any sizes >= 1) and returns its own frames'
-        outputs, equal to the single-process forward's.
-
-    Returns `model`, changed in place. Patching a patched model reconfigures it (as if patched fresh with these
-    arguments). Everything is validated before anything changes.
-    """
+    options: DescriptorAttention's (ratio, resize, keyframe_every, min_keyframes, keyframe_selector, special_tokens,
+        first_frame, keyframes, chunk_size, retain_every), layers (None = every global block, or those with descriptor
+        attention), other_layers ("dense" or "frame": within each frame), frames_per_chunk (None, or N: every block runs N
+        frames (frame blocks: N rows) at a time).
+    process_group: a torch.distributed group over which one sequence is split: each rank's forward takes its contiguous
+        slice of the frames (ranks in frame order, any sizes >= 1) and returns its own frames' outputs, equal to the
+        single-process forward's."""
     inner = _unwrap(model)
     agg = get_aggregator(inner)
     blocks = _targets(agg)
@@ -565,9 +525,8 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO
 
 
 def unpatch_vggt(model: nn.Module) -> nn.Module:
-    """Give the aggregator, the global blocks and their attentions back their classes (the same objects throughout:
-    submodules swapped in while patched, such as PEFT adapters, and hooks stay). A no-op on an unpatched model.
-    Looks through wrappers and torch.compile (a compiled model recompiles on its next call)."""
+    """Give the aggregator, the global blocks and their attentions back their classes (the same objects: submodules swapped in
+    while patched, e.g. PEFT's, and hooks stay); a no-op if unpatched. Through wrappers and torch.compile (it recompiles)."""
     inner = _unwrap(model, "look through")
     agg = get_aggregator(inner)
     if agg.__dict__.get(_STATE) is None:
@@ -600,11 +559,9 @@ def _check_own_classes(agg: nn.Module, blocks: list, patched: bool) -> None:
 
 
 # -- sequence parallelism: the slices' sizes exchanged, keyframes agreed, the camera head over every frame ---------
-
 def _exchange(group, images) -> SequenceShard:
     """Every rank's (B, S, H, W), exchanged first: inconsistent slices raise one error on every rank, no hung collective."""
-    world, rank = dist.get_world_size(group), dist.get_rank(group)
-    ok = isinstance(images, Tensor) and images.dim() == 5
+    world, rank, ok = dist.get_world_size(group), dist.get_rank(group), isinstance(images, Tensor) and images.dim() == 5
     device = images.device if ok else (torch.device("cuda", torch.cuda.current_device())
                                        if "nccl" in str(dist.get_backend(group)) else torch.device("cpu"))
     mine = [1, *images.shape[:2], *images.shape[3:]] if ok else [0, 0, 0, 0, 0]
@@ -615,8 +572,7 @@ def _exchange(group, images) -> SequenceShard:
         raise ValueError(f"ranks {bad} of the sequence-parallel group passed no (B, S, 3, H, W) images tensor")
     if empty := [r for r, row in enumerate(rows) if row[2] == 0]:
         raise ValueError(f"every rank of the sequence-parallel group needs at least one frame; ranks {empty} have none")
-    shapes = [tuple(row[i] for i in (1, 3, 4)) for row in rows]
-    if len(set(shapes)) > 1:
+    if len(set(shapes := [tuple(row[i] for i in (1, 3, 4)) for row in rows])) > 1:
         raise ValueError(f"the ranks' slices must agree in batch size and resolution; got (B, H, W) per rank {shapes}")
     return SequenceShard(group, rank, tuple(row[2] for row in rows))
 
@@ -629,9 +585,8 @@ def _shard_of(group, frames: int, device) -> SequenceShard:
 
 
 def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> Tensor:
-    """Keyframes for a sequence split across a group: every rank selects on the same gathered features and rank 0's choice
-    is broadcast (one decision whatever the selector). A keyframe_selector is voted on (the built-in k-means cannot fail):
-    a failure on any rank raises the same ValueError on every rank instead of leaving the others waiting in a collective."""
+    """Keyframes for a sequence split across a group: every rank selects on the same gathered features, rank 0's choice is
+    broadcast. A keyframe_selector's failure on any rank (voted on) raises one ValueError on every rank, not a hung collective."""
     group, error = shard.group, None
     if selector is None:
         picks = choose_keyframes(means, k)
@@ -641,13 +596,11 @@ def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> 
         except Exception as err:  # noqa: BLE001  (reported on every rank below)
             picks, error = None, f"{type(err).__name__}: {err}"
         every = torch.empty(len(shard.counts), dtype=torch.long, device=means.device)
-        status = torch.tensor([0 if error is None else 1], dtype=torch.long, device=means.device)
-        dist.all_gather_into_tensor(every, status, group=group)
+        dist.all_gather_into_tensor(every, torch.tensor([error is not None], dtype=torch.long, device=means.device), group=group)
         if failed := [r for r, bad in enumerate(every.tolist()) if bad]:  # a host sync, only with a process group
             messages = [None] * len(shard.counts)
             dist.all_gather_object(messages, error, group=group)
-            raise ValueError(f"keyframe selection failed on rank(s) {failed} of the sequence-parallel group: "
-                             f"{messages[failed[0]]}")
+            raise ValueError(f"keyframe selection failed on rank(s) {failed} of the sequence-parallel group: {messages[failed[0]]}")
     picks = picks.contiguous()
     dist.broadcast(picks, src=dist.get_global_rank(group, 0), group=group)
     return picks
@@ -669,10 +622,8 @@ def _check_group(group):
 
 class SplitCameraHead:
     """Under a process group the camera head runs on every rank's camera tokens (all-gathered) and returns this rank's poses."""
-
     def forward(self, aggregated_tokens_list, *args, **kwargs):
-        config = self.__dict__.get(_STATE)
-        if config is None or config.group is None:
+        if (config := self.__dict__.get(_STATE)) is None or config.group is None:
             return super().forward(aggregated_tokens_list, *args, **kwargs)
         last = aggregated_tokens_list[-1]
         shard = _shard_of(config.group, last.shape[1], last.device)
@@ -689,24 +640,18 @@ def _reject_query_points(model, args, kwargs):
 
 
 # -- loading the official checkpoints ------------------------------------------------------------------
-
 _PREFIXES = ("module.", "_orig_mod.", "model.")  # DDP / DataParallel, torch.compile, trainers' wrappers
 
 
 def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) -> list[str]:
     """Load a checkpoint (a path or a state dict) into `model`, as the official FlashVGGT loader does.
 
-    Unwraps {"state_dict": ...} / {"model": ...} to any depth, strips a prefix that every key carries and the model
-    lacks ("module." from DDP, "_orig_mod." from torch.compile, "model."; warned about), then loads with strict=False.
-    Everything is checked before anything is written: keys the model lacks, shapes, dtype kinds (floating, integer,
-    bool, complex), tensors that cannot be copied (meta, sparse, quantised), and a checkpoint that leaves out part of a
-    module it holds (a block, a layer: another depth or width) raise a ValueError and leave the model as it was. Whole
-    top-level modules may be absent: returns their names, which keep their previous weights (for the official
-    checkpoints: the point head and, where the model has one, the track head).
-
-    Files are read with weights_only=True (tensors only, never code); weights_only=False unpickles arbitrary objects
-    and is for files you trust. Empty or non-checkpoint files raise ValueError.
-    """
+    Unwraps {"state_dict": ...} / {"model": ...} to any depth, strips a prefix that every key carries and the model lacks
+    ("module." from DDP, "_orig_mod." from torch.compile, "model."; warned about), then loads with strict=False. Checked
+    before anything is written (a ValueError, the model as it was): keys the model lacks, shapes, dtype kinds, tensors that
+    cannot be copied (meta, sparse, quantised), part of a module left out (another depth or width?). Returns the whole
+    top-level modules absent, which keep their weights (official checkpoints: the point head, the track head). Files are
+    read with weights_only=True (tensors only; False unpickles objects: trusted files only); bad or empty ones: ValueError."""
     inner = _unwrap(model, "look through")
     if not isinstance(weights_only, bool):
         raise TypeError(f"weights_only must be a bool, got {type(weights_only).__name__}")
@@ -724,8 +669,7 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
         found = type(state).__name__ if not isinstance(state, Mapping) else f"a mapping with keys {sorted(map(str, state))[:5]}"
         raise ValueError("the checkpoint holds no state dict (a mapping of parameter names to tensors, possibly under "
                          f'"state_dict" or "model"); found {found}')
-    expected = inner.state_dict()
-    state = dict(state)
+    expected, state = inner.state_dict(), dict(state)
     extra = sorted(k for k, v in state.items() if not isinstance(v, Tensor)) + sorted(k for k in state if k.endswith("n_averaged") and k not in expected)
     if extra:  # plain entries beside the tensors, and torch.optim.swa_utils.AveragedModel's counter
         warnings.warn(f"load_checkpoint: left out entries that are no parameters of the model: {extra}", stacklevel=2)
@@ -767,31 +711,22 @@ def _read_checkpoint(path, weights_only: bool):
 
 
 def _kind(dtype: torch.dtype) -> str:
-    if dtype == torch.bool:
-        return "bool"
-    return "complex" if dtype.is_complex else "floating" if dtype.is_floating_point else "integer"
+    return "bool" if dtype == torch.bool else "complex" if dtype.is_complex else "floating" if dtype.is_floating_point else "integer"
 
 
 def _uncopyable(value: Tensor, target: Tensor) -> str | None:
     """Why `value` cannot be copied into `target` by load_state_dict, or None."""
-    if value.layout != torch.strided:
-        return f"layout {value.layout}"
-    if value.is_quantized:
-        return "a quantised tensor"
-    if value.device.type == "meta" and target.device.type != "meta":
-        return "a meta tensor (no data)"
-    if _kind(value.dtype) != _kind(target.dtype):
-        return f"{value.dtype} into {target.dtype}"
-    return None
+    return (f"layout {value.layout}" if value.layout != torch.strided
+            else "a quantised tensor" if value.is_quantized
+            else "a meta tensor (no data)" if value.device.type == "meta" and target.device.type != "meta"
+            else f"{value.dtype} into {target.dtype}" if _kind(value.dtype) != _kind(target.dtype) else None)
 
 
 # -- chunk-recursive streaming ---------------------------------------------------------------------
-
 class StreamOutput(dict):
     """VGGT-style predictions with, as attributes: `cache_bytes`, the memory's size (all global layers) after the chunk
     (per-chunk outputs) or after the last chunk (the whole stream); `memory_tokens`, the tokens in each global layer's
     memory then (0 for a frame-local layer); `start`, the stream's index of the first frame they cover; and `state`."""
-
     cache_bytes, memory_tokens, start = 0, (), 0
     _state = None  # makes `state` on demand (holding nothing of a chunk once on_chunk has returned)
 
@@ -836,19 +771,13 @@ def _as_chunks(images, chunk_size: int):
         yield torch.cat(pending, dim=1)
 
 
-POSE_WINDOW = 64  # once a memory budget has bound: the recent frames a chunk's online camera head sees besides frame 0
-_STREAM_STATE = ("flash-descriptor-attn/stream", 1)  # a stream state's format and version
-
-
 class _Cameras:
     """The last layer's camera tokens (B, n, 1, 2C) a stream keeps: every frame's when `keep_all` (for the final pose_enc),
     and frame 0's and the later frames' (the `window` most recent once one applies), which a chunk's online camera head sees."""
-
     def __init__(self, window: int | None, keep_all: bool, keep_outputs: bool):
         self.window, self.keep_all, self.keep_outputs, self.bound = window, keep_all, keep_outputs, False
         self.all: list[Tensor] = []  # per chunk, when keep_all
-        self.first: Tensor | None = None  # frame 0's, (B, 1, 1, 2C)
-        self.recent: Tensor | None = None  # the frames after it, (B, n, 1, 2C): at most `window`
+        self.first = self.recent = None  # frame 0's (B, 1, 1, 2C); the frames after it (B, n, 1, 2C): at most `window`
 
     def add(self, cams: Tensor) -> None:
         if self.keep_all:
@@ -983,8 +912,7 @@ def _whole_model(caller: str, model: nn.Module, on_chunk, output_device) -> tupl
         raise TypeError(f"on_chunk must be None or a callable (index, predictions), got {type(on_chunk).__name__}")
     output_device = _check_device("output_device", output_device)
     inner = _unwrap(model, "look through")
-    agg = get_aggregator(inner)
-    if agg is inner:
+    if (agg := get_aggregator(inner)) is inner:
         raise ValueError(f"{caller} needs the whole VGGT model (its heads), got its Aggregator")
     return inner, agg, output_device
 
@@ -993,30 +921,27 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
                 retain_every: int | None = None, memory_budget: int | None = None, pose_window: int | None = None,
                 resume: dict | None = None, output_device: torch.device | str | None = None, on_chunk=None,
                 query_points: Tensor | None = None, store: str = "tokens", keep_outputs: bool = True, **options) -> StreamOutput:
-    """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global attention reading a
-    per-layer memory of earlier chunks' descriptors.
+    """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global attention reading a per-layer
+    memory of earlier chunks' descriptors. Returns a StreamOutput over `images` (`start`: the stream's index of their first
+    frame) with pose_enc over every frame of the stream, cache_bytes, memory_tokens and state.
 
-    model: a VGGT, patched or not; neither changed nor reconfigured (the stream runs the loop on private copies of
-        its global blocks, which share every parameter, submodule and hook).
-    images: (S, 3, H, W), (B, S, 3, H, W), or an iterable of chunks (B, s, 3, H, W) of any sizes, regrouped into
-        chunks of `chunk_size` (default the preset's: 10; retain_every 5 for the paper, 1 for "release-stream").
-        Per chunk and layer the keys/values are [memory, the chunk's units]; the memory starts with frame 0's
-        patches and gains the units of each chunk's frames 0, p, 2p, ... (p = retain_every); no keyframes;
-        frame-local layers keep no memory, dense ones every token; later chunks' frames take the other-frames slot.
-    memory_budget: at most this many tokens in each layer's memory (None: unbounded); frame 0's are never evicted,
-        past the budget the most redundant others go (DescriptorCache.evict).
-    Outputs: the depth and point heads per chunk, to `output_device` (default: the images') and to
-        `on_chunk(index, predictions)` with the chunk's online `pose_enc` (B, s, 9): the camera head over frame 0,
-        the `pose_window` frames before the chunk (default all; POSE_WINDOW once a budget has bound) and the chunk.
-        The result's pose_enc (and pose_enc_list) is the camera head over every frame. What on_chunk receives is
-        its own: changing it in place changes nothing else. keep_outputs=False: per-frame outputs go to on_chunk only.
+    model: a VGGT, patched or not; neither changed nor reconfigured (the stream runs the loop on private copies of its
+        global blocks, which share every parameter, submodule and hook).
+    images: (S, 3, H, W), (B, S, 3, H, W), or an iterable of chunks (B, s, 3, H, W) of any sizes, regrouped into chunks
+        of `chunk_size` (default the preset's: 10; retain_every 5 for the paper, 1 for "release-stream"). Each layer's
+        memory: `DescriptorCache` (no keyframes; frame-local layers keep none, dense ones every token); later chunks'
+        frames take the other-frames slot.
+    memory_budget: at most this many tokens in each layer's memory (None: unbounded); frame 0's are never evicted, past
+        the budget the most redundant others go (DescriptorCache.evict).
+    Outputs: the depth and point heads per chunk, to `output_device` (default: the images') and to `on_chunk(index,
+        predictions)` with the chunk's online `pose_enc` (B, s, 9): the camera head over frame 0, the `pose_window`
+        frames before the chunk (default all; POSE_WINDOW once a budget has bound) and the chunk. The result's pose_enc
+        (and pose_enc_list) is the camera head over every frame. What on_chunk receives is its own (changing it changes
+        nothing else). keep_outputs=False: per-frame outputs go to on_chunk only.
     store: "tokens" (pre-projection tokens, re-projected every chunk) or "kv" (keys/values).
-    resume: the `.state` of an earlier result (or of a chunk's predictions): `images` continue that stream exactly
-        (pass the same options); a pending short last chunk is run again.
-    options: ratio, resize, layers, other_layers, special_tokens, first_frame (see patch_vggt).
-    Returns a StreamOutput over `images` (`start`: the stream's index of their first frame) with pose_enc over every
-    frame of the stream, cache_bytes, memory_tokens and state.
-    """
+    resume: the `.state` of an earlier result (or of a chunk's predictions): `images` continue that stream exactly (pass
+        the same options); a pending short last chunk is run again.
+    options: ratio, resize, layers, other_layers, special_tokens, first_frame (see patch_vggt)."""
     if query_points is not None:
         raise ValueError("stream_vggt does not support the tracking head: query_points must be None")
     if store not in DescriptorCache.STORES:
@@ -1031,12 +956,10 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
     if not isinstance(keep_outputs, bool):
         raise TypeError(f"keep_outputs must be a bool, got {type(keep_outputs).__name__}")
     inner, agg, output_device = _whole_model("stream_vggt", model, on_chunk, output_device)
-    blocks = _targets(agg)
-    name = "paper" if preset is None else preset
+    blocks, name = _targets(agg), "paper" if preset is None else preset
     base = PRESETS.get(name, {})
-    chunk_size = chunk_size if chunk_size is not None else (base.get("chunk_size") or STREAM_CHUNK_SIZE)
+    chunk_size = _check_int("chunk_size", chunk_size if chunk_size is not None else (base.get("chunk_size") or STREAM_CHUNK_SIZE), 1)
     retain_every = retain_every if retain_every is not None else base.get("retain_every", DescriptorOptions.retain_every)
-    _check_int("chunk_size", chunk_size, 1)
     _check_int("retain_every", retain_every, 1)
     opts, modes = resolve_options(preset, {**options, "keyframes": False, "chunk_size": None, "retain_every": retain_every}, len(blocks))
     _check_structure(agg)
@@ -1052,8 +975,7 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
     stream = _Stream(inner, agg, views, modes, settings, model_info, output_device, keep_outputs, total, skip)
     try:
         with torch.no_grad():
-            first = next(chunks, None)
-            if first is None:
+            if (first := next(chunks, None)) is None:
                 raise ValueError("images held no frames")
             stream.begin(first, resume)
             for chunk in itertools.chain([first], chunks):
@@ -1091,7 +1013,6 @@ def _stream_chunks(images, pending, chunk_size: int):
 
 class _Stream:
     """One stream_vggt call: the loop over private copies of the global blocks, the layers' memories, cameras, outputs."""
-
     def __init__(self, model, agg, blocks, modes, settings, model_info, output_device, keep_outputs, total, skip):
         self.model, self.blocks, self.modes, self.settings, self.model_info = model, blocks, modes, settings, model_info
         self.view = _adopt(_shallow(agg), DescriptorAggregator)  # the loop, with the aggregator's own hooks; the model untouched
@@ -1109,11 +1030,9 @@ class _Stream:
         p, psi = self.model_info["patch_size"], self.model_info["patch_start_idx"]
         if H % p or W % p:
             raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={H}, W={W}")
-        self.shape = {"batch": B, "height": H, "width": W}
-        layout = FrameLayout(self.chunk_size, H // p, W // p, psi)
+        self.shape, layout = {"batch": B, "height": H, "width": W}, FrameLayout(self.chunk_size, H // p, W // p, psi)
         if resume is not None and resume["input"] != self.shape:
-            had = resume["input"]
-            if not isinstance(had, Mapping):
+            if not isinstance(had := resume["input"], Mapping):
                 raise ValueError(f"resume: the state's input must be a dict of batch, height and width, got {_shape(had)}")
             raise ValueError(f"resume: the state's stream had (batch, height, width) = {tuple(had.get(k) for k in self.shape)}, "
                              f"these images have {(B, H, W)}")
@@ -1150,8 +1069,7 @@ class _Stream:
                              f"({need} tokens: frame 0's anchor and the units a chunk of {self.chunk_size} frames retains at "
                              f"{self.shape['height']}x{self.shape['width']}); pass memory_budget >= {need}")
 
-    def bound(self) -> bool:
-        """Whether the memory budget has bound (evicted) in any layer."""
+    def bound(self) -> bool:  # the memory budget has bound (evicted) in some layer
         return any(c is not None and c.evictions > 0 for c in self.caches)
 
     def window(self) -> int | None:
@@ -1173,9 +1091,8 @@ class _Stream:
         predictions = StreamOutput(_dense_heads(self.model, tokens, chunk, psi))  # on the device: moved by keep / moved
         del tokens
         before = [] if self.cameras.first is None else [self.cameras.first, self.cameras.recent]  # frame 0's, the later ones'
-        poses = _camera(self.model, torch.cat([*before, cams], dim=1), len(self.blocks))
-        if poses is not None:  # online: frame 0, the frames before the chunk (or the window), the chunk
-            predictions["pose_enc"] = poses[-1][:, -s:]
+        if (poses := _camera(self.model, torch.cat([*before, cams], dim=1), len(self.blocks))) is not None:
+            predictions["pose_enc"] = poses[-1][:, -s:]  # online: frame 0, the frames before the chunk (or the window), the chunk
         self.cameras.add(cams)
         predictions.cache_bytes, predictions.memory_tokens, predictions.start = *self.sizes(), self.seen
         self.keep(predictions, s, chunk.device)
@@ -1183,8 +1100,7 @@ class _Stream:
         return predictions
 
     def keep(self, predictions: StreamOutput, s: int, device) -> None:
-        """The chunk's per-frame outputs into the result, on the output device (copies: the result never aliases what
-        on_chunk gets; to the host without blocking)."""
+        """The chunk's per-frame outputs, copied (never aliasing on_chunk's) into the result on the output device, unblocking."""
         drop, device = min(self.skip, s), self.output_device or device  # pending frames run again: not this call's outputs
         for key, value in (predictions.items() if self.keep_outputs else ()):
             value = value[:, drop:]
@@ -1208,11 +1124,13 @@ class _Stream:
         return out
 
     def state(self) -> dict:
-        """The state of the stream stopped after the chunk just run (before it, if it is pending), from what the stream
-        holds now: nothing is kept per chunk to make it."""
+        """The state of the stream stopped after the chunk just run (before it, if it is pending), as a plain dict (what
+        `stream_vggt(..., resume=)` continues from), from what the stream holds now: nothing is kept per chunk to make it."""
         memory, mark, pending, frames, chunks = self.saved if self.saved is not None else self.snapshot(None)
-        return _stream_state(self.settings, self.model_info, self.shape, frames + (0 if pending is None else pending.shape[1]),
-                             chunks, pending, memory, self.cameras, mark)
+        frames += 0 if pending is None else pending.shape[1]
+        return {"format": _STREAM_STATE[0], "version": _STREAM_STATE[1], "options": dict(self.settings),
+                "model": dict(self.model_info), "input": dict(self.shape), "frames": frames, "chunks": chunks, "pending": pending,
+                "memory": memory, "cameras": self.cameras.state(mark)}
 
     def snapshot(self, pending: Tensor | None) -> tuple:
         """(each layer's memory state, the cameras' mark, pending frames, frames seen, chunks run): where a state resumes."""
@@ -1229,8 +1147,7 @@ class _Stream:
         result = StreamOutput()
         if self.cameras.keep_all:
             cam_tokens = torch.cat(self.cameras.all, dim=1)  # (B, S, 1, 2C): every frame of the stream
-            device = self.output_device if self.output_device is not None else cam_tokens.device
-            result.update(_poses(self.model, cam_tokens, len(self.blocks), self.copies, device))
+            result.update(_poses(self.model, cam_tokens, len(self.blocks), self.copies, self.output_device or cam_tokens.device))
         for key, values in self.outputs.items():
             result[key] = values if self.total is not None else values[0] if len(values) == 1 else torch.cat(values, dim=1)
         result.cache_bytes, result.memory_tokens, result.start = *self.sizes(), self.start
@@ -1238,15 +1155,7 @@ class _Stream:
         return result
 
 
-def _stream_state(settings, model_info, shape, frames, chunks, pending, memory, cameras, mark) -> dict:
-    """A stream's state as a plain dict: what `stream_vggt(..., resume=)` continues from."""
-    return {"format": _STREAM_STATE[0], "version": _STREAM_STATE[1], "options": dict(settings), "model": dict(model_info),
-            "input": dict(shape), "frames": frames, "chunks": chunks, "pending": pending, "memory": memory,
-            "cameras": cameras.state(mark)}
-
-
 # -- the heads, as VGGT.forward runs them -------------------------------------------------------------------
-
 _DENSE_HEADS = (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf")))
 
 
@@ -1260,18 +1169,14 @@ def _dense_heads(model: nn.Module, tokens_list: list, images: Tensor, psi: int) 
     out = {}
     with _heads_autocast(images.device):
         for name, keys in _DENSE_HEADS:
-            head = getattr(model, name, None)
-            if head is not None:
-                pred, conf = head(tokens_list, images=images, patch_start_idx=psi)
-                out[keys[0]], out[keys[1]] = pred, conf
+            if (head := getattr(model, name, None)) is not None:
+                out[keys[0]], out[keys[1]] = head(tokens_list, images=images, patch_start_idx=psi)  # (prediction, confidence)
     return out
 
 
 def _camera(model: nn.Module, cams: Tensor, depth: int) -> list | None:
-    """The camera head over camera tokens (B, n, 1, 2C), as the last of `depth` layers: its pose
-    encodings per refinement iteration (the last is pose_enc), or None when the model has none."""
-    head = getattr(model, "camera_head", None)
-    if head is None:
+    """The camera head over camera tokens (B, n, 1, 2C), the last of `depth` layers: pose encodings (last: pose_enc), or None."""
+    if (head := getattr(model, "camera_head", None)) is None:
         return None
     with _heads_autocast(cams.device):
         out = head([None] * (depth - 1) + [cams])
@@ -1279,26 +1184,22 @@ def _camera(model: nn.Module, cams: Tensor, depth: int) -> list | None:
 
 
 def _poses(model: nn.Module, cams: Tensor, depth: int, copies: _Copies, device) -> dict:
-    """pose_enc and pose_enc_list over every frame's camera tokens (B, S, 1, 2C), to `device` through `copies` ({} without a
-    camera head)."""
+    """pose_enc and pose_enc_list over every frame's camera tokens (B, S, 1, 2C), to `device` through `copies` ({}: no head)."""
     poses = _camera(model, cams, depth)
     return {} if poses is None else {"pose_enc": copies.to(poses[-1], device), "pose_enc_list": [copies.to(p, device) for p in poses]}
 
 
 # -- copies between host and device ---------------------------------------------------------------------------
-
 class _Copies:
     """One call's copies between the host and `device`. On CUDA they do not block and run on a side stream, ordered by
-    events, so that they overlap compute: uploads from page-locked memory, issued a chunk ahead (`ahead`); downloads
-    into host buffers the library page-locks at their exact size (`host`, cudaHostRegister: no power-of-two rounding, no
-    pinned cache) and releases in `finish`, which waits, once, for the copies to the host. Elsewhere plain copies.
-    (Emulated CUDA, fake tensors without a GPU: the same copies, without streams.)"""
-
+    events, so that they overlap compute: uploads from page-locked memory, issued a chunk ahead (`ahead`); downloads into
+    host buffers the library page-locks at their exact size (`host`, cudaHostRegister: no power-of-two rounding, no pinned
+    cache) and releases in `finish`, which waits once for the copies to the host. Elsewhere plain copies (emulated CUDA: the
+    CUDA path without streams)."""
     def __init__(self, device: torch.device):
         self.device, self.cuda = device, device.type == "cuda"
         self.side = torch.cuda.Stream(device) if self.cuda and torch.cuda.is_available() else None
-        self.registered: list[Tensor] = []
-        self.pending = False  # copies to the host issued and not waited for
+        self.registered, self.pending = [], False  # page-locked host buffers; copies to the host issued, not waited for
 
     def _stream(self):
         return contextlib.nullcontext() if self.side is None else torch.cuda.stream(self.side)
@@ -1321,8 +1222,7 @@ class _Copies:
         return t.to(self.device, non_blocking=True)
 
     def ahead(self, load, bounds):
-        """load(start, stop) of each chunk in order (on the side stream), the next chunk's issued before this one is handed
-        out, the compute stream waiting for this one's copies only."""
+        """load(start, stop) of each chunk on the side stream, the next issued before this one is yielded (waited for alone)."""
         pending = None
         for bound in [*bounds, None]:
             issued = None
@@ -1381,24 +1281,20 @@ class _Copies:
 
 
 # -- bounded-memory inference: the same loop, layer-major, frames in chunks ---------------------------------
-
 INTERMEDIATES = ("device", "cpu", "recompute")
 
 
 def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, intermediates: str = "device",
                output_device: torch.device | str | None = None, on_chunk=None, query_points: Tensor | None = None) -> dict:
-    """One full-context forward of a VGGT model in bounded memory: the predictions (every key) of `model(images)`.
-
-    model: a VGGT, patched or not (dense global attention); neither changed nor reconfigured. images: (S, 3, H, W) or
-        (B, S, 3, H, W), on any device (each chunk is moved to the model's). The loop is layer-major: per layer, the
-        frames `frames_per_chunk` at a time against the layer's whole key/value set, the residual stream (B, S, P, C)
-        updated in place; the encoder and the depth and point heads per chunk (outputs to `output_device`, default the
-        images' device, and to `on_chunk(index, predictions)` as they exist), the camera head once over every frame.
-    intermediates: where the heads' layer outputs live: "device", "cpu" (host memory, pinned on CUDA, moved chunk by
-        chunk) or "recompute" (nowhere: pass 1 stores each global layer's key/value set before projection, pass 2
-        reruns each chunk through every layer against them and runs the heads: twice the aggregator's compute).
-    Runs under torch.no_grad().
-    """
+    """One full-context forward of a VGGT model in bounded memory, under torch.no_grad(): the predictions (every key) of
+    `model(images)`. model: a VGGT, patched or not (dense global attention); neither changed nor reconfigured. images:
+    (S, 3, H, W) or (B, S, 3, H, W), on any device (each chunk is moved to the model's). The loop is layer-major: per
+    layer, the frames `frames_per_chunk` at a time against the layer's whole key/value set, the residual stream
+    (B, S, P, C) updated in place; the encoder and the depth and point heads per chunk (outputs to `output_device`, default
+    the images' device, and to `on_chunk(index, predictions)` as they exist), the camera head once over every frame.
+    intermediates: where the heads' layer outputs live: "device", "cpu" (host memory, pinned on CUDA, moved chunk by chunk)
+    or "recompute" (nowhere: pass 1 stores each global layer's key/value set before projection, pass 2 reruns each chunk
+    through every layer against them and runs the heads: twice the aggregator's compute)."""
     if query_points is not None:
         raise ValueError("infer_vggt does not support the tracking head: query_points must be None")
     _check_int("frames_per_chunk", frames_per_chunk, 1)
@@ -1414,8 +1310,7 @@ def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, 
     if images.shape[3] % p or images.shape[4] % p:
         raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={images.shape[3]}, W={images.shape[4]}")
     _check_structure(agg)
-    config = agg.__dict__.get(_STATE)
-    if config is not None and config.group is not None:
+    if (config := agg.__dict__.get(_STATE)) is not None and config.group is not None:
         raise ValueError("infer_vggt runs in one process: this model is patched with a process_group (patch it without one)")
     run = _Inference(inner, agg, config, images, frames_per_chunk, intermediates, output_device, on_chunk)
     try:
@@ -1427,16 +1322,13 @@ def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, 
 
 class _Inference:
     """One infer_vggt call: the loop layer-major over private copies of the global blocks, the residual stream in place."""
-
     def __init__(self, model, agg, config, images, chunk, mode, output_device, on_chunk):
         self.model, self.agg, self.images, self.mode, self.on_chunk, self.chunk = model, agg, images, mode, on_chunk, chunk
-        self.device = agg.camera_token.device
-        self.out_device = output_device if output_device is not None else images.device
+        self.device, self.out_device = agg.camera_token.device, output_device if output_device is not None else images.device
         self.copies = _Copies(self.device)
         (B, S, _, H, W), p = images.shape, _patch_size(agg)
         self.B, self.S, self.layout = B, S, FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
-        self.P = self.layout.tokens_per_frame
-        self.chunks = [(start, min(start + chunk, S)) for start in range(0, S, chunk)]
+        self.P, self.chunks = self.layout.tokens_per_frame, [(start, min(start + chunk, S)) for start in range(0, S, chunk)]
         if config is not None:
             opts, modes, preset, self.wanted = config.options, config.modes, config.preset, config.call(agg).keyframes
         else:  # unpatched: dense global attention
@@ -1472,22 +1364,18 @@ class _Inference:
 
     def key_values(self, i: int, x: Tensor, keyframes) -> KeyValues | None:
         """Global layer i's key/value set over the whole residual stream x (B, S, P, C), before projection."""
-        block = _block(self.blocks[i])
-        if block.attn.mode == "frame":
+        if (block := _block(self.blocks[i])).attn.mode == "frame":
             return None
         kv = block.attn.key_values(x.view(x.shape[0], -1, x.shape[-1]), self.pos_all, self.layout, keyframes=keyframes,
                                    norm=block.norm1, frames_per_chunk=self.chunk, project=False)
-        if _storage_key(kv.tokens) == _storage_key(x):  # never alias the stream updated in place
-            kv = kv._replace(tokens=kv.tokens.clone())
-        return kv
+        return kv._replace(tokens=kv.tokens.clone()) if _storage_key(kv.tokens) == _storage_key(x) else kv  # never alias x
 
     def project(self, i: int, kv: KeyValues | None) -> KeyValues | None:
         return None if kv is None else _block(self.blocks[i]).attn.project_key_values(kv, self.chunk * self.P)
 
     # -- the run --------------------------------------------------------------------------------
     def run(self) -> dict:
-        B, S, P = self.B, self.S, self.P
-        x, means = None, []
+        B, S, P, x, means = self.B, self.S, self.P, None, []
         for (start, stop), images in zip(self.chunks, self.copies.ahead(self.upload, self.chunks)):  # the encoder, per chunk
             tokens, patches = _embed(self.agg, images, start == 0)
             if x is None:
@@ -1505,8 +1393,7 @@ class _Inference:
             kv = self.key_values(i, x, keyframes) if kind == "global" else None
             if recompute and kind == "global":
                 stores[i] = kv
-            kv = self.project(i, kv)
-            half = 0 if kind == "frame" else 1
+            kv, half = self.project(i, kv), 0 if kind == "frame" else 1
             for start, stop in self.chunks:
                 y = self.block(kind, i, x[:, start:stop], start, kv)
                 if y.dtype != x.dtype:
@@ -1567,8 +1454,7 @@ class _Inference:
         return torch.cat([self.copies.upload(h[start:stop]).transpose(0, 1) for h in halves], dim=-1)
 
     def rerun(self, images: Tensor, start: int, stores: list) -> tuple[list, Tensor]:
-        """The frames `images` (from `start`) through every layer against the stored key/value sets: their heads' inputs
-        and camera tokens."""
+        """`images` (frames from `start`) through every layer against the stored key/value sets: heads' inputs, camera tokens."""
         x, _ = _embed(self.agg, images, start == 0)
         tokens_list, halves, cam, last = [None] * self.depth, {}, None, self.depth - 1
         for kind, i in self.order:
