@@ -1209,7 +1209,7 @@ class _Copies:
         if self.device.type == "meta":
             return torch.empty(shape, dtype=dtype, device="meta")
         t = torch.empty(shape, dtype=dtype)
-        if self.side is not None and t.numel() and not torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.nbytes, 0):
+        if self.side is not None and t.numel() and int(torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.nbytes, 0)) == 0:
             self.registered.append(t)
         return t
 
@@ -1232,16 +1232,17 @@ class _Copies:
                     if issued[1] is not None:
                         issued[1].record(self.side)
             if pending is not None:
-                out, event = pending
-                if event is not None:
-                    current = torch.cuda.current_stream(self.device)
-                    current.wait_event(event)
-                    for t in (out if isinstance(out, (list, tuple)) else [out]):
-                        for u in (t if isinstance(t, list) else [t]):
-                            if isinstance(u, Tensor) and u.is_cuda:
-                                u.record_stream(current)  # made on the side stream, used on this one
-                yield out
+                yield self._ready(*pending)  # (no reference kept here: two chunks' loads live at most)
             pending = issued
+
+    def _ready(self, out, event):
+        if event is not None:
+            current = torch.cuda.current_stream(self.device)
+            current.wait_event(event)
+            for u in [u for t in (out if isinstance(out, (list, tuple)) else [out]) for u in (t if isinstance(t, list) else [t])]:
+                if isinstance(u, Tensor) and u.is_cuda:
+                    u.record_stream(current)  # made on the side stream, used on this one
+        return out
 
     def download(self, value: Tensor, out: Tensor) -> None:
         """out (host) <- value (device): on CUDA after the compute so far, without blocking (valid after `wait`)."""
@@ -1410,14 +1411,16 @@ class _Inference:
         outputs, host = {}, self.copies.cuda and torch.device(self.out_device).type == "cpu"
         def load(a: int, b: int) -> tuple:  # on the side stream: the images, and the layer outputs from the host ("cpu")
             return self.upload(a, b), [self.bring_back(kept[i], a, b) for i in self.keep] if self.mode == "cpu" else None
-        for index, ((start, stop), (images, kept_layers)) in enumerate(zip(self.chunks, self.copies.ahead(load, self.chunks))):
+        loads = self.copies.ahead(load, self.chunks)  # (next(), not zip: a zip's reused tuple would keep a third chunk)
+        for index, (start, stop) in enumerate(self.chunks):
+            images, kept_layers = next(loads)
             if recompute:
                 tokens_list, cam = self.rerun(images, start, stores)
                 if cams is None:
                     cams = cam.new_empty((B, S, *cam.shape[2:]))
                 cams[:, start:stop] = cam
             else:
-                tokens_list = [None] * self.depth
+                tokens_list, tokens = [None] * self.depth, None
                 kept_layers = kept_layers or [self.bring_back(kept[i], start, stop) for i in self.keep]
                 for layer, tokens in zip(self.keep, kept_layers):
                     tokens_list[layer] = tokens
@@ -1434,6 +1437,7 @@ class _Inference:
                 else:
                     own = {k: v.to(self.out_device) for k, v in predictions.items()}
                 self.on_chunk(index, own)
+            images = kept_layers = tokens_list = tokens = predictions = value = own = None  # before the chunk after next loads
         del stores, kept
         return {**_poses(self.model, cams, self.depth, self.copies, self.out_device), **outputs, "images": self.images}
 
