@@ -287,11 +287,11 @@ class _FrameRotation(nn.Module):
             return self.rope(tokens, positions)
         (B, H, N, D), P = tokens.shape, self.positions.shape[1]
         if (tokens.dtype, D) not in self.maps:  # (P, D, D): row j of map[p] is the rope of e_j at position p
-            basis = torch.eye(D, dtype=tokens.dtype, device=tokens.device).repeat(P, 1)
-            rotated = self.rope(basis[None, None], self.positions[0].repeat_interleave(D, dim=0)[None])
-            self.maps[tokens.dtype, D] = rotated.reshape(P, D, D)
+            basis = torch.eye(D, dtype=tokens.dtype, device=tokens.device).repeat(P, 1)[None, None]
+            self.maps[tokens.dtype, D] = self.rope(basis, self.positions[0].repeat_interleave(D, dim=0)[None]).reshape(P, D, D)
         rows = tokens.reshape(B * H * (N // P), P, D).transpose(0, 1)  # (P, B*H*n, D)
-        return torch.bmm(rows, self.maps[tokens.dtype, D]).transpose(0, 1).reshape(B, H, N, D)
+        with _heads_autocast(tokens.device):  # (CUDA autocast off: in the tokens' dtype, as the rope's own arithmetic)
+            return torch.bmm(rows, self.maps[tokens.dtype, D]).transpose(0, 1).reshape(B, H, N, D)
 
 
 def _rotated(module: nn.Module, rotations: dict) -> nn.Module:
