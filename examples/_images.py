@@ -1,7 +1,9 @@
-"""Reading and writing images with numpy alone, for the examples (no image library needed).
+"""Reading frames and writing images for the examples: one reader for all of them.
 
-read_image: PNG (8/16-bit, grey / RGB / palette / alpha, not interlaced), binary PPM/PGM, .npy, and
-whatever Pillow reads (JPEG, ...) when Pillow is installed. write_png: 8-bit grey/RGB or 16-bit grey.
+read_frames: a folder of images or a video. read_image: Pillow when it is installed (any format it reads), else numpy
+alone: PNG (8/16-bit, grey / RGB / palette / alpha, not interlaced; the row filters undone with whole-row and
+anti-diagonal numpy steps: a 1080p PNG in well under a second), binary PPM/PGM and .npy. Videos: PyAV, OpenCV or
+torchvision's read_video, whichever is installed. write_png: 8-bit grey/RGB or 16-bit grey.
 """
 
 from __future__ import annotations
@@ -41,37 +43,42 @@ def read_png(path: str) -> np.ndarray:
         raise ValueError(f"{path}: unsupported PNG (bit depth {depth}, colour type {ctype}, interlace {interlace})")
     bpp = channels * depth // 8  # bytes per pixel
     raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8).reshape(h, 1 + w * bpp)
-    out = np.zeros((h, w * bpp), np.int32)
-    prev = np.zeros(w * bpp, np.int32)
-    for y in range(h):
-        f, line = raw[y, 0], raw[y, 1:].astype(np.int32)
-        if f == 1:  # Sub: running sum along each byte lane
-            line = np.cumsum(line.reshape(w, bpp), axis=0).reshape(-1) % 256
-        elif f == 2:  # Up
-            line = (line + prev) % 256
-        elif f in (3, 4):  # Average, Paeth: sequential over pixels
-            line = line.copy()
-            for x in range(0, w * bpp, bpp):
-                left = line[x - bpp : x] if x else np.zeros(bpp, np.int32)
-                up = prev[x : x + bpp]
-                if f == 3:
-                    pred = (left + up) // 2
-                else:
-                    ul = prev[x - bpp : x] if x else np.zeros(bpp, np.int32)
-                    p = left + up - ul
-                    pa, pb, pc = np.abs(p - left), np.abs(p - up), np.abs(p - ul)
-                    pred = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up, ul))
-                line[x : x + bpp] = (line[x : x + bpp] + pred) % 256
-        elif f != 0:
-            raise ValueError(f"{path}: bad PNG filter type {f}")
-        out[y], prev = line, line
-    img = out.astype(np.uint8).reshape(h, w, bpp)
+    out = _unfilter(raw[:, 1:].reshape(h, w, bpp), raw[:, 0], path)
+    img = out
     if depth == 16:
         img = img.reshape(h, w, channels, 2)[..., 0]  # high byte
     img = img.reshape(h, w, channels)
     if ctype == 3:
         img = palette[img[..., 0]]
     return img
+
+
+def _unfilter(raw: np.ndarray, filters: np.ndarray, path: str) -> np.ndarray:
+    """PNG's per-row filters undone: raw (h, w, bpp) bytes, filters (h,) -> (h, w, bpp) uint8. None, Sub and Up rows go whole
+    rows at a time; with any Average or Paeth row (each byte needs the one to its left), the image goes by anti-diagonals:
+    a pixel needs only its left, upper and upper-left neighbours, so each diagonal is one vectorised step (h + w of them)."""
+    if filters.size and int(filters.max()) > 4:
+        raise ValueError(f"{path}: bad PNG filter type {int(filters.max())}")
+    h, w, bpp = raw.shape
+    if not np.isin(filters, (3, 4)).any():
+        out, prev = np.empty_like(raw), np.zeros((w, bpp), np.uint8)
+        for y in range(h):
+            f, line = filters[y], raw[y]
+            out[y] = line if f == 0 else np.cumsum(line, axis=0, dtype=np.uint8) if f == 1 else line + prev
+            prev = out[y]
+        return out
+    cur = np.zeros((h + 1, w + 1, bpp), np.int32)  # a zero row above and a zero column to the left
+    rows = filters.astype(np.int32)
+    for d in range(h + w - 1):
+        ys = np.arange(max(0, d - w + 1), min(h, d + 1))
+        xs = d - ys
+        a, b, c = cur[ys + 1, xs], cur[ys, xs + 1], cur[ys, xs]  # left, up, upper left
+        pa, pb, pc = np.abs(b - c), np.abs(a - c), np.abs(a + b - 2 * c)
+        paeth = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
+        f = rows[ys][:, None]
+        pred = np.where(f == 1, a, np.where(f == 2, b, np.where(f == 3, (a + b) >> 1, np.where(f == 4, paeth, 0))))
+        cur[ys + 1, xs + 1] = (raw[ys, xs] + pred) & 255
+    return cur[1:, 1:].astype(np.uint8)
 
 
 def read_pnm(path: str) -> np.ndarray:
@@ -96,27 +103,119 @@ def read_pnm(path: str) -> np.ndarray:
     return np.frombuffer(data[pos + 1 : pos + 1 + w * h * c], np.uint8).reshape(h, w, c)
 
 
+def _pillow():
+    try:
+        from PIL import Image
+    except ImportError:
+        return None
+    return Image
+
+
 def read_image(path: str) -> np.ndarray:
-    """(H, W, 3) uint8 RGB (grey repeated, alpha dropped); float .npy arrays in [0, 1] are scaled to 0..255."""
-    suffix = os.path.splitext(path)[1].lower()
-    if suffix == ".png":
-        img = read_png(path)
-    elif suffix in (".ppm", ".pgm"):
-        img = read_pnm(path)
-    elif suffix == ".npy":
+    """(H, W, 3) uint8 RGB (grey repeated, alpha dropped, 16 bits to their high byte), a writable array of its own: with
+    Pillow when it is installed (any format it reads), else PNG, PPM/PGM with numpy; float .npy arrays in [0, 1] are
+    scaled to 0..255."""
+    suffix, Image = os.path.splitext(path)[1].lower(), _pillow()
+    if suffix == ".npy":
         img = np.load(path)
         if img.dtype != np.uint8:
             img = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    else:
-        try:
-            from PIL import Image
-        except ImportError as err:
-            raise ValueError(f"{path}: reading {suffix} files needs Pillow (pip install pillow); PNG, PPM/PGM and .npy need nothing") from err
+    elif Image is not None:
         with Image.open(path) as im:
-            img = np.asarray(im.convert("RGB"))
+            if im.mode.startswith("I"):  # 16- or 32-bit grey: the high byte of 16 bits, as the numpy reader
+                img = (np.asarray(im).astype(np.int64) >> 8).clip(0, 255).astype(np.uint8)
+            else:
+                img = np.array(im.convert("RGB"))
+    elif suffix == ".png":
+        img = read_png(path)
+    elif suffix in (".ppm", ".pgm"):
+        img = read_pnm(path)
+    else:
+        raise ValueError(f"{path}: reading {suffix} files needs Pillow (pip install pillow); PNG, PPM/PGM and .npy need nothing")
     img = img[..., None] if img.ndim == 2 else img
     img = img[..., :3]
-    return np.repeat(img, 3, axis=2) if img.shape[2] == 1 else img
+    return np.ascontiguousarray(np.repeat(img, 3, axis=2) if img.shape[2] == 1 else img).copy()
+
+
+def image_names(folder: str) -> list[str]:
+    """The image files of a folder in name order (ValueError if it holds none)."""
+    if not os.path.isdir(folder):
+        raise ValueError(f"{folder!r} is not a folder")
+    names = sorted(n for n in os.listdir(folder) if os.path.splitext(n)[1].lower() in IMAGE_SUFFIXES)
+    if not names:
+        raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
+    if _pillow() is None and (other := sorted({os.path.splitext(n)[1].lower() for n in names} - {".png", ".ppm", ".pgm", ".npy"})):
+        raise ValueError(f"{folder} holds {', '.join(other)} files: reading them needs Pillow (pip install pillow)")
+    return names
+
+
+def image_size(path: str) -> tuple[int, int]:
+    """(height, width) of an image file, from its header where possible (nothing decoded)."""
+    Image = _pillow()
+    if Image is not None and not path.lower().endswith(".npy"):
+        with Image.open(path) as im:
+            return im.size[1], im.size[0]
+    if path.lower().endswith(".png"):
+        with open(path, "rb") as f:
+            head = f.read(24)
+        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    return read_image(path).shape[:2]
+
+
+def read_frames(images: str | None = None, video: str | None = None, every: int = 1) -> tuple[list[np.ndarray], list[str]]:
+    """The frames of a folder (in name order) or of a video (every `every`-th), (H, W, 3) uint8 each, and their names."""
+    if images is not None:
+        names = image_names(images)
+        return [read_image(os.path.join(images, n)) for n in names], names
+    frames = read_video(video)[::every]
+    if not frames:
+        raise ValueError(f"no frames read from {video}")
+    return frames, [f"frame{i * every:05d}" for i in range(len(frames))]
+
+
+def video_reader() -> str | None:
+    """The installed package that reads videos: "av" (PyAV), "cv2" (OpenCV) or "torchvision" (with read_video), or None."""
+    import importlib.util
+
+    for name in ("av", "cv2"):
+        if importlib.util.find_spec(name) is not None:
+            return name
+    try:
+        from torchvision.io import read_video  # noqa: F401  (newer torchvision has none)
+        return "torchvision"
+    except Exception:  # noqa: BLE001
+        return None
+
+
+VIDEO_HELP = ("reading a video needs PyAV (pip install av) or OpenCV (pip install opencv-python-headless); or extract its "
+              "frames first: ffmpeg -i video.mp4 -vf fps=2 frames/%05d.png")
+
+
+def read_video(path: str) -> list[np.ndarray]:
+    """Every frame of a video, (H, W, 3) uint8 RGB, with PyAV, OpenCV or torchvision (the first installed)."""
+    reader = video_reader()
+    if reader is None:
+        raise ValueError(VIDEO_HELP)
+    if not os.path.isfile(path):
+        raise ValueError(f"{path!r} is not a file")
+    if reader == "av":
+        import av
+
+        with av.open(path) as container:
+            return [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    if reader == "cv2":
+        import cv2
+
+        cap, frames = cv2.VideoCapture(path), []
+        ok, frame = cap.read()
+        while ok:
+            frames.append(np.ascontiguousarray(frame[..., ::-1]))  # BGR -> RGB
+            ok, frame = cap.read()
+        cap.release()
+        return frames
+    from torchvision.io import read_video as tv_read
+
+    return [f.numpy().copy() for f in tv_read(path, pts_unit="sec", output_format="THWC")[0]]
 
 
 def write_png(path: str, img: np.ndarray) -> None:

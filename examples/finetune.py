@@ -98,7 +98,7 @@ for _p in (_ROOT, os.path.join(_ROOT, "tests"), os.path.join(_ROOT, "examples"))
 
 from patch_vggt import PRESETS, get_aggregator, patch_vggt  # noqa: E402
 
-from _images import read_png, read_pnm  # noqa: E402  (examples/_images.py)
+from _images import VIDEO_HELP, image_names, read_frames, video_reader  # noqa: E402  (examples/_images.py)
 
 # reference-model presets (tests/reference_vggt.py); all use patch_size 14
 MODELS = {
@@ -140,7 +140,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=4, help="sequences per rank per step")
     p.add_argument("--image-size", type=int, default=56, help="square frames; a multiple of 14 (518 for VGGT-1B)")
     p.add_argument("--clips", type=int, default=0, help="cycle through this many synthetic clips per rank (0: a fresh clip every step)")
-    p.add_argument("--images", default=None, help="directory of ordered frames (.png, .ppm, .pgm, .npy) instead of synthetic clips")
+    p.add_argument("--images", default=None, help="folder of ordered frames (any image Pillow reads; without it PNG, PPM/PGM, .npy) "
+                                                  "instead of synthetic clips")
+    p.add_argument("--video", default=None, help="a video's frames instead (needs PyAV or OpenCV: pip install av)")
+    p.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame")
     p.add_argument("--seed", type=int, default=0, help="random seed (data, initialisation)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: torch's default)")
     p.add_argument("--log-every", type=int, default=10, help="print the loss every N steps")
@@ -165,6 +168,25 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--threads must be >= 0, got {args.threads}")
     if args.warmup < 0:
         p.error(f"--warmup must be >= 0, got {args.warmup}")
+    if args.every < 1:
+        p.error(f"--every must be >= 1, got {args.every}")
+    if args.images and args.video:
+        p.error("pass --images or --video, not both")
+    try:  # the inputs, before any frame is decoded or a model built
+        if args.images:
+            image_names(args.images)
+        if args.video and video_reader() is None:
+            raise ValueError(VIDEO_HELP)
+        if args.video and not os.path.isfile(args.video):
+            raise ValueError(f"--video {args.video!r} is not a file")
+    except ValueError as err:
+        p.error(str(err))
+    depth = None if args.vggt_checkpoint else MODELS[args.model]["depth"]
+    if depth is not None and PRESETS[args.preset]["layers"] and max(PRESETS[args.preset]["layers"]) >= depth:
+        p.error(f"--preset {args.preset} is for VGGT-1B's 24 layers (its layers {min(PRESETS[args.preset]['layers'])}.."
+                f"{max(PRESETS[args.preset]['layers'])}); --model {args.model} has {depth}: pass --vggt-checkpoint model.pt, or --preset paper")
+    if args.vggt_checkpoint and not os.path.isfile(args.vggt_checkpoint):
+        p.error(f"--vggt-checkpoint {args.vggt_checkpoint!r} is not a file")
     return args
 
 
@@ -284,19 +306,11 @@ def synthetic_clip(batch: int, frames: int, size: int, gen: torch.Generator) -> 
     return clip.view(B, S, 3, size, size).clamp(0, 1)
 
 
-def load_frames(directory: str, size: int) -> Tensor:
-    """All frames of a directory in name order, centre-cropped square and resized: (N, 3, size, size) in [0, 1]."""
-    readers = {".png": read_png, ".ppm": read_pnm, ".pgm": read_pnm, ".npy": np.load}
-    names = sorted(n for n in os.listdir(directory) if os.path.splitext(n)[1].lower() in readers)
-    if not names:
-        raise SystemExit(f"error: no .png / .ppm / .pgm / .npy frames in {directory}")
+def load_frames(args: argparse.Namespace, size: int) -> Tensor:
+    """The frames of --images (name order) or --video, centre-cropped square and resized: (N, 3, size, size) in [0, 1]."""
     frames = []
-    for name in names:
-        img = np.asarray(readers[os.path.splitext(name)[1].lower()](os.path.join(directory, name)))
-        img = img[..., None] if img.ndim == 2 else img
-        x = torch.from_numpy(img.astype(np.float32) / (255.0 if img.dtype == np.uint8 else 1.0))
-        x = x.permute(2, 0, 1)[:3]  # (C, H, W), alpha dropped
-        x = x.expand(3, -1, -1) if x.shape[0] == 1 else x
+    for img in read_frames(args.images, args.video, args.every)[0]:
+        x = torch.from_numpy(img).permute(2, 0, 1).float() / 255.0  # (3, H, W)
         h, w = x.shape[1:]
         m = min(h, w)
         x = x[:, (h - m) // 2 : (h - m) // 2 + m, (w - m) // 2 : (w - m) // 2 + m]
@@ -379,7 +393,7 @@ def main(argv: list[str] | None = None) -> dict:
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(args.warmup, args.steps))
 
-    frames = load_frames(args.images, args.image_size) if args.images else None
+    frames = load_frames(args, args.image_size) if args.images or args.video else None
     max_frames = args.max_frames if frames is None else min(args.max_frames, frames.shape[0])
     min_frames = min(args.min_frames, max_frames)
     count_gen = torch.Generator().manual_seed(args.seed)  # same frame counts on every rank

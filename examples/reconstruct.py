@@ -7,15 +7,16 @@ cloud, the cameras and depth maps out.
 Without --vggt-checkpoint it runs the small reference VGGT from tests/ on random weights (the
 outputs are then meaningless; it is how the script is tested, in seconds) and says so. With it,
 upstream VGGT must be importable (`pip install git+https://github.com/facebookresearch/vggt`,
-with huggingface_hub, einops, pillow and torchvision); model.pt is VGGT-1B's state dict
-(facebook/VGGT-1B on the Hugging Face hub), flashvggt.pt / flashvggt_stream.pt the official
-FlashVGGT checkpoints (ZipW/FlashVGGT).
+with huggingface_hub, einops, pillow and torchvision); model.pt is VGGT-1B's state dict:
+`huggingface_hub.hf_hub_download("facebook/VGGT-1B", "model.pt")`; flashvggt.pt /
+flashvggt_stream.pt are the official FlashVGGT checkpoints (ZipW/FlashVGGT on the hub).
 
-Frames are read in name order (PNG, PPM/PGM and .npy with numpy alone; JPEG and the rest with
-Pillow), resized to --width pixels wide (518, as upstream's load_and_preprocess_images does),
-the height to the nearest multiple of 14 and centre-cropped to at most the width; a video's
-frames are read with torchvision or OpenCV when one is installed (else extract them first:
-`ffmpeg -i video.mp4 -vf fps=2 frames/%05d.png`).
+Frames are read in name order (with Pillow when it is installed, any format it reads; else PNG,
+PPM/PGM and .npy with numpy alone), resized to --width pixels wide (518, as upstream's
+load_and_preprocess_images does), the height to the nearest multiple of 14 and centre-cropped to
+at most the width; a video's frames with PyAV or OpenCV, whichever is installed (or extract them
+first: `ffmpeg -i video.mp4 -vf fps=2 frames/%05d.png`). Options, inputs and checkpoints are
+checked before any frame is decoded or a model is built: a mistake is one `error:` line, exit 2.
 
 --run infer (default): infer_vggt, one full-context forward in bounded memory, frames_per_chunk
 at a time; forward: model(images); stream: stream_vggt, chunk-recursive (for the stream
@@ -24,7 +25,8 @@ checkpoint, --preset release-stream). On CUDA the forward runs under bfloat16 au
 Written to --out (default: outside the repository, in the system's temp dir): points.ply (binary,
 x y z + colour, the points whose depth confidence is at or above --conf-percentile), cameras.json
 (per frame: the camera-from-world extrinsic [R | t] (OpenCV axes), the intrinsics, the raw
-pose_enc, the image), depth/NNNNN.png (16-bit, depth = value * depth_png_scale from cameras.json).
+pose_enc, the image; and what produced it: the options, checkpoints and source), depth/NNNNN.png
+(16-bit, depth = value * depth_png_scale from cameras.json).
 """
 
 from __future__ import annotations
@@ -44,8 +46,9 @@ import torch.nn.functional as F
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "examples")]
 
-from _images import IMAGE_SUFFIXES, read_image, write_png  # noqa: E402  (examples/_images.py)
-from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
+from _images import VIDEO_HELP, image_names, image_size, read_frames, video_reader, write_png  # noqa: E402  (examples/_images.py)
+from flash_descriptor_attn import DescriptorAttention, DescriptorCache, FrameLayout  # noqa: E402
+from patch_vggt import PRESETS, STREAM_CHUNK_SIZE, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
 
 PATCH = 14
 DEFAULT_OUT = os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "reconstruction")
@@ -54,35 +57,86 @@ DEFAULT_OUT = os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "reco
 # -- frames in -----------------------------------------------------------------------------------
 
 
-def frames_from_folder(folder: str) -> tuple[list[np.ndarray], list[str]]:
-    names = sorted(n for n in os.listdir(folder) if os.path.splitext(n)[1].lower() in IMAGE_SUFFIXES)
-    if not names:
-        raise SystemExit(f"error: no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
-    return [read_image(os.path.join(folder, n)) for n in names], names
+class UserError(ValueError):
+    """A mistake in the options or inputs: one `error:` line, exit 2."""
 
 
-def frames_from_video(path: str, every: int) -> tuple[list[np.ndarray], list[str]]:
-    frames = None
+def frame_height(h0: int, w0: int, width: int) -> int:
+    """The frames' height after preprocess: scaled with the width, a multiple of 14, at most the width."""
+    return min(width, max(PATCH, round(h0 * width / w0 / PATCH) * PATCH))
+
+
+def source_size(args) -> tuple[int, int] | None:
+    """(height, width) of the first frame, read from its header (None for a video whose reader gives no size)."""
+    if args.images is not None:
+        return image_size(os.path.join(args.images, image_names(args.images)[0]))
+    if video_reader() is None:
+        raise UserError(VIDEO_HELP)
+    if not os.path.isfile(args.video):
+        raise UserError(f"--video {args.video!r} is not a file")
+    if video_reader() == "av":
+        import av
+
+        with av.open(args.video) as container:
+            stream = container.streams.video[0]
+            return stream.codec_context.height, stream.codec_context.width
+    return None
+
+
+def check_checkpoint(path: str, flag: str) -> dict:
+    """The checkpoint's keys and shapes (torch.load(weights_only=True), memory-mapped where torch can): a UserError if it
+    cannot be read."""
+    if not os.path.isfile(path):
+        raise UserError(f"{flag} {path!r} is not a file")
     try:
-        from torchvision.io import read_video
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as err:  # noqa: BLE001  (not a torch checkpoint, or not plain data)
+        raise UserError(f"{flag} {path!r} cannot be read as a checkpoint: {str(err).splitlines()[0] if str(err) else type(err).__name__}")
+    state = state.get("model", state) if isinstance(state, dict) else state
+    if not isinstance(state, dict):
+        raise UserError(f"{flag} {path!r} holds a {type(state).__name__}, not a state dict")
+    return {k: tuple(v.shape) for k, v in state.items() if isinstance(v, torch.Tensor)}
 
-        frames = [f.numpy() for f in read_video(path, pts_unit="sec", output_format="THWC")[0]]
-    except Exception:  # noqa: BLE001  (torchvision missing or without a video backend)
+
+def check_vggt_1b(shapes: dict, path: str) -> None:
+    """A --vggt-checkpoint must be VGGT-1B's (what upstream's VGGT() builds): width 1024, 24 global blocks."""
+    token = shapes.get("aggregator.camera_token")
+    blocks = len({k.split(".")[2] for k in shapes if k.startswith("aggregator.global_blocks.")})
+    if token != (1, 2, 1, 1024) or blocks != 24:
+        raise UserError(f"--vggt-checkpoint {path!r} is not VGGT-1B's model.pt (aggregator.camera_token {token}, expected "
+                        f"(1, 2, 1, 1024); {blocks} global blocks, expected 24): get it with "
+                        "huggingface_hub.hf_hub_download('facebook/VGGT-1B', 'model.pt')")
+
+
+def check_before_work(args) -> None:
+    """Everything that can be checked before a frame is decoded or a model built."""
+    if args.images is not None:
+        image_names(args.images)
+    size = source_size(args)
+    if args.vggt_checkpoint is None and args.flashvggt_checkpoint:
+        raise UserError("--flashvggt-checkpoint goes with --vggt-checkpoint (upstream VGGT)")
+    if args.vggt_checkpoint is not None:
+        check_vggt_1b(check_checkpoint(args.vggt_checkpoint, "--vggt-checkpoint"), args.vggt_checkpoint)
         try:
-            import cv2
-
-            cap, frames = cv2.VideoCapture(path), []
-            ok, frame = cap.read()
-            while ok:
-                frames.append(frame[..., ::-1].copy())  # BGR -> RGB
-                ok, frame = cap.read()
+            import vggt  # noqa: F401
         except ImportError:
-            raise SystemExit("error: reading a video needs torchvision (with a video backend) or opencv-python; or extract "
-                             "its frames first: ffmpeg -i video.mp4 -vf fps=2 frames/%05d.png") from None
-    frames = frames[::every]
-    if not frames:
-        raise SystemExit(f"error: no frames read from {path}")
-    return frames, [f"frame{i * every:05d}" for i in range(len(frames))]
+            raise UserError("--vggt-checkpoint needs upstream VGGT: pip install git+https://github.com/facebookresearch/vggt "
+                            "(and huggingface_hub einops pillow torchvision)") from None
+    if args.flashvggt_checkpoint:
+        shapes = check_checkpoint(args.flashvggt_checkpoint, "--flashvggt-checkpoint")
+        if shapes.get("aggregator.camera_token", (1024,))[-1] != 1024:
+            raise UserError(f"--flashvggt-checkpoint {args.flashvggt_checkpoint!r} is not for VGGT-1B "
+                            f"(aggregator.camera_token {shapes.get('aggregator.camera_token')})")
+    if args.run == "stream" and args.memory_budget is not None and size is not None:
+        layout = FrameLayout(1, frame_height(*size, args.width) // PATCH, args.width // PATCH, 5)
+        chunk = args.chunk_size or PRESETS[args.preset].get("chunk_size") or STREAM_CHUNK_SIZE
+        options = {k: v for k, v in PRESETS[args.preset].items() if k in DescriptorAttention.OPTIONS and k != "chunk_size"}
+        attn = DescriptorAttention(64, num_heads=1, **options)
+        floor = DescriptorCache.smallest_budget(attn, layout, chunk, options.get("retain_every", attn.retain_every))
+        if args.memory_budget < floor:
+            raise UserError(f"--memory-budget {args.memory_budget} is below one chunk's memory at {args.width}x"
+                            f"{frame_height(*size, args.width)} ({floor} tokens: frame 0's anchor and the units a chunk of "
+                            f"{chunk} frames retains); pass --memory-budget {floor} or more")
 
 
 def preprocess(frames: list[np.ndarray], width: int) -> torch.Tensor:
@@ -158,8 +212,6 @@ def write_ply(path: str, points: np.ndarray, colours: np.ndarray) -> None:
 
 def build_model(args, device: torch.device):
     if args.vggt_checkpoint is None:
-        if args.flashvggt_checkpoint:
-            raise SystemExit("error: --flashvggt-checkpoint goes with --vggt-checkpoint (upstream VGGT)")
         from reference_vggt import tiny_vggt
 
         torch.manual_seed(0)
@@ -167,11 +219,8 @@ def build_model(args, device: torch.device):
         print("no --vggt-checkpoint: the small reference VGGT from tests/ on RANDOM weights (the outputs mean nothing; "
               "pass --vggt-checkpoint model.pt for a real reconstruction)")
     else:
-        try:
-            from vggt.models.vggt import VGGT
-        except ImportError:
-            raise SystemExit("error: --vggt-checkpoint needs upstream VGGT: pip install "
-                             "git+https://github.com/facebookresearch/vggt (and huggingface_hub einops pillow torchvision)") from None
+        from vggt.models.vggt import VGGT
+
         model = VGGT()
         model.load_state_dict(torch.load(args.vggt_checkpoint, map_location="cpu", weights_only=True))
         print(f"upstream VGGT with {args.vggt_checkpoint}")
@@ -188,7 +237,7 @@ def parse_args(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", help="folder of frames, read in name order")
-    src.add_argument("--video", help="a video file (needs torchvision or opencv-python)")
+    src.add_argument("--video", help="a video file (needs PyAV or OpenCV: pip install av)")
     ap.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame (default 1)")
     ap.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
     ap.add_argument("--vggt-checkpoint", help="upstream VGGT's state dict (VGGT-1B's model.pt); default: the reference model")
@@ -214,6 +263,8 @@ def parse_args(argv=None):
         ap.error("--frames-per-chunk, --every and --chunk-size must be >= 1")
     if not 0 <= args.conf_percentile <= 100:
         ap.error(f"--conf-percentile must lie in [0, 100], got {args.conf_percentile}")
+    if args.memory_budget is not None and args.memory_budget < 1:
+        ap.error(f"--memory-budget must be >= 1, got {args.memory_budget}")
     if args.images is not None and not os.path.isdir(args.images):
         ap.error(f"--images {args.images!r} is not a folder")
     return args
@@ -221,8 +272,18 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    frames, names = frames_from_folder(args.images) if args.images else frames_from_video(args.video, args.every)
+    try:
+        device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as err:
+        print(f"error: --device {args.device!r} is not usable here: {str(err).splitlines()[0]}", file=sys.stderr)
+        return 2
+    try:
+        check_before_work(args)
+        frames, names = read_frames(args.images, args.video, args.every)
+    except (ValueError, OSError) as err:  # (UserError; the readers: a file that is not an image, no frames)
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     images = preprocess(frames, args.width)  # (S, 3, H, W) on the host
     S, _, H, W = images.shape
     print(f"{S} frames at {W}x{H} from {args.images or args.video}; {device}")
@@ -264,6 +325,13 @@ def main(argv=None) -> int:
         d = (depth[i].nan_to_num(0.0).clamp(0, top) / scale).round().to(torch.int64).numpy().astype(np.uint16)
         write_png(os.path.join(args.out, "depth", f"{i:05d}.png"), d)
     record = dict(width=W, height=H, depth_png_scale=scale, conf_threshold=threshold, preset=args.preset, run=args.run,
+                  produced_by=dict(source=os.path.abspath(args.images or args.video), every=args.every, preset=args.preset,
+                                   run=args.run, frames_per_chunk=args.frames_per_chunk if args.run == "infer" else None,
+                                   intermediates=args.intermediates if args.run == "infer" else None,
+                                   chunk_size=args.chunk_size if args.run == "stream" else None,
+                                   memory_budget=args.memory_budget if args.run == "stream" else None, width=args.width,
+                                   conf_percentile=args.conf_percentile, vggt_checkpoint=args.vggt_checkpoint,
+                                   flashvggt_checkpoint=args.flashvggt_checkpoint, device=str(device), torch=torch.__version__),
                   frames=[dict(image=names[i], extrinsic=extrinsic[i].tolist(), intrinsic=K[i].tolist(),
                                pose_enc=pose[i].tolist()) for i in range(S)])
     with open(os.path.join(args.out, "cameras.json"), "w") as f:

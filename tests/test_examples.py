@@ -124,12 +124,14 @@ def test_reconstruct_streams_under_a_memory_budget(tmp_path):
            "--run", "stream", "--chunk-size", "2"]
     # 112x84: an 8x6 grid, r = 4: units of 5 + 2 tokens; a chunk of 2 keeps one frame: 48 + 7 = 55 tokens at least
     runs = {budget: subprocess.Popen(cmd + ["--out", str(tmp_path / str(budget)), "--memory-budget", str(budget)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for budget in (60, 54)}
-    out, err = runs[60].communicate(timeout=600)
-    assert runs[60].returncode == 0, err[-3000:]
-    assert "chunk 2: frames up to 5 of 5" in out and (tmp_path / "60" / "points.ply").exists()
-    out, err = runs[54].communicate(timeout=600)
-    assert runs[54].returncode != 0 and "pass memory_budget >= 55" in err
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for budget in (55, 54)}
+    out, err = runs[55].communicate(timeout=600)  # the floor itself: the script's early check agrees with stream_vggt's
+    assert runs[55].returncode == 0, err[-3000:]
+    assert "chunk 2: frames up to 5 of 5" in out and (tmp_path / "55" / "points.ply").exists()
+    out, err = runs[54].communicate(timeout=600)  # refused before any frame is decoded: one error line
+    assert runs[54].returncode == 2 and err.strip() == (
+        "error: --memory-budget 54 is below one chunk's memory at 112x84 (55 tokens: frame 0's anchor and the units a chunk "
+        "of 2 frames retains); pass --memory-budget 55 or more") and out == ""
 
 
 def test_reconstruct_unprojects_depth_through_the_cameras():
@@ -156,3 +158,128 @@ def test_reconstruct_unprojects_depth_through_the_cameras():
     v, u = torch.meshgrid(torch.arange(8, dtype=torch.float64), torch.arange(10, dtype=torch.float64), indexing="ij")
     assert torch.allclose(uv, torch.stack([u, v], dim=-1).reshape(-1, 2), atol=1e-9)
     assert torch.allclose(cam[:, 2], depth.reshape(-1), atol=1e-12)
+
+
+# -- reading frames: one reader for every example ------------------------------------------------------------
+
+
+def _png(path, img, filters):
+    """A PNG of img (H, W, C) uint8 with the given filter type per row (the PNG spec's filters, encoded here)."""
+    import struct
+    import zlib
+
+    import numpy as np
+
+    h, w, c = img.shape
+    x, rows = img.astype(np.int32), []
+    for y in range(h):
+        line = x[y].reshape(-1)
+        a = np.concatenate([np.zeros(c, np.int32), line[:-c]])
+        b = x[y - 1].reshape(-1) if y else np.zeros_like(line)
+        ul = np.concatenate([np.zeros(c, np.int32), b[:-c]])
+        p = a + b - ul
+        paeth = np.where((abs(p - a) <= abs(p - b)) & (abs(p - a) <= abs(p - ul)), a, np.where(abs(p - b) <= abs(p - ul), b, ul))
+        pred = [0 * line, a, b, (a + b) // 2, paeth][filters[y]]
+        rows.append(bytes([filters[y]]) + ((line - pred) % 256).astype(np.uint8).tobytes())
+
+    def chunk(kind, body):
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+
+    head = struct.pack(">IIBBBBB", w, h, 8, {1: 0, 3: 2, 4: 6}[c], 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", head) + chunk(b"IDAT", zlib.compress(b"".join(rows))) + chunk(b"IEND", b""))
+
+
+def test_the_numpy_png_reader_undoes_every_filter_whole_rows_or_diagonals_at_a_time(tmp_path):
+    import numpy as np
+
+    sys.path.insert(0, os.path.join(ROOT, "examples"))
+    from _images import read_png
+
+    g = np.random.default_rng(0)
+    for c in (1, 3, 4):
+        img = g.integers(0, 256, (23, 17, c), dtype=np.uint8)
+        for filters in ([0] * 23, [1] * 23, [2] * 23, [3] * 23, [4] * 23, list(g.integers(0, 5, 23)), [2] * 22 + [1]):
+            _png(tmp_path / "f.png", img, filters)
+            assert np.array_equal(read_png(str(tmp_path / "f.png")), img), (c, filters)
+
+
+def test_read_image_gives_a_writable_rgb_array_with_or_without_pillow(tmp_path, monkeypatch):
+    import numpy as np
+
+    sys.path.insert(0, os.path.join(ROOT, "examples"))
+    import _images
+
+    img = np.random.default_rng(1).integers(0, 256, (9, 7, 3), dtype=np.uint8)
+    _png(tmp_path / "a.png", img, [4] * 9)
+    readers = [None] + ([_images._pillow()] if _images._pillow() is not None else [])
+    for pillow in readers:
+        monkeypatch.setattr(_images, "_pillow", lambda: pillow)
+        got = _images.read_image(str(tmp_path / "a.png"))
+        assert got.flags.writeable and got.dtype == np.uint8 and np.array_equal(got, img)
+    monkeypatch.setattr(_images, "_pillow", lambda: None)
+    (tmp_path / "b.jpg").write_bytes(b"not read")
+    try:
+        _images.image_names(str(tmp_path))
+    except ValueError as err:
+        assert "needs Pillow (pip install pillow)" in str(err)
+    else:
+        raise AssertionError("a JPEG without Pillow must be refused before reading")
+
+
+def test_a_video_reads_with_pyav_or_opencv(tmp_path):
+    import pytest
+
+    av = pytest.importorskip("av")
+    import numpy as np
+
+    sys.path.insert(0, os.path.join(ROOT, "examples"))
+    from _images import read_frames
+
+    path = str(tmp_path / "clip.mp4")
+    with av.open(path, "w") as container:
+        stream = container.add_stream("mpeg4", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
+        for i in range(6):
+            frame = av.VideoFrame.from_ndarray(np.full((48, 64, 3), 40 * i, np.uint8), format="rgb24")
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode(None))
+    frames, names = read_frames(video=path, every=2)
+    assert len(frames) == 3 and frames[0].shape == (48, 64, 3) and names == ["frame00000", "frame00002", "frame00004"]
+
+
+def test_user_errors_are_one_line_before_any_work(tmp_path):
+    frames = png_frames(tmp_path / "frames", n=2)
+    bad = tmp_path / "model.pt"
+    import torch
+
+    torch.save({"aggregator.camera_token": torch.zeros(1, 2, 1, 64)}, bad)  # another model's checkpoint
+    script = os.path.join(ROOT, "examples", "reconstruct.py")
+    cases = [
+        (["--images", str(tmp_path)], "no images"),
+        (["--images", str(frames), "--vggt-checkpoint", str(bad)], "is not VGGT-1B's model.pt"),
+        (["--images", str(frames), "--vggt-checkpoint", str(tmp_path / "missing.pt")], "is not a file"),
+        (["--images", str(frames), "--flashvggt-checkpoint", str(bad)], "goes with --vggt-checkpoint"),
+        (["--video", str(tmp_path / "missing.mp4")], ""),
+    ]
+    procs = [(args, want, subprocess.Popen([sys.executable, script, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                           text=True)) for args, want in cases]
+    for args, want, proc in procs:
+        out, err = proc.communicate(timeout=600)
+        assert proc.returncode == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, (args, err)
+        assert want in err and "Traceback" not in err and "frames at" not in out, (args, err)
+    run = subprocess.run([sys.executable, os.path.join(ROOT, "examples", "finetune.py"), "--preset", "release"],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 2 and "is for VGGT-1B's 24 layers" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_cameras_json_records_what_produced_it(tmp_path):
+    import json
+
+    frames = png_frames(tmp_path / "frames", n=3)
+    run = subprocess.run([sys.executable, os.path.join(ROOT, "examples", "reconstruct.py"), "--images", str(frames), "--out",
+                          str(tmp_path / "scene"), "--width", "56", "--run", "stream", "--chunk-size", "2"],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    made = json.loads((tmp_path / "scene" / "cameras.json").read_text())["produced_by"]
+    assert made["preset"] == "paper" and made["run"] == "stream" and made["chunk_size"] == 2 and made["width"] == 56
+    assert made["memory_budget"] is None and made["frames_per_chunk"] is None and made["source"] == str(frames)

@@ -14,7 +14,8 @@ import torch
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout
 from patch_vggt import _Copies, _FrameRotation, _positions, infer_vggt, patch_vggt, stream_vggt
-from conftest import KEYS, assert_close, make_images, make_model, run
+from compat import cpu_bf16_attention
+from conftest import assert_close, make_images, make_model, run
 
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
 
@@ -145,7 +146,8 @@ def test_keyframe_features_are_float32_for_a_bf16_model():
     for chunk in (None, 2):  # the loop's features, and key_values' per-chunk features
         dtypes.clear()
         model = patch_vggt(make_model(dtype=torch.bfloat16), keyframe_every=2, keyframe_selector=selector, frames_per_chunk=chunk)
-        run(model, make_images(1, 5, dtype=torch.bfloat16))
+        with cpu_bf16_attention():
+            run(model, make_images(1, 5, dtype=torch.bfloat16))
         assert dtypes and all(d == torch.float32 for d in dtypes), dtypes
 
 

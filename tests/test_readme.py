@@ -124,13 +124,12 @@ def test_the_readme_code_blocks_that_need_no_weights_run(tmp_path):
     blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
     runnable = [b for b in blocks if "vggt." not in b and "hf_hub_download" not in b]
     assert len(runnable) >= 2 and len(blocks) > len(runnable)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # verbatim, from the repository root: no path set up
     procs = []
-    for i, block in enumerate(runnable):  # side by side
-        script = tmp_path / f"block{i}.py"
-        script.write_text(block)
-        procs.append((block, subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                              text=True, cwd=tmp_path, env=env)))
+    for block in runnable:  # side by side, each pasted into `python3 -` from the root
+        proc = subprocess.Popen([sys.executable, "-"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, cwd=ROOT, env=env)
+        procs.append((block, proc))
     for block, proc in procs:
-        _, err = proc.communicate(timeout=600)
+        _, err = proc.communicate(block, timeout=600)
         assert proc.returncode == 0, (block, err[-2000:])
