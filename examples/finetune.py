@@ -185,8 +185,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if depth is not None and PRESETS[args.preset]["layers"] and max(PRESETS[args.preset]["layers"]) >= depth:
         p.error(f"--preset {args.preset} is for VGGT-1B's 24 layers (its layers {min(PRESETS[args.preset]['layers'])}.."
                 f"{max(PRESETS[args.preset]['layers'])}); --model {args.model} has {depth}: pass --vggt-checkpoint model.pt, or --preset paper")
-    if args.vggt_checkpoint and not os.path.isfile(args.vggt_checkpoint):
-        p.error(f"--vggt-checkpoint {args.vggt_checkpoint!r} is not a file")
+    if args.vggt_checkpoint:  # its keys and shapes, before upstream's VGGT() is built
+        from reconstruct import UserError, check_checkpoint, check_vggt_1b  # examples/reconstruct.py
+
+        try:
+            check_vggt_1b(check_checkpoint(args.vggt_checkpoint, "--vggt-checkpoint"), args.vggt_checkpoint)
+        except UserError as err:
+            p.error(str(err))
     return args
 
 

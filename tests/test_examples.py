@@ -267,9 +267,12 @@ def test_user_errors_are_one_line_before_any_work(tmp_path):
         out, err = proc.communicate(timeout=600)
         assert proc.returncode == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, (args, err)
         assert want in err and "Traceback" not in err and "frames at" not in out, (args, err)
-    run = subprocess.run([sys.executable, os.path.join(ROOT, "examples", "finetune.py"), "--preset", "release"],
-                         capture_output=True, text=True, timeout=600)
-    assert run.returncode == 2 and "is for VGGT-1B's 24 layers" in run.stderr and "Traceback" not in run.stderr
+    finetune = os.path.join(ROOT, "examples", "finetune.py")
+    for args, want in ((["--preset", "release"], "is for VGGT-1B's 24 layers"),
+                       (["--vggt-checkpoint", str(bad)], "is not VGGT-1B's model.pt"),
+                       (["--images", str(tmp_path)], "no images")):
+        run = subprocess.run([sys.executable, finetune, *args], capture_output=True, text=True, timeout=600)
+        assert run.returncode == 2 and want in run.stderr and "Traceback" not in run.stderr, (args, run.stderr)
 
 
 def test_cameras_json_records_what_produced_it(tmp_path):
