@@ -112,9 +112,11 @@ def test_image_readers(tmp_path):
     (tmp_path / "a.png").write_bytes(_png(img, [0, 1, 2, 3, 4]))
     (tmp_path / "b.ppm").write_bytes(b"P6\n# comment\n7 9\n255\n" + img.tobytes())
     np.save(tmp_path / "c.npy", img)
-    np.testing.assert_array_equal(ft.read_png(str(tmp_path / "a.png")), img)
-    np.testing.assert_array_equal(ft.read_pnm(str(tmp_path / "b.ppm")), img)
-    frames = ft.load_frames(str(tmp_path), 28)
+    import _images  # examples/_images.py, the readers finetune.py shares with the other examples (on the path now)
+
+    np.testing.assert_array_equal(_images.read_png(str(tmp_path / "a.png")), img)
+    np.testing.assert_array_equal(_images.read_pnm(str(tmp_path / "b.ppm")), img)
+    frames = ft.load_frames(ft.parse_args(["--images", str(tmp_path)]), 28)
     assert frames.shape == (3, 3, 28, 28) and 0 <= frames.min() and frames.max() <= 1
     torch.testing.assert_close(frames[0], frames[1])
     torch.testing.assert_close(frames[0], frames[2])
