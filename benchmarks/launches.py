@@ -14,6 +14,9 @@ bool(t), data-dependent shapes) raises. Per variant and forward it counts:
   is a host sync);
 - host_reads: "none", or the error a read raised.
 
+Needs a torch whose fake tensors can be CUDA tensors without a GPU (the newest does; torch 2.3.1
+initialises CUDA instead).
+
     python benchmarks/launches.py                      # S = 1000 at 392x518, every variant (about 5 minutes on 2 cores)
     python benchmarks/launches.py --frames 128 --variants patched drop-in
     python benchmarks/launches.py --tiny --frames 6    # seconds (the tests)

@@ -76,3 +76,18 @@ def _dynamo_builds_dataclasses() -> bool:
 
 
 DYNAMO_BUILDS_DATACLASSES = _dynamo_builds_dataclasses()
+
+
+def _fakes_cuda() -> bool:
+    """Whether this torch makes fake CUDA tensors without a GPU (torch 2.3.1 initialises CUDA instead)."""
+    try:
+        from torch._subclasses.fake_tensor import FakeTensorMode
+
+        with FakeTensorMode():
+            torch.empty(1, device="cuda")
+        return True
+    except Exception:  # noqa: BLE001
+        return False
+
+
+FAKE_CUDA = _fakes_cuda()

@@ -14,7 +14,7 @@ import torch
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout
 from patch_vggt import _Copies, _FrameRotation, _positions, infer_vggt, patch_vggt, stream_vggt
-from compat import cpu_bf16_attention
+from compat import FAKE_CUDA, cpu_bf16_attention
 from conftest import assert_close, make_images, make_model, run
 
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
@@ -161,6 +161,7 @@ def _launches():
     return module
 
 
+@pytest.mark.skipif(not FAKE_CUDA, reason="this torch cannot make fake CUDA tensors without a GPU (torch 2.3.1)")
 def test_chunked_modes_on_emulated_cuda_read_nothing_on_the_host_and_call_the_rope_once_per_forward():
     """32 chunks, as S = 1000 in chunks of 32. Before: drop-in 15.6x the patched launches, infer 18.2x; RoPE calls
     25x (202 against 8). Now the rope's work is one call a forward (plus the key/value projections) and each chunk
