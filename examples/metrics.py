@@ -45,6 +45,7 @@ Point clouds (the DUSt3R / Spann3R / CUT3R protocol):
   - NC (normal consistency): the mean of |n . n_nearest| taken both ways (prediction to reference and
     back), averaged; normals from the point maps' pixel grid (the cross product of the right and the
     lower neighbour's differences);
+  - NC over the sampled pixels whose normal is defined in both maps (its neighbours valid);
   - on a sample: at most `max_points` pixels valid in both (a seeded uniform draw, the same pixels in
     both clouds), searched in chunks of `chunk` queries, so a 1000-frame sequence takes memory for
     the sample only.
@@ -227,32 +228,48 @@ def depth_metrics(pred, ref, valid=None) -> dict:
 
 def unproject(depth, extrinsics, intrinsics) -> np.ndarray:
     """Depth (S, H, W), camera-from-world extrinsics (S, 3|4, 4), intrinsics (S, 3, 3) -> world
-    points (S, H, W, 3) of the pixel centres' grid u = 0..W-1, v = 0..H-1 (reconstruct.py's)."""
-    depth = _array(depth, "depth")
+    points (S, H, W, 3) of the pixel grid u = 0..W-1, v = 0..H-1 (reconstruct.py's), computed in
+    float64 a frame at a time and returned in the depth's floating dtype (float32 stays float32)."""
+    if isinstance(depth, torch.Tensor):
+        depth = depth.detach().cpu().numpy()
+    depth = np.asarray(depth)
+    if depth.ndim != 3:
+        raise ValueError(f"depth must be (S, H, W), got {depth.shape}")
     R, t = _extrinsics(extrinsics, "extrinsics")
     K = _array(intrinsics, "intrinsics", (3, 3))
     S, H, W = depth.shape
+    if len(R) != S or len(K) != S:
+        raise ValueError(f"unproject: {S} depth maps, {len(R)} extrinsics, {len(K)} intrinsics")
     v, u = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij")
     pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
-    rays = np.einsum("sab,pb->spa", np.linalg.inv(K), pix)  # (S, H*W, 3)
-    cam = rays * depth.reshape(S, -1, 1)
-    return np.einsum("sba,spb->spa", R, cam - t[:, None]).reshape(S, H, W, 3)  # R^T (x - t)
+    out = np.empty((S, H, W, 3), dtype=depth.dtype if np.issubdtype(depth.dtype, np.floating) else np.float64)
+    for k in range(S):
+        cam = pix @ np.linalg.inv(K[k]).T * depth[k].reshape(-1, 1).astype(np.float64)
+        out[k] = ((cam - t[k]) @ R[k]).reshape(H, W, 3)  # R^T (x - t), as row vectors
+    return out
 
 
-def point_normals(points, index: np.ndarray) -> np.ndarray:
-    """Normals (N, 3), not normalised, at flat pixel indices `index` of point maps (S, H, W, 3):
-    the cross product of the differences to the right and to the lower neighbour (the last column /
-    row uses the left / upper one). A degenerate neighbourhood gives a zero vector."""
+def point_normals(points, index: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Normals (N, 3), not normalised, at flat pixel indices `index` of point maps (S, H, W, 3), and
+    whether each is defined (N,): the cross product of the differences to the right and to the
+    lower neighbour (the last column / row uses the left / upper one); undefined where a neighbour
+    is not `valid` (default: finite), the map is one pixel wide or high, or the cross product is 0."""
     S, H, W, _ = points.shape
     flat = points.reshape(-1, 3)
+    ok_flat = np.isfinite(flat).all(-1) if valid is None else np.asarray(valid, dtype=bool).reshape(-1)
     s, rem = np.divmod(index, H * W)
     y, x = np.divmod(rem, W)
     dx = np.where(x + 1 < W, 1, -1)
     dy = np.where(y + 1 < H, 1, -1)
-    p = flat[index]
-    a = (flat[index + dx] - p) * dx[:, None]
-    b = (flat[index + dy * W] - p) * dy[:, None]
-    return np.cross(a, b)
+    right, down = np.clip(index + dx, 0, len(flat) - 1), np.clip(index + dy * W, 0, len(flat) - 1)
+    defined = (W > 1) & (H > 1) & ok_flat[index] & ok_flat[right] & ok_flat[down]
+    at = index[defined]
+    p = flat[at].astype(np.float64)
+    a = (flat[right[defined]].astype(np.float64) - p) * dx[defined, None]
+    b = (flat[down[defined]].astype(np.float64) - p) * dy[defined, None]
+    n = np.zeros((len(index), 3))
+    n[defined] = np.cross(a, b)
+    return n, defined & (n != 0).any(-1)
 
 
 def _abs_cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -280,10 +297,13 @@ def nearest_distances(query: np.ndarray, target: np.ndarray, chunk: int = 2048) 
 def point_metrics(pred, ref, valid=None, *, align: bool = True, max_points: int = 20000, seed: int = 0,
                   chunk: int = 2048) -> dict:
     """Acc, Comp, Chamfer and NC of point maps `pred` against `ref` (S, H, W, 3) (module docstring),
-    on at most `max_points` pixels valid in both; `align=False` compares them as given."""
-    pred, ref = _array(pred, "pred", (3,)), _array(ref, "ref", (3,))
+    on at most `max_points` pixels valid in both (finite, and `valid` where given); `align=False`
+    compares them as given. NC counts the sampled pixels whose normal is defined in both maps
+    (point_normals). Only the sample is converted to float64: the maps stay as they are."""
+    pred = pred.detach().cpu().numpy() if isinstance(pred, torch.Tensor) else np.asarray(pred)
+    ref = ref.detach().cpu().numpy() if isinstance(ref, torch.Tensor) else np.asarray(ref)
     _same_shape(pred, ref, "point_metrics")
-    if pred.ndim != 4:
+    if pred.ndim != 4 or pred.shape[-1] != 3:
         raise ValueError(f"point maps must be (S, H, W, 3), got {pred.shape}")
     mask = np.isfinite(pred).all(-1) & np.isfinite(ref).all(-1)
     if valid is not None:
@@ -295,17 +315,20 @@ def point_metrics(pred, ref, valid=None, *, align: bool = True, max_points: int 
         raise ValueError(f"point_metrics needs at least 3 pixels valid in both point maps, got {len(index)}")
     if len(index) > max_points:
         index = np.sort(np.random.default_rng(seed).choice(index, size=max_points, replace=False))
-    p, r = pred.reshape(-1, 3)[index], ref.reshape(-1, 3)[index]
-    n_p, n_r = point_normals(pred, index), point_normals(ref, index)
-    s, Q = 1.0, np.eye(3)
+    p = pred.reshape(-1, 3)[index].astype(np.float64)
+    r = ref.reshape(-1, 3)[index].astype(np.float64)
+    n_p, ok_p = point_normals(pred, index, mask)
+    n_r, ok_r = point_normals(ref, index, mask)
+    s = 1.0
     if align:
         s, Q, u = umeyama(p, r)
         p = s * p @ Q.T + u
         n_p = n_p @ Q.T
     d_acc, k_acc = nearest_distances(p, r, chunk)
     d_comp, k_comp = nearest_distances(r, p, chunk)
-    nc_acc = _abs_cos(n_p, n_r[k_acc]).mean()
-    nc_comp = _abs_cos(n_r, n_p[k_comp]).mean()
+    both_acc, both_comp = ok_p & ok_r[k_acc], ok_r & ok_p[k_comp]
+    nc_acc = _abs_cos(n_p, n_r[k_acc])[both_acc].mean() if both_acc.any() else float("nan")
+    nc_comp = _abs_cos(n_r, n_p[k_comp])[both_comp].mean() if both_comp.any() else float("nan")
     acc, comp = float(d_acc.mean()), float(d_comp.mean())
     return dict(acc=acc, comp=comp, chamfer=(acc + comp) / 2, nc=float((nc_acc + nc_comp) / 2), points=int(len(index)),
                 scale=s)

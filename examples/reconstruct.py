@@ -304,7 +304,7 @@ def main(argv=None) -> int:
             out = stream_vggt(model, images[None].to(device), preset=args.preset, chunk_size=args.chunk_size,
                               memory_budget=args.memory_budget, output_device="cpu", on_chunk=progress)
         else:
-            out = {k: v.cpu() for k, v in model(images[None].to(device)).items()}
+            out = {k: v.cpu() for k, v in model(images[None].to(device)).items() if isinstance(v, torch.Tensor)}
     print(f"forward done in {time.perf_counter() - start:.1f} s")
 
     pose = out["pose_enc"][0].double()

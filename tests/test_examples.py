@@ -118,6 +118,16 @@ def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
     assert read_png(str(out / "depth" / depths[0])).shape == (84, 112, 1)
 
 
+def test_reconstruct_runs_a_plain_forward(tmp_path):
+    """--run forward keeps the model's tensors (its pose_enc_list, a list, is left out) and writes the same files."""
+    frames = png_frames(tmp_path / "frames")
+    out = tmp_path / "scene"
+    run = subprocess.run([sys.executable, os.path.join(ROOT, "examples", "reconstruct.py"), "--images", str(frames),
+                          "--out", str(out), "--width", "56", "--run", "forward"], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert (out / "points.ply").exists() and len(os.listdir(out / "depth")) == 5
+
+
 def test_reconstruct_streams_under_a_memory_budget(tmp_path):
     frames = png_frames(tmp_path / "frames")
     cmd = [sys.executable, os.path.join(ROOT, "examples", "reconstruct.py"), "--images", str(frames), "--width", "112",

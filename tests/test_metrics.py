@@ -64,6 +64,14 @@ def test_identical_inputs_give_exactly_zero_errors_and_full_accuracies():
     pts = metrics.unproject(depth, E, K)
     p = metrics.point_metrics(pts, pts.copy())
     assert (p["acc"], p["comp"], p["chamfer"], p["nc"]) == (0.0, 0.0, 0.0, 1.0)
+    holes = pts.copy()
+    holes[0, 3, 4] = np.nan  # a hole, and a pixel whose right and lower neighbours are both holes
+    holes[1, 5, 6] = holes[1, 6, 5] = np.inf
+    p = metrics.point_metrics(holes, holes.copy())
+    assert (p["acc"], p["comp"], p["nc"]) == (0.0, 0.0, 1.0) and p["points"] == pts[..., 0].size - 3
+    masked = np.ones(pts.shape[:3], dtype=bool)
+    masked[2, :, 7] = False  # pixels left out by a mask: their neighbours' normals are not made from them
+    assert metrics.point_metrics(pts, pts.copy(), valid=masked)["nc"] == 1.0
 
 
 def test_umeyama_recovers_a_similarity_and_a_moved_trajectory_aligns_back_to_zero():
@@ -170,6 +178,9 @@ def test_point_metrics_sample_at_most_max_points_and_search_in_chunks():
     assert full["points"] == 6000 and chunked == full
     sample = metrics.point_metrics(pred, ref, align=False, max_points=500, seed=1)
     assert sample["points"] == 500 and sample == metrics.point_metrics(pred, ref, align=False, max_points=500, seed=1)
+    line = metrics.point_metrics(ref[:, :1], ref[:, :1].copy())  # one pixel high: no normals, no NC; distances still
+    assert line["acc"] == 0.0 and math.isnan(line["nc"])
+    assert metrics.unproject(np.ones((2, 3, 4), dtype=np.float32), trajectory(rng, 2), np.stack([np.eye(3)] * 2)).dtype == np.float32
     d, k = metrics.nearest_distances(np.array([[0.0, 0, 0], [5.0, 0, 0]]), np.array([[1.0, 0, 0], [4.0, 0, 0], [9.0, 0, 0]]), chunk=1)
     assert d.tolist() == [1.0, 1.0] and k.tolist() == [0, 1]
 
