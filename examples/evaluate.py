@@ -57,7 +57,7 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "examples"
 import _images  # noqa: E402  (examples/_images.py)
 from metrics import depth_metrics, pair_metrics, point_metrics, pose_metrics, unproject  # noqa: E402
 from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
-from reconstruct import PATCH, UserError, cameras, check_before_work, preprocess  # noqa: E402
+from reconstruct import PATCH, UserError, cameras, check_before_work, pick_device, preprocess  # noqa: E402
 
 DEFAULT_OUT = os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "evaluation")
 VARIANTS = ("dense", *sorted(PRESETS))
@@ -356,12 +356,7 @@ def check_options(args) -> list[str]:
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        torch.empty(0, device=device)
-    except (RuntimeError, AssertionError) as err:
-        print(f"error: --device {args.device!r} is not usable here: {str(err).splitlines()[0]}", file=sys.stderr)
-        return 2
-    try:
+        device = pick_device(args.device)
         names = check_options(args)
         check_before_work(argparse.Namespace(**vars(args), memory_budget=None))  # reconstruct.py's checks (frames, checkpoints)
         gt = read_ground_truth(args.ground_truth) if args.ground_truth is not None else None

@@ -270,15 +270,20 @@ def parse_args(argv=None):
     return args
 
 
+def pick_device(name: str | None) -> torch.device:
+    """--device (default: cuda when available), checked by making a tensor there; a UserError if it is not usable."""
+    try:
+        device = torch.device(name or ("cuda" if torch.cuda.is_available() else "cpu"))
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as err:
+        raise UserError(f"--device {name!r} is not usable here: {str(err).splitlines()[0]}") from None
+    return device
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        torch.empty(0, device=device)
-    except (RuntimeError, AssertionError) as err:
-        print(f"error: --device {args.device!r} is not usable here: {str(err).splitlines()[0]}", file=sys.stderr)
-        return 2
-    try:
+        device = pick_device(args.device)
         check_before_work(args)
         frames, names = read_frames(args.images, args.video, args.every)
     except (ValueError, OSError) as err:  # (UserError; the readers: a file that is not an image, no frames)

@@ -268,3 +268,53 @@ def test_stream_memory_endless_mode_is_flat_with_a_budget(tmp_path):
     assert [int(r["memory_tokens"]) for r in bound] == [min(200, t) for t in tokens]
     assert len({r["cache_bytes"] for r in bound[2:]}) == 1 and int(free[-1]["cache_bytes"]) > int(bound[-1]["cache_bytes"])
     assert "ms/chunk, budget none" in run.stdout and "ms/chunk, budget 200" in run.stdout
+
+
+def _accuracy_module():
+    spec = importlib.util.spec_from_file_location("accuracy_bench", os.path.join(BENCH, "accuracy.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, BENCH)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_accuracy_scenes_have_exact_ground_truth_in_vggts_normalisation():
+    """The rendered depth unprojects through the cameras to the rendered points; the targets start at the identity with
+    a mean point distance of 1, and their pose encoding gives back their extrinsics."""
+    import numpy as np
+
+    A = _accuracy_module()
+    import metrics  # examples/metrics.py (accuracy.py put examples/ on the path)
+    from reconstruct import cameras
+
+    seq = A.render_sequence(0, 0, 4)
+    assert seq["images"].shape == (4, 3, A.H, A.W) and 0 <= seq["images"].min() and seq["images"].max() <= 1
+    K = np.broadcast_to(seq["intrinsics"], (4, 3, 3))
+    assert np.abs(metrics.unproject(seq["depth"], seq["extrinsics"], K) - seq["points"]).max() < 1e-9 * np.abs(seq["points"]).max()
+    assert seq["depth"].min() > 0 and np.isfinite(seq["depth"]).all()
+    s = {k: torch.from_numpy(np.asarray(v)).double() for k, v in seq.items()}
+    t = A.targets(s, torch.tensor([1, 2, 3]))
+    assert torch.allclose(t["extrinsics"][0], torch.eye(4, dtype=torch.float64)[:3], atol=1e-12)
+    pts = metrics.unproject(t["depth"], t["extrinsics"], K[:3])
+    assert abs(np.linalg.norm(pts, axis=-1).mean() - 1.0) < 1e-9
+    E, Kp = cameras(t["pose_enc"].double(), A.H, A.W)
+    assert torch.allclose(E, t["extrinsics"], atol=1e-6) and torch.allclose(Kp, s["intrinsics"].expand(3, 3, 3), rtol=1e-6)
+    assert (t["pose_enc"][:, 6] >= 0).all()  # w >= 0
+
+
+def test_accuracy_script_trains_evaluates_and_writes_its_table(tmp_path):
+    run = subprocess.run([sys.executable, os.path.join(BENCH, "accuracy.py"), "--train-scenes", "3", "--test-scenes", "1",
+                          "--frames", "3", "--steps", "2", "--finetune-steps", "1", "--variants", "paper,release",
+                          "--no-lora", "--threads", "1", "--work", str(tmp_path / "work"), "--out", str(tmp_path / "out")],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    with open(tmp_path / "out" / "accuracy.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["variant"], r["mode"]) for r in rows] == [
+        ("untrained", "initial"), ("dense", "trained"), ("no global attention", "zero-shot"), ("paper", "zero-shot"),
+        ("paper", "ft-aggregator"), ("release", "zero-shot"), ("release", "ft-aggregator")]
+    assert all(math.isfinite(float(r[k])) for r in rows for k in ("ape", "are", "auc@30", "abs_rel", "chamfer", "nc"))
+    record = json.loads((tmp_path / "out" / "accuracy.json").read_text())
+    assert record["seed"] == 0 and record["train_seconds"] > 0 and len(record["rows"]) == 7
+    saved = sorted(os.listdir(tmp_path / "work"))  # the trained weights and their record, reused by a second run
+    assert len(saved) == 2 and saved[0].startswith("accuracy_dense_") and saved[1] == saved[0] + ".json"

@@ -59,7 +59,7 @@ def test_multi_gpu_example_under_torchrun_on_cpu(tmp_path):
     assert saved["depth"].shape == (1, 7, 56, 56, 1) and saved["pose_enc"].shape == (1, 7, 9)
 
 
-EXAMPLES = ("quickstart", "finetune", "multi_gpu", "reconstruct")
+EXAMPLES = ("quickstart", "finetune", "multi_gpu", "reconstruct", "evaluate")
 
 
 def test_every_example_has_a_clean_help():
