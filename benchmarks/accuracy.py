@@ -34,11 +34,14 @@ fine-tune weights by means something. AdamW lr 1e-3, warm-up + cosine, clipping 
 drawn in order from a training scene's 12, batches of 4. Everything is seeded (--seed): the script
 regenerates the same weights (saved to --work, reused when the configuration matches).
 
-Variants (on 8 global blocks): paper (r = 4 bilinear, anchors: special tokens, first frame, one
-k-means keyframe), paper r = 2 and r = 3, paper without keyframes, release (r = 3 nearest, two
-keyframes, descriptor attention in layers 3-6 and frame attention in the others: the release's
-layers 9-19 of 24 scaled to 8, as benchmarks/_common.preset_options does) and release without
-keyframes. Every metric is averaged over the held-out scenes (12 frames each).
+Variants (on 8 global blocks): paper (r = 4 bilinear, anchors: special tokens and the first frame;
+its keyframes come one per 200 frames, so none in 12), paper r = 2 and r = 3, paper with a k-means
+keyframe per 4 frames (3 in 12: keyframes on), release (r = 3 nearest, descriptor attention in
+layers 3-6 and frame attention in the others: the release's layers 9-19 of 24 scaled to 8, as
+benchmarks/_common.preset_options does; no keyframes in 12 frames either) and release with a
+keyframe per 4 frames. A control: "no global attention" (every global block attends within its own
+frame), how much the trained model uses other frames at all. Every metric is averaged over the
+held-out scenes (12 frames each).
 """
 
 from __future__ import annotations
@@ -76,9 +79,9 @@ VARIANTS = {  # name -> patch_vggt options on the 8-layer model
     "paper": preset_options("paper", 8),
     "paper r=2": dict(preset_options("paper", 8), ratio=2),
     "paper r=3": dict(preset_options("paper", 8), ratio=3),
-    "paper no keyframes": dict(preset_options("paper", 8), keyframes=False),
+    "paper keyframe_every=4": dict(preset_options("paper", 8), keyframe_every=4),
     "release": preset_options("release", 8),
-    "release no keyframes": dict(preset_options("release", 8), keyframes=False),
+    "release keyframe_every=4": dict(preset_options("release", 8), keyframe_every=4),
 }
 
 
