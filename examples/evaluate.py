@@ -25,7 +25,8 @@ tau < 1.25 after one median scale; points (depth unprojected through the cameras
 Chamfer (CD) and NC after a Sim(3) alignment, on the pixels valid in both. Time: wall-clock seconds
 of the run, after an untimed one-frame run (start-up costs). Memory: on CUDA the peak allocated
 (peak alloc, the model's weights included); elsewhere the peak resident memory above the level
-before the run (peak RSS+, sampled every 2 ms).
+before the run (peak RSS+, sampled every 2 ms, after glibc's malloc_trim hands back what earlier
+runs freed; without glibc a run after a larger one may read low).
 
 Written to --out: metrics.json (every metric with its per-frame lists, time, memory, and what
 produced it) and errors.svg (per-frame APE and depth Abs Rel of every variant).
@@ -35,7 +36,9 @@ from __future__ import annotations
 
 import argparse
 import copy
+import ctypes
 import functools
+import gc
 import html
 import json
 import math
@@ -175,6 +178,12 @@ def run_variant(model, images: torch.Tensor, name: str, args, device: torch.devi
 def measure(run, device: torch.device) -> tuple[dict, float, int | None]:
     """run()'s result, its wall-clock seconds and its peak memory: on CUDA the peak allocated; elsewhere the peak resident
     memory above the level before the run, sampled every 2 ms by a thread (None without /proc/self/statm)."""
+    if device.type != "cuda":  # hand the memory earlier runs freed back to the system, so this run's peak shows in RSS
+        gc.collect()
+        try:
+            ctypes.CDLL("libc.so.6").malloc_trim(0)  # glibc; elsewhere the figure may read low after a larger run
+        except (OSError, AttributeError):
+            pass
     cuda, base, done = device.type == "cuda", resident_bytes(), threading.Event()
     peak = [base]
 
