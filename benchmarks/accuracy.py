@@ -42,6 +42,10 @@ benchmarks/_common.preset_options does; no keyframes in 12 frames either) and re
 keyframe per 4 frames. A control: "no global attention" (every global block attends within its own
 frame), how much the trained model uses other frames at all. Every metric is averaged over the
 held-out scenes (12 frames each).
+
+What it found (benchmarks/RESULTS.md, section 8): the model learns depth and point clouds in this
+budget but not cameras, and uses no cross-frame information, so every variant stays next to dense;
+more --steps and --train-scenes are what a model that needs its global attention would take.
 """
 
 from __future__ import annotations
@@ -400,6 +404,7 @@ def main(argv=None) -> int:
             seq[k] = seq[k].float()
     log(f"  done in {time.time() - t_start:.0f} s")
 
+    # the cache key of the trained weights: bump `version` with any change to the scenes or to the training
     config = dict(MODEL, seed=args.seed, train_scenes=args.train_scenes, frames=args.frames, steps=args.steps, version=1)
     key = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
     path = os.path.join(args.work, f"accuracy_dense_{key}.pt")
