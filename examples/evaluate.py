@@ -60,7 +60,7 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "examples"
 import _images  # noqa: E402  (examples/_images.py)
 from metrics import depth_metrics, pair_metrics, point_metrics, pose_metrics, unproject  # noqa: E402
 from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
-from reconstruct import PATCH, UserError, cameras, check_before_work, pick_device, preprocess  # noqa: E402
+from reconstruct import PATCH, UserError, cameras, check_before_work, dense_model, pick_device, preprocess  # noqa: E402
 
 DEFAULT_OUT = os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "evaluation")
 VARIANTS = ("dense", *sorted(PRESETS))
@@ -305,21 +305,9 @@ def write_svg(path: str, series: dict) -> None:
 
 
 def build_model(args, names: list[str]):
-    """The dense model, on the host (each run gets its own copy on the device)."""
-    if args.vggt_checkpoint is None:
-        from reference_vggt import tiny_vggt
-
-        torch.manual_seed(0)
-        model = tiny_vggt(depth=24 if any(PRESETS[p]["layers"] for p in names if p != "dense") else 2, img_size=args.width)
-        print("no --vggt-checkpoint: the small reference VGGT from tests/ on RANDOM weights (the outputs mean nothing; "
-              "pass --vggt-checkpoint model.pt for a real evaluation)")
-    else:
-        from vggt.models.vggt import VGGT
-
-        model = VGGT()
-        model.load_state_dict(torch.load(args.vggt_checkpoint, map_location="cpu", weights_only=True))
-        print(f"upstream VGGT with {args.vggt_checkpoint}")
-    return model.eval()
+    """The dense model, on the host (each run gets its own copy on the device): reconstruct.py's."""
+    layers = 24 if any(PRESETS[p]["layers"] for p in names if p != "dense") else 2
+    return dense_model(args.vggt_checkpoint, args.width, layers, purpose="evaluation").eval()
 
 
 def parse_args(argv=None):

@@ -210,23 +210,30 @@ def write_ply(path: str, points: np.ndarray, colours: np.ndarray) -> None:
 # -- the model -------------------------------------------------------------------------------------
 
 
-def build_model(args, device: torch.device):
-    if args.vggt_checkpoint is None:
+def dense_model(vggt_checkpoint: str | None, width: int, layers: int, purpose: str = "reconstruction"):
+    """The dense model: upstream VGGT with `vggt_checkpoint`, else the reference VGGT from tests/ (seed 0, random
+    weights, `layers` global blocks, frames `width` wide), saying which."""
+    if vggt_checkpoint is None:
         from reference_vggt import tiny_vggt
 
         torch.manual_seed(0)
-        model = tiny_vggt(depth=24 if PRESETS[args.preset]["layers"] else 2, img_size=args.width)
+        model = tiny_vggt(depth=layers, img_size=width)
         print("no --vggt-checkpoint: the small reference VGGT from tests/ on RANDOM weights (the outputs mean nothing; "
-              "pass --vggt-checkpoint model.pt for a real reconstruction)")
-    else:
-        from vggt.models.vggt import VGGT
+              f"pass --vggt-checkpoint model.pt for a real {purpose})")
+        return model
+    from vggt.models.vggt import VGGT
 
-        model = VGGT()
-        model.load_state_dict(torch.load(args.vggt_checkpoint, map_location="cpu", weights_only=True))
-        print(f"upstream VGGT with {args.vggt_checkpoint}")
-        if args.flashvggt_checkpoint:
-            kept = load_checkpoint(model, args.flashvggt_checkpoint)
-            print(f"loaded {args.flashvggt_checkpoint}; kept VGGT's weights in: {kept}")
+    model = VGGT()
+    model.load_state_dict(torch.load(vggt_checkpoint, map_location="cpu", weights_only=True))
+    print(f"upstream VGGT with {vggt_checkpoint}")
+    return model
+
+
+def build_model(args, device: torch.device):
+    model = dense_model(args.vggt_checkpoint, args.width, 24 if PRESETS[args.preset]["layers"] else 2)
+    if args.vggt_checkpoint is not None and args.flashvggt_checkpoint:
+        kept = load_checkpoint(model, args.flashvggt_checkpoint)
+        print(f"loaded {args.flashvggt_checkpoint}; kept VGGT's weights in: {kept}")
     if args.run != "stream":  # stream_vggt takes the preset itself and leaves the model as it is
         patch_vggt(model, preset=args.preset)
     return model.to(device).eval()
