@@ -111,8 +111,14 @@ class DescriptorOptions:
 
 def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> int:
     """k = min(S // keyframe_every, S - 1), or 0 when S // keyframe_every < min_keyframes (1: the paper, one keyframe
-    per `keyframe_every` frames, never frame 0; 2: the official release, none until there are two)."""
-    return 0 if (k := frames // keyframe_every) < min_keyframes else min(k, frames - 1)
+    per `keyframe_every` frames, never frame 0; 2: the official release, none until there are two). frames: S >= 0 (a
+    symbolic size under torch.compile too); keyframe_every, min_keyframes >= 1, as the options."""
+    if not isinstance(frames, torch.SymInt):
+        _check_int("frames", frames, 0)
+    _check_int("keyframe_every", keyframe_every, 1)
+    _check_int("min_keyframes", min_keyframes, 1)
+    k = frames // keyframe_every
+    return 0 if k < min_keyframes else min(k, frames - 1)
 
 
 # -- a layer's key/value set, built once per forward and attended a chunk of queries at a time --------
@@ -780,7 +786,8 @@ class DescriptorCache:
             keep = [t.unflatten(2, (s, U))[:, :, ::p].flatten(2, 3) for t in projected[-1]]  # frames 0, p, 2p, ...
             self.append([*(kv[0] for kv in projected[:-1]), keep[0]], [*(kv[1] for kv in projected[:-1]), keep[1]])
         else:  # the memory holds tokens before projection: the whole set is projected every chunk
-            self._check_dtype(units, "tokens")
+            units = self._in_memory_dtype(units)
+            new = [(self._in_memory_dtype(t), tp) for t, tp in new]
             if (upos is not None and len(self.tensors) == 1) or (upos is None and len(self.tensors) == 2):
                 raise ValueError("the memory's tokens " + ("have no" if upos is not None else "have") + " positions but this chunk's "
                                  + ("have" if upos is not None else "have none"))
@@ -867,10 +874,23 @@ class DescriptorCache:
         return cache
 
     def _check_dtype(self, new: Tensor, what: str) -> None:
-        """A memory restored from a state meets the chunk's tensors: one dtype (else a raw torch error)."""
+        """A memory restored from a state meets the chunk's keys: one dtype (else a raw torch error)."""
         if self.tensors and self.tensors[0].dtype != new.dtype:
             raise ValueError(f"the memory holds {self.tensors[0].dtype} {what} but this chunk's are {new.dtype} "
                              "(a state from a model or autocast of another dtype?)")
+
+    def _in_memory_dtype(self, new: Tensor) -> Tensor:
+        """Tokens joining a memory of tokens, in its dtype: under autocast the descriptors (a matmul) come in the autocast
+        dtype while the anchor (frame 0's patches) and so the memory stay in the residual stream's, as the one-forward
+        streaming-equivalent set is (torch.cat promotes). A dtype the memory's cannot hold exactly raises (a state from a
+        model or autocast of a narrower dtype)."""
+        if not self.tensors or self.tensors[0].dtype == new.dtype:
+            return new
+        held = self.tensors[0].dtype
+        if torch.promote_types(held, new.dtype) != held:
+            raise ValueError(f"the memory holds {held} tokens but this chunk's are {new.dtype} "
+                             "(a state from a model or autocast of another dtype?)")
+        return new.to(held)
 
     def __len__(self) -> int:  # tokens in the memory
         return self.tensors[0].shape[2 if self.store == "kv" else 1] if self.tensors else 0

@@ -19,6 +19,7 @@ private copies of the global blocks (sharing parameters, submodules and hooks).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
 import itertools
@@ -34,10 +35,10 @@ from torch import Tensor, nn
 
 try:  # inside a package: the sibling module; at a project's top level: the top-level module
     from .flash_descriptor_attn import (DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues,
-                                        SequenceShard, _adopt, _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes)
+                                        SequenceShard, _adopt, _adopted_from, _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes)
 except ImportError:
     from flash_descriptor_attn import (DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues,  # type: ignore
-                                       SequenceShard, _adopt, _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes)
+                                       SequenceShard, _adopt, _adopted_from, _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes)
 
 __all__ = ["PRESETS", "patch_vggt", "unpatch_vggt", "stream_vggt", "infer_vggt", "INTERMEDIATES", "load_checkpoint", "resolve_options",
            "StreamOutput", "is_patched", "get_aggregator", "DescriptorAggregator", "DescriptorBlock"]
@@ -214,12 +215,25 @@ def _check_structure(agg: nn.Module) -> None:
         raise ValueError(f"expected aa_order of 'frame' and 'global' and an aa_block_size dividing the depth, got {order}, {size!r}")
     if getattr(agg, "rope", None) is not None and not callable(getattr(agg, "position_getter", None)):
         raise ValueError("expected aggregator.position_getter beside its rope")
+    for name, module in [("the aggregator", agg)] + [(f"global_blocks[{i}]", b) for i, b in enumerate(_targets(agg))]:
+        _check_forward_not_overridden(name, module)
     for i, block in enumerate(_targets(agg)):
         if missing := [n for n in _BLOCK_PARTS if not isinstance(block._modules.get(n), nn.Module)]:
             raise ValueError(f"expected VGGT's Block (x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))): global_blocks[{i}] has no {missing}")
         if getattr(block, "sample_drop_ratio", 0.0):
             raise ValueError(f"global_blocks[{i}] uses stochastic depth (sample_drop_ratio={block.sample_drop_ratio}), "
                              "which a global block taking its layout does not run: build the model with drop_path=0")
+
+
+def _check_forward_not_overridden(name: str, module: nn.Module) -> None:
+    """The loop runs upstream's computation in place of the module's forward: a subclass whose forward overrides its base
+    class's would be skipped silently, so it is refused (a ValueError naming both classes)."""
+    cls = _adopted_from(module) or type(module)
+    owners = [c for c in cls.__mro__ if "forward" in c.__dict__ and c is not nn.Module]
+    if len(owners) > 1:
+        raise ValueError(f"{name} is a {cls.__name__}, whose forward overrides {owners[1].__name__}.forward: the patch (and "
+                         f"stream_vggt, infer_vggt) run {owners[1].__name__}'s computation in its place and would skip yours; "
+                         f"put what your forward adds in forward hooks or in a module the {owners[1].__name__} calls")
 
 
 class _Call(NamedTuple):
@@ -232,16 +246,32 @@ class _Call(NamedTuple):
     group: object = None
 
 
+def _check_images(images, patch_size: int, name: str = "images", batched: bool = True, frames: int = 1) -> None:
+    """The one check of images at every entry point, before any work: a (B, S, 3, H, W) tensor ((S, 3, H, W) too unless
+    `batched`), RGB, floating point (in [0, 1], as VGGT normalises them), B >= 1, S >= `frames`, H and W multiples of the
+    patch size."""
+    want = "(B, S, 3, H, W)" if batched else "(S, 3, H, W) or (B, S, 3, H, W)"
+    if not isinstance(images, Tensor):
+        raise TypeError(f"{name} must be a {want} tensor, got {type(images).__name__}")
+    if images.dim() != 5 and (batched or images.dim() != 4):
+        raise ValueError(f"{name} must be a {want} tensor, got shape {tuple(images.shape)}")
+    B, S, channels, H, W = images.shape if images.dim() == 5 else (1, *images.shape)
+    if channels != 3:
+        raise ValueError(f"{name} must be RGB: 3 channels in {want}, got {channels} (shape {tuple(images.shape)}); repeat "
+                         "a grey frame's channel 3 times, drop an alpha channel")
+    if not images.is_floating_point():
+        raise ValueError(f"{name} must be floating point RGB in [0, 1], got {images.dtype} (8-bit frames: images.float() / 255)")
+    if B == 0 or S < frames:
+        raise ValueError(f"{name} must hold at least one sequence{' and one frame' if frames else ''}, got shape {tuple(images.shape)}")
+    if H % patch_size or W % patch_size:
+        raise ValueError(f"image height and width must be multiples of patch_size={patch_size}, got H={H}, W={W}")
+
+
 def _layout(agg: nn.Module, images, group) -> tuple[FrameLayout, SequenceShard | None]:
     shard = _exchange(group, images) if group is not None else None  # first: a bad slice raises on every rank
-    if not isinstance(images, Tensor) or images.dim() != 5:
-        raise ValueError(f"the aggregator expects images of shape (B, S, 3, H, W), got {_shape(images)}")
-    B, S, _, H, W = images.shape
-    if B == 0 or S == 0:
-        raise ValueError(f"images must hold at least one sequence and one frame, got shape {tuple(images.shape)}")
     p = _patch_size(agg)
-    if H % p or W % p:
-        raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={H}, W={W}")
+    _check_images(images, p)
+    B, S, _, H, W = images.shape
     return FrameLayout(S, H // p, W // p, int(agg.patch_start_idx)), shard
 
 
@@ -259,12 +289,33 @@ def _embed(agg: nn.Module, images: Tensor, first: bool) -> tuple[Tensor, Tensor]
     return torch.cat([slots(agg.camera_token), slots(agg.register_token), patches], dim=2), patches
 
 
-def _positions(agg: nn.Module, n: int, layout: FrameLayout, device) -> Tensor | None:
-    """(n, P, 2) integer positions: (0, 0) for the special tokens, (row + 1, col + 1) for patches; None without rope."""
+def _positions(agg: nn.Module, n: int, layout: FrameLayout, device) -> tuple[Tensor | None, bool]:
+    """(n, P, 2) integer positions: (0, 0) for the special tokens, (row + 1, col + 1) for patches; None without rope. And
+    whether every frame's are frame 0's by construction (the getter's grid expanded over frames: stride 0)."""
     if getattr(agg, "rope", None) is None:
-        return None
+        return None, True
     grid = agg.position_getter(n, layout.height, layout.width, device=device)  # (n, h*w, 2)
-    return grid if layout.patch_start_idx == 0 else torch.cat([grid.new_zeros(n, layout.patch_start_idx, 2), grid + 1], dim=1)
+    tiled = n == 1 or grid.stride(0) == 0
+    if layout.patch_start_idx:
+        grid = torch.cat([grid.new_zeros(n, layout.patch_start_idx, 2), grid + 1], dim=1)
+    return grid, tiled
+
+
+def _alike_per_frame(positions: Tensor, tiled: bool) -> bool:
+    """Whether every frame's positions (n, P, 2) are frame 0's, as the chunked modes' rope map and streams assume: known
+    (`tiled`), or compared: free on the host, on a GPU one read once a forward (only for a getter that materialises its
+    grid, as upstream's does; upstream's rope reads positions.max() at every call)."""
+    if tiled or positions.device.type == "meta":
+        return True
+    return bool((positions == positions[:1]).all())
+
+
+def _version(t: Tensor) -> int | None:
+    """t's version counter (in-place changes bump it; views share it), or None for inference tensors, which have none."""
+    try:
+        return t._version
+    except RuntimeError:
+        return None
 
 
 class _FrameRotation(nn.Module):
@@ -274,11 +325,13 @@ class _FrameRotation(nn.Module):
     def __init__(self, rope: nn.Module, positions: Tensor):
         super().__init__()
         self.rope, self.positions, self.key, self.maps = rope, positions, _storage_key(positions), {}
+        self.version = _version(positions)  # a hook that changes the positions in place bumps it: the map is stale then
 
     def _tiled(self, positions) -> bool:
         P2 = 2 * self.positions.shape[1]
         return (not torch.compiler.is_compiling() and isinstance(positions, Tensor) and positions.dim() == 3
-                and self.key is not None and _storage_key(positions) == self.key and positions.stride()[1:] == (2, 1)
+                and self.key is not None and _storage_key(positions) == self.key and _version(positions) == self.version
+                and positions.stride()[1:] == (2, 1)
                 and positions.shape[1] % (P2 // 2) == 0 and positions.stride(0) % P2 == 0
                 and (positions.storage_offset() - self.positions.storage_offset()) % P2 == 0)
 
@@ -305,10 +358,17 @@ def _rotated(module: nn.Module, rotations: dict) -> nn.Module:
     return _replaced(module, "attn", _replaced(module._modules["attn"], "rope", rotations[id(rope)]))
 
 
-def _rotations(agg: nn.Module, positions: Tensor | None) -> dict:
-    """id(rope) -> its _FrameRotation for the frame and global blocks' ropes (none without positions)."""
+def _rotations(agg: nn.Module, positions: Tensor | None, tiled: bool) -> dict:
+    """id(rope) -> its _FrameRotation for the frame and global blocks' ropes; none without positions, when frames'
+    positions differ (the rope is called per chunk then, exact for any positions), or for inference tensors (no version
+    counter to see an in-place change by) when a block has forward hooks."""
+    if positions is None or not _alike_per_frame(positions, tiled):
+        return {}
+    blocks = [m for b in [*agg.frame_blocks, *agg.global_blocks] for m in (b, _block(b), _block(b).attn)]
+    if _version(positions) is None and any(m._forward_pre_hooks or m._forward_hooks for m in blocks):
+        return {}
     ropes = {id(r): r for b in [*agg.frame_blocks, *agg.global_blocks] if (r := getattr(_block(b).attn, "rope", None)) is not None}
-    return {} if positions is None else {k: _FrameRotation(r, positions) for k, r in ropes.items()}
+    return {k: _FrameRotation(r, positions) for k, r in ropes.items()}
 
 
 def _features(patches: Tensor) -> Tensor:
@@ -367,12 +427,15 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
     tokens, patches = _embed(agg, images, call.first and (shard is None or shard.offset == 0))
     keyframes = _keyframes(call.keyframes, None if call.keyframes is None else _features(patches), shard)
     del patches
-    pos, C = _positions(agg, B * S, layout, images.device), tokens.shape[-1]
+    (pos, tiled), C = _positions(agg, B * S, layout, images.device), tokens.shape[-1]
+    if call.caches is not None and pos is not None and not _alike_per_frame(pos, tiled):
+        raise ValueError("stream_vggt needs a position getter that gives every frame the same positions (its chunks would "
+                         "take the positions of a chunk's frames, not of the stream's); run model(images) or infer_vggt")
     x, gpos = tokens.reshape(B * S, P, C), None if pos is None else pos.reshape(B, S * P, 2)
     arguments = dict(layout=layout, keyframes=keyframes, shard=shard, frames_per_chunk=call.frames_per_chunk)
     frame_blocks, global_blocks = list(agg.frame_blocks), call.blocks
     if call.frames_per_chunk is not None and call.frames_per_chunk < S and not torch.compiler.is_compiling():  # rope work once
-        rotations = _rotations(agg, pos)
+        rotations = _rotations(agg, pos, tiled)
         frame_blocks, global_blocks = [_rotated(b, rotations) for b in frame_blocks], [_rotated(b, rotations) for b in global_blocks]
     cached, outputs = _cached_layers(agg), []
     for blocks, completed in _layers(agg):
@@ -399,7 +462,8 @@ class DescriptorAggregator:
 class DescriptorBlock:
     """A global block that hands the call's layout (keyframes, stream memory, sequence shard) to its attention, through its
     own modules: x + ls1(attn(norm1(x), pos, **arguments)) + ls2(mlp(norm2(x))). frames_per_chunk: N frames at a time (the
-    layer's whole key/value set built first, from norm1 of every frame). Called without a layout it is the block it was."""
+    layer's whole key/value set built first, from norm1 of every frame). Called without a layout it runs its own class's
+    forward, whose attention (descriptor attention) then raises for want of a layout."""
     def forward(self, x: Tensor, pos: Tensor | None = None, *, layout: FrameLayout | None = None,
                 frames_per_chunk: int | None = None, **arguments) -> Tensor:
         if layout is None:
@@ -407,6 +471,9 @@ class DescriptorBlock:
         if not isinstance(layout, FrameLayout):
             raise TypeError(f"layout must be a FrameLayout, got {type(layout).__name__}")
         attn, n = self.attn, layout.frames
+        if not isinstance(attn, DescriptorAttention):
+            raise TypeError(f"this patched global block's attn is a {type(attn).__name__}, set after patching: call "
+                            "patch_vggt(model, ...) again to adopt it (or unpatch_vggt before swapping modules)")
         whole = frames_per_chunk is None or n <= frames_per_chunk or arguments.get("cache") is not None
         if not whole and attn._forward_pre_hooks:
             warnings.warn("frames_per_chunk: a global attention has forward pre-hooks of its own, which may change its input; "
@@ -728,14 +795,20 @@ class StreamOutput(dict):
     (per-chunk outputs) or after the last chunk (the whole stream); `memory_tokens`, the tokens in each global layer's
     memory then (0 for a frame-local layer); `start`, the stream's index of the first frame they cover; and `state`."""
     cache_bytes, memory_tokens, start = 0, (), 0
-    _state = None  # makes `state` on demand (holding nothing of a chunk once on_chunk has returned)
+    _state = None  # the result's state (a dict), or on a chunk's predictions what makes it while on_chunk runs
 
     @property
     def state(self) -> dict | None:
         """A plain dict (tensors, ints, strings, lists) that stream_vggt(..., resume=state) continues from; on a chunk's
         predictions, while on_chunk runs, the state of a stream stopped after that chunk (checkpoints of an endless
-        stream). Kept predictions do not keep their chunk's memory alive: after on_chunk returns, asking raises."""
-        return None if self._state is None else self._state()
+        stream), made for the caller: its tensors are copies, so changing them changes nothing of the stream. Kept
+        predictions do not keep their chunk's memory alive: after on_chunk returns, asking raises."""
+        return self._state() if callable(self._state) else self._state
+
+    def __reduce_ex__(self, protocol):
+        """Saved, pickled or copied, the predictions are a plain dict of their outputs (an OrderedDict: torch.load with
+        weights_only=True reads it): save `.state` on its own to resume."""
+        return collections.OrderedDict, (), None, None, iter(self.items())
 
 
 def _state_gone() -> dict:
@@ -743,8 +816,9 @@ def _state_gone() -> dict:
                      "chunk's memory alive): take pred.state inside on_chunk, or the result's .state at the end")
 
 
-def _as_chunks(images, chunk_size: int):
-    """Frames from a (B, S, 3, H, W) tensor (checked by _stream_chunks) or an iterable of chunks, in chunks of `chunk_size`."""
+def _as_chunks(images, chunk_size: int, patch_size: int):
+    """Frames from a (B, S, 3, H, W) tensor (checked by _stream_chunks) or an iterable of chunks (each checked as it
+    comes: a tensor of images, of the first chunk's (B, 3, H, W) and dtype), in chunks of `chunk_size`."""
     if isinstance(images, Tensor):
         yield from images.split(chunk_size, dim=1)
         return
@@ -752,15 +826,13 @@ def _as_chunks(images, chunk_size: int):
         raise TypeError(f"images must be a tensor or an iterable of (B, s, 3, H, W) chunks, got {type(images).__name__}")
     pending, count, first = [], 0, None
     for chunk in images:
-        if not isinstance(chunk, Tensor):
-            raise TypeError(f"each chunk must be a (B, s, 3, H, W) tensor, got {type(chunk).__name__}")
-        if chunk.dim() not in (4, 5):
-            raise ValueError(f"each chunk must be a (B, s, 3, H, W) tensor, got {_shape(chunk)}")
+        _check_images(chunk, patch_size, "each chunk", batched=False, frames=0)  # (an empty chunk adds no frame)
         chunk = chunk[None] if chunk.dim() == 4 else chunk
         if first is None:
-            first = (chunk.shape[0], *chunk.shape[2:])
-        elif (chunk.shape[0], *chunk.shape[2:]) != first:
-            raise ValueError(f"every chunk must have the first chunk's (B, 3, H, W) = {first}, got {(chunk.shape[0], *chunk.shape[2:])}")
+            first = (chunk.shape[0], *chunk.shape[2:], chunk.dtype)
+        elif (chunk.shape[0], *chunk.shape[2:], chunk.dtype) != first:
+            raise ValueError(f"every chunk must have the first chunk's (B, 3, H, W) and dtype = {first}, got "
+                             f"{(chunk.shape[0], *chunk.shape[2:], chunk.dtype)}")
         pending.append(chunk)
         count += chunk.shape[1]
         while count >= chunk_size:
@@ -862,8 +934,10 @@ def _check_stream_state(state, settings: dict, model: dict) -> None:
 
 
 def _restore_caches(state, targets: list, modes: list[str], retain_every: int, store: str, budget, batch: int, layout: FrameLayout,
-                    device) -> list:
-    """The per-layer memories of a resume= state, checked against the layers they are for."""
+                    device, chunk_size: int, positions: Tensor | None) -> list:
+    """The per-layer memories of a resume= state, checked against what the state's own record determines for the layers
+    they are for: options, shapes, the tokens frame 0 keeps, each memory's length and evictions from its frames, chunk size
+    and budget, and (store="tokens") its positions: a damaged state raises ValueError. positions: one frame's (P, 2)."""
     caches = []
     for i, (block, mode, memory) in enumerate(zip(targets, modes, state["memory"])):
         if (memory is None) != (mode == "frame"):
@@ -887,8 +961,42 @@ def _restore_caches(state, targets: list, modes: list[str], retain_every: int, s
             raise ValueError(f"resume: layer {i}'s memory {tuple(t.shape)} with {cache.protected} protected tokens is not that of "
                              f"this layer for these frames: (batch, {'heads, head_dim' if store == 'kv' else 'width'}) = {per_token}, "
                              f"{protected} tokens of frame 0")
+        _check_memory_record(i, cache, attn, layout, chunk_size, positions)
         caches.append(cache)
     return caches
+
+
+def _check_memory_record(i: int, cache: DescriptorCache, attn, layout: FrameLayout, chunk_size: int, positions) -> None:
+    """Layer i's restored memory against what its frames, chunk size and budget make: after each chunk of c frames the
+    memory gains the units of len(range(0, c, p)) frames (the first chunk frame 0's patches too) and, past the budget,
+    is evicted back to it; its positions are frame 0's patches' and then units' positions (after an eviction: each one a
+    unit's)."""
+    U, chunks = attn.unit_length(layout), cache.frames // chunk_size
+    anchor = cache.protected - U if cache.frames else 0
+    lengths = [anchor + j * len(range(0, chunk_size, cache.retain_every)) * U for j in range(1, chunks + 1)]  # unevicted
+    evictions = sum(n > cache.budget for n in lengths) if cache.budget is not None else 0
+    length = 0 if not lengths else cache.budget if evictions else lengths[-1]
+    if (len(cache), cache.evictions) != (length, evictions):
+        raise ValueError(f"resume: layer {i}'s memory holds {len(cache)} tokens after {cache.evictions} evictions, but "
+                         f"{chunks} chunks of {chunk_size} frames (budget {cache.budget}) leave {length} after {evictions}: "
+                         "a damaged state")
+    if positions is None or cache.store != "tokens" or not cache.tensors:
+        return
+    if len(cache.tensors) != 2:
+        raise ValueError(f"resume: layer {i}'s memory has no positions, this model's rope needs them")
+    psi = layout.patch_start_idx
+    take = torch.arange(layout.tokens_per_frame) if attn.effective_ratio == 1 else attn.unit_map(layout)[0]
+    unit, held = positions[take], cache.tensors[1].cpu()  # (U, 2), (B, M, 2)
+    first = torch.cat([positions[psi:], unit]) if anchor else unit  # the protected tokens: frame 0's patches and unit
+    ok = bool((held[:, : len(first)] == first).all())
+    rest = held[:, len(first):]
+    if ok and not evictions:
+        ok = bool((rest == unit.repeat(rest.shape[1] // U, 1)).all()) if rest.shape[1] % U == 0 else False
+    elif ok:
+        ok = bool((rest[:, :, None] == unit).all(-1).any(-1).all())  # each kept token at one of a unit's positions
+    if not ok:
+        raise ValueError(f"resume: layer {i}'s memory positions are not those of frame 0's patches and of its units' "
+                         "tokens: a damaged state")
 
 
 def _after(pending: Tensor, chunks):
@@ -914,6 +1022,7 @@ def _whole_model(caller: str, model: nn.Module, on_chunk, output_device) -> tupl
     inner = _unwrap(model, "look through")
     if (agg := get_aggregator(inner)) is inner:
         raise ValueError(f"{caller} needs the whole VGGT model (its heads), got its Aggregator")
+    _check_forward_not_overridden("the model", inner)  # (its heads are run as VGGT.forward runs them)
     return inner, agg, output_device
 
 
@@ -970,7 +1079,7 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
                   "patch_start_idx": int(agg.patch_start_idx)}
     if resume is not None:
         _check_stream_state(resume, settings, model_info)
-    chunks, total, skip = _stream_chunks(images, None if resume is None else resume["pending"], chunk_size)
+    chunks, total, skip = _stream_chunks(images, None if resume is None else resume["pending"], chunk_size, _patch_size(agg))
     views = [_view(block, mode, opts, name) for block, mode in zip(agg.global_blocks, modes)]
     stream = _Stream(inner, agg, views, modes, settings, model_info, output_device, keep_outputs, total, skip)
     try:
@@ -982,7 +1091,7 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
                 predictions = stream.step(chunk)
                 if on_chunk is not None:  # its own copies, on the output device
                     predictions = stream.moved(predictions, chunk.device)
-                    predictions._state = stream.state
+                    predictions._state = stream.own_state
                     try:
                         on_chunk(stream.index - 1, predictions)
                     finally:
@@ -992,23 +1101,20 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
         stream.copies.finish()
 
 
-def _stream_chunks(images, pending, chunk_size: int):
+def _stream_chunks(images, pending, chunk_size: int, patch_size: int):
     """A stream's chunks (a resumed one's pending frames first), its new frames' count if known (a tensor), pending count."""
     total = None
     if isinstance(images, Tensor):
+        _check_images(images, patch_size, batched=False)
         images = images[None] if images.dim() == 4 else images
-        if images.dim() != 5:
-            raise ValueError(f"images must be (S, 3, H, W), (B, S, 3, H, W) or an iterable of chunks, got shape {tuple(images.shape)}")
-        if images.shape[1] == 0:
-            raise ValueError("images held no frames")
         total = images.shape[1]
     if pending is None:
-        return _as_chunks(images, chunk_size), total, 0
+        return _as_chunks(images, chunk_size, patch_size), total, 0
     if not (isinstance(pending, Tensor) and pending.dim() == 5 and 0 < pending.shape[1] < chunk_size):
         raise ValueError(f"resume: the state's pending frames must be (B, n, 3, H, W) with 0 < n < chunk_size, got {_shape(pending)}")
     if isinstance(images, Tensor):
         images = images.split(chunk_size, dim=1)  # regrouped with the pending frames a chunk at a time
-    return _as_chunks(_after(pending, images), chunk_size), total, pending.shape[1]
+    return _as_chunks(_after(pending, images), chunk_size, patch_size), total, pending.shape[1]
 
 
 class _Stream:
@@ -1026,10 +1132,8 @@ class _Stream:
     # -- the memory and the cameras, fresh or resumed --------------------------------------------------
     def begin(self, first: Tensor, resume) -> None:
         """Checks that need the first chunk (its shape), then the per-layer memories and cameras."""
-        B, _, _, H, W = first.shape
+        B, _, _, H, W = first.shape  # (checked by _check_images)
         p, psi = self.model_info["patch_size"], self.model_info["patch_start_idx"]
-        if H % p or W % p:
-            raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={H}, W={W}")
         self.shape, layout = {"batch": B, "height": H, "width": W}, FrameLayout(self.chunk_size, H // p, W // p, psi)
         if resume is not None and resume["input"] != self.shape:
             if not isinstance(had := resume["input"], Mapping):
@@ -1042,9 +1146,14 @@ class _Stream:
             self.seen, self.index = 0, 0  # frames and chunks before this call's first chunk
             self.cameras = _Cameras(self.window(), True, self.keep_outputs)
         else:
+            positions = _positions(self.view, 1, layout, self.copies.device)[0]  # (the getter's device: it may cache)
             self.caches = _restore_caches(resume, [_block(b) for b in self.blocks], self.modes, self.retain_every, self.store,
-                                          self.budget, B, layout, first.device)
+                                          self.budget, B, layout, first.device, self.chunk_size,
+                                          None if positions is None else positions[0].cpu())
             self.seen, self.index = resume["frames"] - self.skip, resume["chunks"]
+            if self.index * self.chunk_size != self.seen:
+                raise ValueError(f"resume: the state's {self.index} chunks of {self.chunk_size} frames and {self.skip} pending "
+                                 f"frames do not make its {resume['frames']} frames: a damaged state")
             if self.seen < 0 or any(c is not None and c.frames != self.seen for c in self.caches):
                 raise ValueError(f"resume: the state's memory has seen {[c.frames for c in self.caches if c is not None]} frames, "
                                  f"expected {self.seen}")
@@ -1132,6 +1241,10 @@ class _Stream:
                 "model": dict(self.model_info), "input": dict(self.shape), "frames": frames, "chunks": chunks, "pending": pending,
                 "memory": memory, "cameras": self.cameras.state(mark)}
 
+    def own_state(self) -> dict:
+        """`state`, with copies of the tensors the stream goes on with (its memories, camera tokens): the caller's own."""
+        return _copied(self.state())
+
     def snapshot(self, pending: Tensor | None) -> tuple:
         """(each layer's memory state, the cameras' mark, pending frames, frames seen, chunks run): where a state resumes."""
         return [None if c is None else c.state() for c in self.caches], self.cameras.mark(), pending, self.seen, self.index
@@ -1151,8 +1264,19 @@ class _Stream:
         for key, values in self.outputs.items():
             result[key] = values if self.total is not None else values[0] if len(values) == 1 else torch.cat(values, dim=1)
         result.cache_bytes, result.memory_tokens, result.start = *self.sizes(), self.start
-        result._state = self.state
+        result._state = self.state()  # a plain dict: the result holds nothing of the stream (model, block copies)
         return result
+
+
+def _copied(value):
+    """value with every tensor in its dicts and lists cloned."""
+    if isinstance(value, Tensor):
+        return value.clone()
+    if isinstance(value, dict):
+        return {k: _copied(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_copied(v) for v in value)
+    return value
 
 
 # -- the heads, as VGGT.forward runs them -------------------------------------------------------------------
@@ -1302,14 +1426,8 @@ def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, 
     if intermediates not in INTERMEDIATES:
         raise ValueError(f"intermediates must be one of {INTERMEDIATES}, got {intermediates!r}")
     inner, agg, output_device = _whole_model("infer_vggt", model, on_chunk, output_device)
-    if not isinstance(images, Tensor) or images.dim() not in (4, 5):
-        raise ValueError(f"images must be a (S, 3, H, W) or (B, S, 3, H, W) tensor, got {_shape(images)}")
+    _check_images(images, _patch_size(agg), batched=False)
     images = images[None] if images.dim() == 4 else images
-    if images.shape[2] != 3 or images.shape[0] == 0 or images.shape[1] == 0 or not images.is_floating_point():
-        raise ValueError(f"images must be (B, S, 3, H, W) floating point with B, S >= 1, got {tuple(images.shape)} {images.dtype}")
-    p = _patch_size(agg)
-    if images.shape[3] % p or images.shape[4] % p:
-        raise ValueError(f"image height and width must be multiples of patch_size={p}, got H={images.shape[3]}, W={images.shape[4]}")
     _check_structure(agg)
     if (config := agg.__dict__.get(_STATE)) is not None and config.group is not None:
         raise ValueError("infer_vggt runs in one process: this model is patched with a process_group (patch it without one)")
@@ -1342,9 +1460,10 @@ class _Inference:
                               "input, the predictions differ from model(images)", stacklevel=3)
         self.depth, self.keep = len(self.blocks), sorted(_cached_layers(agg))
         self.order = [step for steps, _ in _layers(agg) for step in steps]  # (kind, block index) in the aggregator's order
-        rows = self.pos_rows = _positions(agg, B * S, self.layout, self.device)  # (B*S, P, 2), alike per frame
-        self.pos_all = None if rows is None else rows.view(B, S * self.P, 2)
-        rotations = _rotations(agg, rows) if len(self.chunks) > 1 else {}  # chunks: the rope's work once per call
+        rows, tiled = _positions(agg, B * S, self.layout, self.device)  # (B*S, P, 2)
+        self.pos_rows, self.pos_all = rows, None if rows is None else rows.view(B, S * self.P, 2)
+        self.alike = rows is None or len(self.chunks) == 1 or _alike_per_frame(rows, tiled)
+        rotations = _rotations(agg, rows, True) if len(self.chunks) > 1 and self.alike else {}  # the rope's work once
         self.frame_blocks = [_rotated(b, rotations) for b in agg.frame_blocks]
         self.blocks = [_rotated(b, rotations) for b in self.blocks]
 
@@ -1355,7 +1474,11 @@ class _Inference:
     def block(self, kind: str, i: int, x: Tensor, start: int, kv: KeyValues | None) -> Tensor:
         """Block i of `kind` on the frames start.. of the sequence, x (B, n, P, C) -> (B, n, P, C')."""
         B, n, P = x.shape[0], x.shape[1], self.P
-        pos = None if self.pos_rows is None else self.pos_rows[: B * n]
+        pos = None
+        if self.pos_rows is not None and self.alike:  # every frame's alike: the first rows (a view the rope map knows)
+            pos = self.pos_rows[: B * n]
+        elif self.pos_rows is not None:  # the chunk's own frames' positions
+            pos = self.pos_rows.view(B, self.S, P, 2)[:, start:start + n].reshape(B * n, P, 2)
         if kind == "frame":
             return self.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
         layout = FrameLayout(n, self.layout.height, self.layout.width, self.layout.patch_start_idx)

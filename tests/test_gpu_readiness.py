@@ -108,7 +108,7 @@ def test_frame_rotation_is_the_models_rope_and_calls_it_once():
     model = make_model()
     agg = model.aggregator
     layout = FrameLayout(6, 3, 4, int(agg.patch_start_idx))
-    pos = _positions(agg, 6, layout, torch.device("cpu"))  # (6, P, 2), alike per frame
+    pos, _ = _positions(agg, 6, layout, torch.device("cpu"))  # (6, P, 2), alike per frame
     calls = []
     agg.rope.register_forward_pre_hook(lambda *a: calls.append(1))
     rotation = _FrameRotation(agg.rope, pos)
