@@ -605,7 +605,7 @@ class DescriptorAttention(nn.Module):
             anchor = None
             if cache.frames == 0 and self.first_frame and self.effective_ratio > 1:
                 anchor = self.anchor_tokens(x, pos, layout, torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device))
-            return self.output(self.attend(q, *cache.step(self.project_kv, units, upos, anchor)))
+            return self.output(self.attend(q, *cache.step(self.project_kv, units, upos, anchor, x.dtype)))
         if self.chunk_size is not None:
             kv = self._key_values(x, pos, layout, shard=shard)
             return self.output(self.attend_key_values(self.project_q(x, pos), kv, 0 if shard is None else shard.offset, layout))
@@ -766,10 +766,13 @@ class DescriptorCache:
             raise ValueError(f"a chunk must match the first chunk's (batch, height, width, patch_start_idx) = {self._shape}, "
                              f"got {shape}")
 
-    def step(self, project, units: Tensor, upos: Tensor | None, anchor: tuple | None) -> tuple[Tensor, Tensor]:
+    def step(self, project, units: Tensor, upos: Tensor | None, anchor: tuple | None,
+             dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
         """One chunk, in order: its keys/values (B, heads, L, D) of [memory, `anchor` (frame 0's patches, first chunk only),
         its units]; then retains the anchor and the units of frames 0, p, 2p, ..., counts frames, evicts to the budget.
-        project: the layer's (tokens (B, L, C), pos or None) -> (k, v); units (B, s, U, C), upos or None; anchor (tokens, pos)."""
+        project: the layer's (tokens (B, L, C), pos or None) -> (k, v); units (B, s, U, C), upos or None; anchor (tokens, pos);
+        dtype: the layer input's (default the units'), which a memory of tokens may hold besides the units' (autocast)."""
+        dtype = units.dtype if dtype is None else dtype
         (B, s, U, C), p = units.shape, self.retain_every
         new = [] if anchor is None else [anchor]
         before = len(self) + sum(t[0].shape[1] for t in new)  # memory and anchor, ahead of the units in k
@@ -786,8 +789,8 @@ class DescriptorCache:
             keep = [t.unflatten(2, (s, U))[:, :, ::p].flatten(2, 3) for t in projected[-1]]  # frames 0, p, 2p, ...
             self.append([*(kv[0] for kv in projected[:-1]), keep[0]], [*(kv[1] for kv in projected[:-1]), keep[1]])
         else:  # the memory holds tokens before projection: the whole set is projected every chunk
-            units = self._in_memory_dtype(units)
-            new = [(self._in_memory_dtype(t), tp) for t, tp in new]
+            units = self._in_memory_dtype(units, dtype)
+            new = [(self._in_memory_dtype(t, dtype), tp) for t, tp in new]
             if (upos is not None and len(self.tensors) == 1) or (upos is None and len(self.tensors) == 2):
                 raise ValueError("the memory's tokens " + ("have no" if upos is not None else "have") + " positions but this chunk's "
                                  + ("have" if upos is not None else "have none"))
@@ -879,15 +882,15 @@ class DescriptorCache:
             raise ValueError(f"the memory holds {self.tensors[0].dtype} {what} but this chunk's are {new.dtype} "
                              "(a state from a model or autocast of another dtype?)")
 
-    def _in_memory_dtype(self, new: Tensor) -> Tensor:
+    def _in_memory_dtype(self, new: Tensor, dtype: torch.dtype | None) -> Tensor:
         """Tokens joining a memory of tokens, in its dtype: under autocast the descriptors (a matmul) come in the autocast
-        dtype while the anchor (frame 0's patches) and so the memory stay in the residual stream's, as the one-forward
-        streaming-equivalent set is (torch.cat promotes). A dtype the memory's cannot hold exactly raises (a state from a
-        model or autocast of a narrower dtype)."""
+        dtype while the anchor (frame 0's patches) and so the memory stay in the layer input's `dtype`, as the one-forward
+        streaming-equivalent set is (torch.cat promotes). A memory of any other dtype raises (a state from a model or
+        autocast of another dtype)."""
         if not self.tensors or self.tensors[0].dtype == new.dtype:
             return new
         held = self.tensors[0].dtype
-        if torch.promote_types(held, new.dtype) != held:
+        if held != dtype or torch.promote_types(held, new.dtype) != held:
             raise ValueError(f"the memory holds {held} tokens but this chunk's are {new.dtype} "
                              "(a state from a model or autocast of another dtype?)")
         return new.to(held)
