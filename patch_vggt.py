@@ -229,7 +229,8 @@ def _check_forward_not_overridden(name: str, module: nn.Module) -> None:
     """The loop runs upstream's computation in place of the module's forward: a subclass whose forward overrides its base
     class's would be skipped silently, so it is refused (a ValueError naming both classes)."""
     cls = _adopted_from(module) or type(module)
-    owners = [c for c in cls.__mro__ if "forward" in c.__dict__ and c is not nn.Module]
+    ours = (nn.Module, DescriptorAggregator, DescriptorBlock)  # (a class FSDP2 derives from a patched block's has them)
+    owners = [c for c in cls.__mro__ if "forward" in c.__dict__ and c not in ours]
     if len(owners) > 1:
         raise ValueError(f"{name} is a {cls.__name__}, whose forward overrides {owners[1].__name__}.forward: the patch (and "
                          f"stream_vggt, infer_vggt) run {owners[1].__name__}'s computation in its place and would skip yours; "
