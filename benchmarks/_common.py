@@ -1,16 +1,24 @@
-"""Shared bits of the benchmark scripts: import paths, model configurations, machine description.
+"""What the benchmark scripts share: import paths, model configurations, the variants and how each
+runs, the CSV files, interleaved timing, the FLOP count, the paper's figures, the machine description.
 
 Not part of the library. The scripts import the project from the repository root and the
-reference VGGT (random weights, upstream's module tree) from tests/reference_vggt.py.
+reference VGGT (random weights, upstream's module tree) from tests/reference_vggt.py. A script
+imports this module and benchmarks/_memory.py, never another script. torch and the library are
+imported by the functions that use them, so that a script that only reads a CSV starts without them.
 """
 
 from __future__ import annotations
 
+import csv
+import gc
 import hashlib
+import math
 import os
 import platform
+import statistics
 import subprocess
 import sys
+import time
 
 BENCH_DIR = os.path.dirname(os.path.abspath(__file__))
 REPO_ROOT = os.path.dirname(BENCH_DIR)
@@ -30,11 +38,12 @@ TINY_IMAGE = (112, 112)  # 8 x 8 patch grid
 
 def build_vggt(config: dict, device=None):
     """The reference VGGT with random weights, built on `device` (e.g. "meta"), in eval mode."""
+    import torch
     from reference_vggt import VGGT
 
     if device is None:
         return VGGT(**config).eval()
-    with __import__("torch").device(device):
+    with torch.device(device):
         return VGGT(**config).eval()
 
 
@@ -121,3 +130,177 @@ def pyplot():
         print("matplotlib is not installed (pip install matplotlib): no plot", file=sys.stderr)
         return None
     return plt
+
+
+# -- the variants ------------------------------------------------------------------------------------------------
+
+# Every way of running the model that a benchmark measures; a script measures a subset (`variants`).
+#   dense            model(images), unpatched
+#   patched          model(images), patched with the given options (default: the paper's)
+#   release          model(images), patched with the release preset (flashvggt.pt)
+#   release-stream   stream_vggt(model, images) with the release-stream preset (flashvggt_stream.pt), unpatched model
+#   drop-in          model(images), patched with the given options and frames_per_chunk=chunk
+#   infer-device, infer-cpu, infer-recompute
+#                    infer_vggt(model, images, frames_per_chunk=chunk, intermediates=...), model patched as `patched`
+#   stream           stream_vggt(model, images) with the paper's options, unpatched model
+#   stream-budget    the same with memory_budget=...
+VARIANTS = ("dense", "patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu", "infer-recompute",
+            "stream", "stream-budget")
+CHUNKED = ("drop-in", "infer-device", "infer-cpu", "infer-recompute")  # the given options, frames in chunks
+
+
+def variants(*names: str) -> tuple[str, ...]:
+    """The named variants, in the order of VARIANTS."""
+    unknown = [name for name in names if name not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variants {unknown}; expected some of {VARIANTS}")
+    return tuple(name for name in VARIANTS if name in names)
+
+
+def apply_variant(model, variant: str, options: dict | None = None, chunk: int = 32):
+    """Patch `model` in place as `variant` needs it (see VARIANTS); the streams run on the unpatched model.
+    options: patch_vggt's options of patched, drop-in and infer-* (default: the paper's)."""
+    from patch_vggt import patch_vggt, unpatch_vggt
+
+    unpatch_vggt(model)
+    if variant == "release":
+        patch_vggt(model, **preset_options("release", len(model.aggregator.global_blocks)))
+    elif variant == "patched" or variant in CHUNKED:
+        chunked = dict(frames_per_chunk=chunk) if variant == "drop-in" else {}
+        patch_vggt(model, **(options or {}), **chunked)
+    return model
+
+
+def run_variant(model, variant: str, images, chunk: int = 32, memory_budget: int | None = None):
+    """One forward of `variant` on a model that apply_variant prepared: what the call returns."""
+    from patch_vggt import infer_vggt, stream_vggt
+
+    if variant.startswith("infer-"):
+        intermediates = variant.split("-", 1)[1]
+        return infer_vggt(model, images, frames_per_chunk=chunk, intermediates=intermediates)
+    if variant == "release-stream":
+        return stream_vggt(model, images, **preset_options("release-stream", len(model.aggregator.global_blocks)))
+    if variant == "stream":
+        return stream_vggt(model, images)
+    if variant == "stream-budget":
+        return stream_vggt(model, images, memory_budget=memory_budget)
+    return model(images)
+
+
+# -- CSV files ---------------------------------------------------------------------------------------------------
+
+
+def write_csv(path: str, rows: list[dict], columns: list | None = None) -> None:
+    """rows as a CSV file, its folder made where missing. columns: by default every key of the rows, in the order in
+    which the keys first appear."""
+    if columns is None:
+        columns = []
+        for row in rows:
+            columns += [key for key in row if key not in columns]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _number(value: str):
+    """A CSV cell as an int, a float, None (empty or "None") or the string itself."""
+    if value in ("", "None"):
+        return None
+    try:
+        return int(value)
+    except ValueError:
+        pass
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
+def read_csv(path: str) -> list[dict]:
+    """The rows of a CSV file that write_csv wrote, numbers as numbers, empty cells as None."""
+    with open(path, newline="") as f:
+        return [{key: _number(value) for key, value in row.items()} for row in csv.DictReader(f)]
+
+
+# -- timing ------------------------------------------------------------------------------------------------------
+
+
+def interleaved(fns: dict, repeats: int, min_time: float, warmup: int = 1, max_repeats: int = 200) -> dict:
+    """Median wall time (s) of each callable over rounds that call every callable once, in order."""
+    gc.collect()
+    first = {}
+    for name, fn in fns.items():
+        for i in range(warmup):
+            t = time.perf_counter()
+            fn()
+            first[name] = time.perf_counter() - t
+    slowest = max(first.values()) if first else 0.0
+    n = max(repeats, min(max_repeats, math.ceil(min_time / max(slowest, 1e-6))))
+    times = {name: [] for name in fns}
+    for _ in range(n):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    return {name: dict(median=statistics.median(ts), min=min(ts), repeats=len(ts)) for name, ts in times.items()}
+
+
+# -- FLOPs -------------------------------------------------------------------------------------------------------
+
+PF = 1e15
+
+# supplementary table tab:resources of the FlashVGGT paper (392x518 presumably; 1,000 images)
+PAPER_FRAMES = (200, 400, 600, 800, 1000, 1200)
+PAPER_PFLOPS_VGGT = dict(zip(PAPER_FRAMES, (4.24, 16.92, 38.04, 67.61, 105.61, None)))
+PAPER_PFLOPS_FLASH = dict(zip(PAPER_FRAMES, (0.29, 1.10, 2.43, 4.30, 6.70, 9.62)))
+PAPER_MEM_VGGT = dict(zip(PAPER_FRAMES, (18.50, 30.98, 43.45, 55.93, 68.40, None)))
+PAPER_MEM_FLASH = dict(zip(PAPER_FRAMES, (16.97, 27.92, 38.83, 49.76, 60.68, 71.61)))
+
+
+def count_flops(model, images) -> tuple[int, dict]:
+    """Total FLOPs of one forward and FlopCounterMode's per-module {op: flops} table."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    # torch < 2.4 attributes FLOPs to modules only when it is given them; later versions always do
+    old = tuple(int(v) for v in torch.__version__.split("+")[0].split(".")[:2]) < (2, 4)
+    counter = FlopCounterMode(model, display=False) if old else FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        if old:
+            _unhook_qkv(model)
+        model(images)
+    return counter.get_total_flops(), counter.get_flop_counts()
+
+
+def _unhook_qkv(model) -> None:
+    """torch < 2.4's FlopCounterMode(model) puts module hooks on every submodule. A hooked qkv is
+    called as a module by DescriptorAttention (hooks may change its weight, as pruning does), not
+    sliced by rows as a plain nn.Linear is: the counter would count a projection the library does
+    not run. Remove the counter's hooks from the global attentions' qkv (nobody else hooks them here);
+    their FLOPs count towards the attention anyway."""
+    for block in model.aggregator.global_blocks:
+        qkv = block.attn.qkv
+        for hooks in (qkv._forward_pre_hooks, qkv._forward_hooks):
+            hooks.clear()
+
+
+def plot_flops(ax, rows: list[dict], paper: bool = True) -> None:
+    """PFLOPs per forward against frames, from flops.py's rows: dense, paper and release presets, the paper's figures."""
+    S = [r["frames"] for r in rows]
+    ax.plot(S, [r["dense_flops"] / PF for r in rows], "o-", color="tab:red", label="dense VGGT (counted)")
+    ax.plot(S, [r["patched_flops"] / PF for r in rows], "o-", color="tab:blue", label="paper preset, r=4 (counted)")
+    if all(r.get("release_flops") for r in rows):
+        ax.plot(S, [r["release_flops"] / PF for r in rows], "o-", color="tab:green", label="release preset (counted)")
+    if paper:
+        ps = [s for s in PAPER_FRAMES if PAPER_PFLOPS_VGGT[s] is not None]
+        ax.plot(ps, [PAPER_PFLOPS_VGGT[s] for s in ps], "x", color="tab:red", markersize=9, mew=2, label="paper: VGGT")
+        ax.plot(PAPER_FRAMES, [PAPER_PFLOPS_FLASH[s] for s in PAPER_FRAMES], "x", color="tab:blue", markersize=9, mew=2,
+                label="paper: FlashVGGT")
+    ax.set_yscale("log")
+    ax.set_xlabel("frames S (392x518)")
+    ax.set_ylabel("PFLOPs per forward")
+    ax.set_title("FLOPs, VGGT-1B-sized reference model")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)

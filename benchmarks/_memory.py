@@ -10,6 +10,10 @@ and materialise (heads, N, L) scores. The count is the high-water mark of tensor
 program, what torch.cuda.max_memory_allocated reports up to allocator rounding, without the CUDA
 context and cuBLAS/cuDNN workspaces. The same count on real CPU tensors gives byte-identical peaks
 (tests/test_benchmarks.py checks it), so meta kernels allocate like real ones.
+
+count_variant counts one call of a benchmark variant (benchmarks/_common.py), the host buffers of
+infer_vggt(intermediates="cpu") apart. LiveBytes(device="cpu") alone counts the host tensors of a
+call on a real device (benchmarks/gpu.py: the page-locked host memory of a CUDA forward).
 """
 
 from __future__ import annotations
@@ -20,8 +24,10 @@ import weakref
 import torch
 import torch.nn.functional as F
 from torch.overrides import TorchFunctionMode
-from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._python_dispatch import TorchDispatchMode, _disable_current_modes
 from torch.utils._pytree import tree_leaves
+
+import _common
 
 GIB = 2**30
 
@@ -31,11 +37,12 @@ class LiveBytes(TorchDispatchMode):
 
     One entry per storage; an entry is dropped by a weakref finalizer on the storage, i.e. when
     the last tensor using it dies. Storages registered with `resident` (weights, inputs) are
-    counted once, apart.
+    counted once, apart. device: count only the storages on this device type ("cpu": host memory).
     """
 
-    def __init__(self, resident=()):
+    def __init__(self, resident=(), device: str | None = None):
         super().__init__()
+        self.device = device
         self.live: dict[int, int] = {}
         self.resident_keys = set()
         self.resident = 0
@@ -54,6 +61,8 @@ class LiveBytes(TorchDispatchMode):
         self.current -= self.live.pop(key, 0)
 
     def _track(self, t: torch.Tensor, func) -> None:
+        if self.device is not None and t.device.type != self.device:
+            return
         st = t.untyped_storage()
         key = st._cdata
         if key in self.live or key in self.resident_keys or key in self.excluded:
@@ -141,3 +150,44 @@ def measure(fn, resident=(), watch=(), on_mode=None) -> dict:
 def peak_memory(module: torch.nn.Module, images: torch.Tensor, watch=()) -> dict:
     """measure() of one forward module(images), with the module's parameters, buffers and the images resident."""
     return measure(lambda: module(images), [*module.parameters(), *module.buffers(), images], watch)
+
+
+def count_variant(model, images, variant: str, options: dict | None = None, chunk: int = 32) -> dict:
+    """measure() of one call of `variant` (benchmarks/_common.py: the model patched in place for it, then unpatched),
+    with the model's parameters, buffers and the images resident. infer-cpu's host buffers are not device memory:
+    they are made outside the count, and their bytes are returned as "host" (0 for the other variants).
+
+    The library gives no public way to tell its host buffers from device memory on the meta device, where it makes
+    them as meta tensors; so for the call patch_vggt._Copies.host, where the library makes every host buffer, is
+    replaced by one that makes the buffer outside the count. A documented hook through which the library makes its
+    host buffers (a host_allocator(shape, dtype) argument of infer_vggt and stream_vggt, say) would let this count
+    use it instead."""
+    import patch_vggt
+
+    _common.apply_variant(model, variant, options, chunk)
+    resident = [*model.parameters(), *model.buffers(), images]
+    original = patch_vggt._Copies.host
+    host = {"bytes": 0}
+    live = {}
+
+    def host_buffer(copies, shape, dtype):
+        with _disable_current_modes():
+            if images.device.type == "meta":
+                t = torch.empty(shape, dtype=dtype, device="meta")
+            else:
+                t = original(copies, shape, dtype)
+        host["bytes"] += t.numel() * t.element_size()
+        live["mode"].exclude(t)
+        return t
+
+    def keep_mode(mode):
+        live["mode"] = mode
+
+    patch_vggt._Copies.host = host_buffer
+    try:
+        result = measure(lambda: _common.run_variant(model, variant, images, chunk), resident, on_mode=keep_mode)
+    finally:
+        patch_vggt._Copies.host = original
+        patch_vggt.unpatch_vggt(model)
+    result["host"] = host["bytes"]
+    return result

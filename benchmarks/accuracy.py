@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import hashlib
 import json
 import math
@@ -65,7 +64,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from _common import REPO_ROOT, describe_machine, preset_options, pyplot
+from _common import REPO_ROOT, describe_machine, preset_options, pyplot, write_csv
 
 sys.path.insert(0, os.path.join(REPO_ROOT, "examples"))
 
@@ -79,7 +78,7 @@ H, W = 84, 112
 LR = 1e-3  # peak learning rate of the dense training
 POSE_WEIGHT = 1.0  # the camera term's weight in the supervised loss
 MODEL = dict(img_size=W, embed_dim=64, depth=8, num_heads=4, init_values=0.1, enable_point=False)
-VARIANTS = {  # name -> patch_vggt options on the 8-layer model
+PATCH_OPTIONS = {  # name -> patch_vggt options on the 8-layer model
     "paper": preset_options("paper", 8),
     "paper r=2": dict(preset_options("paper", 8), ratio=2),
     "paper r=3": dict(preset_options("paper", 8), ratio=3),
@@ -360,7 +359,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=12, help="frames per scene (default 12)")
     ap.add_argument("--steps", type=int, default=3000, help="dense training steps (default 3000)")
     ap.add_argument("--finetune-steps", type=int, default=100, help="fine-tuning steps per variant and mode (default 100)")
-    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma list of: " + ", ".join(VARIANTS))
+    ap.add_argument("--variants", default=",".join(PATCH_OPTIONS), help="comma list of: " + ", ".join(PATCH_OPTIONS))
     ap.add_argument("--no-lora", action="store_true", help="skip the LoRA fine-tunes")
     ap.add_argument("--quick", action="store_true", help="a smoke run: 24 scenes, 6 frames, 40 steps, 5 fine-tuning steps")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
@@ -373,9 +372,9 @@ def main(argv=None) -> int:
     if args.quick:
         args.train_scenes, args.test_scenes, args.frames, args.steps, args.finetune_steps = 24, 3, 6, 40, 5
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in names if v not in VARIANTS]
+    unknown = [v for v in names if v not in PATCH_OPTIONS]
     if unknown:
-        ap.error(f"unknown variants {unknown}; expected some of {list(VARIANTS)}")
+        ap.error(f"unknown variants {unknown}; expected some of {list(PATCH_OPTIONS)}")
     if args.threads:
         torch.set_num_threads(args.threads)
     lora = not args.no_lora
@@ -445,23 +444,23 @@ def main(argv=None) -> int:
     # how much the model uses other frames at all: every global block attends within its own frame
     record("no global attention", "zero-shot", patch_vggt(copy.deepcopy(dense), layers=(), other_layers="frame").eval())
     for i, name in enumerate(names):
-        zero = patch_vggt(copy.deepcopy(dense), **VARIANTS[name]).eval()
+        zero = patch_vggt(copy.deepcopy(dense), **PATCH_OPTIONS[name]).eval()
         record(name, "zero-shot", zero)
         for mode in ("aggregator", "lora") if lora else ("aggregator",):
-            student = fine_tune(dense, VARIANTS[name], train, args.finetune_steps, args.seed + 1 + i, lora=mode == "lora")
+            student = fine_tune(dense, PATCH_OPTIONS[name], train, args.finetune_steps, args.seed + 1 + i,
+                                lora=mode == "lora")
             record(name, f"ft-{mode}", student)
     total = time.time() - t_start
 
     os.makedirs(args.out, exist_ok=True)
-    fields = list(rows[0])
-    with open(os.path.join(args.out, "accuracy.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(os.path.join(args.out, "accuracy.csv"), rows)
+    variants = {}  # each variant's patch_vggt options, as JSON has them (a range of layers as a list)
+    for n in names:
+        variants[n] = {k: list(v) if isinstance(v, range) else v for k, v in PATCH_OPTIONS[n].items()}
     with open(os.path.join(args.out, "accuracy.json"), "w") as f:
-        json.dump(dict(machine=describe_machine(), seed=args.seed, config=config, trained=trained, variants={n: {k: list(v) if isinstance(v, range) else v
-                       for k, v in VARIANTS[n].items()} for n in names}, train_seconds=train_seconds, total_seconds=total,
-                       finetune_steps=args.finetune_steps, rows=rows), f, indent=1)
+        json.dump(dict(machine=describe_machine(), seed=args.seed, config=config, trained=trained, variants=variants,
+                       train_seconds=train_seconds, total_seconds=total, finetune_steps=args.finetune_steps, rows=rows),
+                  f, indent=1)
     plt = pyplot()
     if plt is not None:
         fig, axes = plt.subplots(1, 3, figsize=(15, 4))

@@ -38,11 +38,7 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
-import gc
-import math
 import os
-import statistics
 import sys
 import time
 
@@ -65,26 +61,6 @@ def loadavg() -> str:
             return " ".join(f.read().split()[:3])
     except OSError:
         return "n/a"
-
-
-def interleaved(fns: dict, repeats: int, min_time: float, warmup: int = 1, max_repeats: int = 200) -> dict:
-    """Median wall time (s) of each callable over rounds that call every callable once, in order."""
-    gc.collect()
-    first = {}
-    for name, fn in fns.items():
-        for i in range(warmup):
-            t = time.perf_counter()
-            fn()
-            first[name] = time.perf_counter() - t
-    slowest = max(first.values()) if first else 0.0
-    n = max(repeats, min(max_repeats, math.ceil(min_time / max(slowest, 1e-6))))
-    times = {name: [] for name in fns}
-    for _ in range(n):
-        for name, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t)
-    return {name: dict(median=statistics.median(ts), min=min(ts), repeats=len(ts)) for name, ts in times.items()}
 
 
 def positions(S: int, h: int, w: int, device="cpu") -> torch.Tensor:
@@ -155,13 +131,14 @@ def layer_flops(C: int, heads: int, S: int, grid: int, ratio: int) -> tuple[int,
 
 
 def aggregator_flops(cfg: dict, S: int, image: int, ratio: int, preset: str | None = None) -> tuple[int, int]:
-    from flops import count_flops
-
     model = _common.build_vggt(cfg, "meta")
     x = torch.empty(1, S, 3, image, image, device="meta")
-    dense = count_flops(model.aggregator, x)[0]
-    patch_vggt(model, preset=preset) if preset else patch_vggt(model, ratio=ratio)
-    return dense, count_flops(model.aggregator, x)[0]
+    dense = _common.count_flops(model.aggregator, x)[0]
+    if preset:
+        patch_vggt(model, preset=preset)
+    else:
+        patch_vggt(model, ratio=ratio)
+    return dense, _common.count_flops(model.aggregator, x)[0]
 
 
 def layer_setup(args, S: int):
@@ -192,7 +169,7 @@ def bench_layer(args, S: int) -> dict:
             release_order=lambda: release_order(attn, x, pos, layout),
             frame=lambda: frame(x, pos, layout=layout),
         )
-        t = interleaved(fns, args.repeats, args.min_time)
+        t = _common.interleaved(fns, args.repeats, args.min_time)
     fd, fp = layer_flops(args.dim, args.heads, S, layout.height, args.ratio)
     ms = {k: v["median"] * 1e3 for k, v in t.items()}
     bare = ms["bare"]
@@ -222,7 +199,7 @@ def bench_aggregator(args, S: int, model) -> dict:
     torch.manual_seed(1)
     images = torch.rand(1, S, 3, args.image, args.image)
     with torch.no_grad():
-        t = interleaved(fns, args.repeats, args.min_time)
+        t = _common.interleaved(fns, args.repeats, args.min_time)
     fd, fp = aggregator_flops(args.cfg, S, args.image, args.ratio)
     g = args.image // 14
     row = dict(
@@ -313,16 +290,6 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
-def write_csv(rows: list[dict], path: str) -> None:
-    keys = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, nargs="+", default=[8, 16, 32, 64, 128])
@@ -374,7 +341,7 @@ def main(argv=None) -> int:
     print(table(rows))
     csv_path = args.csv or (os.path.join(args.out, "cpu_speed.csv") if args.out else None)
     if csv_path:
-        write_csv(rows, csv_path)
+        _common.write_csv(csv_path, rows)
         print(f"\nwrote {csv_path}")
     if args.profile:
         profile_layer(args, max(args.frames))

@@ -31,7 +31,6 @@ CUDA context and cuBLAS/cuDNN workspaces. It has not been checked against a GPU 
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import sys
 import time
@@ -40,46 +39,17 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402  (sets up import paths)
 
 import torch  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-from _memory import peak_memory  # noqa: E402  (the shared peak count)
+from _common import (PAPER_FRAMES, PAPER_MEM_FLASH, PAPER_MEM_VGGT, PAPER_PFLOPS_FLASH, PAPER_PFLOPS_VGGT,  # noqa: E402
+                     PF, count_flops)
+from _memory import GIB, peak_memory  # noqa: E402  (the shared peak count)
 
-from patch_vggt import patch_vggt, unpatch_vggt  # noqa: E402
+from patch_vggt import unpatch_vggt  # noqa: E402
 
-# supplementary table tab:resources of the FlashVGGT paper (392x518 presumably; 1,000 images)
-PAPER_FRAMES = (200, 400, 600, 800, 1000, 1200)
-PAPER_PFLOPS_VGGT = dict(zip(PAPER_FRAMES, (4.24, 16.92, 38.04, 67.61, 105.61, None)))
-PAPER_PFLOPS_FLASH = dict(zip(PAPER_FRAMES, (0.29, 1.10, 2.43, 4.30, 6.70, 9.62)))
-PAPER_MEM_VGGT = dict(zip(PAPER_FRAMES, (18.50, 30.98, 43.45, 55.93, 68.40, None)))
-PAPER_MEM_FLASH = dict(zip(PAPER_FRAMES, (16.97, 27.92, 38.83, 49.76, 60.68, 71.61)))
-
-PF = 1e15
-GIB = 2**30
+VARIANTS = _common.variants("dense", "patched", "release")
 
 
 # -- counting -----------------------------------------------------------------------------------
-
-
-def count_flops(model: torch.nn.Module, images: torch.Tensor) -> tuple[int, dict]:
-    """Total FLOPs of one forward and FlopCounterMode's per-module {op: flops} table."""
-    # torch < 2.4 attributes FLOPs to modules only when it is given them; later versions always do
-    old = tuple(int(v) for v in torch.__version__.split("+")[0].split(".")[:2]) < (2, 4)
-    with torch.no_grad(), (FlopCounterMode(model, display=False) if old else FlopCounterMode(display=False)) as counter:
-        if old:  # it hooks every submodule: off the global attentions' qkv, whose FLOPs count towards the attention anyway
-            _unhook_qkv(model, counter)
-        model(images)
-    return counter.get_total_flops(), counter.get_flop_counts()
-
-
-def _unhook_qkv(model: torch.nn.Module, counter) -> None:
-    """torch < 2.4's FlopCounterMode(model) puts module hooks on every submodule. A hooked qkv is
-    called as a module by DescriptorAttention (hooks may change its weight, as pruning does), not
-    sliced by rows as a plain nn.Linear is: the counter would count a projection the library does
-    not run. Remove the counter's hooks from the global attentions' qkv (nobody else hooks them here)."""
-    for block in model.aggregator.global_blocks:
-        qkv = block.attn.qkv
-        for hooks in (qkv._forward_pre_hooks, qkv._forward_hooks):
-            hooks.clear()
 
 
 def _is_attention_op(op) -> bool:
@@ -163,23 +133,11 @@ def paper_style(cfg: dict, S: int, H: int, W: int, *, patched: bool, ratio: int)
 # -- the sweep ----------------------------------------------------------------------------------
 
 
-VARIANTS = ("dense", "patched", "release")
-
-
-def patch_variant(model, name: str, ratio: int, keyframe_every: int):
-    """dense: unpatched; patched: the paper's semantics (ratio, keyframe_every); release: the preset."""
-    unpatch_vggt(model)
-    if name == "patched":
-        patch_vggt(model, ratio=ratio, keyframe_every=keyframe_every)
-    elif name == "release":
-        patch_vggt(model, **_common.preset_options("release", len(model.aggregator.global_blocks)))
-    return model
-
-
 def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 200, memory: bool = True,
           variants=VARIANTS, log=print) -> list[dict]:
     cfg = _common.TINY if tiny else _common.VGGT_1B
     H, W = _common.TINY_IMAGE if tiny else _common.VGGT_1B_IMAGE
+    paper = dict(ratio=ratio, keyframe_every=keyframe_every)  # the options of "patched"
     t0 = time.perf_counter()
     model = _common.build_vggt(cfg, "meta")
     log(f"built {'tiny' if tiny else 'VGGT-1B-sized'} reference model on meta: "
@@ -189,7 +147,7 @@ def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 2
         images = torch.empty(1, S, 3, H, W, device="meta")
         row = dict(frames=S, height=H, width=W, ratio=ratio, keyframe_every=keyframe_every)
         for name in variants:
-            patch_variant(model, name, ratio, keyframe_every)
+            _common.apply_variant(model, name, paper)
             t = time.perf_counter()
             total, counts = count_flops(model, images)
             row[f"{name}_count_s"] = round(time.perf_counter() - t, 2)
@@ -227,7 +185,7 @@ def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 2
         for row in rows:
             images = torch.empty(1, row["frames"], 3, H, W, device="meta", dtype=torch.bfloat16)
             for name in variants:
-                patch_variant(model, name, ratio, keyframe_every)
+                _common.apply_variant(model, name, paper)
                 t = time.perf_counter()
                 attns = [block.attn for block in model.aggregator.global_blocks]
                 full = peak_memory(model, images, watch=attns)
@@ -355,42 +313,12 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
     return "\n".join(lines)
 
 
-def write_csv(rows: list[dict], path: str) -> None:
-    keys = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=keys)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
-def plot_flops(ax, rows: list[dict], paper: bool = True) -> None:
-    S = [r["frames"] for r in rows]
-    ax.plot(S, [r["dense_flops"] / PF for r in rows], "o-", color="tab:red", label="dense VGGT (counted)")
-    ax.plot(S, [r["patched_flops"] / PF for r in rows], "o-", color="tab:blue", label="paper preset, r=4 (counted)")
-    if all(r.get("release_flops") for r in rows):
-        ax.plot(S, [r["release_flops"] / PF for r in rows], "o-", color="tab:green", label="release preset (counted)")
-    if paper:
-        ps = [s for s in PAPER_FRAMES if PAPER_PFLOPS_VGGT[s] is not None]
-        ax.plot(ps, [PAPER_PFLOPS_VGGT[s] for s in ps], "x", color="tab:red", markersize=9, mew=2, label="paper: VGGT")
-        ax.plot(PAPER_FRAMES, [PAPER_PFLOPS_FLASH[s] for s in PAPER_FRAMES], "x", color="tab:blue", markersize=9, mew=2,
-                label="paper: FlashVGGT")
-    ax.set_yscale("log")
-    ax.set_xlabel("frames S (392x518)")
-    ax.set_ylabel("PFLOPs per forward")
-    ax.set_title("FLOPs, VGGT-1B-sized reference model")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-
-
 def plot(rows: list[dict], path: str, paper: bool = True) -> bool:
     plt = _common.pyplot()
     if plt is None:
         return False
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    plot_flops(ax, rows, paper)
+    _common.plot_flops(ax, rows, paper)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -410,9 +338,7 @@ def main(argv=None) -> int:
     ap.add_argument("--from-csv", default=None, help="print the tables (and --plot) from a CSV of an earlier run; count nothing")
     args = ap.parse_args(argv)
     if args.from_csv:
-        from plot import read_csv
-
-        rows = read_csv(args.from_csv)
+        rows = _common.read_csv(args.from_csv)
         print(tables(rows, paper=not args.tiny, cfg=_common.TINY if args.tiny else _common.VGGT_1B))
         if args.plot and plot(rows, args.plot, paper=not args.tiny):
             print(f"wrote {args.plot}")
@@ -429,7 +355,7 @@ def main(argv=None) -> int:
     print(tables(rows, paper=not args.tiny, cfg=_common.TINY if args.tiny else _common.VGGT_1B))
     csv_path = args.csv if args.csv is not None else (os.path.join(args.out, "flops.csv") if args.out else None)
     if csv_path:
-        write_csv(rows, csv_path)
+        _common.write_csv(csv_path, rows)
         print(f"\nwrote {csv_path}")
     if args.plot and plot(rows, args.plot, paper=not args.tiny):
         print(f"wrote {args.plot}")

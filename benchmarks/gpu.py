@@ -19,8 +19,14 @@ under torch.cuda.set_sync_debug_mode("error") (a host sync in the forward is an 
 the RoPE calls per forward (rope_calls): each one a host sync with upstream's RoPE, which reads
 int(positions.max()). The warm-up size (--warmup-frames, default max(2 * --chunk + 1,
 --keyframe-every)) runs chunking and k-means. Each record has time, peak device memory and the peak
-page-locked host memory (the library's own buffers and PyTorch's pinned allocator); --out PATH
-writes every record as one JSON.
+page-locked host memory; --out PATH writes every record as one JSON.
+
+Page-locked host memory (pinned_host_peak_bytes, on CUDA): the peak of PyTorch's pinned allocator
+over the timed forwards (torch.cuda.host_memory_stats, where this torch has it), plus, for
+infer-cpu, whose intermediates the library keeps in host buffers page-locked at their exact size,
+the peak bytes of the host tensors that one untimed forward makes (counted by
+benchmarks/_memory.py's LiveBytes; that forward is infer-cpu's warm-up, and it has one even where
+--long would give it none).
 
     python benchmarks/gpu.py --check --out gpu.json   # the first GPU run: under 8 minutes on one H100
 
@@ -56,14 +62,16 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402  (sets up import paths)
+import _memory  # noqa: E402
 
 import torch  # noqa: E402
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout  # noqa: E402
-from patch_vggt import PRESETS, infer_vggt, patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
+from patch_vggt import PRESETS, patch_vggt, unpatch_vggt  # noqa: E402
 
-VARIANTS = ("dense", "patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu", "infer-recompute")
-CHUNKED = ("drop-in", "infer-device", "infer-cpu", "infer-recompute")  # the paper's options, frames in chunks of --chunk
+VARIANTS = _common.variants("dense", "patched", "release", "release-stream", *_common.CHUNKED)
+CHUNKED = _common.CHUNKED  # the paper's options, frames in chunks of --chunk
+HOST_BUFFERS = ("infer-cpu",)  # the calls that keep host buffers: infer_vggt(..., intermediates="cpu")
 
 
 def log(msg: str) -> None:
@@ -78,39 +86,27 @@ def emit(record: dict) -> None:
     print(json.dumps(record), flush=True)
 
 
-class PinnedHost:
-    """Peak page-locked host memory of a measurement: the library's exact-size buffers (patch_vggt._Copies.host, tallied
-    while they live) plus PyTorch's pinned allocator (torch.cuda.host_memory_stats, where this torch has it)."""
+def host_tensor_bytes(fn) -> int:
+    """Peak bytes of the host tensors that fn() makes, while they live: on CUDA, the library's host buffers (page-locked
+    at their exact size) and anything taken from PyTorch's pinned allocator."""
+    count = _memory.LiveBytes(device="cpu")
+    with count:
+        fn()
+    return count.peak
 
-    def __init__(self):
-        import patch_vggt
 
-        self.live = self.peak = 0
-        original, tally = patch_vggt._Copies.host, self
+def reset_pinned_pool() -> None:
+    """Reset the peak of PyTorch's pinned (page-locked host) allocator, where this torch keeps one."""
+    if hasattr(torch.cuda, "reset_peak_host_memory_stats"):
+        torch.cuda.reset_peak_host_memory_stats()
 
-        def host(copies, shape, dtype):
-            t = original(copies, shape, dtype)
-            if copies.cuda:
-                n = t.numel() * t.element_size()
-                tally.live += n
-                tally.peak = max(tally.peak, tally.live)
-                finish = copies.finish
 
-                def finished():
-                    finish()
-                    tally.live -= n
-                copies.finish = finished
-            return t
-        patch_vggt._Copies.host = host
-
-    def reset(self) -> None:
-        self.peak = self.live
-        if hasattr(torch.cuda, "reset_host_memory_stats") and torch.cuda.is_available():
-            torch.cuda.reset_host_memory_stats()
-
-    def bytes(self) -> int:
-        stats = torch.cuda.host_memory_stats() if hasattr(torch.cuda, "host_memory_stats") and torch.cuda.is_available() else {}
-        return self.peak + int(stats.get("allocated_bytes.peak", stats.get("allocated_bytes.all.peak", 0)) or 0)
+def pinned_pool_peak() -> int:
+    """The peak bytes of PyTorch's pinned allocator since its reset (0 where this torch has no host_memory_stats)."""
+    if not hasattr(torch.cuda, "host_memory_stats"):
+        return 0
+    stats = torch.cuda.host_memory_stats()
+    return int(stats.get("allocated_bytes.peak", stats.get("allocated_bytes.all.peak", 0)) or 0)
 
 
 def attention_kernels(cuda: bool, check: bool):
@@ -186,7 +182,8 @@ def parse_args(argv=None):
     ap.add_argument("--per-measurement", type=float, default=60.0, help="seconds of timed forwards to aim for per measurement")
     ap.add_argument("--budget", type=float, default=360.0, help="seconds for all measurements (default 360)")
     ap.add_argument("--long", type=float, default=20.0, help="no own warm-up for forwards estimated over this (s)")
-    ap.add_argument("--meta-estimate", action="store_true", help="add the meta-device peak-memory estimate (benchmarks/flops.py)")
+    ap.add_argument("--meta-estimate", action="store_true",
+                    help="add the meta-device peak-memory estimate (benchmarks/_memory.py)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads for CPU runs (default: leave torch's)")
     ap.add_argument("--fail-at", default=None, help=argparse.SUPPRESS)  # "variant:frames": raise an OOM there (tests)
@@ -234,10 +231,13 @@ def resolve_device(name: str) -> tuple[torch.device | None, str | None]:
     return device, None
 
 
+def paper_options(args) -> dict:
+    """patch_vggt's options of patched, drop-in and infer-*: the paper's, with --ratio and --keyframe-every."""
+    return dict(ratio=args.ratio, keyframe_every=args.keyframe_every)
+
+
 def meta_estimate(cfg: dict, variant: str, S: int, H: int, W: int, args) -> int:
     """The meta-device count of benchmarks/_memory.py for this variant (weights and input included)."""
-    from _memory import peak_memory
-
     if variant == "release-stream":
         raise ValueError("no meta estimate for streaming")
     model = _common.build_vggt(cfg, "meta")
@@ -245,24 +245,7 @@ def meta_estimate(cfg: dict, variant: str, S: int, H: int, W: int, args) -> int:
         model = model.to(torch.bfloat16)
     dtype = torch.bfloat16 if args.precision == "bf16" else torch.float32
     images = torch.empty(1, S, 3, H, W, device="meta", dtype=dtype)
-    if variant in CHUNKED:
-        from memory import count
-
-        return count(model, images, variant, "paper", args.chunk, torch.device("meta"))["total"]
-    apply_variant(model, variant, args)
-    return peak_memory(model, images)["total"]
-
-
-def apply_variant(model, variant: str, args) -> None:
-    """dense: unpatched; patched: the paper (--ratio, --keyframe-every); release: the preset;
-    release-stream: unpatched (the stream runs on a view of the model); drop-in: the paper with
-    frames_per_chunk=--chunk; infer-*: the paper (infer_vggt runs the loop)."""
-    unpatch_vggt(model)
-    if variant in ("patched", "drop-in", "infer-device", "infer-cpu", "infer-recompute"):
-        chunk = dict(frames_per_chunk=args.chunk) if variant == "drop-in" else {}
-        patch_vggt(model, ratio=args.ratio, keyframe_every=args.keyframe_every, **chunk)
-    elif variant == "release":
-        patch_vggt(model, **_common.preset_options("release", len(model.aggregator.global_blocks)))
+    return _memory.count_variant(model, images, variant, paper_options(args), args.chunk)["total"]
 
 
 def kv_length(model, variant: str, layout: FrameLayout, args) -> int:
@@ -314,25 +297,19 @@ def main(argv=None) -> int:
     use_amp = args.precision == "autocast"
 
     current = {"variant": "dense"}
-    pinned, ropes = PinnedHost(), [0]
+    ropes = [0]
     for m in model.modules():
         if type(m).__name__ == "RotaryPositionEmbedding2D":
             m.register_forward_pre_hook(lambda *a: ropes.__setitem__(0, ropes[0] + 1))
 
     def forward(images):
-        variant = current["variant"]
-        options = _common.preset_options("release-stream", len(model.aggregator.global_blocks))
-        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp), attention_kernels(cuda, args.check):
-            if variant == "release-stream":
-                out = stream_vggt(model, images, **options)
-            elif variant.startswith("infer-"):
-                out = infer_vggt(model, images, frames_per_chunk=args.chunk, intermediates=variant.split("-", 1)[1])
-            else:
-                out = model(images)
+        amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp)
+        with torch.no_grad(), amp, attention_kernels(cuda, args.check):
+            out = _common.run_variant(model, current["variant"], images, args.chunk)
         del out
 
     def set_variant(variant):
-        apply_variant(model, variant, args)
+        _common.apply_variant(model, variant, paper_options(args), args.chunk)
         current["variant"] = variant
 
     # one forward per variant that runs chunking and k-means: CUDA context, cuBLAS handles, lazily loaded kernels;
@@ -396,6 +373,9 @@ def main(argv=None) -> int:
                 est = t0 * (S / s0) ** 2
             rec["est_forward_s"] = est
             warmup = args.warmup if est is None or est <= args.long else 0
+            counted = cuda and variant in HOST_BUFFERS  # its first warm-up forward counts its host tensors
+            if counted:
+                warmup = max(warmup, 1)
             if variant in failed:
                 emit(dict(rec, status="skipped", reason=f"failed (out of memory or error) at {failed[variant]} frames"))
                 continue
@@ -414,13 +394,17 @@ def main(argv=None) -> int:
                 if args.fail == (variant, S):
                     raise (getattr(torch, "OutOfMemoryError", None) or torch.cuda.OutOfMemoryError)(
                         "simulated out of memory (--fail-at)")
-                for _ in range(warmup):
-                    forward(images)
+                host = 0
+                for i in range(warmup):
+                    if counted and i == 0:
+                        host = host_tensor_bytes(lambda: forward(images))
+                    else:
+                        forward(images)
                 rec["warmup"] = warmup
                 if cuda:
                     torch.cuda.synchronize()
                     torch.cuda.reset_peak_memory_stats(device)
-                pinned.reset()
+                    reset_pinned_pool()
                 times = [timer(lambda: forward(images))]
                 fit = args.per_measurement / times[0]
                 left = args.budget - (time.perf_counter() - t_bench)
@@ -431,7 +415,7 @@ def main(argv=None) -> int:
                 if cuda:
                     rec["max_memory_allocated_bytes"] = torch.cuda.max_memory_allocated(device)
                     rec["max_memory_reserved_bytes"] = torch.cuda.max_memory_reserved(device)
-                    rec["pinned_host_peak_bytes"] = pinned.bytes()
+                    rec["pinned_host_peak_bytes"] = host + pinned_pool_peak()
                 last[variant] = (S, statistics.median(times))
             except Exception as err:  # noqa: BLE001  (report it and go on with the next measurement)
                 failed[variant] = S

@@ -38,9 +38,10 @@ import torch.nn.functional as F  # noqa: E402
 from torch.overrides import TorchFunctionMode  # noqa: E402
 from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
 
-from patch_vggt import infer_vggt, patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
+from patch_vggt import unpatch_vggt  # noqa: E402
 
-VARIANTS = ("dense", "patched", "release", "drop-in", "infer-device", "infer-cpu", "infer-recompute", "stream", "stream-budget")
+VARIANTS = _common.variants("dense", "patched", "release", "drop-in", "infer-device", "infer-cpu", "infer-recompute", "stream",
+                            "stream-budget")
 _NO_KERNEL = {"_unsafe_view", "empty", "empty_strided", "new_empty", "new_empty_strided", "detach", "alias", "lift_fresh"}
 
 
@@ -81,21 +82,6 @@ class OneKernelAttention(TorchFunctionMode):
         return func(*args, **(kwargs or {}))
 
 
-def run_variant(model, variant: str, images, chunk: int, budget: int | None):
-    """One forward of `variant` (the paper's options unless release): what it returns."""
-    unpatch_vggt(model)
-    depth = len(model.aggregator.global_blocks)
-    if variant in ("patched", "drop-in") or variant.startswith("infer-"):
-        patch_vggt(model, **(dict(frames_per_chunk=chunk) if variant == "drop-in" else {}))
-    elif variant == "release":
-        patch_vggt(model, **_common.preset_options("release", depth))
-    if variant.startswith("infer-"):
-        return infer_vggt(model, images, frames_per_chunk=chunk, intermediates=variant.split("-", 1)[1])
-    if variant.startswith("stream"):
-        return stream_vggt(model, images, memory_budget=budget if variant == "stream-budget" else None)
-    return model(images)
-
-
 def count_all(variants, frames: int, *, tiny: bool = False, chunk: int = 32, dtype=torch.bfloat16, log=None) -> list[dict]:
     """The counts of one forward of each variant over `frames` frames on emulated CUDA (one fake model for all)."""
     from torch._subclasses.fake_tensor import FakeTensorMode
@@ -118,12 +104,13 @@ def count_all(variants, frames: int, *, tiny: bool = False, chunk: int = 32, dty
             counter, ropes[0], reads, start = Launches(), 0, "none", time.perf_counter()
             try:
                 with torch.no_grad(), OneKernelAttention(counter), counter:
-                    run_variant(model, variant, images, chunk, budget)
+                    _common.apply_variant(model, variant, chunk=chunk)  # the paper's options unless release
+                    _common.run_variant(model, variant, images, chunk, memory_budget=budget)
             except Exception as err:  # noqa: BLE001  (a host read under fake tensors: report it)
                 reads = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:300]
             finally:
                 unpatch_vggt(model)
-            rows.append(dict(variant=variant, frames=frames, chunk=chunk if variant == "drop-in" or variant.startswith("infer-") else None,
+            rows.append(dict(variant=variant, frames=frames, chunk=chunk if variant in _common.CHUNKED else None,
                              memory_budget=budget if variant == "stream-budget" else None, launches=counter.launches,
                              rope_calls=ropes[0], blocking_transfers=counter.blocking, async_transfers=counter.asynchronous,
                              host_reads=reads, seconds=round(time.perf_counter() - start, 1)))
@@ -137,9 +124,7 @@ def count_all(variants, frames: int, *, tiny: bool = False, chunk: int = 32, dty
 def _floor(model, H: int, W: int) -> int:
     from flash_descriptor_attn import DescriptorAttention, DescriptorCache, FrameLayout
 
-    from patch_vggt import _patch_size
-
-    p = _patch_size(model.aggregator)
+    p = model.aggregator.patch_size
     layout = FrameLayout(10, H // p, W // p, int(model.aggregator.patch_start_idx))
     attn = DescriptorAttention(model.aggregator.camera_token.shape[-1], num_heads=1)  # the paper's options
     return DescriptorCache.smallest_budget(attn, layout, 10, attn.retain_every)

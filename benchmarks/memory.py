@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import os
 import sys
 import time
@@ -39,47 +38,11 @@ import _common  # noqa: E402  (sets up import paths)
 import _memory  # noqa: E402
 
 import torch  # noqa: E402
-from torch.utils._python_dispatch import _disable_current_modes  # noqa: E402
 
 import patch_vggt as pv  # noqa: E402
 
-VARIANTS = ("dense", "patched", "drop-in", "infer-device", "infer-cpu", "infer-recompute")
-CHUNKED = ("drop-in", "infer-device", "infer-cpu", "infer-recompute")
+VARIANTS = _common.variants("dense", "patched", "drop-in", "infer-device", "infer-cpu", "infer-recompute")
 GIB = _memory.GIB
-
-
-def count(model, images, variant: str, preset: str, chunk: int, device) -> dict:
-    """One count of `variant` on `model` (patched in place as the variant needs)."""
-    depth = len(model.aggregator.global_blocks)
-    options = _common.preset_options(preset, depth)
-    pv.unpatch_vggt(model)
-    if variant != "dense":
-        pv.patch_vggt(model, **options, **(dict(frames_per_chunk=chunk) if variant == "drop-in" else {}))
-    resident = [*model.parameters(), *model.buffers(), images]
-    host = {"bytes": 0}
-    if variant.startswith("infer-"):
-        mode = variant.split("-", 1)[1]
-        fn = lambda: pv.infer_vggt(model, images, frames_per_chunk=chunk, intermediates=mode)  # noqa: E731
-    else:
-        fn = lambda: model(images)  # noqa: E731
-    original = pv._Copies.host
-    live = {}
-
-    def host_empty(self, shape, dtype):  # infer-cpu: host memory, made outside the count (not device memory)
-        with _disable_current_modes():
-            t = torch.empty(shape, dtype=dtype, device=device) if device.type == "meta" else original(self, shape, dtype)
-        host["bytes"] += t.numel() * t.element_size()
-        live["mode"].exclude(t)
-        return t
-
-    pv._Copies.host = host_empty
-    try:
-        result = _memory.measure(fn, resident, on_mode=lambda m: live.__setitem__("mode", m))
-    finally:
-        pv._Copies.host = original
-        pv.unpatch_vggt(model)
-    result["host"] = host["bytes"]
-    return result
 
 
 def sweep(frames, *, tiny=False, preset="paper", chunk=32, variants=VARIANTS, device="meta", log=print, big=10_000):
@@ -87,16 +50,17 @@ def sweep(frames, *, tiny=False, preset="paper", chunk=32, variants=VARIANTS, de
     H, W = _common.TINY_IMAGE if tiny else _common.VGGT_1B_IMAGE
     device = torch.device(device)
     model = _common.build_vggt(cfg, device).to(torch.bfloat16)
+    options = _common.preset_options(preset, len(model.aggregator.global_blocks))  # of every variant but dense
     rows = []
     for S in frames:
         images = torch.rand(1, S, 3, H, W, device=device).to(torch.bfloat16) if device.type != "meta" else \
             torch.empty(1, S, 3, H, W, device=device, dtype=torch.bfloat16)
         row = dict(frames=S, preset=preset, chunk=chunk, height=H, width=W)
         for name in variants:
-            if S >= big and name not in CHUNKED:
+            if S >= big and name not in _common.CHUNKED:
                 continue  # dense and patched whole forwards at 10,000 frames: not run (far beyond any GPU)
             t = time.perf_counter()
-            r = count(model, images, name, preset, chunk, device)
+            r = _memory.count_variant(model, images, name, options, chunk)
             row[f"{name}_peak_bytes"] = r["activations"]
             row[f"{name}_outputs_bytes"] = r["outputs"]
             row[f"{name}_host_bytes"] = r["host"]
@@ -167,8 +131,6 @@ TIME_CONFIG = dict(img_size=224, patch_size=14, embed_dim=128, depth=4, num_head
 
 def time_calls(S: int, chunk: int, repeats: int, min_time: float) -> dict:
     """Median seconds of model(images) whole and in chunks, and of infer_vggt's three modes."""
-    from cpu_speed import interleaved
-
     torch.manual_seed(0)
     model = _common.build_vggt(TIME_CONFIG, "cpu")
     whole = copy.deepcopy(model)
@@ -186,7 +148,7 @@ def time_calls(S: int, chunk: int, repeats: int, min_time: float) -> dict:
     fns = {"patched": call(lambda: whole(images)), "drop-in": call(lambda: chunked(images))}
     for mode in pv.INTERMEDIATES:
         fns[f"infer-{mode}"] = call(lambda mode=mode: pv.infer_vggt(whole, images, frames_per_chunk=chunk, intermediates=mode))
-    return interleaved(fns, repeats, min_time)
+    return _common.interleaved(fns, repeats, min_time)
 
 
 def main(argv=None) -> int:
@@ -225,8 +187,8 @@ def main(argv=None) -> int:
     print(f"# peak memory (bf16, {args.device} count), {'tiny' if args.tiny else 'VGGT-1B-sized'} model, preset {args.preset}, "
           f"chunks of {args.chunk}; machine: {_common.describe_machine()}")
     if args.from_csv:
-        with open(args.from_csv, newline="") as f:
-            rows = [{k: (int(v) if v.lstrip("-").isdigit() else v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
+        # a variant not counted at some size (dense at 10,000 frames) has no keys in that row
+        rows = [{k: v for k, v in r.items() if v is not None} for r in _common.read_csv(args.from_csv)]
         args.variants = [v for v in VARIANTS if any(f"{v}_peak_bytes" in r for r in rows)]
     else:
         rows = sweep(sorted(args.frames), tiny=args.tiny, preset=args.preset, chunk=args.chunk, variants=args.variants,
@@ -242,11 +204,7 @@ def main(argv=None) -> int:
     if args.out:
         os.makedirs(args.out, exist_ok=True)
         path = os.path.join(args.out, "memory.csv")
-        keys = sorted({k for r in rows for k in r})
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=keys)
-            w.writeheader()
-            w.writerows(rows)
+        _common.write_csv(path, rows, columns=sorted({k for r in rows for k in r}))
         print(f"wrote {path}")
         if plot(rows, os.path.join(args.out, "memory.png")):
             print(f"wrote {os.path.join(args.out, 'memory.png')}")

@@ -10,28 +10,11 @@ Right: CPU wall time of the whole reference aggregator vs frames, dense vs patch
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402
-
-
-def read_csv(path: str) -> list[dict]:
-    def num(v):
-        if v in ("", "None"):
-            return None
-        try:
-            return int(v)
-        except ValueError:
-            try:
-                return float(v)
-            except ValueError:
-                return v
-
-    with open(path, newline="") as f:
-        return [{k: num(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 def main(argv=None) -> int:
@@ -43,15 +26,13 @@ def main(argv=None) -> int:
     plt = _common.pyplot()
     if plt is None:
         return 0
-    from flops import plot_flops
-
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.8))
     if os.path.exists(args.flops_csv):
-        plot_flops(ax1, read_csv(args.flops_csv))
+        _common.plot_flops(ax1, _common.read_csv(args.flops_csv))
     else:
         ax1.text(0.5, 0.5, f"no {os.path.basename(args.flops_csv)}", ha="center", transform=ax1.transAxes)
 
-    rows = [r for r in read_csv(args.cpu_csv) if r["bench"] == "aggregator"] if os.path.exists(args.cpu_csv) else []
+    rows = [r for r in _common.read_csv(args.cpu_csv) if r["bench"] == "aggregator"] if os.path.exists(args.cpu_csv) else []
     if rows:
         S = [r["frames"] for r in rows]
         ax2.plot(S, [r["dense_ms"] / 1e3 for r in rows], "o-", color="tab:red", label="dense aggregator")

@@ -27,7 +27,6 @@ fresh process, through the setting of an endless stream (reference VGGT C=128, 4
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import resource
@@ -114,14 +113,6 @@ def time_stores(n: int, repeats: int) -> dict:
             stream_vggt(model, frames(n, CHUNK), chunk_size=CHUNK, retain_every=RETAIN, ratio=RATIO, store=store)
             times[store].append(time.perf_counter() - t0)
     return {store: statistics.median(t) for store, t in times.items()}
-
-
-def write_csv(path: str, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    print(f"wrote {path}")
 
 
 def plot(rows: list[dict], path: str) -> bool:
@@ -219,8 +210,7 @@ def endless(args) -> None:
     import torch
 
     if args.endless_from_csv:
-        with open(args.endless_from_csv) as f:
-            rows = list(csv.DictReader(f))
+        rows = _common.read_csv(args.endless_from_csv)
     else:
         print(f"reference VGGT {ENDLESS}, {E_SIZE}x{E_SIZE}, chunk_size={E_CHUNK}, retain_every={E_RETAIN}, ratio={E_RATIO},"
               f" {args.endless} frames, {torch.get_num_threads()} threads, {_common.cpu_model()}")
@@ -232,7 +222,8 @@ def endless(args) -> None:
             rows += [dict(budget="none" if budget is None else budget, frames=f, chunk_seconds=t, cache_bytes=b, memory_tokens=m,
                           peak_rss_mib=out["peak_rss_mib"]) for f, t, b, m in out["rows"]]
         if args.csv:
-            write_csv(args.csv, rows)
+            _common.write_csv(args.csv, rows)
+            print(f"wrote {args.csv}")
     if args.plot and endless_plot(rows, args.plot):
         print(f"wrote {args.plot}")
     budgets = sorted({r["budget"] for r in rows}, key=lambda b: b != "none")
@@ -285,11 +276,10 @@ def main() -> None:
     if args.from_csv:
         if not (args.csv and args.plot):
             ap.error("--from-csv needs --csv and --plot (or --out)")
-        with open(args.csv) as f:
-            if not plot(list(csv.DictReader(f)), args.plot):
-                print("matplotlib is not installed (pip install matplotlib): no plot", file=sys.stderr)
-                return
-            print(f"wrote {args.plot}")
+        if not plot(_common.read_csv(args.csv), args.plot):
+            print("matplotlib is not installed (pip install matplotlib): no plot", file=sys.stderr)
+            return
+        print(f"wrote {args.plot}")
         return
 
     import torch
@@ -309,7 +299,8 @@ def main() -> None:
         print(json.dumps(row))
         assert row["cache_bytes"] == row["streamvggt_bytes"], "the r=1, p=1 stream should keep every token"
     if args.csv:
-        write_csv(args.csv, rows)
+        _common.write_csv(args.csv, rows)
+        print(f"wrote {args.csv}")
     if args.plot:
         if plot(rows, args.plot):
             print(f"wrote {args.plot}")

@@ -19,7 +19,7 @@ import sys
 import pytest
 import torch
 
-from compat import CPU_BF16_SDPA, cpu_bf16_attention
+from compat import CPU_BF16_SDPA, FAKE_CUDA, cpu_bf16_attention
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BENCH = os.path.join(ROOT, "benchmarks")
@@ -168,22 +168,45 @@ def test_gpu_meta_estimate_is_the_shared_count():
     """gpu.py --meta-estimate gives, per variant, benchmarks/_memory.py's count of that very call
     (weights and input included), which on real CPU tensors is the same number of bytes."""
     gpu = _load_gpu_module()
+    import _common
     import _memory
-    import memory
 
     args = gpu.parse_args(["--device", "cpu", "--tiny", "--chunk", "2"])
-    cfg = gpu._common.TINY
+    cfg = _common.TINY
     for variant in ("dense", "patched", "drop-in", "infer-recompute"):
         estimate = gpu.meta_estimate(cfg, variant, 5, 112, 112, args)
         torch.manual_seed(0)
-        model = gpu._common.build_vggt(cfg, "cpu").to(torch.bfloat16)
+        model = _common.build_vggt(cfg, "cpu").to(torch.bfloat16)
         images = torch.rand(1, 5, 3, 112, 112).to(torch.bfloat16)
-        if variant in gpu.CHUNKED:
-            real = memory.count(model, images, variant, "paper", 2, torch.device("cpu"))["total"]
+        if variant in _common.CHUNKED:
+            real = _memory.count_variant(model, images, variant, chunk=2)["total"]
         else:
-            gpu.apply_variant(model, variant, args)
+            _common.apply_variant(model, variant)
             real = _memory.peak_memory(model, images)["total"]
         assert estimate == real, variant
+
+
+@pytest.mark.skipif(not FAKE_CUDA, reason="this torch cannot make fake CUDA tensors without a GPU (torch 2.3.1)")
+def test_gpu_counts_the_host_tensors_of_infer_cpu_on_emulated_cuda():
+    """gpu.py's count of page-locked host memory, on emulated CUDA (the library's CUDA path on fake tensors): infer-cpu's
+    host tensors are the layer outputs the heads read, frame and global halves of every frame; the others make none."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    gpu = _load_gpu_module()
+    import _common
+
+    host = {}
+    with FakeTensorMode():
+        model = _common.build_vggt(_common.TINY, "cuda")
+        images = torch.empty(1, 6, 3, 112, 112, device="cuda")
+        for variant in ("patched", "infer-device", "infer-cpu"):
+            _common.apply_variant(model, variant, chunk=2)
+            with torch.no_grad():
+                host[variant] = gpu.host_tensor_bytes(lambda: _common.run_variant(model, variant, images, 2))
+    agg = model.aggregator
+    tokens = 6 * (int(agg.patch_start_idx) + 8 * 8)  # 6 frames of an 8 x 8 grid
+    layer = tokens * 2 * _common.TINY["embed_dim"] * 4  # frame and global halves, float32
+    assert host == {"patched": 0, "infer-device": 0, "infer-cpu": len(agg.cached_layer_indices) * layer}
 
 
 def test_memory_script_meta_count_equals_the_real_count_and_chunks_lower_the_peak():
