@@ -287,7 +287,7 @@ def _unhook_qkv(model) -> None:
 
 
 def plot_flops(ax, rows: list[dict], paper: bool = True) -> None:
-    """PFLOPs per forward against frames, from flops.py's rows: dense, paper and release presets, the paper's figures."""
+    """PFLOPs per forward against frames from flops.py's rows: dense, the paper and release presets, the paper's."""
     S = [r["frames"] for r in rows]
     ax.plot(S, [r["dense_flops"] / PF for r in rows], "o-", color="tab:red", label="dense VGGT (counted)")
     ax.plot(S, [r["patched_flops"] / PF for r in rows], "o-", color="tab:blue", label="paper preset, r=4 (counted)")

@@ -40,8 +40,7 @@ from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
 
 from patch_vggt import unpatch_vggt  # noqa: E402
 
-VARIANTS = _common.variants("dense", "patched", "release", "drop-in", "infer-device", "infer-cpu", "infer-recompute", "stream",
-                            "stream-budget")
+VARIANTS = _common.variants("dense", "patched", "release", *_common.CHUNKED, "stream", "stream-budget")
 _NO_KERNEL = {"_unsafe_view", "empty", "empty_strided", "new_empty", "new_empty_strided", "detach", "alias", "lift_fresh"}
 
 

@@ -32,7 +32,9 @@ def main(argv=None) -> int:
     else:
         ax1.text(0.5, 0.5, f"no {os.path.basename(args.flops_csv)}", ha="center", transform=ax1.transAxes)
 
-    rows = [r for r in _common.read_csv(args.cpu_csv) if r["bench"] == "aggregator"] if os.path.exists(args.cpu_csv) else []
+    rows = []
+    if os.path.exists(args.cpu_csv):
+        rows = [r for r in _common.read_csv(args.cpu_csv) if r["bench"] == "aggregator"]
     if rows:
         S = [r["frames"] for r in rows]
         ax2.plot(S, [r["dense_ms"] / 1e3 for r in rows], "o-", color="tab:red", label="dense aggregator")

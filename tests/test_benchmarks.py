@@ -188,8 +188,9 @@ def test_gpu_meta_estimate_is_the_shared_count():
 
 @pytest.mark.skipif(not FAKE_CUDA, reason="this torch cannot make fake CUDA tensors without a GPU (torch 2.3.1)")
 def test_gpu_counts_the_host_tensors_of_infer_cpu_on_emulated_cuda():
-    """gpu.py's count of page-locked host memory, on emulated CUDA (the library's CUDA path on fake tensors): infer-cpu's
-    host tensors are the layer outputs the heads read, frame and global halves of every frame; the others make none."""
+    """gpu.py's count of page-locked host memory, on emulated CUDA (the library's CUDA path on fake tensors):
+    infer-cpu's host tensors are the layer outputs the heads read, frame and global halves of every frame; the
+    others make none."""
     from torch._subclasses.fake_tensor import FakeTensorMode
 
     gpu = _load_gpu_module()
