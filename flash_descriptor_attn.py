@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import math
+import operator
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -36,6 +37,13 @@ def _check_int(name: str, value, minimum: int) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
     return value
+
+
+def _integer(value):
+    """A Python int for integer scalars of other libraries (numpy's); anything else (bools, tensors, SymInts) as it is."""
+    if isinstance(value, (bool, int, Tensor, torch.SymInt)) or not hasattr(value, "__index__"):
+        return value
+    return operator.index(value)
 
 
 def _check_choice(name: str, value, choices: tuple) -> str:
@@ -113,6 +121,7 @@ def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> i
     """k = min(S // keyframe_every, S - 1), or 0 when S // keyframe_every < min_keyframes (1: the paper, one keyframe
     per `keyframe_every` frames, never frame 0; 2: the official release, none until there are two). frames: S >= 0 (a
     symbolic size under torch.compile too); keyframe_every, min_keyframes >= 1, as the options."""
+    frames, keyframe_every, min_keyframes = (_integer(v) for v in (frames, keyframe_every, min_keyframes))
     if not isinstance(frames, torch.SymInt):
         _check_int("frames", frames, 0)
     _check_int("keyframe_every", keyframe_every, 1)

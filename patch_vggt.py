@@ -190,7 +190,8 @@ def _targets(agg: nn.Module) -> list[nn.Module]:
 
 
 # -- the loop: the aggregator's forward, the layout handed to each global block as an argument ---------------
-_BLOCK_PARTS = ("norm1", "attn", "ls1", "norm2", "mlp", "ls2")  # VGGT's Block: x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))
+_BLOCK_PARTS = ("norm1", "attn", "ls1", "norm2", "mlp", "ls2")
+_AGGREGATOR_METHODS = ("forward", "_process_frame_attention", "_process_global_attention")  # what the loop runs instead  # VGGT's Block: x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))
 
 
 def _check_structure(agg: nn.Module) -> None:
@@ -215,8 +216,10 @@ def _check_structure(agg: nn.Module) -> None:
         raise ValueError(f"expected aa_order of 'frame' and 'global' and an aa_block_size dividing the depth, got {order}, {size!r}")
     if getattr(agg, "rope", None) is not None and not callable(getattr(agg, "position_getter", None)):
         raise ValueError("expected aggregator.position_getter beside its rope")
-    for name, module in [("the aggregator", agg)] + [(f"global_blocks[{i}]", b) for i, b in enumerate(_targets(agg))]:
-        _check_forward_not_overridden(name, module)
+    _check_forward_not_overridden("the aggregator", agg, _AGGREGATOR_METHODS)
+    for i, block in enumerate(_targets(agg)):
+        _check_forward_not_overridden(f"global_blocks[{i}]", block)
+        _check_forward_not_overridden(f"global_blocks[{i}].attn", block.attn)
     for i, block in enumerate(_targets(agg)):
         if missing := [n for n in _BLOCK_PARTS if not isinstance(block._modules.get(n), nn.Module)]:
             raise ValueError(f"expected VGGT's Block (x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))): global_blocks[{i}] has no {missing}")
@@ -225,16 +228,22 @@ def _check_structure(agg: nn.Module) -> None:
                              "which a global block taking its layout does not run: build the model with drop_path=0")
 
 
-def _check_forward_not_overridden(name: str, module: nn.Module) -> None:
-    """The loop runs upstream's computation in place of the module's forward: a subclass whose forward overrides its base
-    class's would be skipped silently, so it is refused (a ValueError naming both classes)."""
+def _check_forward_not_overridden(name: str, module: nn.Module, methods: tuple = ("forward",)) -> None:
+    """The loop runs upstream's computation in place of the module's forward (for the aggregator, of the helpers its
+    forward calls; for an attention, descriptor attention's): one set on the instance, or a subclass's that overrides
+    its base class's, would be skipped silently, so it is refused (a ValueError naming both)."""
     cls = _adopted_from(module) or type(module)
-    ours = (nn.Module, DescriptorAggregator, DescriptorBlock)  # (a class FSDP2 derives from a patched block's has them)
-    owners = [c for c in cls.__mro__ if "forward" in c.__dict__ and c not in ours]
-    if len(owners) > 1:
-        raise ValueError(f"{name} is a {cls.__name__}, whose forward overrides {owners[1].__name__}.forward: the patch (and "
-                         f"stream_vggt, infer_vggt) run {owners[1].__name__}'s computation in its place and would skip yours; "
-                         f"put what your forward adds in forward hooks or in a module the {owners[1].__name__} calls")
+    ours = (nn.Module, DescriptorAggregator, DescriptorBlock, DescriptorAttention)  # (FSDP2 derives from patched classes)
+    for method in methods:
+        if method in module.__dict__:
+            raise ValueError(f"{name} has a {method} of its own set on the instance (e.g. accelerate's hooks): the patch, "
+                             "stream_vggt and infer_vggt run the class's computation; add such hooks after patching, as "
+                             "forward hooks, or remove them")
+        owners = [c for c in cls.__mro__ if method in c.__dict__ and c not in ours]
+        if len(owners) > 1 and owners[0].__dict__[method] is not owners[-1].__dict__[method]:
+            raise ValueError(f"{name} is a {cls.__name__}, whose {method} overrides {owners[1].__name__}.{method}: the patch "
+                             f"(and stream_vggt, infer_vggt) run {owners[1].__name__}'s computation in its place and would "
+                             f"skip yours; put what your {method} adds in forward hooks or in a module it calls")
 
 
 class _Call(NamedTuple):
@@ -830,10 +839,10 @@ def _as_chunks(images, chunk_size: int, patch_size: int):
         _check_images(chunk, patch_size, "each chunk", batched=False, frames=0)  # (an empty chunk adds no frame)
         chunk = chunk[None] if chunk.dim() == 4 else chunk
         if first is None:
-            first = (chunk.shape[0], *chunk.shape[2:], chunk.dtype)
-        elif (chunk.shape[0], *chunk.shape[2:], chunk.dtype) != first:
-            raise ValueError(f"every chunk must have the first chunk's (B, 3, H, W) and dtype = {first}, got "
-                             f"{(chunk.shape[0], *chunk.shape[2:], chunk.dtype)}")
+            first = (chunk.shape[0], *chunk.shape[2:], chunk.dtype, chunk.device)
+        elif (chunk.shape[0], *chunk.shape[2:], chunk.dtype, chunk.device) != first:
+            raise ValueError(f"every chunk must have the first chunk's (B, 3, H, W), dtype and device = {first}, got "
+                             f"{(chunk.shape[0], *chunk.shape[2:], chunk.dtype, chunk.device)}")
         pending.append(chunk)
         count += chunk.shape[1]
         while count >= chunk_size:
@@ -886,6 +895,9 @@ class _Cameras:
                     and (n is None or t.shape[1] == n)):
                 raise ValueError(f"resume: the state's camera tokens {name!r} must be (batch={batch}, "
                                  f"{'n' if n is None else n}, 1, 2C={width}), got {_shape(t)}")
+            first = state.get("first")
+            if not t.is_floating_point() or (isinstance(first, Tensor) and t.dtype != first.dtype):
+                raise ValueError(f"resume: the state's camera tokens {name!r} must be of one floating dtype, got {t.dtype}")
             return t.to(device)
         if frames == 0:
             return
@@ -913,7 +925,16 @@ def _check_device(name: str, device):
     return device
 
 
-def _check_stream_state(state, settings: dict, model: dict) -> None:
+def _tensors(value) -> list:
+    """Every tensor in value's dicts and lists."""
+    if isinstance(value, Tensor):
+        return [value]
+    if isinstance(value, Mapping):
+        value = list(value.values())
+    return [t for v in value for t in _tensors(v)] if isinstance(value, (list, tuple)) else []
+
+
+def _check_stream_state(state, settings: dict, model: dict, meta: bool = False) -> None:
     """A resume= state: its format, and the options and model it came from equal this call's."""
     if not isinstance(state, Mapping):
         raise TypeError(f"resume must be the .state of a stream_vggt result (a dict), got {type(state).__name__}")
@@ -927,9 +948,11 @@ def _check_stream_state(state, settings: dict, model: dict) -> None:
         if differ := [f"{k}={got.get(k)!r} in the state, {v!r} in this call" for k, v in expected.items() if got.get(k) != v]:
             what = "a stream with other options" if group == "options" else "another model"
             raise ValueError(f"resume: the state is from {what}: " + "; ".join(differ)
-                             + (" (pass the options the stream ran with)" if group == "options" else ""))
+                             + (" (pass the options the stream ran with, under the autocast it ran with)" if group == "options" else ""))
     _check_int("resume['frames']", state["frames"], 0)
     _check_int("resume['chunks']", state["chunks"], 0)
+    if not meta and any(t.device.type == "meta" for t in _tensors(state)):
+        raise ValueError("resume: the state holds meta tensors (no data): it is not a stream's state")
     if not isinstance(state["memory"], (list, tuple)) or len(state["memory"]) != model["global_layers"]:
         raise ValueError(f"resume: the state's memory must be a list of {model['global_layers']} layers, got {_shape(state['memory'])}")
 
@@ -1074,12 +1097,12 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
     opts, modes = resolve_options(preset, {**options, "keyframes": False, "chunk_size": None, "retain_every": retain_every}, len(blocks))
     _check_structure(agg)
     settings = {"preset": name, "chunk_size": chunk_size, "retain_every": retain_every, "store": store,
-                "memory_budget": memory_budget, "pose_window": pose_window,
+                "memory_budget": memory_budget, "pose_window": pose_window, "autocast": _autocast(agg.camera_token.device),
                 **{k: opts[k] for k in ("ratio", "resize", "special_tokens", "first_frame")}, "layers": list(modes)}
     model_info = {"width": int(agg.camera_token.shape[-1]), "global_layers": len(blocks), "patch_size": _patch_size(agg),
                   "patch_start_idx": int(agg.patch_start_idx)}
     if resume is not None:
-        _check_stream_state(resume, settings, model_info)
+        _check_stream_state(resume, settings, model_info, agg.camera_token.device.type == "meta")
     chunks, total, skip = _stream_chunks(images, None if resume is None else resume["pending"], chunk_size, _patch_size(agg))
     views = [_view(block, mode, opts, name) for block, mode in zip(agg.global_blocks, modes)]
     stream = _Stream(inner, agg, views, modes, settings, model_info, output_device, keep_outputs, total, skip)
@@ -1100,6 +1123,19 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
             return stream.result()
     finally:
         stream.copies.finish()
+
+
+def _autocast(device: torch.device) -> str | None:
+    """The autocast dtype in force for `device` ("torch.bfloat16"), or None: a stream resumes under the autocast it ran with."""
+    if device.type not in ("cpu", "cuda"):
+        return None
+    if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
+        enabled, dtype = torch.is_autocast_enabled(device.type), torch.get_autocast_dtype(device.type)
+    elif device.type == "cpu":
+        enabled, dtype = torch.is_autocast_cpu_enabled(), torch.get_autocast_cpu_dtype()
+    else:
+        enabled, dtype = torch.is_autocast_enabled(), torch.get_autocast_gpu_dtype()
+    return str(dtype) if enabled else None
 
 
 def _stream_chunks(images, pending, chunk_size: int, patch_size: int):
@@ -1228,7 +1264,7 @@ class _Stream:
 
     def moved(self, predictions: StreamOutput, device) -> StreamOutput:
         """The chunk's predictions on the output device, for on_chunk (the copies to the host waited for)."""
-        out = StreamOutput({k: self.copies.to(v, self.output_device or device) for k, v in predictions.items()})
+        out = StreamOutput({k: _compact(self.copies.to(v, self.output_device or device), v) for k, v in predictions.items()})
         out.cache_bytes, out.memory_tokens, out.start = predictions.cache_bytes, predictions.memory_tokens, predictions.start
         self.copies.wait()
         return out
@@ -1267,6 +1303,12 @@ class _Stream:
         result.cache_bytes, result.memory_tokens, result.start = *self.sizes(), self.start
         result._state = self.state()  # a plain dict: the result holds nothing of the stream (model, block copies)
         return result
+
+
+def _compact(moved: Tensor, value: Tensor) -> Tensor:
+    """`moved` (value on the output device) as a tensor of its own: a copy where it is value itself (a view of a head's
+    output, whose storage holds more: saved, it would save all of it)."""
+    return moved.clone() if moved is value else moved
 
 
 def _copied(value):
@@ -1459,6 +1501,10 @@ class _Inference:
                 warnings.warn(f"infer_vggt: global block {i} or its attention has forward pre-hooks: they see each chunk, while "
                               "the layer's key/value set is built from the block's input without them; if they change the "
                               "input, the predictions differ from model(images)", stacklevel=3)
+        if mode == "recompute" and any(_block(b)._forward_pre_hooks or _block(b).attn._forward_pre_hooks for b in agg.frame_blocks):
+            warnings.warn("infer_vggt(intermediates='recompute'): a frame block or its attention has forward pre-hooks: "
+                          "they run twice (the aggregator runs twice); if they change their input in place, the predictions "
+                          "differ from model(images)", stacklevel=3)
         self.depth, self.keep = len(self.blocks), sorted(_cached_layers(agg))
         self.order = [step for steps, _ in _layers(agg) for step in steps]  # (kind, block index) in the aggregator's order
         rows, tiled = _positions(agg, B * S, self.layout, self.device)  # (B*S, P, 2)
@@ -1476,9 +1522,9 @@ class _Inference:
         """Block i of `kind` on the frames start.. of the sequence, x (B, n, P, C) -> (B, n, P, C')."""
         B, n, P = x.shape[0], x.shape[1], self.P
         pos = None
-        if self.pos_rows is not None and self.alike:  # every frame's alike: the first rows (a view the rope map knows)
+        if self.pos_rows is not None and B > 1 and self.alike:  # alike: the first rows (a view the rope map knows)
             pos = self.pos_rows[: B * n]
-        elif self.pos_rows is not None:  # the chunk's own frames' positions
+        elif self.pos_rows is not None:  # the chunk's own frames' positions (a view when B = 1: a hook's edit stays)
             pos = self.pos_rows.view(B, self.S, P, 2)[:, start:start + n].reshape(B * n, P, 2)
         if kind == "frame":
             return self.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
