@@ -1,14 +1,17 @@
 """Reading frames and writing images for the examples: one reader for all of them.
 
-read_frames: a folder of images or a video. read_image: Pillow when it is installed (any format it reads), else numpy
-alone: PNG (8/16-bit, grey / RGB / palette / alpha, not interlaced; the row filters undone with whole-row and
-anti-diagonal numpy steps: a 1080p PNG in well under a second), binary PPM/PGM and .npy. Videos: PyAV, OpenCV or
-torchvision's read_video, whichever is installed. write_png: 8-bit grey/RGB or 16-bit grey.
+read_frames: a folder of images (in natural order: f2.png before f10.png) or a video. read_image: Pillow when it is
+installed (any format it reads), else numpy alone: PNG (8/16-bit, grey / RGB / palette / alpha, not interlaced; the row
+filters undone with whole-row and anti-diagonal numpy steps: a 1080p PNG in well under a second), binary PPM/PGM and
+.npy. Every frame comes out RGB, (H, W, 3) uint8: grey repeated, alpha dropped, 16 bits to their high byte. A file that
+cannot be read raises one ValueError naming it. Videos: PyAV, OpenCV or torchvision's read_video, whichever is
+installed. write_png: 8-bit grey/RGB or 16-bit grey.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import struct
 import zlib
 
@@ -18,37 +21,60 @@ IMAGE_SUFFIXES = (".png", ".ppm", ".pgm", ".npy", ".jpg", ".jpeg", ".bmp", ".web
 
 
 def read_png(path: str) -> np.ndarray:
-    """Minimal PNG decoder (8/16-bit, grey/grey+alpha/RGB/RGBA/palette, not interlaced) -> (H, W, C) uint8."""
-    data = open(path, "rb").read()
+    """Minimal PNG decoder (8/16-bit, grey/grey+alpha/RGB/RGBA/palette, not interlaced) -> (H, W, C) uint8, C the file's
+    channels (16 bits: the high byte). A broken or truncated file raises ValueError naming it."""
+    with open(path, "rb") as f:
+        data = f.read()
     if data[:8] != b"\x89PNG\r\n\x1a\n":
         raise ValueError(f"{path}: not a PNG file")
+    try:
+        return _decode_png(data, path)
+    except (zlib.error, IndexError, TypeError, struct.error, ValueError) as err:
+        if isinstance(err, ValueError) and str(err).startswith(path):
+            raise  # already says which file and what is wrong
+        raise ValueError(f"{path}: a broken or truncated PNG ({type(err).__name__}: {err})") from None
+
+
+def _decode_png(data: bytes, path: str) -> np.ndarray:
     pos, idat, palette, head = 8, [], None, None
     while pos < len(data):
         n = int.from_bytes(data[pos : pos + 4], "big")
         kind, body = data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + n]
+        crc = data[pos + 8 + n : pos + 12 + n]
+        if len(body) != n or len(crc) != 4:
+            raise ValueError(f"{path}: a truncated PNG (its {kind.decode('latin-1')!r} chunk is cut short)")
+        if int.from_bytes(crc, "big") != zlib.crc32(kind + body) & 0xFFFFFFFF:
+            raise ValueError(f"{path}: a corrupt PNG (the checksum of its {kind.decode('latin-1')!r} chunk is wrong)")
         pos += 12 + n
         if kind == b"IHDR":
-            head = (int.from_bytes(body[0:4], "big"), int.from_bytes(body[4:8], "big"), body[8], body[9], body[12])
+            head = struct.unpack(">IIBBBBB", body[:13])
         elif kind == b"PLTE":
-            palette = np.frombuffer(body, np.uint8).reshape(-1, 3)
+            palette = np.frombuffer(body[: len(body) // 3 * 3], np.uint8).reshape(-1, 3)
         elif kind == b"IDAT":
             idat.append(body)
         elif kind == b"IEND":
             break
     if head is None:
         raise ValueError(f"{path}: PNG without IHDR")
-    w, h, depth, ctype, interlace = head
+    w, h, depth, ctype, interlace = head[0], head[1], head[2], head[3], head[6]
     channels = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}.get(ctype)
     if channels is None or interlace or depth not in ((8,) if ctype == 3 else (8, 16)):
         raise ValueError(f"{path}: unsupported PNG (bit depth {depth}, colour type {ctype}, interlace {interlace})")
+    if ctype == 3 and (palette is None or len(palette) == 0):
+        raise ValueError(f"{path}: a palette PNG without a palette (PLTE chunk)")
     bpp = channels * depth // 8  # bytes per pixel
-    raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8).reshape(h, 1 + w * bpp)
-    out = _unfilter(raw[:, 1:].reshape(h, w, bpp), raw[:, 0], path)
-    img = out
+    pixels = zlib.decompress(b"".join(idat))
+    if len(pixels) != h * (1 + w * bpp):
+        raise ValueError(f"{path}: a broken or truncated PNG ({len(pixels)} bytes of pixel data, {w}x{h} needs "
+                         f"{h * (1 + w * bpp)})")
+    raw = np.frombuffer(pixels, np.uint8).reshape(h, 1 + w * bpp)
+    img = _unfilter(raw[:, 1:].reshape(h, w, bpp), raw[:, 0], path)
     if depth == 16:
         img = img.reshape(h, w, channels, 2)[..., 0]  # high byte
     img = img.reshape(h, w, channels)
     if ctype == 3:
+        if int(img.max(initial=0)) >= len(palette):
+            raise ValueError(f"{path}: palette index {int(img.max())} in a palette of {len(palette)} colours")
         img = palette[img[..., 0]]
     return img
 
@@ -82,25 +108,32 @@ def _unfilter(raw: np.ndarray, filters: np.ndarray, path: str) -> np.ndarray:
 
 
 def read_pnm(path: str) -> np.ndarray:
-    """Binary PPM (P6) / PGM (P5), maxval <= 255 -> (H, W, C) uint8."""
-    data = open(path, "rb").read()
+    """Binary PPM (P6) / PGM (P5), maxval <= 255 -> (H, W, C) uint8; ValueError naming the file if it is broken."""
+    with open(path, "rb") as f:
+        data = f.read()
     fields, pos = [], 0
-    while len(fields) < 4:  # magic, width, height, maxval; '#' comments allowed
+    while len(fields) < 4 and pos < len(data):  # magic, width, height, maxval; '#' comments allowed
         while data[pos : pos + 1].isspace():
             pos += 1
         if data[pos : pos + 1] == b"#":
-            pos = data.index(b"\n", pos)
+            end = data.find(b"\n", pos)
+            pos = len(data) if end < 0 else end
             continue
         end = pos
-        while not data[end : end + 1].isspace():
+        while end < len(data) and not data[end : end + 1].isspace():
             end += 1
         fields.append(data[pos:end])
         pos = end
+    if len(fields) < 4 or fields[0] not in (b"P5", b"P6") or not all(f.isdigit() for f in fields[1:]):
+        raise ValueError(f"{path}: not a binary PGM/PPM (P5/P6) header")
     magic, w, h, maxval = fields[0], int(fields[1]), int(fields[2]), int(fields[3])
-    if magic not in (b"P5", b"P6") or maxval > 255:
-        raise ValueError(f"{path}: only binary 8-bit PGM/PPM (P5/P6) is supported")
+    if maxval > 255:
+        raise ValueError(f"{path}: only binary 8-bit PGM/PPM (P5/P6) is supported, got maxval {maxval}")
     c = 3 if magic == b"P6" else 1
-    return np.frombuffer(data[pos + 1 : pos + 1 + w * h * c], np.uint8).reshape(h, w, c)
+    body = data[pos + 1 : pos + 1 + w * h * c]
+    if len(body) != w * h * c:
+        raise ValueError(f"{path}: a truncated PGM/PPM ({len(body)} bytes of pixels, {w}x{h}x{c} needs {w * h * c})")
+    return np.frombuffer(body, np.uint8).reshape(h, w, c)
 
 
 def _pillow():
@@ -111,37 +144,83 @@ def _pillow():
     return Image
 
 
-def read_image(path: str) -> np.ndarray:
-    """(H, W, 3) uint8 RGB (grey repeated, alpha dropped, 16 bits to their high byte), a writable array of its own: with
-    Pillow when it is installed (any format it reads), else PNG, PPM/PGM with numpy; float .npy arrays in [0, 1] are
-    scaled to 0..255."""
-    suffix, Image = os.path.splitext(path)[1].lower(), _pillow()
-    if suffix == ".npy":
-        img = np.load(path)
-        if img.dtype != np.uint8:
-            img = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    elif Image is not None:
+def read_npy(path: str) -> np.ndarray:
+    """A frame saved with numpy: (H, W) or (H, W, C) with C in 1..4; uint8 as it is, uint16 to its high byte (as 16-bit
+    PNGs are read), floats in [0, 1] scaled to 0..255. Anything else raises ValueError naming the file."""
+    try:
+        img = np.load(path, allow_pickle=False)
+    except Exception as err:  # noqa: BLE001  (numpy raises ValueError, OSError, EOFError... for a broken file)
+        raise ValueError(f"{path}: cannot be read as a .npy array ({type(err).__name__}: {err})") from None
+    if img.ndim not in (2, 3) or (img.ndim == 3 and not 1 <= img.shape[2] <= 4):
+        raise ValueError(f"{path}: a frame must be (H, W) or (H, W, C) with 1 to 4 channels, got shape {img.shape}")
+    if img.dtype == np.uint8:
+        return img
+    if img.dtype == np.uint16:
+        return (img >> 8).astype(np.uint8)
+    if np.issubdtype(img.dtype, np.floating):
+        lo, hi = (float(img.min()), float(img.max())) if img.size else (0.0, 0.0)
+        if not (0.0 <= lo and hi <= 1.0):  # (also NaN)
+            raise ValueError(f"{path}: a float frame must lie in [0, 1], got values {lo:.4g}..{hi:.4g} (a 0..255 "
+                             "image: save it as uint8)")
+        return (img.astype(np.float64) * 255.0 + 0.5).astype(np.uint8)
+    raise ValueError(f"{path}: a frame must be uint8, uint16 or float in [0, 1], got {img.dtype}")
+
+
+def _read_with_pillow(path: str, Image) -> np.ndarray:
+    try:
         with Image.open(path) as im:
             if im.mode.startswith("I"):  # 16- or 32-bit grey: the high byte of 16 bits, as the numpy reader
-                img = (np.asarray(im).astype(np.int64) >> 8).clip(0, 255).astype(np.uint8)
-            else:
-                img = np.array(im.convert("RGB"))
+                return (np.asarray(im).astype(np.int64) >> 8).clip(0, 255).astype(np.uint8)
+            if im.mode == "P" and im.getpalette() is not None:  # Pillow pads a short palette with black: refuse, as numpy
+                colours = len(im.getpalette()) // 3
+                top = int(np.asarray(im).max(initial=0))
+                if top >= colours:
+                    raise ValueError(f"palette index {top} in a palette of {colours} colours")
+            return np.array(im.convert("RGB"))
+    except Exception as err:  # noqa: BLE001  (Pillow raises OSError, SyntaxError, ValueError... for a broken file)
+        raise ValueError(f"{path}: cannot be read as an image ({type(err).__name__}: {err})") from None
+
+
+def to_rgb(img: np.ndarray) -> np.ndarray:
+    """(H, W) or (H, W, C) uint8 with C in 1..4 -> (H, W, 3): grey repeated, alpha dropped; a writable copy."""
+    img = img[..., None] if img.ndim == 2 else img
+    channels = img.shape[2]
+    if channels in (1, 2):  # grey, grey + alpha
+        img = np.repeat(img[..., :1], 3, axis=2)
+    else:  # RGB, RGBA
+        img = img[..., :3]
+    return np.ascontiguousarray(img).copy()
+
+
+def read_image(path: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB (grey repeated, alpha dropped, 16 bits to their high byte), a writable array of its own: with
+    Pillow when it is installed (any format it reads), else PNG, PPM/PGM with numpy; .npy arrays as read_npy says. A
+    file that cannot be read raises ValueError naming it."""
+    suffix, Image = os.path.splitext(path)[1].lower(), _pillow()
+    if suffix == ".npy":
+        img = read_npy(path)
+    elif Image is not None:
+        img = _read_with_pillow(path, Image)
     elif suffix == ".png":
         img = read_png(path)
     elif suffix in (".ppm", ".pgm"):
         img = read_pnm(path)
     else:
         raise ValueError(f"{path}: reading {suffix} files needs Pillow (pip install pillow); PNG, PPM/PGM and .npy need nothing")
-    img = img[..., None] if img.ndim == 2 else img
-    img = img[..., :3]
-    return np.ascontiguousarray(np.repeat(img, 3, axis=2) if img.shape[2] == 1 else img).copy()
+    return to_rgb(img)
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key: digit runs compared as numbers (f2 before f10), then the name itself (f01 and f1 in a fixed order)."""
+    parts = re.split(r"(\d+)", name)
+    return tuple(int(p) if i % 2 else p for i, p in enumerate(parts)), name
 
 
 def image_names(folder: str) -> list[str]:
-    """The image files of a folder in name order (ValueError if it holds none)."""
+    """The image files of a folder in natural order (f2.png before f10.png; ValueError if it holds none)."""
     if not os.path.isdir(folder):
         raise ValueError(f"{folder!r} is not a folder")
-    names = sorted(n for n in os.listdir(folder) if os.path.splitext(n)[1].lower() in IMAGE_SUFFIXES)
+    names = sorted((n for n in os.listdir(folder) if os.path.splitext(n)[1].lower() in IMAGE_SUFFIXES), key=natural_key)
     if not names:
         raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
     if _pillow() is None and (other := sorted({os.path.splitext(n)[1].lower() for n in names} - {".png", ".ppm", ".pgm", ".npy"})):
@@ -152,9 +231,17 @@ def image_names(folder: str) -> list[str]:
 def image_size(path: str) -> tuple[int, int]:
     """(height, width) of an image file, from its header where possible (nothing decoded)."""
     Image = _pillow()
-    if Image is not None and not path.lower().endswith(".npy"):
-        with Image.open(path) as im:
-            return im.size[1], im.size[0]
+    if path.lower().endswith(".npy"):
+        try:
+            return tuple(np.load(path, mmap_mode="r", allow_pickle=False).shape[:2])
+        except Exception:  # noqa: BLE001  (read_image says what is wrong with it)
+            return read_image(path).shape[:2]
+    if Image is not None:
+        try:
+            with Image.open(path) as im:
+                return im.size[1], im.size[0]
+        except Exception as err:  # noqa: BLE001
+            raise ValueError(f"{path}: cannot be read as an image ({type(err).__name__}: {err})") from None
     if path.lower().endswith(".png"):
         with open(path, "rb") as f:
             head = f.read(24)
@@ -163,7 +250,7 @@ def image_size(path: str) -> tuple[int, int]:
 
 
 def read_frames(images: str | None = None, video: str | None = None, every: int = 1) -> tuple[list[np.ndarray], list[str]]:
-    """The frames of a folder (in name order) or of a video (every `every`-th), (H, W, 3) uint8 each, and their names."""
+    """The frames of a folder (in natural order) or of a video (every `every`-th), (H, W, 3) uint8 each, and their names."""
     if images is not None:
         names = image_names(images)
         return [read_image(os.path.join(images, n)) for n in names], names

@@ -9,15 +9,18 @@ clouds against dense VGGT's (or against a ground truth), with its time and peak 
 The reference is dense VGGT: the unpatched model, run first as model(images); every variant is
 compared with its outputs, so the dense row is exactly 0 for every error and 1 for every
 accuracy. With --ground-truth DIR (reconstruct.py's output format: cameras.json with each frame's
-camera-from-world extrinsic and intrinsic, depth/NNNNN.png 16-bit with depth = value *
-depth_png_scale, 0 = no depth), every listed variant, dense included, is compared with it instead;
-a ground truth of another size is resized to the frames' with nearest neighbour, its intrinsics
-scaled with it.
+camera-from-world extrinsic, intrinsic and depth map file, 16-bit PNGs with depth = value *
+depth_png_scale, 0 = no depth; a frame without a "depth" entry: depth/NNNNN.png, its index), every
+listed variant, dense included, is compared with it instead, frame i with the i-th frame read (in
+natural order; a frame whose "image" name differs is said); a ground truth of another size is
+resized to the frames' with nearest neighbour, its intrinsics scaled with it.
 
 Variants: `dense` or a patch_vggt preset, each run on its own copy of the model (patched with the
-preset; for --run stream the preset goes to stream_vggt). Frames, models and checkpoints as in
-reconstruct.py: without --vggt-checkpoint the small reference VGGT from tests/ on random weights;
-a --flashvggt-checkpoint is loaded into the preset variants only (dense keeps VGGT's weights).
+preset; for --run stream the preset goes to stream_vggt). Frames (--mode crop or pad), models and
+checkpoints as in reconstruct.py: without --vggt-checkpoint the small reference VGGT from tests/ on
+random weights; a --flashvggt-checkpoint is loaded into the preset variants only (dense keeps
+VGGT's weights). After each variant it says the time so far and an estimate of the time left. The
+default --width 518 is upstream's and slow on a CPU; --width 112 is far quicker there.
 
 Metrics (defined in examples/metrics.py): cameras from the pose encoding: APE, ARE, RPE-t, RPE-r
 after a Sim(3) alignment, RRA/RTA@5/15/30 and AUC@30 over every pair of frames; depth: Abs Rel and
@@ -60,7 +63,8 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "examples"
 import _images  # noqa: E402  (examples/_images.py)
 from metrics import depth_metrics, pair_metrics, point_metrics, pose_metrics, unproject  # noqa: E402
 from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
-from reconstruct import PATCH, UserError, cameras, check_before_work, dense_model, pick_device, preprocess  # noqa: E402
+from _progress import Progress  # noqa: E402  (examples/_progress.py)
+from reconstruct import MODES, PATCH, UserError, cameras, check_before_work, dense_model, pick_device, preprocess, size_note  # noqa: E402
 
 DEFAULT_OUT = os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "evaluation")
 VARIANTS = ("dense", *sorted(PRESETS))
@@ -101,7 +105,8 @@ def read_png16(path: str) -> np.ndarray:
 
 
 def read_ground_truth(folder: str) -> dict:
-    """reconstruct.py's output folder: extrinsic (S, 3, 4), K (S, 3, 3), the depth values (S, h, w) and their scale."""
+    """reconstruct.py's output folder: extrinsic (S, 3, 4), K (S, 3, 3), the depth values (S, h, w), their scale and the
+    frames' image names (None where cameras.json gives none)."""
     flag = f"--ground-truth {folder!r}"
     if not os.path.isdir(folder):
         raise UserError(f"{flag} is not a folder")
@@ -123,9 +128,14 @@ def read_ground_truth(folder: str) -> dict:
             or not np.isfinite(K).all() or not (math.isfinite(scale) and scale > 0):
         raise UserError(f"{path}: want frames[i].extrinsic 3x4 and intrinsic 3x3 (finite, at least one frame) and "
                         f"depth_png_scale > 0; got extrinsics {E.shape}, intrinsics {K.shape}, depth_png_scale {scale}")
-    values = []
-    for i in range(len(frames)):
-        png = os.path.join(folder, "depth", f"{i:05d}.png")
+    values, images = [], []
+    for i, frame in enumerate(frames):
+        depth_file = frame.get("depth") if isinstance(frame, dict) else None
+        if depth_file is not None and not isinstance(depth_file, str):
+            raise UserError(f"{path}: frames[{i}].depth must be a file name, got {depth_file!r}")
+        png = os.path.join(folder, depth_file if depth_file is not None else os.path.join("depth", f"{i:05d}.png"))
+        image = frame.get("image") if isinstance(frame, dict) else None
+        images.append(image if isinstance(image, str) else None)
         if not os.path.isfile(png):
             raise UserError(f"{flag} has no depth map {png} (cameras.json lists {len(frames)} frames)")
         values.append(read_png16(png))
@@ -134,7 +144,7 @@ def read_ground_truth(folder: str) -> dict:
     values = np.stack(values)
     if not (values > 0).any():
         raise UserError(f"{flag}: every depth value is 0 (no depth)")
-    return dict(extrinsic=E, K=K, values=values, scale=scale)
+    return dict(extrinsic=E, K=K, values=values, scale=scale, images=images)
 
 
 def fit_ground_truth(gt: dict, H: int, W: int) -> dict:
@@ -314,7 +324,7 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="\n\n".join(__doc__.split("\n\n")[1:]),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     src = ap.add_mutually_exclusive_group(required=True)
-    src.add_argument("--images", help="folder of frames, read in name order")
+    src.add_argument("--images", help="folder of frames, read in natural order (f2 before f10)")
     src.add_argument("--video", help="a video file (needs PyAV or OpenCV: pip install av)")
     ap.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame (default 1)")
     ap.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
@@ -330,7 +340,12 @@ def parse_args(argv=None):
                                            "resized to the frames' size with nearest neighbour (intrinsics scaled)")
     ap.add_argument("--vggt-checkpoint", help="upstream VGGT's state dict (VGGT-1B's model.pt); default: the reference model")
     ap.add_argument("--flashvggt-checkpoint", help="an official FlashVGGT checkpoint loaded into the preset variants")
-    ap.add_argument("--width", type=int, default=518, help="frame width in pixels, a multiple of 14 (default 518)")
+    ap.add_argument("--width", type=int, default=518,
+                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, as upstream: "
+                         "minutes on a CPU; 112 finishes in seconds)")
+    ap.add_argument("--mode", choices=MODES, default="crop",
+                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side --width, "
+                         "padded with white to a square (upstream's two modes)")
     ap.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
     return ap.parse_args(argv)
 
@@ -357,16 +372,26 @@ def main(argv=None) -> int:
         names = check_options(args)
         check_before_work(argparse.Namespace(**vars(args), memory_budget=None))  # reconstruct.py's checks (frames, checkpoints)
         gt = read_ground_truth(args.ground_truth) if args.ground_truth is not None else None
-        frames, _ = _images.read_frames(args.images, args.video, args.every)
+        frames, frame_names = _images.read_frames(args.images, args.video, args.every)
         if gt is not None and len(gt["values"]) != len(frames):
             raise UserError(f"--ground-truth {args.ground_truth!r} has {len(gt['values'])} frames, {len(frames)} were read")
     except (ValueError, OSError) as err:  # (UserError; the readers: a file that is not an image, no frames)
         print(f"error: {err}", file=sys.stderr)
         return 2
-    images = preprocess(frames, args.width)  # (S, 3, H, W) on the host
+    images = preprocess(frames, args.width, args.mode)  # (S, 3, H, W) on the host
     S, _, H, W = images.shape
+    note = size_note(frames, args.width, args.mode)
+    frames = None
     reference = "dense" if gt is None else os.path.abspath(args.ground_truth)
     print(f"{S} frames at {W}x{H} from {args.images or args.video}; {device}; reference: {reference}")
+    if note:
+        print(note)
+    if gt is not None:
+        differ = [i for i, name in enumerate(gt["images"]) if name is not None and name != frame_names[i]]
+        if differ:
+            i = differ[0]
+            print(f"note: {len(differ)} ground-truth frame(s) name another image than the frame compared with them "
+                  f"(frame {i}: {frame_names[i]}, the ground truth's {gt['images'][i]}); frames pair up by their order")
     ref = fit_ground_truth(gt, H, W) if gt is not None else None
     dense = build_model(args, names)
     flash = dense
@@ -378,6 +403,7 @@ def main(argv=None) -> int:
     memory_kind = "peak alloc" if device.type == "cuda" else "peak RSS+"
     how = dict(forward="model(images)", infer="infer_vggt", stream="stream_vggt")[args.run]
     rows, reference_run, series = {}, None, {}
+    progress = Progress(len(runs), "variant")
     for i, name in enumerate(runs, 1):
         model = copy.deepcopy(dense if name == "dense" else flash)
         if name != "dense" and args.run != "stream":
@@ -386,20 +412,22 @@ def main(argv=None) -> int:
         label = name if name in names else f"{name} (reference)"
         print(f"[{i}/{len(runs)}] {label}: running {'model(images)' if name == 'dense' else how} ...", end=" ", flush=True)
         run_variant(model, images[:1], name, args, device)  # untimed: start-up costs
-        out, seconds, memory = measure(functools.partial(run_variant, model, images, name, args, device), device)
+        out, took, memory = measure(functools.partial(run_variant, model, images, name, args, device), device)
         model = None  # (its memory back before the next variant's copy)
         if device.type == "cuda":
             torch.cuda.empty_cache()
-        print(f"done in {seconds:.2f} s ({memory_kind} {size(memory)})", flush=True)
+        print(f"done in {took:.2f} s ({memory_kind} {size(memory)})", flush=True)
+        progress.step(i)
         pred = predictions(out, H, W)
         if name == "dense" and ref is None:
             ref = pred  # the reference: its own row is its outputs against themselves
-        row = dict(time_s=seconds, memory_bytes=memory, memory_kind=memory_kind, **compare(pred, ref))
+        row = dict(time_s=took, memory_bytes=memory, memory_kind=memory_kind, **compare(pred, ref))
         if name in names:
             rows[name] = row
             series[name] = ((row["pose"] or {}).get("ape_per_frame", []), (row["depth"] or {}).get("abs_rel_per_frame", []))
         else:
-            reference_run = dict(time_s=seconds, memory_bytes=memory, memory_kind=memory_kind)
+            reference_run = dict(time_s=took, memory_bytes=memory, memory_kind=memory_kind)
+    progress.close()
     print()
     print(table(rows, memory_kind))
     if reference_run is not None:
@@ -407,7 +435,7 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     record = dict(reference=reference, variants=rows, reference_run=reference_run,
                   produced_by=dict(source=os.path.abspath(args.images or args.video), every=args.every, frames=S, width=W,
-                                   height=H, run=args.run, presets=names,
+                                   height=H, mode=args.mode, run=args.run, presets=names,
                                    frames_per_chunk=args.frames_per_chunk if args.run == "infer" else None,
                                    chunk_size=args.chunk_size if args.run == "stream" else None,
                                    ground_truth=args.ground_truth and os.path.abspath(args.ground_truth),

@@ -11,12 +11,20 @@ with huggingface_hub, einops, pillow and torchvision); model.pt is VGGT-1B's sta
 `huggingface_hub.hf_hub_download("facebook/VGGT-1B", "model.pt")`; flashvggt.pt /
 flashvggt_stream.pt are the official FlashVGGT checkpoints (ZipW/FlashVGGT on the hub).
 
-Frames are read in name order (with Pillow when it is installed, any format it reads; else PNG,
-PPM/PGM and .npy with numpy alone), resized to --width pixels wide (518, as upstream's
-load_and_preprocess_images does), the height to the nearest multiple of 14 and centre-cropped to
-at most the width; a video's frames with PyAV or OpenCV, whichever is installed (or extract them
-first: `ffmpeg -i video.mp4 -vf fps=2 frames/%05d.png`). Options, inputs and checkpoints are
-checked before any frame is decoded or a model is built: a mistake is one `error:` line, exit 2.
+Frames are read in natural order (f2.png before f10.png; with Pillow when it is installed, any
+format it reads; else PNG, PPM/PGM and .npy with numpy alone); a video's frames with PyAV or
+OpenCV, whichever is installed (or extract them first: `ffmpeg -i video.mp4 -vf fps=2
+frames/%05d.png`). Each frame is sized as upstream VGGT's load_and_preprocess_images sizes it, with
+--width for its 518:
+  --mode crop (default): --width wide, the height scaled with it and rounded to a multiple of 14,
+    centre-cropped to --width if it comes out taller;
+  --mode pad: the longer side --width, the other scaled with it and rounded to a multiple of 14,
+    padded with white to a --width square, centred.
+Frames that come out of different sizes are padded with white, centred, to the largest height and
+width (and the script says so). Pixels are resampled with torch's antialiased bicubic (upstream:
+Pillow's bicubic), so sizes, crops and padding are upstream's and pixel values nearly so. Options,
+inputs and checkpoints are checked before any frame is decoded or a model is built: a mistake is
+one `error:` line, exit 2.
 
 --run infer (default): infer_vggt, one full-context forward in bounded memory, frames_per_chunk
 at a time; forward: model(images); stream: stream_vggt, chunk-recursive (for the stream
@@ -25,8 +33,10 @@ checkpoint, --preset release-stream). On CUDA the forward runs under bfloat16 au
 Written to --out (default: outside the repository, in the system's temp dir): points.ply (binary,
 x y z + colour, the points whose depth confidence is at or above --conf-percentile), cameras.json
 (per frame: the camera-from-world extrinsic [R | t] (OpenCV axes), the intrinsics, the raw
-pose_enc, the image; and what produced it: the options, checkpoints and source), depth/NNNNN.png
-(16-bit, depth = value * depth_png_scale from cameras.json).
+pose_enc, the image and its depth map; and what produced it: the options, checkpoints and source),
+depth/<frame>.png, each named after its source frame (f10.png -> depth/f10.png; 16-bit, depth =
+value * depth_png_scale from cameras.json). Long runs say, per chunk, the time so far and an
+estimate of the time left.
 """
 
 from __future__ import annotations
@@ -47,6 +57,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "examples")]
 
 from _images import VIDEO_HELP, image_names, image_size, read_frames, video_reader, write_png  # noqa: E402  (examples/_images.py)
+from _progress import Progress  # noqa: E402  (examples/_progress.py)
 from flash_descriptor_attn import DescriptorAttention, DescriptorCache, FrameLayout  # noqa: E402
 from patch_vggt import PRESETS, STREAM_CHUNK_SIZE, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
 
@@ -61,15 +72,36 @@ class UserError(ValueError):
     """A mistake in the options or inputs: one `error:` line, exit 2."""
 
 
-def frame_height(h0: int, w0: int, width: int) -> int:
-    """The frames' height after preprocess: scaled with the width, a multiple of 14, at most the width."""
-    return min(width, max(PATCH, round(h0 * width / w0 / PATCH) * PATCH))
+MODES = ("crop", "pad")
 
 
-def source_size(args) -> tuple[int, int] | None:
-    """(height, width) of the first frame, read from its header (None for a video whose reader gives no size)."""
+def resized_size(h0: int, w0: int, width: int, mode: str = "crop") -> tuple[int, int]:
+    """(height, width) a h0 x w0 frame is resized to, before the crop or the padding (upstream's sizing, --width for its
+    518): crop: `width` wide, the height scaled and rounded to a multiple of 14; pad: the longer side `width`, the other
+    scaled and rounded to a multiple of 14. Never below 14."""
+    if mode == "pad" and h0 > w0:
+        return width, max(PATCH, round(w0 * (width / h0) / PATCH) * PATCH)
+    return max(PATCH, round(h0 * (width / w0) / PATCH) * PATCH), width
+
+
+def frame_size(h0: int, w0: int, width: int, mode: str = "crop") -> tuple[int, int]:
+    """(height, width) of one frame after its crop (crop: at most `width` high) or its padding (pad: `width` square)."""
+    H, W = resized_size(h0, w0, width, mode)
+    if mode == "pad":
+        return width, width
+    return min(H, width), W
+
+
+def batch_size_of(sizes, width: int, mode: str = "crop") -> tuple[int, int]:
+    """(height, width) of the frames together: the largest of each frame's (the smaller ones are padded to it)."""
+    shapes = [frame_size(h, w, width, mode) for h, w in sizes]
+    return max(h for h, _ in shapes), max(w for _, w in shapes)
+
+
+def source_sizes(args) -> list[tuple[int, int]] | None:
+    """(height, width) of every frame, read from the files' headers (None for a video whose reader gives no size)."""
     if args.images is not None:
-        return image_size(os.path.join(args.images, image_names(args.images)[0]))
+        return [image_size(os.path.join(args.images, name)) for name in image_names(args.images)]
     if video_reader() is None:
         raise UserError(VIDEO_HELP)
     if not os.path.isfile(args.video):
@@ -79,7 +111,7 @@ def source_size(args) -> tuple[int, int] | None:
 
         with av.open(args.video) as container:
             stream = container.streams.video[0]
-            return stream.codec_context.height, stream.codec_context.width
+            return [(stream.codec_context.height, stream.codec_context.width)]
     return None
 
 
@@ -112,7 +144,10 @@ def check_before_work(args) -> None:
     """Everything that can be checked before a frame is decoded or a model built."""
     if args.images is not None:
         image_names(args.images)
-    size = source_size(args)
+    if args.images is None or (args.run == "stream" and args.memory_budget is not None):
+        sizes = source_sizes(args)  # (a video: its reader is there and the file exists)
+    else:
+        sizes = None
     if args.vggt_checkpoint is None and args.flashvggt_checkpoint:
         raise UserError("--flashvggt-checkpoint goes with --vggt-checkpoint (upstream VGGT)")
     if args.vggt_checkpoint is not None:
@@ -127,33 +162,65 @@ def check_before_work(args) -> None:
         if shapes.get("aggregator.camera_token", (1024,))[-1] != 1024:
             raise UserError(f"--flashvggt-checkpoint {args.flashvggt_checkpoint!r} is not for VGGT-1B "
                             f"(aggregator.camera_token {shapes.get('aggregator.camera_token')})")
-    if args.run == "stream" and args.memory_budget is not None and size is not None:
-        layout = FrameLayout(1, frame_height(*size, args.width) // PATCH, args.width // PATCH, 5)
+    if args.run == "stream" and args.memory_budget is not None and sizes is not None:
+        H, W = batch_size_of(sizes, args.width, getattr(args, "mode", "crop"))
+        layout = FrameLayout(1, H // PATCH, W // PATCH, 5)
         chunk = args.chunk_size or PRESETS[args.preset].get("chunk_size") or STREAM_CHUNK_SIZE
         options = {k: v for k, v in PRESETS[args.preset].items() if k in DescriptorAttention.OPTIONS and k != "chunk_size"}
         attn = DescriptorAttention(64, num_heads=1, **options)
         floor = DescriptorCache.smallest_budget(attn, layout, chunk, options.get("retain_every", attn.retain_every))
         if args.memory_budget < floor:
-            raise UserError(f"--memory-budget {args.memory_budget} is below one chunk's memory at {args.width}x"
-                            f"{frame_height(*size, args.width)} ({floor} tokens: frame 0's anchor and the units a chunk of "
+            raise UserError(f"--memory-budget {args.memory_budget} is below one chunk's memory at {W}x{H} "
+                            f"({floor} tokens: frame 0's anchor and the units a chunk of "
                             f"{chunk} frames retains); pass --memory-budget {floor} or more")
 
 
-def preprocess(frames: list[np.ndarray], width: int) -> torch.Tensor:
-    """(S, 3, H, W) in [0, 1]: each frame resized to `width` wide, the height scaled with it and
-    rounded to a multiple of 14, centre-cropped to at most `width`; every frame to the first's size."""
-    h0, w0 = frames[0].shape[:2]
-    H = max(PATCH, round(h0 * width / w0 / PATCH) * PATCH)
+def _pad(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """(3, h, w) padded with white (1.0) to (3, H, W), centred (the odd pixel at the bottom / right)."""
+    top, left = (H - x.shape[1]) // 2, (W - x.shape[2]) // 2
+    return F.pad(x, (left, W - x.shape[2] - left, top, H - x.shape[1] - top), value=1.0)
+
+
+def preprocess(frames: list[np.ndarray], width: int, mode: str = "crop") -> torch.Tensor:
+    """(S, 3, H, W) in [0, 1], sized as upstream VGGT's load_and_preprocess_images sizes frames (`width` for its 518):
+    each frame resized to resized_size, then crop: centre-cropped to at most `width` high; pad: padded with white to a
+    `width` square, centred. Frames of different sizes then are padded with white, centred, to the largest."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     out = []
     for img in frames:
+        H, W = resized_size(img.shape[0], img.shape[1], width, mode)
         x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
-        x = F.interpolate(x, size=(H, width), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
-        out.append(x[0])
-    images = torch.stack(out)
-    if H > width:  # portrait: keep the centre, a multiple of 14 high
-        top = (H - width) // 2
-        images = images[:, :, top:top + width]
-    return images
+        x = F.interpolate(x, size=(H, W), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)[0]
+        if mode == "crop" and H > width:  # portrait: keep the centre
+            top = (H - width) // 2
+            x = x[:, top:top + width]
+        elif mode == "pad":
+            x = _pad(x, width, width)
+        out.append(x)
+    H = max(x.shape[1] for x in out)
+    W = max(x.shape[2] for x in out)
+    return torch.stack([_pad(x, H, W) if x.shape[1:] != (H, W) else x for x in out])
+
+
+def size_note(frames: list[np.ndarray], width: int, mode: str) -> str | None:
+    """A line saying that frames of different sizes were padded, or None when they all come out alike."""
+    sizes = sorted({img.shape[:2] for img in frames})
+    shapes = {frame_size(h, w, width, mode) for h, w in sizes}
+    if len(shapes) < 2:
+        return None
+    H, W = batch_size_of(sizes, width, mode)
+    listed = ", ".join(f"{w}x{h}" for h, w in sizes[:4]) + (", ..." if len(sizes) > 4 else "")
+    return (f"frames of {len(sizes)} sizes ({listed}): each sized by --mode {mode}, then padded with white, centred, "
+            f"to {W}x{H} (as upstream VGGT does); --mode pad gives every frame the same square")
+
+
+def depth_names(names: list[str]) -> list[str]:
+    """Each frame's depth map file: its source name with .png (f10.jpg -> f10.png); the whole name + .png where two
+    frames share a stem (a.png and a.npy)."""
+    stems = [os.path.splitext(n)[0] for n in names]
+    unique = len(set(stems)) == len(stems)
+    return [f"{stem}.png" if unique else f"{name}.png" for stem, name in zip(stems, names)]
 
 
 # -- cameras and points out ------------------------------------------------------------------------
@@ -243,7 +310,7 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="\n\n".join(__doc__.split("\n\n")[1:]),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     src = ap.add_mutually_exclusive_group(required=True)
-    src.add_argument("--images", help="folder of frames, read in name order")
+    src.add_argument("--images", help="folder of frames, read in natural order (f2 before f10)")
     src.add_argument("--video", help="a video file (needs PyAV or OpenCV: pip install av)")
     ap.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame (default 1)")
     ap.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
@@ -259,7 +326,12 @@ def parse_args(argv=None):
     ap.add_argument("--chunk-size", type=int, default=None, help="--run stream: frames per chunk (default: the preset's, 10)")
     ap.add_argument("--memory-budget", type=int, default=None,
                     help="--run stream: at most this many memory tokens per layer (default: none, the memory keeps growing)")
-    ap.add_argument("--width", type=int, default=518, help="frame width in pixels, a multiple of 14 (default 518)")
+    ap.add_argument("--width", type=int, default=518,
+                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, as upstream; "
+                         "on a CPU 112 finishes in seconds)")
+    ap.add_argument("--mode", choices=MODES, default="crop",
+                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side --width, "
+                         "padded with white to a square (upstream's two modes)")
     ap.add_argument("--conf-percentile", type=float, default=50.0,
                     help="keep the points whose depth confidence is at or above this percentile (default 50)")
     ap.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
@@ -296,27 +368,43 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as err:  # (UserError; the readers: a file that is not an image, no frames)
         print(f"error: {err}", file=sys.stderr)
         return 2
-    images = preprocess(frames, args.width)  # (S, 3, H, W) on the host
+    images = preprocess(frames, args.width, args.mode)  # (S, 3, H, W) on the host
     S, _, H, W = images.shape
+    note = size_note(frames, args.width, args.mode)
+    frames = None
     print(f"{S} frames at {W}x{H} from {args.images or args.video}; {device}")
+    if note:
+        print(note)
     model = build_model(args, device)
 
+    chunk = args.frames_per_chunk if args.run == "infer" else (args.chunk_size or PRESETS[args.preset].get("chunk_size")
+                                                               or STREAM_CHUNK_SIZE)
+    chunks = -(-S // chunk) if args.run != "forward" else 1
+    if args.run == "infer":
+        print(f"infer_vggt: the aggregator over all {S} frames first, then the heads {chunks} chunk(s) of {chunk} frames; "
+              "the estimate of the time left starts with the first chunk", flush=True)
+    elif args.run == "stream":
+        print(f"stream_vggt: {chunks} chunk(s) of {chunk} frames", flush=True)
+    else:
+        print(f"model(images): one forward over all {S} frames (no progress until it ends: --run infer or stream shows it "
+              "per chunk)", flush=True)
     start = time.perf_counter()
+    progress = Progress(chunks, "chunk", start=start, after_first=args.run == "infer")
 
-    def progress(index, predictions):
-        done = min(S, (index + 1) * (args.frames_per_chunk if args.run == "infer" else (args.chunk_size or 10)))
-        print(f"  chunk {index}: frames up to {done} of {S} ({time.perf_counter() - start:.1f} s)", flush=True)
+    def on_chunk(index, predictions):
+        progress.step(index + 1, f"chunk {index}: frames up to {min(S, (index + 1) * chunk)} of {S}")
 
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
     with torch.no_grad(), amp:
         if args.run == "infer":
             out = infer_vggt(model, images[None], frames_per_chunk=args.frames_per_chunk, intermediates=args.intermediates,
-                             output_device="cpu", on_chunk=progress)
+                             output_device="cpu", on_chunk=on_chunk)
         elif args.run == "stream":
             out = stream_vggt(model, images[None].to(device), preset=args.preset, chunk_size=args.chunk_size,
-                              memory_budget=args.memory_budget, output_device="cpu", on_chunk=progress)
+                              memory_budget=args.memory_budget, output_device="cpu", on_chunk=on_chunk)
         else:
             out = {k: v.cpu() for k, v in model(images[None].to(device)).items() if isinstance(v, torch.Tensor)}
+    progress.close()
     print(f"forward done in {time.perf_counter() - start:.1f} s")
 
     pose = out["pose_enc"][0].double()
@@ -333,19 +421,21 @@ def main(argv=None) -> int:
     finite = depth[torch.isfinite(depth)]
     top = float(finite.max()) if finite.numel() else 1.0
     scale = (top if top > 0 else 1.0) / 65535.0
+    depth_files = [f"depth/{name}" for name in depth_names(names)]
     for i in range(S):
         d = (depth[i].nan_to_num(0.0).clamp(0, top) / scale).round().to(torch.int64).numpy().astype(np.uint16)
-        write_png(os.path.join(args.out, "depth", f"{i:05d}.png"), d)
+        write_png(os.path.join(args.out, depth_files[i]), d)
     record = dict(width=W, height=H, depth_png_scale=scale, conf_threshold=threshold, preset=args.preset, run=args.run,
                   produced_by=dict(source=os.path.abspath(args.images or args.video), every=args.every, preset=args.preset,
                                    run=args.run, frames_per_chunk=args.frames_per_chunk if args.run == "infer" else None,
                                    intermediates=args.intermediates if args.run == "infer" else None,
                                    chunk_size=args.chunk_size if args.run == "stream" else None,
                                    memory_budget=args.memory_budget if args.run == "stream" else None, width=args.width,
+                                   mode=args.mode,
                                    conf_percentile=args.conf_percentile, vggt_checkpoint=args.vggt_checkpoint,
                                    flashvggt_checkpoint=args.flashvggt_checkpoint, device=str(device), torch=torch.__version__),
-                  frames=[dict(image=names[i], extrinsic=extrinsic[i].tolist(), intrinsic=K[i].tolist(),
-                               pose_enc=pose[i].tolist()) for i in range(S)])
+                  frames=[dict(image=names[i], depth=depth_files[i], extrinsic=extrinsic[i].tolist(),
+                               intrinsic=K[i].tolist(), pose_enc=pose[i].tolist()) for i in range(S)])
     with open(os.path.join(args.out, "cameras.json"), "w") as f:
         json.dump(record, f, indent=1)
     print(f"wrote {os.path.join(args.out, 'points.ply')} ({int(keep.sum())} points, confidence >= {threshold:.3g}), "

@@ -101,7 +101,8 @@ def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
                           "--out", str(out), "--width", "112", "--frames-per-chunk", "2"],
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
-    assert "RANDOM weights" in run.stdout and "chunk 2: frames up to 5 of 5" in run.stdout
+    assert "RANDOM weights" in run.stdout and "chunk 2: frames up to 5 of 5 (3 of 3 chunks" in run.stdout
+    assert re.search(r"chunk 1: frames up to 4 of 5 \(2 of 3 chunks, [0-9.]+ s so far, about [0-9.]+ s left\)", run.stdout)
     ply = (out / "points.ply").read_bytes()
     header, body = ply.split(b"end_header\n", 1)
     count = int(re.search(rb"element vertex (\d+)", header).group(1))
@@ -114,7 +115,8 @@ def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
     extrinsic = np.array(cams["frames"][0]["extrinsic"])
     assert extrinsic.shape == (3, 4) and np.allclose(extrinsic[:, :3] @ extrinsic[:, :3].T, np.eye(3), atol=1e-6)
     depths = sorted(os.listdir(out / "depth"))
-    assert depths == [f"{i:05d}.png" for i in range(5)]
+    assert depths == [f"{i:03d}.png" for i in range(5)]  # each under its frame's name, as cameras.json says
+    assert [f["depth"] for f in cams["frames"]] == [f"depth/{i:03d}.png" for i in range(5)]
     assert read_png(str(out / "depth" / depths[0])).shape == (84, 112, 1)
 
 
