@@ -40,9 +40,11 @@ and would let the (trainable-through-the-aggregator) confidence drift; it is not
 
 Data: by default synthetic clips, generated deterministically from (seed, step, rank): a smooth
 random multi-octave texture seen by a camera that pans, rotates and zooms smoothly, so consecutive
-frames overlap like a video. With `--images DIR`, frames are read from DIR in name order (.png,
-.ppm/.pgm, .npy; PNG is decoded here with zlib + numpy) and each step takes a random window of
-consecutive frames. Runtime dependencies: torch and numpy.
+frames overlap like a video. With `--images DIR`, frames are read from DIR in natural order
+(f2.png before f10.png; any format Pillow reads, else .png, .ppm/.pgm, .npy with zlib + numpy),
+each centre-cropped to a square (frames of any shapes, none stretched), and each step takes a
+random window of consecutive frames; a folder or video needs at least 2 frames. Runtime
+dependencies: torch and numpy.
 
 `--clips N` cycles through N clips per rank instead of a fresh one per step (a memorisation smoke
 test). On CPU, `--threads 1` (or OMP_NUM_THREADS=1) is as fast for the tiny model and much faster
@@ -70,7 +72,11 @@ prints and writes files. At the end rank 0 saves `student.state_dict()` (unwrapp
 patched model has exactly the dense keys) to `--out`, loads it into a plain, unpatched model with
 strict=True and says so; `--curve PATH` writes the per-step loss curve as CSV. Rank 0 also reports
 a held-out loss (fixed clips of 2, 6, 12 and 24 frames, teacher outputs computed once) every
-`--eval-every` steps, a less noisy measure than the per-step loss of random-length clips.
+`--eval-every` steps, a less noisy measure than the per-step loss of random-length clips (with
+--images or --video, fixed windows of the same frames: a measure of the fit, not of unseen frames).
+The summary compares the mean loss of the first n steps with the last n (n = 5, or half the steps
+when fewer than 10 ran). A --warmup longer than --steps is said in one line (the learning rate
+would never reach --lr).
 """
 
 from __future__ import annotations
@@ -173,8 +179,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.images and args.video:
         p.error("pass --images or --video, not both")
     try:  # the inputs, before any frame is decoded or a model built
-        if args.images:
-            image_names(args.images)
+        if args.images and len(names := image_names(args.images)) < 2:
+            raise ValueError(f"--images {args.images!r} holds {len(names)} frame ({names[0]}): training needs at least 2 "
+                             "(and the held-out clips would be the training frame itself)")
         if args.video and video_reader() is None:
             raise ValueError(VIDEO_HELP)
         if args.video and not os.path.isfile(args.video):
@@ -185,6 +192,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if depth is not None and PRESETS[args.preset]["layers"] and max(PRESETS[args.preset]["layers"]) >= depth:
         p.error(f"--preset {args.preset} is for VGGT-1B's 24 layers (its layers {min(PRESETS[args.preset]['layers'])}.."
                 f"{max(PRESETS[args.preset]['layers'])}); --model {args.model} has {depth}: pass --vggt-checkpoint model.pt, or --preset paper")
+    warning = warmup_warning(args.steps, args.warmup, args.lr)
+    if warning and os.environ.get("RANK", "0") == "0":
+        print(warning, file=sys.stderr)
     if args.vggt_checkpoint:  # its keys and shapes, before upstream's VGGT() is built
         from reconstruct import UserError, check_checkpoint, check_vggt_1b  # examples/reconstruct.py
 
@@ -312,7 +322,7 @@ def synthetic_clip(batch: int, frames: int, size: int, gen: torch.Generator) -> 
 
 
 def load_frames(args: argparse.Namespace, size: int) -> Tensor:
-    """The frames of --images (name order) or --video, centre-cropped square and resized: (N, 3, size, size) in [0, 1]."""
+    """The frames of --images (natural order) or --video, centre-cropped square and resized: (N, 3, size, size) in [0, 1]."""
     frames = []
     for img in read_frames(args.images, args.video, args.every)[0]:
         x = torch.from_numpy(img).permute(2, 0, 1).float() / 255.0  # (3, H, W)
@@ -362,6 +372,27 @@ def heldout_loss(student: nn.Module, heldout: list[tuple[Tensor, dict]], amp) ->
     return sum(losses) / len(losses)
 
 
+def warmup_warning(steps: int, warmup: int, lr: float) -> str | None:
+    """One line when the warm-up is longer than the run (the learning rate never reaches its peak), else None."""
+    if warmup <= steps:
+        return None
+    return (f"warning: --warmup {warmup} is longer than --steps {steps}: the learning rate only reaches {lr * steps / warmup:.2e} "
+            f"of --lr {lr:.2e} and never decays; pass --warmup {steps} or less")
+
+
+def loss_summary(curve: list[dict]) -> tuple[str, float, float]:
+    """The training loss's first steps against its last ones, each a mean over the same number n of steps, n = 5 or
+    fewer so that the two never overlap: (the line, the first mean, the last mean)."""
+    n = min(5, len(curve) // 2)
+    if n == 0:
+        loss = curve[0]["loss"]
+        return f"training loss after its one step: {loss:.5f} (nothing to compare it with)", loss, loss
+    first = sum(r["loss"] for r in curve[:n]) / n
+    last = sum(r["loss"] for r in curve[-n:]) / n
+    what = ("first step", "last step") if n == 1 else (f"mean of first {n} steps", f"mean of last {n} steps")
+    return f"training loss: {what[0]} {first:.5f} -> {what[1]} {last:.5f} ({100 * (1 - last / first):.1f} % lower)", first, last
+
+
 def warmup_cosine(warmup: int, total: int):
     """lr factor: linear warm-up over `warmup` steps to 1, then cosine decay to 0 at `total`."""
 
@@ -398,7 +429,13 @@ def main(argv: list[str] | None = None) -> dict:
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(args.warmup, args.steps))
 
-    frames = load_frames(args, args.image_size) if args.images or args.video else None
+    try:
+        frames = load_frames(args, args.image_size) if args.images or args.video else None
+    except ValueError as err:  # a file that is not an image, a video without frames
+        raise SystemExit(f"error: {err}") from None
+    if frames is not None and frames.shape[0] < 2:
+        raise SystemExit(f"error: {args.images or args.video} gave {frames.shape[0]} frame: training needs at least 2 "
+                         "(and the held-out clips would be the training frame itself)")
     max_frames = args.max_frames if frames is None else min(args.max_frames, frames.shape[0])
     min_frames = min(args.min_frames, max_frames)
     count_gen = torch.Generator().manual_seed(args.seed)  # same frame counts on every rank
@@ -431,6 +468,9 @@ def main(argv: list[str] | None = None) -> dict:
     initial = heldout_loss(student, heldout, amp) if evaluate else None
     if evaluate:
         log(f"held-out loss before training {initial:.5f} (frames {lengths})")
+        if frames is not None:
+            log("(the held-out clips are fixed windows of the same frames the steps train on: they show the fit to these "
+                "frames, not to frames never seen)")
     for step in range(args.steps):
         S = int(torch.randint(min_frames, max_frames + 1, (1,), generator=count_gen))
         images = batch_for(step, S)  # (B, S, 3, H, W)
@@ -488,9 +528,8 @@ def main(argv: list[str] | None = None) -> dict:
         torch.save(state, args.out)
         plain = build_model(args, load=False)  # a plain, unpatched model of the same configuration
         plain.load_state_dict(torch.load(args.out, map_location="cpu", weights_only=True), strict=True)
-        first = sum(r["loss"] for r in curve[:5]) / len(curve[:5])
-        last = sum(r["loss"] for r in curve[-5:]) / len(curve[-5:])
-        log(f"training loss: mean of first 5 steps {first:.5f} -> mean of last 5 steps {last:.5f} ({100 * (1 - last / first):.1f} % lower)")
+        summary, first, last = loss_summary(curve)
+        log(summary)
         if evaluate:
             final = curve[-1]["heldout"]
             log(f"held-out loss: {initial:.5f} -> {final:.5f} ({100 * (1 - final / initial):.1f} % lower)")

@@ -161,3 +161,43 @@ def test_causal_stage_trains_with_the_streaming_equivalent_mode(tmp_path, monkey
     losses = [row["loss"] for row in result["curve"]]
     assert np.mean(losses[-5:]) < np.mean(losses[:5])
     assert plain_model_loads(out) > 0
+
+
+def test_a_warmup_longer_than_the_run_is_said_in_one_line(capsys):
+    ft = load_finetune()
+    assert ft.warmup_warning(30, 30, 3e-4) is None and ft.warmup_warning(300, 30, 3e-4) is None
+    assert ft.warmup_warning(10, 30, 3e-4) == ("warning: --warmup 30 is longer than --steps 10: the learning rate only "
+                                               "reaches 1.00e-04 of --lr 3.00e-04 and never decays; pass --warmup 10 or less")
+    ft.parse_args(["--steps", "10"])  # the default --warmup 30
+    err = capsys.readouterr().err
+    assert err.startswith("warning: --warmup 30 is longer than --steps 10") and len(err.strip().splitlines()) == 1
+    ft.parse_args(["--steps", "10", "--warmup", "10"])
+    assert capsys.readouterr().err == ""
+
+
+def test_the_loss_summary_compares_steps_that_do_not_overlap():
+    ft = load_finetune()
+    curve = [dict(loss=v) for v in (4.0, 2.0)]
+    assert ft.loss_summary(curve) == ("training loss: first step 4.00000 -> last step 2.00000 (50.0 % lower)", 4.0, 2.0)
+    line, first, last = ft.loss_summary([dict(loss=float(v)) for v in range(7, 0, -1)])  # 7 steps: 3 against 3
+    assert line.startswith("training loss: mean of first 3 steps 6.00000 -> mean of last 3 steps 2.00000") and (first, last) == (6, 2)
+    assert ft.loss_summary([dict(loss=float(v)) for v in range(20)])[1:] == (2.0, 17.0)  # 5 against 5
+    assert ft.loss_summary([dict(loss=0.5)]) == ("training loss after its one step: 0.50000 (nothing to compare it with)", 0.5, 0.5)
+
+
+def test_a_folder_of_one_frame_is_refused_before_any_work(tmp_path, capsys):
+    np.save(tmp_path / "only.npy", np.zeros((28, 28, 3), np.uint8))
+    ft = load_finetune()
+    with pytest.raises(SystemExit) as exit:
+        ft.parse_args(["--images", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert exit.value.code == 2 and "holds 1 frame (only.npy): training needs at least 2" in err and "Traceback" not in err
+
+
+def test_two_steps_train_and_summarise_as_two(tmp_path, monkeypatch, capsys):
+    for name in DIST_ENV:
+        monkeypatch.delenv(name, raising=False)
+    result = load_finetune().main(FAST + ["--steps", "2", "--out", str(tmp_path / "s.pt")])
+    out = capsys.readouterr().out
+    assert result["steps"] == 2 and "training loss: first step" in out and "first 5 steps" not in out
+    assert result["first"] == result["curve"][0]["loss"] and result["last"] == result["curve"][1]["loss"]
