@@ -84,6 +84,7 @@ def test_kv_count(S, h, w, r, special, first, kf):
     assert kv_pos.dtype == pos.dtype
 
 
+@pytest.mark.quick
 def test_kv_count_formula_default_flags():
     # S*(psi + floor(h/r)*floor(w/r)) + (1 + k)*h*w, k = S // keyframe_every
     layout = FrameLayout(1000, 37, 28, 5)
@@ -93,6 +94,7 @@ def test_kv_count_formula_default_flags():
 
 @pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("S,h,w,r", [(3, 5, 7, 4), (4, 4, 4, 2), (2, 1, 3, 4)])
+@pytest.mark.quick
 def test_matches_independent_reference(fused, S, h, w, r):
     x, pos, layout = make_inputs(2, S, h, w, torch.float64)
     attn = make_attention(h, w, torch.float64, fused)
@@ -262,6 +264,7 @@ def test_keyframes_zero():
 # -- bad input ------------------------------------------------------------------------------------
 
 
+@pytest.mark.quick
 def test_bad_constructor_options():
     with pytest.raises(ValueError, match="ratio"):
         DescriptorAttention(C, HEADS, ratio=0)

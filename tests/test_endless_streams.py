@@ -132,6 +132,7 @@ def test_eviction_rule_against_an_independent_computation():
     assert len(cache) == budget
 
 
+@pytest.mark.quick
 def test_budget_smaller_than_one_chunk_raises_before_any_work():
     model = make_model()
     calls = []
@@ -260,6 +261,7 @@ def test_resume_equals_one_stream(split, budget, store, iterable):
     assert resumed.memory_tokens == whole.memory_tokens and resumed.cache_bytes == whole.cache_bytes
 
 
+@pytest.mark.quick
 def test_resume_twice_and_from_a_short_first_part():
     model = make_model()
     images = make_images(1, 10)

@@ -51,6 +51,7 @@ def run_main(capsys, *args):
     return code, out, err
 
 
+@pytest.mark.quick
 def test_presets_against_dense_write_a_table_metrics_and_a_plot(tmp_path):
     frames = png_frames(tmp_path / "frames")
     out = tmp_path / "eval"

@@ -7,6 +7,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -91,6 +93,7 @@ def png_frames(folder, n=5):
     return folder
 
 
+@pytest.mark.quick
 def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
     import numpy as np
 
@@ -146,6 +149,7 @@ def test_reconstruct_streams_under_a_memory_budget(tmp_path):
         "of 2 frames retains); pass --memory-budget 55 or more") and out == ""
 
 
+@pytest.mark.quick
 def test_reconstruct_unprojects_depth_through_the_cameras():
     """Each unprojected pixel, projected again with the camera (K (R x + t)), lands on that pixel at that depth."""
     sys.path.insert(0, os.path.join(ROOT, "examples"))
@@ -215,6 +219,7 @@ def test_the_numpy_png_reader_undoes_every_filter_whole_rows_or_diagonals_at_a_t
             assert np.array_equal(read_png(str(tmp_path / "f.png")), img), (c, filters)
 
 
+@pytest.mark.quick
 def test_read_image_gives_a_writable_rgb_array_with_or_without_pillow(tmp_path, monkeypatch):
     import numpy as np
 

@@ -40,6 +40,7 @@ def plain_model_loads(path: str) -> int:
     return len(state)
 
 
+@pytest.mark.quick
 def test_loss_falls_and_checkpoint_loads_into_plain_vggt(tmp_path, monkeypatch, capsys):
     for name in DIST_ENV:
         monkeypatch.delenv(name, raising=False)
@@ -175,6 +176,7 @@ def test_a_warmup_longer_than_the_run_is_said_in_one_line(capsys):
     assert capsys.readouterr().err == ""
 
 
+@pytest.mark.quick
 def test_the_loss_summary_compares_steps_that_do_not_overlap():
     ft = load_finetune()
     curve = [dict(loss=v) for v in (4.0, 2.0)]

@@ -54,6 +54,7 @@ class RowsSeen:
 
 @pytest.mark.parametrize("name", [n for n in CONFIGS if CONFIGS[n] is not None])
 @pytest.mark.parametrize("B", [1, 2])
+@pytest.mark.quick
 def test_drop_in_equals_the_unchunked_patched_forward(name, B):
     config = CONFIGS[name]
     model = make_model(config)
@@ -251,6 +252,7 @@ def test_infer_vggt_equals_the_model(name, B, intermediates):
     assert got["images"] is images
 
 
+@pytest.mark.quick
 def test_infer_vggt_hands_each_chunk_over_and_writes_to_the_output_device():
     model = make_model(CONFIGS["paper-keyframes"])
     images = make_images(1, 10)
@@ -334,6 +336,7 @@ def test_infer_vggt_runs_on_meta_and_under_autocast():
     (dict(output_device="nonsense"), ValueError, "output_device"),
     (dict(query_points=torch.zeros(1, 2, 2)), ValueError, "query_points"),
 ])
+@pytest.mark.quick
 def test_infer_vggt_rejects_bad_arguments(kwargs, error, match):
     with pytest.raises(error, match=match):
         infer_vggt(make_model(), make_images(1, 3), **kwargs)

@@ -52,6 +52,7 @@ def scene(rng, S=4, H=12, W=16):
     return depth, E, K
 
 
+@pytest.mark.quick
 def test_identical_inputs_give_exactly_zero_errors_and_full_accuracies():
     rng = np.random.default_rng(0)
     depth, E, K = scene(rng)
@@ -103,6 +104,7 @@ def test_rotation_angles_are_the_angles_given():
     assert pose["rpe_rot"] > 1.0  # the relative motions turn about another axis
 
 
+@pytest.mark.quick
 def test_rpe_and_rra_see_one_wrong_relative_rotation():
     rng = np.random.default_rng(3)
     E = trajectory(rng, S=6)
@@ -185,6 +187,7 @@ def test_point_metrics_sample_at_most_max_points_and_search_in_chunks():
     assert d.tolist() == [1.0, 1.0] and k.tolist() == [0, 1]
 
 
+@pytest.mark.quick
 def test_bad_input_is_refused_with_what_was_expected():
     E = trajectory(np.random.default_rng(7), S=4)
     with pytest.raises(ValueError, match="extrinsics"):

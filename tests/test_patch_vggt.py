@@ -35,6 +35,7 @@ def test_shapes_match_dense(B, S, hw):
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])
 @pytest.mark.parametrize("flags", [dict(), dict(special_tokens=False, first_frame=False, keyframes=False), dict(keyframes=True)])
+@pytest.mark.quick
 def test_ratio_one_equals_unpatched(dtype, tol, flags):
     model = make_model(dtype=dtype)
     images = make_images(2, 5, 3, 5, dtype=dtype)
@@ -143,6 +144,7 @@ def test_parameters_are_shared_not_copied():
         assert block.attn.qkv is orig.qkv and block.attn.proj is orig.proj and block.attn.rope is orig.rope
 
 
+@pytest.mark.quick
 def test_strict_loading_both_ways():
     images = make_images(1, 4)
     dense = make_model(seed=0)
@@ -182,6 +184,7 @@ def test_patch_again_reconfigures():
         assert torch.equal(a[key], b[key])
 
 
+@pytest.mark.quick
 def test_unpatch_restores_outputs_bit_for_bit():
     images = make_images(2, 5)
     model = make_model()
@@ -294,6 +297,7 @@ def test_bad_targets():
         patch_vggt(model)
 
 
+@pytest.mark.quick
 def test_bad_options_leave_model_unchanged():
     model = make_model()
     images = make_images(1, 3)

@@ -42,12 +42,14 @@ def rendered(fn, name=None) -> str:
 
 @pytest.mark.parametrize("fn,name", [(patch_vggt, None), (stream_vggt, None), (load_checkpoint, None), (infer_vggt, None),
                                      (DescriptorAttention.__init__, "DescriptorAttention")])
+@pytest.mark.quick
 def test_signatures_in_the_readme_are_the_code(fn, name):
     signature = rendered(fn, name).replace("process_group=<object object>", "process_group=<not given>")
     signature = re.sub(r"=<object object at 0x[0-9a-f]+>", "=<not given>", signature)
     assert any(f"`{signature}" in text for text in DOCS.values()), signature
 
 
+@pytest.mark.quick
 def test_options_table_lists_every_option_with_its_default():
     paper, _ = resolve_options(None, {}, 24)
     rows = dict(re.findall(r"^\| `(\w+)` \| ([^|]+) \|", API, flags=re.M))
@@ -110,6 +112,7 @@ def _links(text: str) -> list[str]:
     return [t for t in re.findall(r"\]\(([^)#\s]+)", text) if not re.match(r"[a-z]+://", t)]
 
 
+@pytest.mark.quick
 def test_relative_links_resolve():
     pages = {"README.md": README, **{os.path.join("docs", n): t for n, t in DOCS.items()},
              os.path.join("benchmarks", "RESULTS.md"): open(os.path.join(ROOT, "benchmarks", "RESULTS.md"), encoding="utf-8").read()}
@@ -119,6 +122,7 @@ def test_relative_links_resolve():
             assert os.path.exists(path), (page, target)
 
 
+@pytest.mark.quick
 def test_the_readme_code_blocks_that_need_no_weights_run(tmp_path):
     """Every python block of the README that does not need upstream VGGT or downloaded weights runs as written."""
     blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)

@@ -94,6 +94,7 @@ def test_min_keyframes_is_the_release_count():
 # -- whole models: layer selection, frame-local layers, presets ------------------------------------------
 
 
+@pytest.mark.quick
 def test_release_preset_equals_the_release_on_every_output():
     """The release preset on a 24-layer model, keyframes injected: every output, float64."""
     model = make_model(depth=24, dtype=torch.float64)
@@ -224,6 +225,7 @@ def test_keyframe_selector_is_used_and_checked():
 # -- presets ------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.quick
 def test_presets_resolve_and_explicit_options_override():
     assert set(PRESETS) == {"paper", "release", "release-stream"}
     opts, modes = resolve_options("release", {}, 24)
@@ -293,6 +295,7 @@ def test_load_checkpoint_reports_the_heads_it_left_alone(wrap, tmp_path):
     assert all(torch.equal(after[k], v) for k, v in point_before.items())
 
 
+@pytest.mark.quick
 def test_load_checkpoint_raises_on_a_checkpoint_that_does_not_fit():
     target = make_model(seed=2)
     before = {k: v.clone() for k, v in target.state_dict().items()}

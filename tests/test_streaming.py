@@ -22,6 +22,7 @@ def full_forward(model, images, **opts):
 @pytest.mark.parametrize("B", [1, 2])
 @pytest.mark.parametrize("p", [1, 2])
 @pytest.mark.parametrize("c", [1, 3])
+@pytest.mark.quick
 def test_training_mode_equals_streaming(c, p, B):
     model = make_model(depth=3)
     images = make_images(B, 7, 3, 5)  # S = 7: not a multiple of 3
@@ -34,6 +35,7 @@ def test_training_mode_equals_streaming(c, p, B):
 
 
 @pytest.mark.parametrize("store", ["kv", "tokens"])
+@pytest.mark.quick
 def test_each_cache_store_gives_the_streaming_equivalent_forward(store):
     """Each store, against an independent path: the one-forward training mode with the same c and p."""
     model = make_model()
@@ -85,6 +87,7 @@ def test_later_chunks_get_the_other_frames_slot():
     assert rel(got["depth"][:, :1], before["depth"][:, :1]) > 1e-3  # slot 0 (frame 0's) matters
 
 
+@pytest.mark.quick
 def test_iterable_of_chunks_equals_tensor():
     model = make_model()
     images = make_images(2, 7)

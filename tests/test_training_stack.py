@@ -261,6 +261,7 @@ def test_wrapped_blocks_train_with_the_gradients_of_unwrapped_ones(reentrant):
     assert grad_error(got, ref) <= 1e-5
 
 
+@pytest.mark.quick
 def test_reentrant_checkpointing_gives_the_non_reentrant_gradients():
     images = make_images(1, 5)
     x0 = images.clone().requires_grad_(True)
