@@ -171,7 +171,7 @@ def _read_with_pillow(path: str, Image) -> np.ndarray:
         with Image.open(path) as im:
             if im.mode.startswith("I"):  # 16- or 32-bit grey: the high byte of 16 bits, as the numpy reader
                 return (np.asarray(im).astype(np.int64) >> 8).clip(0, 255).astype(np.uint8)
-            if im.mode == "P" and im.getpalette() is not None:  # Pillow pads a short palette with black: refuse, as numpy
+            if im.mode == "P" and im.getpalette() is not None:  # Pillow pads a short palette with black: refused
                 colours = len(im.getpalette()) // 3
                 top = int(np.asarray(im).max(initial=0))
                 if top >= colours:
@@ -250,7 +250,8 @@ def image_size(path: str) -> tuple[int, int]:
 
 
 def read_frames(images: str | None = None, video: str | None = None, every: int = 1) -> tuple[list[np.ndarray], list[str]]:
-    """The frames of a folder (in natural order) or of a video (every `every`-th), (H, W, 3) uint8 each, and their names."""
+    """The frames of a folder (in natural order) or of a video (every `every`-th), (H, W, 3) uint8 each, and their
+    names."""
     if images is not None:
         names = image_names(images)
         return [read_image(os.path.join(images, n)) for n in names], names

@@ -44,7 +44,8 @@ class Progress:
         self.done, self.first = 0, None  # (the first step: its units and time)
 
     def line(self, done: int, now: float | None = None) -> str:
-        """'3 of 10 chunks, 12.0 s so far, about 28.0 s left' (no estimate before it can be made, none after the last)."""
+        """'3 of 10 chunks, 12.0 s so far, about 28.0 s left' (no estimate before it can be made, nor after the
+        last)."""
         now = time.perf_counter() if now is None else now
         units = self.unit if self.total == 1 else f"{self.unit}s"
         text = f"{done} of {self.total} {units}, {seconds(now - self.start)} so far"

@@ -23,7 +23,8 @@ VGGT's weights). After each variant it says the time so far and an estimate of t
 default --width 518 is upstream's and slow on a CPU; --width 112 is far quicker there.
 
 Metrics (defined in examples/metrics.py): cameras from the pose encoding: APE, ARE, RPE-t, RPE-r
-after a Sim(3) alignment, RRA/RTA@5/15/30 and AUC@30 over every pair of frames; depth: Abs Rel and
+after a Sim(3) alignment, RRA/RTA@5/15/30 and AUC@30 over every pair of frames (--pair-convention: each
+pair's E_j E_i^-1, or VGGT's E_i E_j^-1); depth: Abs Rel and
 tau < 1.25 after one median scale; points (depth unprojected through the cameras): Acc, Comp,
 Chamfer (CD) and NC after a Sim(3) alignment, on the pixels valid in both. Time: wall-clock seconds
 of the run, after an untimed one-frame run (start-up costs). Memory: on CUDA the peak allocated
@@ -61,10 +62,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "examples")]
 
 import _images  # noqa: E402  (examples/_images.py)
-from metrics import depth_metrics, pair_metrics, point_metrics, pose_metrics, unproject  # noqa: E402
+from metrics import PAIR_CONVENTIONS, depth_metrics, pair_metrics, point_metrics, pose_metrics, unproject  # noqa: E402
 from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
 from _progress import Progress  # noqa: E402  (examples/_progress.py)
-from reconstruct import MODES, PATCH, UserError, cameras, check_before_work, dense_model, pick_device, preprocess, size_note  # noqa: E402
+from reconstruct import (MODES, PATCH, UserError, cameras, check_before_work, dense_model, pick_device,  # noqa: E402
+                         preprocess, size_note)
 
 DEFAULT_OUT = os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "evaluation")
 VARIANTS = ("dense", *sorted(PRESETS))
@@ -228,10 +230,16 @@ def predictions(out: dict, H: int, W: int) -> dict:
                 points=unproject(depth, extrinsic, K))
 
 
-def compare(pred: dict, ref: dict) -> dict:
-    """metrics.py's dicts of a prediction against the reference (a group that cannot be computed: its error)."""
+def compare(pred: dict, ref: dict, convention: str = "i_to_j") -> dict:
+    """metrics.py's dicts of a prediction against the reference (a group that cannot be computed: its error); the pairs
+    in `convention` (metrics.pair_metrics)."""
+    def pairs():
+        if len(pred["depth"]) < 2:
+            return None
+        return pair_metrics(pred["extrinsic"], ref["extrinsic"], convention=convention)
+
     groups = dict(pose=lambda: pose_metrics(pred["extrinsic"], ref["extrinsic"]),
-                  pairs=lambda: pair_metrics(pred["extrinsic"], ref["extrinsic"]) if len(pred["depth"]) >= 2 else None,
+                  pairs=pairs,
                   depth=lambda: depth_metrics(pred["depth"], ref["depth"], valid=ref["valid"]),
                   points=lambda: point_metrics(pred["points"], ref["points"], valid=pred["valid"] & ref["valid"]))
     out = {}
@@ -338,14 +346,17 @@ def parse_args(argv=None):
     ap.add_argument("--chunk-size", type=int, default=None, help="--run stream: frames per chunk (default: the preset's, 10)")
     ap.add_argument("--ground-truth", help="compare with this folder (reconstruct.py's format: cameras.json, depth/NNNNN.png), "
                                            "resized to the frames' size with nearest neighbour (intrinsics scaled)")
+    ap.add_argument("--pair-convention", choices=PAIR_CONVENTIONS, default="i_to_j",
+                    help="RRA/RTA/AUC pairs: i_to_j (default) compares each pair's E_j E_i^-1, vggt its E_i E_j^-1 as "
+                         "VGGT's released evaluation does (same RRA; RTA and AUC can differ: examples/metrics.py)")
     ap.add_argument("--vggt-checkpoint", help="upstream VGGT's state dict (VGGT-1B's model.pt); default: the reference model")
     ap.add_argument("--flashvggt-checkpoint", help="an official FlashVGGT checkpoint loaded into the preset variants")
     ap.add_argument("--width", type=int, default=518,
-                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, as upstream: "
-                         "minutes on a CPU; 112 finishes in seconds)")
+                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, "
+                         "as upstream: minutes on a CPU; 112 finishes in seconds)")
     ap.add_argument("--mode", choices=MODES, default="crop",
-                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side --width, "
-                         "padded with white to a square (upstream's two modes)")
+                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side "
+                         "--width, padded with white to a square (upstream's two modes)")
     ap.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
     return ap.parse_args(argv)
 
@@ -421,7 +432,8 @@ def main(argv=None) -> int:
         pred = predictions(out, H, W)
         if name == "dense" and ref is None:
             ref = pred  # the reference: its own row is its outputs against themselves
-        row = dict(time_s=took, memory_bytes=memory, memory_kind=memory_kind, **compare(pred, ref))
+        metrics_row = compare(pred, ref, args.pair_convention)
+        row = dict(time_s=took, memory_bytes=memory, memory_kind=memory_kind, **metrics_row)
         if name in names:
             rows[name] = row
             series[name] = ((row["pose"] or {}).get("ape_per_frame", []), (row["depth"] or {}).get("abs_rel_per_frame", []))
@@ -436,6 +448,7 @@ def main(argv=None) -> int:
     record = dict(reference=reference, variants=rows, reference_run=reference_run,
                   produced_by=dict(source=os.path.abspath(args.images or args.video), every=args.every, frames=S, width=W,
                                    height=H, mode=args.mode, run=args.run, presets=names,
+                                   pair_convention=args.pair_convention,
                                    frames_per_chunk=args.frames_per_chunk if args.run == "infer" else None,
                                    chunk_size=args.chunk_size if args.run == "stream" else None,
                                    ground_truth=args.ground_truth and os.path.abspath(args.ground_truth),

@@ -180,8 +180,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("pass --images or --video, not both")
     try:  # the inputs, before any frame is decoded or a model built
         if args.images and len(names := image_names(args.images)) < 2:
-            raise ValueError(f"--images {args.images!r} holds {len(names)} frame ({names[0]}): training needs at least 2 "
-                             "(and the held-out clips would be the training frame itself)")
+            raise ValueError(f"--images {args.images!r} holds {len(names)} frame ({names[0]}): training needs at "
+                             "least 2 (and the held-out clips would be the training frame itself)")
         if args.video and video_reader() is None:
             raise ValueError(VIDEO_HELP)
         if args.video and not os.path.isfile(args.video):
@@ -322,7 +322,8 @@ def synthetic_clip(batch: int, frames: int, size: int, gen: torch.Generator) -> 
 
 
 def load_frames(args: argparse.Namespace, size: int) -> Tensor:
-    """The frames of --images (natural order) or --video, centre-cropped square and resized: (N, 3, size, size) in [0, 1]."""
+    """The frames of --images (natural order) or --video, centre-cropped square and resized: (N, 3, size, size) in
+    [0, 1]."""
     frames = []
     for img in read_frames(args.images, args.video, args.every)[0]:
         x = torch.from_numpy(img).permute(2, 0, 1).float() / 255.0  # (3, H, W)
@@ -376,7 +377,8 @@ def warmup_warning(steps: int, warmup: int, lr: float) -> str | None:
     """One line when the warm-up is longer than the run (the learning rate never reaches its peak), else None."""
     if warmup <= steps:
         return None
-    return (f"warning: --warmup {warmup} is longer than --steps {steps}: the learning rate only reaches {lr * steps / warmup:.2e} "
+    reached = lr * steps / warmup
+    return (f"warning: --warmup {warmup} is longer than --steps {steps}: the learning rate only reaches {reached:.2e} "
             f"of --lr {lr:.2e} and never decays; pass --warmup {steps} or less")
 
 
@@ -390,7 +392,8 @@ def loss_summary(curve: list[dict]) -> tuple[str, float, float]:
     first = sum(r["loss"] for r in curve[:n]) / n
     last = sum(r["loss"] for r in curve[-n:]) / n
     what = ("first step", "last step") if n == 1 else (f"mean of first {n} steps", f"mean of last {n} steps")
-    return f"training loss: {what[0]} {first:.5f} -> {what[1]} {last:.5f} ({100 * (1 - last / first):.1f} % lower)", first, last
+    line = f"training loss: {what[0]} {first:.5f} -> {what[1]} {last:.5f} ({100 * (1 - last / first):.1f} % lower)"
+    return line, first, last
 
 
 def warmup_cosine(warmup: int, total: int):
@@ -469,8 +472,8 @@ def main(argv: list[str] | None = None) -> dict:
     if evaluate:
         log(f"held-out loss before training {initial:.5f} (frames {lengths})")
         if frames is not None:
-            log("(the held-out clips are fixed windows of the same frames the steps train on: they show the fit to these "
-                "frames, not to frames never seen)")
+            log("(the held-out clips are fixed windows of the same frames the steps train on: they show the fit to "
+                "these frames, not to frames never seen)")
     for step in range(args.steps):
         S = int(torch.randint(min_frames, max_frames + 1, (1,), generator=count_gen))
         images = batch_for(step, S)  # (B, S, 3, H, W)

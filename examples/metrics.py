@@ -22,9 +22,20 @@ Cameras (long sequences: the evo / CUT3R protocol; the prediction's scale and fr
     their rotations.
 Cameras (short sequences: VGGT's / PoseDiffusion's protocol, every pair i < j, no alignment needed:
 both are invariant to a similarity of the world):
-  - relative extrinsic E_j E_i^-1 of each pair; rotation error: the angle between the reference's
-    and the prediction's relative rotations; translation error: the angle between their relative
-    translations' directions, folded to [0, 90] (the sign of a direction is ambiguous);
+  - relative extrinsic E_j E_i^-1 of each pair (default, convention="i_to_j": the motion from camera
+    i's coordinates to camera j's; its translation is camera i's centre seen from camera j), or
+    E_i E_j^-1 (convention="vggt": what VGGT's released evaluation, evaluation/test_co3d.py's
+    se3_to_relative_pose_error, computes for its pairs i < j: camera j's centre seen from camera i);
+    rotation error: the angle between the reference's and the prediction's relative rotations;
+    translation error: the angle between their relative translations' directions, folded to
+    [0, 90] (the sign of a direction is ambiguous);
+  - the two conventions give the same rotation error for every pair (the relative rotations are
+    each other's transposes: R_j R_i^T and R_i R_j^T), hence the same RRA. Their translation errors
+    are equal for a pair whose relative rotation is exact and otherwise differ by at most that
+    pair's rotation error (|delta| <= rotation error), so RTA and AUC can differ. Expressing both
+    trajectories with the first camera at the identity changes neither convention (both are
+    invariant to a similarity of the world) and does not make them agree: pass convention="vggt"
+    to compare with numbers from VGGT's evaluation;
   - RRA@t / RTA@t: the fraction of pairs whose rotation / translation error is below t degrees
     (t = 5, 15, 30);
   - AUC@30: the area under the accuracy-threshold curve of max(rotation, translation error) up to
@@ -161,9 +172,16 @@ def pose_metrics(pred, ref) -> dict:
     return out
 
 
-def pair_metrics(pred, ref, thresholds=(5, 15, 30), auc_max: int = 30) -> dict:
+PAIR_CONVENTIONS = ("i_to_j", "vggt")
+
+
+def pair_metrics(pred, ref, thresholds=(5, 15, 30), auc_max: int = 30, convention: str = "i_to_j") -> dict:
     """RRA@t, RTA@t (fractions in [0, 1]) and AUC@auc_max over every pair of frames i < j (module
-    docstring), with the pair count."""
+    docstring), with the pair count and the convention. convention: "i_to_j" (default) compares the
+    pairs' E_j E_i^-1, "vggt" their E_i E_j^-1 as VGGT's released evaluation does (same RRA; RTA and
+    AUC may differ: module docstring)."""
+    if convention not in PAIR_CONVENTIONS:
+        raise ValueError(f"pair_metrics: convention must be one of {', '.join(PAIR_CONVENTIONS)}, got {convention!r}")
     Rp, tp = _extrinsics(pred, "pred")
     Rr, tr = _extrinsics(ref, "ref")
     _same_shape(Rp, Rr, "pair_metrics")
@@ -171,6 +189,8 @@ def pair_metrics(pred, ref, thresholds=(5, 15, 30), auc_max: int = 30) -> dict:
     if S < 2:
         raise ValueError(f"pair_metrics needs at least 2 frames, got {S}")
     i, j = np.triu_indices(S, k=1)
+    if convention == "vggt":  # E_i E_j^-1: the same formula with the pair's roles swapped
+        i, j = j, i
 
     def relative(R, t):  # E_j E_i^-1: rotation R_j R_i^T, translation t_j - R_j R_i^T t_i
         Rij = np.einsum("pab,pcb->pac", R[j], R[i])
@@ -189,6 +209,7 @@ def pair_metrics(pred, ref, thresholds=(5, 15, 30), auc_max: int = 30) -> dict:
     hist, _ = np.histogram(worst, bins=np.arange(auc_max + 1))  # bins [0, 1), ..., [auc_max - 1, auc_max]
     out[f"auc@{auc_max}"] = float(np.cumsum(hist / len(worst)).mean())
     out["pairs"] = int(len(worst))
+    out["convention"] = convention
     return out
 
 

@@ -327,11 +327,11 @@ def parse_args(argv=None):
     ap.add_argument("--memory-budget", type=int, default=None,
                     help="--run stream: at most this many memory tokens per layer (default: none, the memory keeps growing)")
     ap.add_argument("--width", type=int, default=518,
-                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, as upstream; "
-                         "on a CPU 112 finishes in seconds)")
+                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, "
+                         "as upstream; on a CPU 112 finishes in seconds)")
     ap.add_argument("--mode", choices=MODES, default="crop",
-                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side --width, "
-                         "padded with white to a square (upstream's two modes)")
+                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side "
+                         "--width, padded with white to a square (upstream's two modes)")
     ap.add_argument("--conf-percentile", type=float, default=50.0,
                     help="keep the points whose depth confidence is at or above this percentile (default 50)")
     ap.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
@@ -381,13 +381,13 @@ def main(argv=None) -> int:
                                                                or STREAM_CHUNK_SIZE)
     chunks = -(-S // chunk) if args.run != "forward" else 1
     if args.run == "infer":
-        print(f"infer_vggt: the aggregator over all {S} frames first, then the heads {chunks} chunk(s) of {chunk} frames; "
-              "the estimate of the time left starts with the first chunk", flush=True)
+        print(f"infer_vggt: the aggregator over all {S} frames first, then the heads {chunks} chunk(s) of {chunk} "
+              "frames; the estimate of the time left starts with the first chunk", flush=True)
     elif args.run == "stream":
         print(f"stream_vggt: {chunks} chunk(s) of {chunk} frames", flush=True)
     else:
-        print(f"model(images): one forward over all {S} frames (no progress until it ends: --run infer or stream shows it "
-              "per chunk)", flush=True)
+        print(f"model(images): one forward over all {S} frames (no progress until it ends: --run infer or stream "
+              "shows it per chunk)", flush=True)
     start = time.perf_counter()
     progress = Progress(chunks, "chunk", start=start, after_first=args.run == "infer")
 

@@ -61,7 +61,7 @@ def test_presets_against_dense_write_a_table_metrics_and_a_plot(tmp_path):
     assert "RANDOM weights" in run.stdout and "5 frames at 56x42" in run.stdout
     assert re.search(r"\[1/2\] dense: running model\(images\) \.\.\. done in [0-9.]+ s", run.stdout)
     assert re.search(r"\[2/2\] paper: running model\(images\) \.\.\. done in [0-9.]+ s", run.stdout)
-    assert re.search(r"\n  1 of 2 variants, [0-9.]+ s so far, about [0-9.]+ s left\n", run.stdout)  # progress, an estimate
+    assert re.search(r"\n  1 of 2 variants, [0-9.]+ s so far, about [0-9.]+ s left\n", run.stdout)  # an estimate
     assert re.search(r"\n  2 of 2 variants, [0-9.]+ s so far\n", run.stdout)
     header = next(line for line in run.stdout.splitlines() if line.startswith("variant"))
     assert header.split() == ["variant", "time", "s", "peak", "RSS+", "APE", "ARE", "RPE-t", "RPE-r", "RRA@30", "RTA@30",
@@ -160,13 +160,15 @@ def test_ground_truth_depth_maps_are_found_by_the_names_cameras_json_gives(tmp_p
     names = ["f2.png", "f10.png", None]  # frame 2 without a "depth" entry: depth/00002.png
     frames = []
     for i, name in enumerate(names):
-        _images.write_png(str(tmp_path / "gt" / "depth" / (name or f"{i:05d}.png")), np.full((H, W), 1000 * (i + 1), np.uint16))
+        values = np.full((H, W), 1000 * (i + 1), np.uint16)
+        _images.write_png(str(tmp_path / "gt" / "depth" / (name or f"{i:05d}.png")), values)
         frame = dict(image=f"f{i}.png", extrinsic=E[i].tolist(), intrinsic=K[i].tolist())
         if name is not None:
             frame["depth"] = f"depth/{name}"
         frames.append(frame)
     frames[1]["image"] = "other.png"
-    (tmp_path / "gt" / "cameras.json").write_text(json.dumps(dict(width=W, height=H, depth_png_scale=0.001, frames=frames)))
+    record = dict(width=W, height=H, depth_png_scale=0.001, frames=frames)
+    (tmp_path / "gt" / "cameras.json").write_text(json.dumps(record))
     gt = evaluate.read_ground_truth(str(tmp_path / "gt"))
     assert [int(v[0, 0]) for v in gt["values"]] == [1000, 2000, 3000]
     assert gt["images"] == ["f0.png", "other.png", "f2.png"]
@@ -174,13 +176,14 @@ def test_ground_truth_depth_maps_are_found_by_the_names_cameras_json_gives(tmp_p
     (tmp_path / "frames").mkdir()
     for i in range(S):
         _images.write_png(str(tmp_path / "frames" / f"f{i}.png"), np.full((60, 80, 3), 50 * i, np.uint8))
-    code, out, err = run_main(capsys, "--images", tmp_path / "frames", "--presets", "dense", "--width", W, "--ground-truth",
-                              tmp_path / "gt", "--out", tmp_path / "out")
+    code, out, err = run_main(capsys, "--images", tmp_path / "frames", "--presets", "dense", "--width", W,
+                              "--ground-truth", tmp_path / "gt", "--out", tmp_path / "out")
     assert code == 0, err
     assert "note: 1 ground-truth frame(s) name another image than the frame compared with them (frame 1: f1.png, the " \
            "ground truth's other.png)" in out
     frames[1]["depth"] = 7
-    (tmp_path / "gt" / "cameras.json").write_text(json.dumps(dict(width=W, height=H, depth_png_scale=0.001, frames=frames)))
+    record = dict(width=W, height=H, depth_png_scale=0.001, frames=frames)
+    (tmp_path / "gt" / "cameras.json").write_text(json.dumps(record))
     with pytest.raises(evaluate.UserError, match=r"frames\[1\]\.depth must be a file name, got 7"):
         evaluate.read_ground_truth(str(tmp_path / "gt"))
 

@@ -105,7 +105,8 @@ def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "RANDOM weights" in run.stdout and "chunk 2: frames up to 5 of 5 (3 of 3 chunks" in run.stdout
-    assert re.search(r"chunk 1: frames up to 4 of 5 \(2 of 3 chunks, [0-9.]+ s so far, about [0-9.]+ s left\)", run.stdout)
+    progress = r"chunk 1: frames up to 4 of 5 \(2 of 3 chunks, [0-9.]+ s so far, about [0-9.]+ s left\)"
+    assert re.search(progress, run.stdout)
     ply = (out / "points.ply").read_bytes()
     header, body = ply.split(b"end_header\n", 1)
     count = int(re.search(rb"element vertex (\d+)", header).group(1))

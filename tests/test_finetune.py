@@ -167,8 +167,9 @@ def test_causal_stage_trains_with_the_streaming_equivalent_mode(tmp_path, monkey
 def test_a_warmup_longer_than_the_run_is_said_in_one_line(capsys):
     ft = load_finetune()
     assert ft.warmup_warning(30, 30, 3e-4) is None and ft.warmup_warning(300, 30, 3e-4) is None
-    assert ft.warmup_warning(10, 30, 3e-4) == ("warning: --warmup 30 is longer than --steps 10: the learning rate only "
-                                               "reaches 1.00e-04 of --lr 3.00e-04 and never decays; pass --warmup 10 or less")
+    assert ft.warmup_warning(10, 30, 3e-4) == ("warning: --warmup 30 is longer than --steps 10: the learning rate "
+                                               "only reaches 1.00e-04 of --lr 3.00e-04 and never decays; pass --warmup "
+                                               "10 or less")
     ft.parse_args(["--steps", "10"])  # the default --warmup 30
     err = capsys.readouterr().err
     assert err.startswith("warning: --warmup 30 is longer than --steps 10") and len(err.strip().splitlines()) == 1
@@ -182,9 +183,11 @@ def test_the_loss_summary_compares_steps_that_do_not_overlap():
     curve = [dict(loss=v) for v in (4.0, 2.0)]
     assert ft.loss_summary(curve) == ("training loss: first step 4.00000 -> last step 2.00000 (50.0 % lower)", 4.0, 2.0)
     line, first, last = ft.loss_summary([dict(loss=float(v)) for v in range(7, 0, -1)])  # 7 steps: 3 against 3
-    assert line.startswith("training loss: mean of first 3 steps 6.00000 -> mean of last 3 steps 2.00000") and (first, last) == (6, 2)
+    assert line.startswith("training loss: mean of first 3 steps 6.00000 -> mean of last 3 steps 2.00000")
+    assert (first, last) == (6, 2)
     assert ft.loss_summary([dict(loss=float(v)) for v in range(20)])[1:] == (2.0, 17.0)  # 5 against 5
-    assert ft.loss_summary([dict(loss=0.5)]) == ("training loss after its one step: 0.50000 (nothing to compare it with)", 0.5, 0.5)
+    one = "training loss after its one step: 0.50000 (nothing to compare it with)"
+    assert ft.loss_summary([dict(loss=0.5)]) == (one, 0.5, 0.5)
 
 
 def test_a_folder_of_one_frame_is_refused_before_any_work(tmp_path, capsys):
@@ -193,7 +196,8 @@ def test_a_folder_of_one_frame_is_refused_before_any_work(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit:
         ft.parse_args(["--images", str(tmp_path)])
     err = capsys.readouterr().err
-    assert exit.value.code == 2 and "holds 1 frame (only.npy): training needs at least 2" in err and "Traceback" not in err
+    assert exit.value.code == 2 and "holds 1 frame (only.npy): training needs at least 2" in err
+    assert "Traceback" not in err
 
 
 def test_two_steps_train_and_summarise_as_two(tmp_path, monkeypatch, capsys):

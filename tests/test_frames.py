@@ -34,7 +34,8 @@ def png_bytes(img: np.ndarray, ctype: int, depth: int = 8, palette: bytes | None
     raw = np.concatenate([np.zeros((h, 1), np.uint8), rows], axis=1).tobytes()
     head = struct.pack(">IIBBBBB", w, h, depth, ctype, 0, 0, 0)
     plte = _chunk(b"PLTE", palette) if palette is not None else b""
-    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", head) + plte + _chunk(b"IDAT", zlib.compress(raw)) + _chunk(b"IEND", b"")
+    body = _chunk(b"IHDR", head) + plte + _chunk(b"IDAT", zlib.compress(raw)) + _chunk(b"IEND", b"")
+    return b"\x89PNG\r\n\x1a\n" + body
 
 
 def readers():

@@ -132,6 +132,35 @@ def test_translation_directions_fold_their_sign_and_auc_bins_degrees():
     assert out["auc@30"] == pytest.approx(18 / 30)
 
 
+@pytest.mark.quick
+def test_pair_conventions_share_the_rotation_errors_and_differ_in_translation_as_derived():
+    """convention="i_to_j" compares E_j E_i^-1, "vggt" (VGGT's released evaluation) E_i E_j^-1: one known pair where
+    only the relative rotation is wrong, and random trajectories (same RRA at every threshold)."""
+    ref = np.stack([np.eye(4)[:3], np.eye(4)[:3]])
+    ref[1, :, 3] = [1.0, 0.0, 0.0]  # camera 1: no turn, translation (1, 0, 0)
+    pred = ref.copy()
+    pred[1, :, :3] = rotation([0, 0, 1], 90.0)  # turned by 90 degrees about z, the same translation
+    ours = metrics.pair_metrics(pred, ref)
+    theirs = metrics.pair_metrics(pred, ref, convention="vggt")
+    # E_1 E_0^-1 = E_1: the translations are (1, 0, 0) in both, no translation error
+    assert ours["convention"] == "i_to_j" and ours["rta@5"] == 1.0 and ours["rra@30"] == 0.0
+    # E_0 E_1^-1: -R_1^T t_1 = (-1, 0, 0) in the reference, (0, 1, 0) in the prediction: 90 degrees apart
+    assert theirs["convention"] == "vggt" and theirs["rta@30"] == 0.0 and theirs["rra@30"] == 0.0
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        E = trajectory(rng, S=7)
+        noisy = np.concatenate([np.stack([random_rotation(rng) for _ in range(7)]) @ E[:, :, :3],
+                                E[:, :, 3:] + rng.normal(scale=0.3, size=(7, 3, 1))], 2)
+        a = metrics.pair_metrics(noisy, E, thresholds=(5, 15, 30, 60, 90))
+        b = metrics.pair_metrics(noisy, E, thresholds=(5, 15, 30, 60, 90), convention="vggt")
+        assert all(a[f"rra@{t}"] == b[f"rra@{t}"] for t in (5, 15, 30, 60, 90))
+        assert a["pairs"] == b["pairs"] == 21
+    same = metrics.pair_metrics(E, E.copy(), convention="vggt")
+    assert same["rra@5"] == same["rta@5"] == same["auc@30"] == 1.0
+    with pytest.raises(ValueError, match="convention must be one of i_to_j, vggt, got 'colmap'"):
+        metrics.pair_metrics(E, E, convention="colmap")
+
+
 def test_depth_metrics_are_scale_free_and_measure_a_known_error():
     rng = np.random.default_rng(4)
     ref = 1.0 + rng.random((3, 8, 10))
