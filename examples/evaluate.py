@@ -428,7 +428,6 @@ def main(argv=None) -> int:
         if device.type == "cuda":
             torch.cuda.empty_cache()
         print(f"done in {took:.2f} s ({memory_kind} {size(memory)})", flush=True)
-        progress.step(i)
         pred = predictions(out, H, W)
         if name == "dense" and ref is None:
             ref = pred  # the reference: its own row is its outputs against themselves
@@ -439,6 +438,7 @@ def main(argv=None) -> int:
             series[name] = ((row["pose"] or {}).get("ape_per_frame", []), (row["depth"] or {}).get("abs_rel_per_frame", []))
         else:
             reference_run = dict(time_s=took, memory_bytes=memory, memory_kind=memory_kind)
+        progress.step(i)  # (after its metrics: on a CPU they can take longer than the run)
     progress.close()
     print()
     print(table(rows, memory_kind))

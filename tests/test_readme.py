@@ -137,3 +137,40 @@ def test_the_readme_code_blocks_that_need_no_weights_run(tmp_path):
     for block, proc in procs:
         _, err = proc.communicate(block, timeout=600)
         assert proc.returncode == 0, (block, err[-2000:])
+
+
+def test_the_readmes_reconstruct_command_keeps_the_frames_order_and_pads_mixed_shapes(tmp_path):
+    """The README's reconstruct.py command, run on frames f0..f11 of three shapes (from the repository root, as the
+    README says): frames in natural order, each depth map under its frame's name, and frames of other sizes padded with
+    white to the largest, as the README states, in --mode crop and pad."""
+    import json
+
+    import numpy as np
+
+    sys.path.insert(0, os.path.join(ROOT, "examples"))
+    from _images import read_png, write_png
+
+    bash = "\n".join(re.findall(r"```bash\n(.*?)```", README, flags=re.S))
+    line = next(line for line in bash.splitlines() if "examples/reconstruct.py" in line)
+    command = line.split("#")[0].split()
+    assert command[:2] == ["python3", "examples/reconstruct.py"] and "my_frames/" in command and "/tmp/scene" in command
+    frames = tmp_path / "my_frames"
+    frames.mkdir()
+    shapes = [(60, 80), (80, 60), (40, 80)]  # landscape, portrait, wide: 112 wide they are 84, 150 and 56 high
+    for i in range(12):
+        write_png(str(frames / f"f{i}.png"), np.full((*shapes[i % 3], 3), 20 * i, np.uint8))
+    assert "natural order" in README and "padded with" in README and "never stretched" in README
+    for mode in ("crop", "pad"):
+        out = tmp_path / f"scene_{mode}"
+        args = [str(frames) if a == "my_frames/" else str(out) if a == "/tmp/scene" else a for a in command[2:]]
+        run = subprocess.run([sys.executable, command[1], *args, "--mode", mode], capture_output=True, text=True,
+                             timeout=600, cwd=ROOT)
+        assert run.returncode == 0, run.stderr[-2000:]
+        assert "12 frames at 112x112" in run.stdout
+        note = "frames of 3 sizes (80x40, 80x60, 60x80): each sized by --mode crop, then padded with white, centred"
+        assert (note in run.stdout) == (mode == "crop")  # pad: every frame is its own white square already
+        record = json.loads((out / "cameras.json").read_text())
+        assert [f["image"] for f in record["frames"]] == [f"f{i}.png" for i in range(12)]  # f2 before f10
+        assert [f["depth"] for f in record["frames"]] == [f"depth/f{i}.png" for i in range(12)]
+        assert record["produced_by"]["mode"] == mode and (record["width"], record["height"]) == (112, 112)
+        assert all(read_png(str(out / "depth" / f"f{i}.png")).shape == (112, 112, 1) for i in range(12))
