@@ -249,12 +249,18 @@ def image_size(path: str) -> tuple[int, int]:
     return read_image(path).shape[:2]
 
 
-def read_frames(images: str | None = None, video: str | None = None, every: int = 1) -> tuple[list[np.ndarray], list[str]]:
+def read_frames(images: str | None = None, video: str | None = None, every: int = 1,
+                on_frame=None) -> tuple[list[np.ndarray], list[str]]:
     """The frames of a folder (in natural order) or of a video (every `every`-th), (H, W, 3) uint8 each, and their
-    names."""
+    names. on_frame(done, total), if given, after each image of a folder is read."""
     if images is not None:
         names = image_names(images)
-        return [read_image(os.path.join(images, n)) for n in names], names
+        frames = []
+        for name in names:
+            frames.append(read_image(os.path.join(images, name)))
+            if on_frame is not None:
+                on_frame(len(frames), len(names))
+        return frames, names
     frames = read_video(video)[::every]
     if not frames:
         raise ValueError(f"no frames read from {video}")

@@ -28,14 +28,16 @@ def seconds(s: float) -> str:
 
 
 class Progress:
-    """Steps of `total` units (chunks, variants): step(done, what) after each. The estimate of the time left is the time
+    """Steps of `total` units (chunks, variants, frames): step(done, what) after each (plain lines: every one, or
+    about `lines` of them, evenly spaced, and the last). The estimate of the time left is the time
     per unit so far times the units left: counted from `start` (default: when the Progress is made), or, with
     after_first=True, from the first step on (when work before the first step is not per unit: infer_vggt runs its whole
     aggregator before the first chunk's heads)."""
 
     def __init__(self, total: int, unit: str, start: float | None = None, after_first: bool = False,
-                 bar: bool | None = None):
+                 bar: bool | None = None, lines: int | None = None):
         self.total, self.unit, self.after_first = total, unit, after_first
+        self.every = 1 if lines is None else max(1, -(-total // lines))  # plain lines: at most about `lines` of them
         self.start = time.perf_counter() if start is None else start
         tqdm = _tqdm()
         if bar is None:
@@ -64,7 +66,7 @@ class Progress:
             self.bar.update(done - self.done)
             if what:
                 self.bar.set_postfix_str(what)
-        else:
+        elif done % self.every == 0 or done == self.total:
             print(f"  {what} ({self.line(done, now)})" if what else f"  {self.line(done, now)}", flush=True)
         if self.first is None:
             self.first = (done, now)

@@ -66,7 +66,7 @@ from metrics import PAIR_CONVENTIONS, depth_metrics, pair_metrics, point_metrics
 from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
 from _progress import Progress  # noqa: E402  (examples/_progress.py)
 from reconstruct import (MODES, PATCH, UserError, cameras, check_before_work, dense_model, pick_device,  # noqa: E402
-                         preprocess, size_note)
+                         preprocess, reading_progress, size_note)
 
 DEFAULT_OUT = os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "evaluation")
 VARIANTS = ("dense", *sorted(PRESETS))
@@ -383,7 +383,7 @@ def main(argv=None) -> int:
         names = check_options(args)
         check_before_work(argparse.Namespace(**vars(args), memory_budget=None))  # reconstruct.py's checks (frames, checkpoints)
         gt = read_ground_truth(args.ground_truth) if args.ground_truth is not None else None
-        frames, frame_names = _images.read_frames(args.images, args.video, args.every)
+        frames, frame_names = _images.read_frames(args.images, args.video, args.every, on_frame=reading_progress())
         if gt is not None and len(gt["values"]) != len(frames):
             raise UserError(f"--ground-truth {args.ground_truth!r} has {len(gt['values'])} frames, {len(frames)} were read")
     except (ValueError, OSError) as err:  # (UserError; the readers: a file that is not an image, no frames)

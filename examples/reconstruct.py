@@ -35,8 +35,8 @@ x y z + colour, the points whose depth confidence is at or above --conf-percenti
 (per frame: the camera-from-world extrinsic [R | t] (OpenCV axes), the intrinsics, the raw
 pose_enc, the image and its depth map; and what produced it: the options, checkpoints and source),
 depth/<frame>.png, each named after its source frame (f10.png -> depth/f10.png; 16-bit, depth =
-value * depth_png_scale from cameras.json). Long runs say, per chunk, the time so far and an
-estimate of the time left.
+value * depth_png_scale from cameras.json). Long work says the time so far and an estimate of the
+time left: per chunk, and while reading a folder of 50 frames or more.
 """
 
 from __future__ import annotations
@@ -359,12 +359,32 @@ def pick_device(name: str | None) -> torch.device:
     return device
 
 
+READ_PROGRESS_FROM = 50  # frames: a folder of more says how its reading goes
+
+
+def reading_progress():
+    """on_frame for read_frames: about 10 lines with the time so far and left, for a folder of many frames."""
+    state, start = {}, time.perf_counter()
+
+    def on_frame(done: int, total: int) -> None:
+        if total < READ_PROGRESS_FROM:
+            return
+        if "progress" not in state:
+            print(f"reading {total} frames", flush=True)
+            state["progress"] = Progress(total, "frame", start=start, lines=10)
+        state["progress"].step(done)
+        if done == total:
+            state["progress"].close()
+
+    return on_frame
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         device = pick_device(args.device)
         check_before_work(args)
-        frames, names = read_frames(args.images, args.video, args.every)
+        frames, names = read_frames(args.images, args.video, args.every, on_frame=reading_progress())
     except (ValueError, OSError) as err:  # (UserError; the readers: a file that is not an image, no frames)
         print(f"error: {err}", file=sys.stderr)
         return 2

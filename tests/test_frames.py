@@ -203,6 +203,20 @@ def test_progress_lines_say_the_time_so_far_and_left(capsys):
     assert _progress.seconds(3725) == "1 h 02 min"
 
 
+@pytest.mark.quick
+def test_progress_of_many_units_prints_about_the_lines_asked_for(capsys):
+    p = _progress.Progress(95, "frame", start=0.0, lines=10, bar=False)
+    for done in range(1, 96):
+        p.step(done, now=float(done))
+    printed = capsys.readouterr().out.splitlines()
+    assert [int(line.split()[0]) for line in printed] == [10, 20, 30, 40, 50, 60, 70, 80, 90, 95]
+    assert printed[0] == "  10 of 95 frames, 10.0 s so far, about 1 min 25 s left" and printed[-1].endswith("so far")
+    reader = __import__("reconstruct").reading_progress()
+    for done in range(1, 4):
+        reader(done, 3)  # a few frames: nothing said
+    assert capsys.readouterr().out == ""
+
+
 def test_progress_is_a_tqdm_bar_when_asked_and_tqdm_is_there(capsys):
     pytest.importorskip("tqdm")
     p = _progress.Progress(2, "variant", bar=True)
