@@ -7,6 +7,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -91,6 +93,7 @@ def png_frames(folder, n=5):
     return folder
 
 
+@pytest.mark.quick
 def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
     import numpy as np
 
@@ -101,7 +104,9 @@ def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
                           "--out", str(out), "--width", "112", "--frames-per-chunk", "2"],
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
-    assert "RANDOM weights" in run.stdout and "chunk 2: frames up to 5 of 5" in run.stdout
+    assert "RANDOM weights" in run.stdout and "chunk 2: frames up to 5 of 5 (3 of 3 chunks" in run.stdout
+    progress = r"chunk 1: frames up to 4 of 5 \(2 of 3 chunks, [0-9.]+ s so far, about [0-9.]+ s left\)"
+    assert re.search(progress, run.stdout)
     ply = (out / "points.ply").read_bytes()
     header, body = ply.split(b"end_header\n", 1)
     count = int(re.search(rb"element vertex (\d+)", header).group(1))
@@ -114,7 +119,8 @@ def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
     extrinsic = np.array(cams["frames"][0]["extrinsic"])
     assert extrinsic.shape == (3, 4) and np.allclose(extrinsic[:, :3] @ extrinsic[:, :3].T, np.eye(3), atol=1e-6)
     depths = sorted(os.listdir(out / "depth"))
-    assert depths == [f"{i:05d}.png" for i in range(5)]
+    assert depths == [f"{i:03d}.png" for i in range(5)]  # each under its frame's name, as cameras.json says
+    assert [f["depth"] for f in cams["frames"]] == [f"depth/{i:03d}.png" for i in range(5)]
     assert read_png(str(out / "depth" / depths[0])).shape == (84, 112, 1)
 
 
@@ -144,6 +150,7 @@ def test_reconstruct_streams_under_a_memory_budget(tmp_path):
         "of 2 frames retains); pass --memory-budget 55 or more") and out == ""
 
 
+@pytest.mark.quick
 def test_reconstruct_unprojects_depth_through_the_cameras():
     """Each unprojected pixel, projected again with the camera (K (R x + t)), lands on that pixel at that depth."""
     sys.path.insert(0, os.path.join(ROOT, "examples"))
@@ -213,6 +220,7 @@ def test_the_numpy_png_reader_undoes_every_filter_whole_rows_or_diagonals_at_a_t
             assert np.array_equal(read_png(str(tmp_path / "f.png")), img), (c, filters)
 
 
+@pytest.mark.quick
 def test_read_image_gives_a_writable_rgb_array_with_or_without_pillow(tmp_path, monkeypatch):
     import numpy as np
 

@@ -42,12 +42,14 @@ def rendered(fn, name=None) -> str:
 
 @pytest.mark.parametrize("fn,name", [(patch_vggt, None), (stream_vggt, None), (load_checkpoint, None), (infer_vggt, None),
                                      (DescriptorAttention.__init__, "DescriptorAttention")])
+@pytest.mark.quick
 def test_signatures_in_the_readme_are_the_code(fn, name):
     signature = rendered(fn, name).replace("process_group=<object object>", "process_group=<not given>")
     signature = re.sub(r"=<object object at 0x[0-9a-f]+>", "=<not given>", signature)
     assert any(f"`{signature}" in text for text in DOCS.values()), signature
 
 
+@pytest.mark.quick
 def test_options_table_lists_every_option_with_its_default():
     paper, _ = resolve_options(None, {}, 24)
     rows = dict(re.findall(r"^\| `(\w+)` \| ([^|]+) \|", API, flags=re.M))
@@ -110,6 +112,7 @@ def _links(text: str) -> list[str]:
     return [t for t in re.findall(r"\]\(([^)#\s]+)", text) if not re.match(r"[a-z]+://", t)]
 
 
+@pytest.mark.quick
 def test_relative_links_resolve():
     pages = {"README.md": README, **{os.path.join("docs", n): t for n, t in DOCS.items()},
              os.path.join("benchmarks", "RESULTS.md"): open(os.path.join(ROOT, "benchmarks", "RESULTS.md"), encoding="utf-8").read()}
@@ -119,6 +122,7 @@ def test_relative_links_resolve():
             assert os.path.exists(path), (page, target)
 
 
+@pytest.mark.quick
 def test_the_readme_code_blocks_that_need_no_weights_run(tmp_path):
     """Every python block of the README that does not need upstream VGGT or downloaded weights runs as written."""
     blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
@@ -133,3 +137,40 @@ def test_the_readme_code_blocks_that_need_no_weights_run(tmp_path):
     for block, proc in procs:
         _, err = proc.communicate(block, timeout=600)
         assert proc.returncode == 0, (block, err[-2000:])
+
+
+def test_the_readmes_reconstruct_command_keeps_the_frames_order_and_pads_mixed_shapes(tmp_path):
+    """The README's reconstruct.py command, run on frames f0..f11 of three shapes (from the repository root, as the
+    README says): frames in natural order, each depth map under its frame's name, and frames of other sizes padded with
+    white to the largest, as the README states, in --mode crop and pad."""
+    import json
+
+    import numpy as np
+
+    sys.path.insert(0, os.path.join(ROOT, "examples"))
+    from _images import read_png, write_png
+
+    bash = "\n".join(re.findall(r"```bash\n(.*?)```", README, flags=re.S))
+    line = next(line for line in bash.splitlines() if "examples/reconstruct.py" in line)
+    command = line.split("#")[0].split()
+    assert command[:2] == ["python3", "examples/reconstruct.py"] and "my_frames/" in command and "/tmp/scene" in command
+    frames = tmp_path / "my_frames"
+    frames.mkdir()
+    shapes = [(60, 80), (80, 60), (40, 80)]  # landscape, portrait, wide: 112 wide they are 84, 150 and 56 high
+    for i in range(12):
+        write_png(str(frames / f"f{i}.png"), np.full((*shapes[i % 3], 3), 20 * i, np.uint8))
+    assert "natural order" in README and "padded with" in README and "never stretched" in README
+    for mode in ("crop", "pad"):
+        out = tmp_path / f"scene_{mode}"
+        args = [str(frames) if a == "my_frames/" else str(out) if a == "/tmp/scene" else a for a in command[2:]]
+        run = subprocess.run([sys.executable, command[1], *args, "--mode", mode], capture_output=True, text=True,
+                             timeout=600, cwd=ROOT)
+        assert run.returncode == 0, run.stderr[-2000:]
+        assert "12 frames at 112x112" in run.stdout
+        note = "frames of 3 sizes (80x40, 80x60, 60x80): each sized by --mode crop, then padded with white, centred"
+        assert (note in run.stdout) == (mode == "crop")  # pad: every frame is its own white square already
+        record = json.loads((out / "cameras.json").read_text())
+        assert [f["image"] for f in record["frames"]] == [f"f{i}.png" for i in range(12)]  # f2 before f10
+        assert [f["depth"] for f in record["frames"]] == [f"depth/f{i}.png" for i in range(12)]
+        assert record["produced_by"]["mode"] == mode and (record["width"], record["height"]) == (112, 112)
+        assert all(read_png(str(out / "depth" / f"f{i}.png")).shape == (112, 112, 1) for i in range(12))
