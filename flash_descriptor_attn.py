@@ -754,6 +754,10 @@ class DescriptorCache:
         # frames seen so far; tokens at the front of the memory never evicted (frame 0's); chunks after which the budget bound
         self.frames, self.protected, self.evictions = 0, 0, 0
         self.tensors: list[Tensor] = []  # [k, v] (B, H, M, D) or [tokens (B, M, C), pos (B, M, 2)]
+        # (B, M) long: each token's index among all the memory ever gained (its place had nothing been evicted), and
+        # how many it gained: a resumed memory is checked against them
+        self.slots: Tensor | None = None
+        self.gained = 0
         self._shape: tuple | None = None  # (B, height, width, patch_start_idx) of the first chunk
 
     @staticmethod
@@ -824,6 +828,10 @@ class DescriptorCache:
         groups = [first] if second is None else [first, second]
         olds = [[t] for t in self.tensors] if self.tensors else [[] for _ in groups]
         self.tensors = [torch.cat([*old, *new], dim=2 if self.store == "kv" else 1) for old, new in zip(olds, groups)]
+        added = sum(t.shape[2 if self.store == "kv" else 1] for t in first)
+        slots = torch.arange(self.gained, self.gained + added, device=first[0].device).expand(first[0].shape[0], added)
+        self.slots = slots if self.slots is None else torch.cat([self.slots, slots], dim=1)
+        self.gained += added
 
     def evict(self, keys: Tensor) -> None:
         """Keep `budget` tokens: the protected ones and the least redundant others. keys (B, heads, M, D): the memory's keys
@@ -842,6 +850,7 @@ class DescriptorCache:
             self.tensors = [t.gather(2, index[:, None, :, None].expand(-1, t.shape[1], -1, t.shape[3])) for t in self.tensors]
         else:  # (B, M, C) and (B, M, 2)
             self.tensors = [t.gather(1, index[:, :, None].expand(-1, -1, t.shape[2])) for t in self.tensors]
+        self.slots = None if self.slots is None else self.slots.gather(1, index)
         self.evictions += 1
 
     # -- the memory as data: what a stream keeps to resume ----------------------------------------
@@ -849,7 +858,7 @@ class DescriptorCache:
         """The memory as a plain dict (tensors, ints, strings): `DescriptorCache.from_state` rebuilds it."""
         return {"store": self.store, "retain_every": self.retain_every, "budget": self.budget, "frames": self.frames,
                 "protected": self.protected, "evictions": self.evictions, "shape": None if self._shape is None else list(self._shape),
-                "tensors": list(self.tensors)}
+                "tensors": list(self.tensors), "slots": self.slots, "gained": self.gained}
 
     @classmethod
     def from_state(cls, state: dict, device=None) -> "DescriptorCache":
@@ -880,9 +889,21 @@ class DescriptorCache:
             if not ok or protected > held:
                 got = ", ".join(f"{tuple(t.shape)} {t.dtype}" for t in tensors)
                 raise ValueError(f"a store={cache.store!r} memory holds {want}, at least {protected} tokens; got {got}")
+        slots, gained = state["slots"], state["gained"]
+        _check_int("gained", gained, 0)
+        if tensors:  # strictly increasing indices below `gained`, one per token: the order eviction keeps
+            ok = isinstance(slots, Tensor) and slots.dtype == torch.long and tuple(slots.shape) == (first.shape[0], held)
+            if ok and slots.device.type != "meta":
+                values = slots.cpu()
+                ok = bool((values[:, 1:] > values[:, :-1]).all()) and bool((values >= 0).all() & (values < gained).all())
+            if not ok:
+                raise ValueError(f"a memory of {held} tokens holds their indices as a strictly increasing (B, {held}) long "
+                                 f"tensor below gained={gained}, got {_shape(slots)}: a damaged state")
         cache.frames, cache.protected, cache.evictions = frames, protected, state["evictions"]
         cache._shape = None if shape is None else tuple(shape)
         cache.tensors = [t if device is None else t.to(device) for t in tensors]
+        cache.slots = None if not tensors else slots if device is None else slots.to(device)
+        cache.gained = gained
         return cache
 
     def _check_dtype(self, new: Tensor, what: str) -> None:

@@ -49,7 +49,7 @@ _RELEASE_LAYERS = tuple(range(9, 20))  # global blocks 9..19 (0-based) of VGGT's
 _MODEL_DEFAULTS = dict(layers=None, other_layers="dense", frames_per_chunk=None)  # options of the model, not of one layer
 STREAM_CHUNK_SIZE = 10  # stream_vggt's chunks when neither the call nor the preset says (the release's demo)
 POSE_WINDOW = 64  # once a memory budget has bound: the recent frames a chunk's online camera head sees besides frame 0
-_STREAM_STATE = ("flash-descriptor-attn/stream", 1)  # a stream state's format and version
+_STREAM_STATE = ("flash-descriptor-attn/stream", 2)  # a stream state's format and version
 
 
 def _preset(options: DescriptorOptions, **model) -> dict:
@@ -1000,25 +1000,27 @@ def _check_memory_record(i: int, cache: DescriptorCache, attn, layout: FrameLayo
     lengths = [anchor + j * len(range(0, chunk_size, cache.retain_every)) * U for j in range(1, chunks + 1)]  # unevicted
     evictions = sum(n > cache.budget for n in lengths) if cache.budget is not None else 0
     length = 0 if not lengths else cache.budget if evictions else lengths[-1]
-    if (len(cache), cache.evictions) != (length, evictions):
-        raise ValueError(f"resume: layer {i}'s memory holds {len(cache)} tokens after {cache.evictions} evictions, but "
-                         f"{chunks} chunks of {chunk_size} frames (budget {cache.budget}) leave {length} after {evictions}: "
-                         "a damaged state")
-    if positions is None or cache.store != "tokens" or not cache.tensors:
+    gained = lengths[-1] if lengths else 0
+    if (len(cache), cache.evictions, cache.gained) != (length, evictions, gained):
+        raise ValueError(f"resume: layer {i}'s memory holds {len(cache)} of {cache.gained} tokens after {cache.evictions} "
+                         f"evictions, but {chunks} chunks of {chunk_size} frames (budget {cache.budget}) leave {length} of "
+                         f"{gained} after {evictions}: a damaged state")
+    if not cache.tensors:
+        return
+    slots = cache.slots.cpu()  # (B, M): strictly increasing (from_state); frame 0's first, all of them unevicted
+    if not bool((slots[:, : cache.protected] == torch.arange(cache.protected)).all()) or (
+            not evictions and not bool((slots == torch.arange(length)).all())):
+        raise ValueError(f"resume: layer {i}'s memory indices are not those its evictions can leave: a damaged state")
+    if positions is None or cache.store != "tokens":
         return
     if len(cache.tensors) != 2:
         raise ValueError(f"resume: layer {i}'s memory has no positions, this model's rope needs them")
     psi = layout.patch_start_idx
     take = torch.arange(layout.tokens_per_frame) if attn.effective_ratio == 1 else attn.unit_map(layout)[0]
     unit, held = positions[take], cache.tensors[1].cpu()  # (U, 2), (B, M, 2)
-    first = torch.cat([positions[psi:], unit]) if anchor else unit  # the protected tokens: frame 0's patches and unit
-    ok = bool((held[:, : len(first)] == first).all())
-    rest = held[:, len(first):]
-    if ok and not evictions:
-        ok = bool((rest == unit.repeat(rest.shape[1] // U, 1)).all()) if rest.shape[1] % U == 0 else False
-    elif ok:
-        ok = bool((rest[:, :, None] == unit).all(-1).any(-1).all())  # each kept token at one of a unit's positions
-    if not ok:
+    anchors = positions[psi:] if anchor else positions[:0]  # frame 0's patches, then the units in order
+    natural = torch.cat([anchors, unit.repeat((gained - len(anchors)) // U, 1)])  # (gained, 2)
+    if not bool((held == natural[slots]).all()):
         raise ValueError(f"resume: layer {i}'s memory positions are not those of frame 0's patches and of its units' "
                          "tokens: a damaged state")
 

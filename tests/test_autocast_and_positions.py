@@ -39,8 +39,11 @@ def test_every_entry_point_runs_under_autocast_and_equals_its_own_reference_with
     rounding = worst(one, run(paper, images))  # the unchunked result's own distance from float32
     assert 0 < rounding < 0.1
     chunked = patch_vggt(copy.deepcopy(model), ratio=2, keyframe_every=3, frames_per_chunk=3)
-    assert worst(under(dtype, lambda: chunked(images)), one) <= 2 * rounding
-    assert worst(under(dtype, lambda: infer_vggt(paper, images, frames_per_chunk=3)), one) <= 2 * rounding
+    exact = run(paper, images)
+    for got in (under(dtype, lambda: chunked(images)), under(dtype, lambda: infer_vggt(paper, images, frames_per_chunk=3))):
+        # two roundings in one dtype differ by up to twice either's distance from float32, and are as accurate
+        assert worst(got, one) <= 2 * rounding
+        assert worst(got, exact) <= 1.5 * rounding
 
     equivalent = patch_vggt(copy.deepcopy(model), keyframes=False, **STREAM)
     reference = under(dtype, lambda: equivalent(images))
@@ -131,3 +134,19 @@ def test_a_stream_refuses_positions_that_differ_per_frame():
     model = per_frame_positions(make_model())
     with pytest.raises(ValueError, match="same positions"):
         stream_vggt(model, make_images(1, 6), **STREAM)
+
+
+def test_infer_vggt_is_exact_with_a_frame_block_hook_that_changes_positions_in_place():
+    """Before: every chunk took the first rows of the positions, so the hook shifted them once per chunk (0.17 off)."""
+    model = make_model()
+
+    def shift(module, args, kwargs):
+        kwargs["pos"].add_(1)
+
+    get_aggregator(model).frame_blocks[1].register_forward_pre_hook(shift, with_kwargs=True)
+    images = make_images(1, 6)
+    ref = run(model, images)
+    for mode in ("device", "cpu"):
+        assert worst(infer_vggt(model, images, frames_per_chunk=2, intermediates=mode), ref) < 1e-5, mode
+    with pytest.warns(UserWarning, match="run twice"):
+        infer_vggt(model, images, frames_per_chunk=2, intermediates="recompute")

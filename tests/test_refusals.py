@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
 import pytest
 import torch
 
@@ -51,6 +52,46 @@ def test_a_subclass_forward_is_refused_everywhere_before_any_change(part):
         infer_vggt(model, images, frames_per_chunk=2)
     with pytest.raises(ValueError, match="overrides"):
         stream_vggt(model, images, chunk_size=2)
+
+
+class HalvedGlobal(Aggregator):
+    def _process_global_attention(self, tokens, B, S, P, C, global_idx, pos=None):
+        tokens, index, kept = super()._process_global_attention(tokens, B, S, P, C, global_idx, pos)
+        return tokens * 0.5, index, [t * 0.5 for t in kept]
+
+
+class DoubledAttention(Attention):
+    def forward(self, x, pos=None):
+        return 2 * super().forward(x, pos=pos)
+
+
+@pytest.mark.parametrize("change", ["aggregator helper", "attention", "instance forward", "instance block forward"])
+def test_what_the_loop_would_skip_is_refused_by_every_entry_point(change):
+    """An aggregator's _process_global_attention, an attention's forward, a forward set on the instance: the loop runs
+    upstream's computation instead, so each is refused (before: 0.49, 0.75 off, or a raw TypeError in streams)."""
+    model = make_model()
+    agg = get_aggregator(model)
+    if change == "aggregator helper":
+        agg.__class__ = HalvedGlobal
+    elif change == "attention":
+        agg.global_blocks[0].attn.__class__ = DoubledAttention
+    elif change == "instance forward":
+        agg.forward = agg.forward
+    else:
+        agg.global_blocks[1].forward = agg.global_blocks[1].forward
+    images = make_images(1, 4)
+    for call in (lambda: patch_vggt(model, ratio=1), lambda: infer_vggt(model, images, frames_per_chunk=2),
+                 lambda: stream_vggt(model, images, chunk_size=2)):
+        with pytest.raises(ValueError, match="overrides|set on the instance"):
+            call()
+    assert not is_patched(model)
+
+
+def test_a_subclass_that_only_names_its_base_forward_is_patched():
+    model = make_model()
+    get_aggregator(model).global_blocks[0].__class__ = type("Same", (Block,), {"forward": Block.forward})
+    patch_vggt(model)
+    run(model, make_images(1, 3))
 
 
 def test_a_model_subclass_forward_is_refused_by_stream_and_infer():
@@ -106,10 +147,11 @@ def test_bad_images_get_one_message_at_every_entry_point_before_any_work(bad, me
             call(images)
 
 
-def test_stream_chunks_of_mixed_dtype_are_refused_with_one_message():
+@pytest.mark.parametrize("second", [lambda x: x.double(), lambda x: x.to("meta")])
+def test_stream_chunks_of_mixed_dtype_or_device_are_refused_with_one_message(second):
     model = make_model()
-    chunks = [make_images(1, 2), make_images(1, 2).double()]
-    with pytest.raises(ValueError, match="first chunk's .* dtype"):
+    chunks = [make_images(1, 2), second(make_images(1, 2))]
+    with pytest.raises(ValueError, match="first chunk's .* dtype and device"):
         stream_vggt(model, chunks, chunk_size=2)
 
 
@@ -128,6 +170,7 @@ def test_num_keyframes_checks_its_arguments(args, error, message):
     with pytest.raises(error, match=message):
         num_keyframes(*args)
     assert num_keyframes(0, 1) == 0 and num_keyframes(400, 200, 2) == 2 and num_keyframes(1, 1) == 0
+    assert num_keyframes(np.int64(5), np.int32(2)) == 2  # other libraries' integers
 
 
 def test_a_plain_attention_swapped_into_a_patched_block_names_the_fix():
