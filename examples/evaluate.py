@@ -65,8 +65,8 @@ import _images  # noqa: E402  (examples/_images.py)
 from metrics import PAIR_CONVENTIONS, depth_metrics, pair_metrics, point_metrics, pose_metrics, unproject  # noqa: E402
 from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
 from _progress import Progress  # noqa: E402  (examples/_progress.py)
-from reconstruct import (MODES, PATCH, UserError, cameras, check_before_work, dense_model, pick_device,  # noqa: E402
-                         preprocess, reading_progress, size_note)
+from reconstruct import (PATCH, UserError, add_sizing_arguments, cameras, check_before_work, dense_model,  # noqa: E402
+                         pick_device, preprocess, reading_progress, size_note)
 
 DEFAULT_OUT = os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "evaluation")
 VARIANTS = ("dense", *sorted(PRESETS))
@@ -351,12 +351,7 @@ def parse_args(argv=None):
                          "VGGT's released evaluation does (same RRA; RTA and AUC can differ: examples/metrics.py)")
     ap.add_argument("--vggt-checkpoint", help="upstream VGGT's state dict (VGGT-1B's model.pt); default: the reference model")
     ap.add_argument("--flashvggt-checkpoint", help="an official FlashVGGT checkpoint loaded into the preset variants")
-    ap.add_argument("--width", type=int, default=518,
-                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, "
-                         "as upstream: minutes on a CPU; 112 finishes in seconds)")
-    ap.add_argument("--mode", choices=MODES, default="crop",
-                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side "
-                         "--width, padded with white to a square (upstream's two modes)")
+    add_sizing_arguments(ap)
     ap.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
     return ap.parse_args(argv)
 

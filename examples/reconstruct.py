@@ -75,6 +75,16 @@ class UserError(ValueError):
 MODES = ("crop", "pad")
 
 
+def add_sizing_arguments(ap) -> None:
+    """--width and --mode, as reconstruct.py and evaluate.py take them."""
+    ap.add_argument("--width", type=int, default=518,
+                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, "
+                         "as upstream: minutes on a CPU; 112 finishes in seconds)")
+    ap.add_argument("--mode", choices=MODES, default="crop",
+                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side "
+                         "--width, padded with white to a square (upstream's two modes)")
+
+
 def resized_size(h0: int, w0: int, width: int, mode: str = "crop") -> tuple[int, int]:
     """(height, width) a h0 x w0 frame is resized to, before the crop or the padding (upstream's sizing, --width for its
     518): crop: `width` wide, the height scaled and rounded to a multiple of 14; pad: the longer side `width`, the other
@@ -326,12 +336,7 @@ def parse_args(argv=None):
     ap.add_argument("--chunk-size", type=int, default=None, help="--run stream: frames per chunk (default: the preset's, 10)")
     ap.add_argument("--memory-budget", type=int, default=None,
                     help="--run stream: at most this many memory tokens per layer (default: none, the memory keeps growing)")
-    ap.add_argument("--width", type=int, default=518,
-                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, "
-                         "as upstream; on a CPU 112 finishes in seconds)")
-    ap.add_argument("--mode", choices=MODES, default="crop",
-                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side "
-                         "--width, padded with white to a square (upstream's two modes)")
+    add_sizing_arguments(ap)
     ap.add_argument("--conf-percentile", type=float, default=50.0,
                     help="keep the points whose depth confidence is at or above this percentile (default 50)")
     ap.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
