@@ -21,9 +21,22 @@ import torch.distributed
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["FrameLayout", "SequenceShard", "DescriptorAttention", "DescriptorCache", "DescriptorOptions", "KeyValues",
-           "select_keyframes", "choose_keyframes", "num_keyframes", "gather_frames", "KMEANS_ITERS", "TIE_TOLERANCE", "MODES",
-           "RESIZE_MODES"]
+__all__ = [
+    "FrameLayout",
+    "SequenceShard",
+    "DescriptorAttention",
+    "DescriptorCache",
+    "DescriptorOptions",
+    "KeyValues",
+    "select_keyframes",
+    "choose_keyframes",
+    "num_keyframes",
+    "gather_frames",
+    "KMEANS_ITERS",
+    "TIE_TOLERANCE",
+    "MODES",
+    "RESIZE_MODES",
+]
 
 KMEANS_ITERS = 20  # fixed Lloyd iteration count: no data-dependent stopping, no host sync
 TIE_TOLERANCE = 1e-5  # k-means: distances this close (relative to the features' RMS norm) are ties
@@ -64,6 +77,7 @@ def _shape(t) -> object:
 class FrameLayout:
     """How a sequence (B, S*P, C) splits into frames: frames S (with a shard, this process's), the patch grid height x
     width, and patch_start_idx special tokens (camera + registers, 5 in VGGT) before each frame's h*w patch tokens."""
+
     frames: int
     height: int
     width: int
@@ -82,6 +96,7 @@ class FrameLayout:
 @dataclass(frozen=True)
 class DescriptorOptions:
     """DescriptorAttention's options (meanings there), the paper's values as defaults; checked when made (errors name them)."""
+
     mode: str = "descriptor"
     ratio: int = 4
     resize: str = "bilinear"
@@ -101,7 +116,9 @@ class DescriptorOptions:
         _check_int("keyframe_every", self.keyframe_every, 1)
         _check_int("min_keyframes", self.min_keyframes, 1)
         if self.keyframe_selector is not None and not callable(self.keyframe_selector):
-            raise TypeError(f"keyframe_selector must be None or a callable (frame_features, k) -> (B, k), got {self.keyframe_selector!r}")
+            raise TypeError(
+                f"keyframe_selector must be None or a callable (frame_features, k) -> (B, k), got {self.keyframe_selector!r}"
+            )
         if self.chunk_size is not None:
             _check_int("chunk_size", self.chunk_size, 1)
         _check_int("retain_every", self.retain_every, 1)
@@ -137,6 +154,7 @@ class KeyValues(NamedTuple):
     heads, L, D) (None until `project_key_values`); frames, unit: S, U; grid: (height, width, patch_start_idx), which the
     queries' layout must share; anchor: None for one-forward attention ([every unit, frame 0's and the keyframes' patches]),
     with chunk_size the count of anchor tokens (frame 0's patches) before the S units (a NamedTuple: torch.compile builds it)."""
+
     tokens: Tensor | None
     pos: Tensor | None
     k: Tensor | None
@@ -153,13 +171,20 @@ _ADOPTED: dict = {}  # (mixin, class) -> the class of the two, made once
 
 def _adopted_class(mixin: type, base: type) -> type:
     if (mixin, base) not in _ADOPTED:
-        _ADOPTED[(mixin, base)] = type(mixin.__name__.lstrip("_"), (mixin, base),
-                                       {"_adopted": (mixin, base), "__reduce_ex__": _reduce_adopted, "__module__": mixin.__module__})
+        _ADOPTED[(mixin, base)] = type(
+            mixin.__name__.lstrip("_"),
+            (mixin, base),
+            {"_adopted": (mixin, base), "__reduce_ex__": _reduce_adopted, "__module__": mixin.__module__},
+        )
     return _ADOPTED[(mixin, base)]
 
 
 def _reduce_adopted(self, protocol):
-    return _rebuild_adopted, type(self)._adopted, self.__dict__  # copies, pickles: the class rebuilt from the two (by name)
+    return (
+        _rebuild_adopted,
+        type(self)._adopted,
+        self.__dict__,
+    )  # copies, pickles: the class rebuilt from the two (by name)
 
 
 def _rebuild_adopted(mixin: type, base: type):
@@ -199,13 +224,25 @@ class DescriptorAttention(nn.Module):
     chunk_size, retain_every: the streaming-equivalent training mode (None: off): a query frame sees what `DescriptorCache`
         gives it: frame 0's patches, the units of frames 0, p, 2p, ... of each earlier chunk of c frames, all units of its
         own chunk; no keyframes (c = p = 1: the paper's causal stage). Dense layers keep every earlier token (r = p = 1)."""
+
     OPTIONS = DescriptorOptions.names()
     DEFAULTS = DescriptorOptions().as_dict()  # the paper's
     preset: str | None = None  # the patch_vggt preset these options came from (shown by extra_repr)
 
-    def __init__(self, dim: int, num_heads: int = 8, qkv_bias: bool = True, proj_bias: bool = True, attn_drop: float = 0.0,
-                 proj_drop: float = 0.0, norm_layer: type[nn.Module] = nn.LayerNorm, qk_norm: bool = False, fused_attn: bool = True,
-                 rope: nn.Module | None = None, **options) -> None:
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int = 8,
+        qkv_bias: bool = True,
+        proj_bias: bool = True,
+        attn_drop: float = 0.0,
+        proj_drop: float = 0.0,
+        norm_layer: type[nn.Module] = nn.LayerNorm,
+        qk_norm: bool = False,
+        fused_attn: bool = True,
+        rope: nn.Module | None = None,
+        **options,
+    ) -> None:
         super().__init__()
         _check_int("dim", dim, 1)
         _check_int("num_heads", num_heads, 1)
@@ -228,7 +265,9 @@ class DescriptorAttention(nn.Module):
     def check_options(cls, **options) -> dict:
         """Validate descriptor options; returns them with defaults filled in. Raises before any change."""
         if unknown := sorted(set(options) - set(cls.OPTIONS)):
-            raise TypeError(f"unknown DescriptorAttention option(s) {unknown}; expected a subset of {list(cls.OPTIONS)}")
+            raise TypeError(
+                f"unknown DescriptorAttention option(s) {unknown}; expected a subset of {list(cls.OPTIONS)}"
+            )
         return DescriptorOptions(**options).as_dict()  # defaults filled in, every value checked
 
     def configure(self, **options) -> DescriptorAttention:
@@ -249,7 +288,9 @@ class DescriptorAttention(nn.Module):
         mapping C to 3C (in_features/out_features or a (3C, C) weight); head_dim, scale, fused_attn where it has them."""
         missing = [n for n in ("num_heads", "qkv", "proj") if not hasattr(attn, n)]
         if not isinstance(attn, nn.Module) or missing:
-            raise TypeError(f"expected a VGGT-style Attention module with num_heads, qkv, proj; got {type(attn).__name__} (missing {missing})")
+            raise TypeError(
+                f"expected a VGGT-style Attention module with num_heads, qkv, proj; got {type(attn).__name__} (missing {missing})"
+            )
         if not isinstance(qkv := attn.qkv, nn.Module):
             raise TypeError(f"expected attn.qkv to be a module mapping C to 3C channels, got {type(qkv).__name__}")
         dim, c_out = getattr(qkv, "in_features", None), getattr(qkv, "out_features", None)
@@ -257,17 +298,32 @@ class DescriptorAttention(nn.Module):
             if isinstance(weight := getattr(qkv, "weight", None), Tensor) and weight.dim() == 2:
                 c_out, dim = weight.shape
         if not (isinstance(dim, int) and isinstance(c_out, int)) or dim < 1 or c_out != 3 * dim:
-            raise TypeError(f"expected attn.qkv to map C to 3C channels (in_features/out_features or a (3C, C) weight), got "
-                            f"{type(qkv).__name__} with in={dim}, out={c_out}")
+            raise TypeError(
+                f"expected attn.qkv to map C to 3C channels (in_features/out_features or a (3C, C) weight), got "
+                f"{type(qkv).__name__} with in={dim}, out={c_out}"
+            )
         if attn.num_heads * (head_dim := getattr(attn, "head_dim", dim // attn.num_heads)) != dim:
             raise TypeError(f"expected num_heads * head_dim = C = {dim}, got {attn.num_heads} * {head_dim}")
-        return dict(dim=dim, head_dim=head_dim, scale=getattr(attn, "scale", head_dim**-0.5), fused_attn=getattr(attn, "fused_attn", True))
+        return dict(
+            dim=dim,
+            head_dim=head_dim,
+            scale=getattr(attn, "scale", head_dim**-0.5),
+            fused_attn=getattr(attn, "fused_attn", True),
+        )
 
     def _take_parts(self, parts: dict) -> list[str]:
         """Set the attributes descriptor attention needs and `self` lacks; returns their names. Missing q_norm, k_norm,
         attn_drop, proj_drop, rope get stateless stand-ins outside the submodule dict (the state dict is unchanged)."""
-        added, stand_ins = [], dict(q_norm=nn.Identity, k_norm=nn.Identity, attn_drop=lambda: nn.Dropout(0.0),
-                                    proj_drop=lambda: nn.Dropout(0.0), rope=lambda: None)
+        added, stand_ins = (
+            [],
+            dict(
+                q_norm=nn.Identity,
+                k_norm=nn.Identity,
+                attn_drop=lambda: nn.Dropout(0.0),
+                proj_drop=lambda: nn.Dropout(0.0),
+                rope=lambda: None,
+            ),
+        )
         for name, value in (*parts.items(), *((n, None) for n in stand_ins)):
             if name not in self.__dict__ and name not in self._modules:
                 object.__setattr__(self, name, stand_ins[name]() if name in stand_ins else value)
@@ -301,7 +357,10 @@ class DescriptorAttention(nn.Module):
         parts, opts = cls._parts_of(attn), cls.check_options(**options)
         _adopt(attn, cls)
         added = attn._take_parts(parts)
-        attn.__dict__["_adopted_attributes"] = (*added, *(n for n in (*cls.OPTIONS, "preset") if n not in attn.__dict__))
+        attn.__dict__["_adopted_attributes"] = (
+            *added,
+            *(n for n in (*cls.OPTIONS, "preset") if n not in attn.__dict__),
+        )
         return attn.configure(**opts)
 
     @staticmethod
@@ -317,11 +376,15 @@ class DescriptorAttention(nn.Module):
         text = f"preset={self.preset!r}, " if self.preset is not None else ""
         text += f"mode={self.mode!r}, heads={self.num_heads}, head_dim={self.head_dim}"
         if self.mode == "descriptor":
-            text += (f", ratio={self.ratio}, resize={self.resize!r}, keyframe_every={self.keyframe_every}, "
-                     f"min_keyframes={self.min_keyframes}, special_tokens={self.special_tokens}, "
-                     f"first_frame={self.first_frame}, keyframes={self.keyframes}")
+            text += (
+                f", ratio={self.ratio}, resize={self.resize!r}, keyframe_every={self.keyframe_every}, "
+                f"min_keyframes={self.min_keyframes}, special_tokens={self.special_tokens}, "
+                f"first_frame={self.first_frame}, keyframes={self.keyframes}"
+            )
             if self.keyframe_selector is not None:
-                text += f", keyframe_selector={getattr(self.keyframe_selector, '__name__', repr(self.keyframe_selector))}"
+                text += (
+                    f", keyframe_selector={getattr(self.keyframe_selector, '__name__', repr(self.keyframe_selector))}"
+                )
         if self.chunk_size is not None and self.mode != "frame":
             text += f", chunk_size={self.chunk_size}, retain_every={self.retain_every}"
         return text + f", fused_attn={self.fused_attn}"
@@ -348,11 +411,16 @@ class DescriptorAttention(nn.Module):
         if self.resize == "nearest":
             return nearest, None
         eye = torch.eye(h * w, device=device, dtype=_wide(dtype)).view(h * w, 1, h, w)
-        out = (F.interpolate(eye, size=size, mode="bilinear", align_corners=False, antialias=False) if self.resize == "bilinear"
-               else F.adaptive_avg_pool2d(eye, size))
+        out = (
+            F.interpolate(eye, size=size, mode="bilinear", align_corners=False, antialias=False)
+            if self.resize == "bilinear"
+            else F.adaptive_avg_pool2d(eye, size)
+        )
         return nearest, out.reshape(h * w, -1).t().to(dtype)
 
-    def descriptors(self, patches: Tensor, layout: FrameLayout, nearest: Tensor, weights: Tensor | None = None) -> Tensor:
+    def descriptors(
+        self, patches: Tensor, layout: FrameLayout, nearest: Tensor, weights: Tensor | None = None
+    ) -> Tensor:
         """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C) (also frames (B, S, P, C) -> units
         with unit_map's matrix). nearest selects tokens; bilinear and area are the matmul with `weights` (resize_weights),
         accumulated in float32 or wider without a wider copy of the tokens (bf16/fp16 tokens: weights rounded to theirs)."""
@@ -361,7 +429,9 @@ class DescriptorAttention(nn.Module):
         B, S, hw, C = patches.shape
         if weights is None:
             weights = self.resize_weights(layout, patches.device, patches.dtype)[1]
-        return torch.bmm(weights.to(patches.dtype).expand(B * S, *weights.shape), patches.reshape(B * S, hw, C)).view(B, S, -1, C)
+        return torch.bmm(weights.to(patches.dtype).expand(B * S, *weights.shape), patches.reshape(B * S, hw, C)).view(
+            B, S, -1, C
+        )
 
     # (3) frame units: special tokens + descriptors
     def unit_map(self, layout: FrameLayout, device=None, dtype=torch.float32) -> tuple[Tensor, Tensor | None]:
@@ -376,8 +446,9 @@ class DescriptorAttention(nn.Module):
                 weights = torch.cat([torch.eye(psi, P, dtype=dtype, device=device), weights])
         return take, weights
 
-    def frame_units(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, units: tuple | None = None
-                    ) -> tuple[Tensor, Tensor | None]:
+    def frame_units(
+        self, x: Tensor, pos: Tensor | None, layout: FrameLayout, units: tuple | None = None
+    ) -> tuple[Tensor, Tensor | None]:
         """Each frame's key/value unit before projection, [special tokens, descriptors] (ratio 1: the whole frame): x (B, S*P, C),
         pos (B, S*P, 2) or None -> (B, S, U, C), (B, S, U, 2) or None; U = psi + h'*w' (or h'*w'); units: unit_map's if known."""
         (B, N, C), P = x.shape, layout.tokens_per_frame
@@ -400,8 +471,15 @@ class DescriptorAttention(nn.Module):
             anchors.append(keyframes.to(device=device, dtype=torch.long))
         return torch.cat(anchors, dim=1) if anchors else None
 
-    def anchor_tokens(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, frames: Tensor,
-                      shard: SequenceShard | None = None, norm=None) -> tuple[Tensor, Tensor | None]:
+    def anchor_tokens(
+        self,
+        x: Tensor,
+        pos: Tensor | None,
+        layout: FrameLayout,
+        frames: Tensor,
+        shard: SequenceShard | None = None,
+        norm=None,
+    ) -> tuple[Tensor, Tensor | None]:
         """Full-resolution patch tokens of the frames `frames` (B, a): (B, a*h*w, C), (B, a*h*w, 2), indexed per batch
         item (a bad index fails). With a shard `frames` index the sequence, each sent by its rank; norm: applied first."""
         B, _, C = x.shape
@@ -411,19 +489,32 @@ class DescriptorAttention(nn.Module):
             local = frames - shard.offset
             mine, valid = (local >= 0) & (local < n), (frames >= 0) & (frames < shard.total)
             index = torch.where(mine, local, torch.where(valid, torch.zeros_like(frames), frames))
-        index = torch.where(index < 0, torch.full_like(index, n), index)  # negatives must fail, not wrap (inductor wraps)
+        index = torch.where(
+            index < 0, torch.full_like(index, n), index
+        )  # negatives must fail, not wrap (inductor wraps)
+
         def take(t: Tensor, norm=None) -> Tensor:  # (B, n*P, c) -> (B, a*h*w, c)
             patches = t.reshape(B, n, psi + hw, t.shape[-1])[:, :, psi:]
             out = patches.gather(1, index[:, :, None, None].expand(B, a, hw, t.shape[-1]))
             if norm is not None:
                 out = norm(out.reshape(B, a * hw, t.shape[-1])).reshape(out.shape)
             return (out if mine is None else _from_owner(out, mine, shard)).reshape(B, a * hw, t.shape[-1])
+
         return take(x, norm), (None if pos is None else take(pos))
 
     # (5) the key/value set of a layer
-    def key_values(self, x: Tensor, pos: Tensor | None, layout: FrameLayout, *, keyframes: Tensor | None = None,
-                   shard: SequenceShard | None = None, norm=None, frames_per_chunk: int | None = None,
-                   project: bool = True) -> KeyValues:
+    def key_values(
+        self,
+        x: Tensor,
+        pos: Tensor | None,
+        layout: FrameLayout,
+        *,
+        keyframes: Tensor | None = None,
+        shard: SequenceShard | None = None,
+        norm=None,
+        frames_per_chunk: int | None = None,
+        project: bool = True,
+    ) -> KeyValues:
         """This layer's whole key/value set (k, v None with project=False), built `frames_per_chunk` frames at a time, x (B,
         n*P, C) the block's input (`norm`: its norm1, applied here) or the attention's; the rest as in `forward`. The set
         `forward` attends to: every (rank's) frame's unit, frame 0's and the keyframes' patches (chosen from norm(x) if not
@@ -432,13 +523,25 @@ class DescriptorAttention(nn.Module):
             raise ValueError("a frame-local layer (mode='frame') has no global key/value set")
         _check_inputs(self, x, pos, layout, keyframes, None, shard)
         if norm is not None and not torch.compiler.is_compiling() and not callable(norm):
-            raise TypeError(f"norm must be None or a module applied to x (the block's norm1), got {type(norm).__name__}")
+            raise TypeError(
+                f"norm must be None or a module applied to x (the block's norm1), got {type(norm).__name__}"
+            )
         if frames_per_chunk is not None:
             _check_int("frames_per_chunk", frames_per_chunk, 1)
-        return self._key_values(x, pos, layout, keyframes=keyframes, shard=shard, norm=norm, frames_per_chunk=frames_per_chunk,
-                                project=project)
+        return self._key_values(
+            x,
+            pos,
+            layout,
+            keyframes=keyframes,
+            shard=shard,
+            norm=norm,
+            frames_per_chunk=frames_per_chunk,
+            project=project,
+        )
 
-    def _key_values(self, x, pos, layout, *, keyframes=None, shard=None, norm=None, frames_per_chunk=None, project=True) -> KeyValues:
+    def _key_values(
+        self, x, pos, layout, *, keyframes=None, shard=None, norm=None, frames_per_chunk=None, project=True
+    ) -> KeyValues:
         """key_values without the checks of its inputs (forward has made them)."""
         (B, _, C), n, P, psi = x.shape, layout.frames, layout.tokens_per_frame, layout.patch_start_idx
         whole = frames_per_chunk is None  # (no loop over a frame count that torch.compile keeps symbolic)
@@ -447,15 +550,21 @@ class DescriptorAttention(nn.Module):
         k_count = num_keyframes(total, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
         choose = not streaming and self.effective_ratio > 1 and keyframes is None and k_count > 0
         frames = x.reshape(B, n, P, C)
-        units_map = None if self.effective_ratio == 1 else self.unit_map(layout, x.device, x.dtype)  # once, not per chunk
+        units_map = (
+            None if self.effective_ratio == 1 else self.unit_map(layout, x.device, x.dtype)
+        )  # once, not per chunk
         upos = None if pos is None else pos.reshape(B, n, P, 2)
         upos = upos if upos is None or units_map is None else upos.index_select(2, units_map[0])
         units, means = None, []
         for start, stop in bounds:
             part = frames[:, start:stop].reshape(B, (stop - start) * P, C)
             part = part if norm is None else norm(part)
-            u, _ = self.frame_units(part, None, layout, units_map)  # (frame_units reads the chunk's frames off its shape)
-            if choose:  # keyframe features: the per-frame mean of the attention input's patch tokens, in float32 or wider
+            u, _ = self.frame_units(
+                part, None, layout, units_map
+            )  # (frame_units reads the chunk's frames off its shape)
+            if (
+                choose
+            ):  # keyframe features: the per-frame mean of the attention input's patch tokens, in float32 or wider
                 means.append(part.reshape(B, stop - start, P, C)[:, :, psi:].detach().mean(dim=2, dtype=_wide(x.dtype)))
             if len(bounds) == 1:
                 units = u
@@ -475,7 +584,9 @@ class DescriptorAttention(nn.Module):
             count = a_tok.shape[1]
             first, second = ((a_tok, tokens), (a_pos, tpos)) if streaming else ((tokens, a_tok), (tpos, a_pos))
             tokens, tpos = torch.cat(first, dim=1), None if pos is None else torch.cat(second, dim=1)
-        kv = KeyValues(tokens, tpos, None, None, total, U, count if streaming else None, (layout.height, layout.width, psi))
+        kv = KeyValues(
+            tokens, tpos, None, None, total, U, count if streaming else None, (layout.height, layout.width, psi)
+        )
         return self.project_key_values(kv, None if whole else frames_per_chunk * P) if project else kv
 
     def project_key_values(self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False) -> KeyValues:
@@ -489,12 +600,16 @@ class DescriptorAttention(nn.Module):
         else:
             k = v = None
             for start in range(0, L, piece):
-                kc, vc = self.project_kv(tokens[:, start:start + piece], None if tpos is None else tpos[:, start:start + piece])
+                kc, vc = self.project_kv(
+                    tokens[:, start : start + piece], None if tpos is None else tpos[:, start : start + piece]
+                )
                 if k is None:
                     k, v = kc.new_empty((*kc.shape[:2], L, kc.shape[3])), vc.new_empty((*vc.shape[:2], L, vc.shape[3]))
-                k[:, :, start:start + piece], v[:, :, start:start + piece] = kc, vc
+                k[:, :, start : start + piece], v[:, :, start : start + piece] = kc, vc
         kept = (tokens, tpos) if keep_tokens else (None, None)
-        return KeyValues(*kept, k, v, kv.frames, kv.unit, kv.anchor, kv.grid)  # (not _replace: torch 2.3.1 cannot compile it)
+        return KeyValues(
+            *kept, k, v, kv.frames, kv.unit, kv.anchor, kv.grid
+        )  # (not _replace: torch 2.3.1 cannot compile it)
 
     def unit_length(self, layout: FrameLayout) -> int:
         """Tokens in one frame's key/value unit: psi + h'*w' (h'*w' without special tokens; P at ratio 1)."""
@@ -525,8 +640,12 @@ class DescriptorAttention(nn.Module):
         old-style weight_norm recompute the weight in a pre-hook) projects only those rows of its weight; anything else
         (LoRA, quantised, FP8, a subclass, a hooked Linear) is called on all of x and sliced, as in dense attention."""
         qkv = self.qkv
-        if type(qkv) is nn.Linear and not (qkv._forward_pre_hooks or qkv._forward_hooks or qkv._backward_hooks
-                                           or getattr(qkv, "_backward_pre_hooks", None)):
+        if type(qkv) is nn.Linear and not (
+            qkv._forward_pre_hooks
+            or qkv._forward_hooks
+            or qkv._backward_hooks
+            or getattr(qkv, "_backward_pre_hooks", None)
+        ):
             return F.linear(x, qkv.weight[rows], None if qkv.bias is None else qkv.bias[rows])
         return qkv(x)[..., rows]
 
@@ -574,7 +693,7 @@ class DescriptorAttention(nn.Module):
             if lo < hi:
                 kt = torch.cat([*keys, ku[:, :, start:stop].flatten(2, 3)], dim=2)
                 vt = torch.cat([*values, vu[:, :, start:stop].flatten(2, 3)], dim=2)
-                outs.append(self.attend(q[:, :, (lo - frame_offset) * P:(hi - frame_offset) * P], kt, vt))
+                outs.append(self.attend(q[:, :, (lo - frame_offset) * P : (hi - frame_offset) * P], kt, vt))
             if stop >= frame_offset + n:
                 break  # later chunks hold none of these queries
             keys.append(ku[:, :, start:stop:p].flatten(2, 3))
@@ -584,7 +703,9 @@ class DescriptorAttention(nn.Module):
     def full_attention(self, x: Tensor, pos: Tensor | None) -> Tensor:
         """Plain self-attention over x (B, N, C), computed as VGGT's Attention computes it."""
         B, N, C = x.shape
-        q, k, v = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)  # (B, heads, N, D)
+        q, k, v = (
+            self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        )  # (B, heads, N, D)
         q, k = self.q_norm(q), self.k_norm(k)
         if self.rope is not None:
             q, k = self.rope(q, pos), self.rope(k, pos)
@@ -597,9 +718,18 @@ class DescriptorAttention(nn.Module):
         return self.full_attention(x.reshape(B * S, P, C), fpos).reshape(B, N, C)
 
     # -- forward -----------------------------------------------------------------------------
-    def forward(self, x: Tensor, pos: Tensor | None = None, *, layout: FrameLayout | None = None, keyframes: Tensor | None = None,
-                cache: DescriptorCache | None = None, shard: SequenceShard | None = None, key_values: KeyValues | None = None,
-                frame_offset: int = 0) -> Tensor:
+    def forward(
+        self,
+        x: Tensor,
+        pos: Tensor | None = None,
+        *,
+        layout: FrameLayout | None = None,
+        keyframes: Tensor | None = None,
+        cache: DescriptorCache | None = None,
+        shard: SequenceShard | None = None,
+        key_values: KeyValues | None = None,
+        frame_offset: int = 0,
+    ) -> Tensor:
         """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer (y, x) or None; layout: the
         FrameLayout of x; keyframes: (B, k) frame indices, or None to choose them from x (per-frame mean of patch tokens);
         cache: a DescriptorCache (updated), x the next chunk of chunk-recursive inference; shard: x is this process's frames
@@ -609,15 +739,21 @@ class DescriptorAttention(nn.Module):
             return self.frame_attention(x, pos, layout)
         if key_values is not None:
             return self.output(self.attend_key_values(self.project_q(x, pos), key_values, frame_offset, layout))
-        if cache is not None:  # one chunk: keys/values [memory, frame 0's patches on the first chunk, the chunk's units]
+        if (
+            cache is not None
+        ):  # one chunk: keys/values [memory, frame 0's patches on the first chunk, the chunk's units]
             q, (units, upos) = self.project_q(x, pos), self.frame_units(x, pos, layout)  # (B, s, U, C)
             anchor = None
             if cache.frames == 0 and self.first_frame and self.effective_ratio > 1:
-                anchor = self.anchor_tokens(x, pos, layout, torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device))
+                anchor = self.anchor_tokens(
+                    x, pos, layout, torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device)
+                )
             return self.output(self.attend(q, *cache.step(self.project_kv, units, upos, anchor, x.dtype)))
         if self.chunk_size is not None:
             kv = self._key_values(x, pos, layout, shard=shard)
-            return self.output(self.attend_key_values(self.project_q(x, pos), kv, 0 if shard is None else shard.offset, layout))
+            return self.output(
+                self.attend_key_values(self.project_q(x, pos), kv, 0 if shard is None else shard.offset, layout)
+            )
         if self.mode == "dense" and shard is None:
             return self.full_attention(x, pos)
         kv = self._key_values(x, pos, layout, keyframes=keyframes, shard=shard)
@@ -654,7 +790,9 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
         return torch.zeros(B, 0, dtype=torch.long, device=device)
     work = torch.float32 if device.type == "mps" else torch.float64
     x = frame_features.detach()[:, 1:].to(work)  # (B, M, C) candidates: frames 1..S-1
-    finite = torch.isfinite(x).all(-1, keepdim=True)  # (B, M, 1); total on any input: NaN/Inf frames sit at the finite mean
+    finite = torch.isfinite(x).all(
+        -1, keepdim=True
+    )  # (B, M, 1); total on any input: NaN/Inf frames sit at the finite mean
     x = torch.where(finite, x, torch.zeros_like(x))
     mean = x.sum(dim=1, keepdim=True) / finite.sum(dim=1, keepdim=True).clamp_min(1)
     x = torch.where(finite, x - mean, torch.zeros_like(x))
@@ -662,8 +800,10 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     x = x / spread.sqrt().clamp_min(torch.finfo(work).tiny)[:, None, None]  # unit mean squared norm: scale-free
     x2 = (x * x).sum(-1)  # (B, M)
     M, tol = x.shape[1], TIE_TOLERANCE
+
     def dist(c: Tensor) -> Tensor:  # (B, k', C) -> (B, M, k') Euclidean distances
         return (x2[:, :, None] - 2 * x @ c.transpose(1, 2) + (c * c).sum(-1)[:, None, :]).clamp_min(0).sqrt()
+
     def pick(index: Tensor) -> Tensor:  # (B,) -> (B, 1, C)
         return x.gather(1, index[:, None, None].expand(-1, 1, x.shape[2]))
 
@@ -677,7 +817,9 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     for _ in range(iters):  # Lloyd; an empty cluster keeps its centre
         onehot = (_argmin(dist(centres), 2, tol)[..., None] == torch.arange(k, device=device)).to(x.dtype)  # (B, M, k)
         counts = onehot.sum(dim=1)  # (B, k)
-        centres = torch.where(counts[..., None] > 0, (onehot.transpose(1, 2) @ x) / counts.clamp_min(1)[..., None], centres)
+        centres = torch.where(
+            counts[..., None] > 0, (onehot.transpose(1, 2) @ x) / counts.clamp_min(1)[..., None], centres
+        )
 
     d = dist(centres)  # (B, M, k)
     assign = _argmin(d, 2, tol)  # (B, M)
@@ -686,20 +828,25 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     rep = _argmin(torch.where(member, d, torch.full_like(d, math.inf)), 1, tol)  # (B, k) nearest member
     # non-empty (disjoint) clusters have distinct representatives; an empty one takes the unchosen frame worst
     # served by its own centre (first index on ties), in order
-    frames = torch.arange(M, device=device)  # (comparisons, not F.one_hot: the frame count stays symbolic under torch.compile)
+    frames = torch.arange(
+        M, device=device
+    )  # (comparisons, not F.one_hot: the frame count stays symbolic under torch.compile)
     chosen = ((rep.clamp_max(M - 1)[..., None] == frames) & nonempty[..., None]).any(1)  # (B, M)
     own = d.gather(2, assign[:, :, None])[:, :, 0]  # (B, M)
     columns = []
     for j in range(k):
-        filler = _argmin(torch.where(chosen, torch.full_like(own, math.inf), -own), 1, tol)  # (B,) the farthest unchosen
+        filler = _argmin(
+            torch.where(chosen, torch.full_like(own, math.inf), -own), 1, tol
+        )  # (B,) the farthest unchosen
         empty = ~nonempty[:, j]
         columns.append(torch.where(empty, filler, rep[:, j]))
         chosen = chosen | ((filler[:, None] == frames) & empty[:, None])
     return torch.stack(columns, dim=1).sort(dim=1).values + 1  # back to frame indices 1..S-1
 
 
-def _check_keyframes(keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False,
-                     host: bool = False) -> Tensor:
+def _check_keyframes(
+    keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False, host: bool = False
+) -> Tensor:
     """Shape and dtype always; values (range; with anchors=True no frame 0, distinct), in eager mode, as a ValueError: of
     CPU keyframes (no sync), and with host=True of device keyframes too, copied to the host (one sync: where they are
     chosen, once a forward, not in every layer). Unchecked device keyframes with a bad index fail in the gather."""
@@ -743,6 +890,7 @@ class DescriptorCache:
     (default) keeps pre-projection tokens and positions (C numbers a token, re-projected every chunk), "kv" projected,
     normed, rotated keys and values (2C numbers a token). budget: at most this many tokens (None: no bound); frame 0's
     patches and unit are never evicted, past it the most redundant others are (`evict`); at least `smallest_budget`."""
+
     STORES = ("kv", "tokens")
 
     def __init__(self, retain_every: int = 5, store: str = "tokens", budget: int | None = None) -> None:
@@ -763,7 +911,9 @@ class DescriptorCache:
     @staticmethod
     def protected_length(attn, layout: FrameLayout) -> int:
         """The tokens of frame 0 that layer `attn`'s memory never evicts: its patches (if kept as anchor) and its unit."""
-        return (layout.height * layout.width if attn.first_frame and attn.effective_ratio > 1 else 0) + attn.unit_length(layout)
+        return (
+            layout.height * layout.width if attn.first_frame and attn.effective_ratio > 1 else 0
+        ) + attn.unit_length(layout)
 
     @staticmethod
     def smallest_budget(attn, layout: FrameLayout, chunk_size: int, retain_every: int) -> int:
@@ -776,11 +926,14 @@ class DescriptorCache:
         if self._shape is None:
             self._shape = shape
         elif shape != self._shape:
-            raise ValueError(f"a chunk must match the first chunk's (batch, height, width, patch_start_idx) = {self._shape}, "
-                             f"got {shape}")
+            raise ValueError(
+                f"a chunk must match the first chunk's (batch, height, width, patch_start_idx) = {self._shape}, "
+                f"got {shape}"
+            )
 
-    def step(self, project, units: Tensor, upos: Tensor | None, anchor: tuple | None,
-             dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
+    def step(
+        self, project, units: Tensor, upos: Tensor | None, anchor: tuple | None, dtype: torch.dtype | None = None
+    ) -> tuple[Tensor, Tensor]:
         """One chunk, in order: its keys/values (B, heads, L, D) of [memory, `anchor` (frame 0's patches, first chunk only),
         its units]; then retains the anchor and the units of frames 0, p, 2p, ..., counts frames, evicts to the budget.
         project: the layer's (tokens (B, L, C), pos or None) -> (k, v); units (B, s, U, C), upos or None; anchor (tokens, pos);
@@ -791,8 +944,10 @@ class DescriptorCache:
         before = len(self) + sum(t[0].shape[1] for t in new)  # memory and anchor, ahead of the units in k
         retained = len(range(0, s, p))  # frames 0, p, 2p, ... of the chunk
         if self.frames == 0 and self.budget is not None and before + retained * U > self.budget:
-            raise ValueError(f"budget={self.budget} is smaller than the first chunk's memory ({before + retained * U} tokens: "
-                             f"frame 0's anchor and the units of {retained} frames); see DescriptorCache.smallest_budget")
+            raise ValueError(
+                f"budget={self.budget} is smaller than the first chunk's memory ({before + retained * U} tokens: "
+                f"frame 0's anchor and the units of {retained} frames); see DescriptorCache.smallest_budget"
+            )
         current = (units.reshape(B, s * U, C), None if upos is None else upos.reshape(B, s * U, 2))
         if self.store == "kv":  # projected once; the memory holds keys and values
             projected = [project(*t) for t in (*new, current)]
@@ -805,21 +960,32 @@ class DescriptorCache:
             units = self._in_memory_dtype(units, dtype)
             new = [(self._in_memory_dtype(t, dtype), tp) for t, tp in new]
             if (upos is not None and len(self.tensors) == 1) or (upos is None and len(self.tensors) == 2):
-                raise ValueError("the memory's tokens " + ("have no" if upos is not None else "have") + " positions but this chunk's "
-                                 + ("have" if upos is not None else "have none"))
+                raise ValueError(
+                    "the memory's tokens "
+                    + ("have no" if upos is not None else "have")
+                    + " positions but this chunk's "
+                    + ("have" if upos is not None else "have none")
+                )
             parts = [*new, current]
             tokens = torch.cat([*self.tensors[:1], *(t[0] for t in parts)], dim=1)
             tpos = None if upos is None else torch.cat([*self.tensors[1:], *(t[1] for t in parts)], dim=1)
             k, v = project(tokens, tpos)
-            self.append([*(t[0] for t in new), units[:, ::p].reshape(B, -1, C)],  # frames 0, p, 2p, ...
-                        None if upos is None else [*(t[1] for t in new), upos[:, ::p].reshape(B, -1, 2)])
+            self.append(
+                [*(t[0] for t in new), units[:, ::p].reshape(B, -1, C)],  # frames 0, p, 2p, ...
+                None if upos is None else [*(t[1] for t in new), upos[:, ::p].reshape(B, -1, 2)],
+            )
         if self.frames == 0:
             self.protected = before + U  # the anchor and frame 0's unit
         self.frames += s
         if self.budget is not None and len(self) > self.budget:
             # the memory's keys as the layer attends with them: those just computed, of the retained tokens
-            keys = self.tensors[0] if self.store == "kv" else torch.cat(
-                [k[:, :, :before], k[:, :, before:].unflatten(2, (s, U))[:, :, ::p].flatten(2, 3)], dim=2)
+            keys = (
+                self.tensors[0]
+                if self.store == "kv"
+                else torch.cat(
+                    [k[:, :, :before], k[:, :, before:].unflatten(2, (s, U))[:, :, ::p].flatten(2, 3)], dim=2
+                )
+            )
             self.evict(keys)
         return k, v
 
@@ -845,9 +1011,13 @@ class DescriptorCache:
         centre = F.normalize(unit.mean(dim=2, keepdim=True), dim=-1)  # (B, H, 1, D)
         redundancy = (unit * centre).sum(dim=-1).mean(dim=1)  # (B, Mc)
         chosen = torch.sort(redundancy, dim=1, stable=True).indices[:, : self.budget - P]
-        index = torch.cat([torch.arange(P, device=keys.device).expand(B, P), torch.sort(chosen, dim=1).values + P], dim=1)
+        index = torch.cat(
+            [torch.arange(P, device=keys.device).expand(B, P), torch.sort(chosen, dim=1).values + P], dim=1
+        )
         if self.store == "kv":  # (B, H, M, D)
-            self.tensors = [t.gather(2, index[:, None, :, None].expand(-1, t.shape[1], -1, t.shape[3])) for t in self.tensors]
+            self.tensors = [
+                t.gather(2, index[:, None, :, None].expand(-1, t.shape[1], -1, t.shape[3])) for t in self.tensors
+            ]
         else:  # (B, M, C) and (B, M, 2)
             self.tensors = [t.gather(1, index[:, :, None].expand(-1, -1, t.shape[2])) for t in self.tensors]
         self.slots = None if self.slots is None else self.slots.gather(1, index)
@@ -856,9 +1026,18 @@ class DescriptorCache:
     # -- the memory as data: what a stream keeps to resume ----------------------------------------
     def state(self) -> dict:
         """The memory as a plain dict (tensors, ints, strings): `DescriptorCache.from_state` rebuilds it."""
-        return {"store": self.store, "retain_every": self.retain_every, "budget": self.budget, "frames": self.frames,
-                "protected": self.protected, "evictions": self.evictions, "shape": None if self._shape is None else list(self._shape),
-                "tensors": list(self.tensors), "slots": self.slots, "gained": self.gained}
+        return {
+            "store": self.store,
+            "retain_every": self.retain_every,
+            "budget": self.budget,
+            "frames": self.frames,
+            "protected": self.protected,
+            "evictions": self.evictions,
+            "shape": None if self._shape is None else list(self._shape),
+            "tensors": list(self.tensors),
+            "slots": self.slots,
+            "gained": self.gained,
+        }
 
     @classmethod
     def from_state(cls, state: dict, device=None) -> "DescriptorCache":
@@ -870,20 +1049,45 @@ class DescriptorCache:
         frames, protected, shape, tensors = state["frames"], state["protected"], state["shape"], state["tensors"]
         for name in ("frames", "protected", "evictions"):
             _check_int(name, state[name], 0)
-        if not isinstance(tensors, (list, tuple)) or len(tensors) > 2 or not all(isinstance(t, Tensor) for t in tensors):
-            raise ValueError(f"a DescriptorCache state's tensors must be a list of up to 2 tensors, got {_shape(tensors)}")
+        if (
+            not isinstance(tensors, (list, tuple))
+            or len(tensors) > 2
+            or not all(isinstance(t, Tensor) for t in tensors)
+        ):
+            raise ValueError(
+                f"a DescriptorCache state's tensors must be a list of up to 2 tensors, got {_shape(tensors)}"
+            )
         if (frames == 0) != (len(tensors) == 0) or (frames > 0 and shape is None):
-            raise ValueError(f"a DescriptorCache state of {frames} frames must hold {'no' if frames == 0 else 'its'} memory")
-        if tensors:  # what the store keeps: kv: keys and values (B, H, M, D) alike; tokens: (B, M, C), integer (B, M, 2)
+            raise ValueError(
+                f"a DescriptorCache state of {frames} frames must hold {'no' if frames == 0 else 'its'} memory"
+            )
+        if (
+            tensors
+        ):  # what the store keeps: kv: keys and values (B, H, M, D) alike; tokens: (B, M, C), integer (B, M, 2)
             first = tensors[0]
             if cache.store == "kv":
-                ok = (len(tensors) == 2 and first.dim() == 4 and tensors[1].shape == first.shape and first.is_floating_point()
-                      and tensors[1].dtype == first.dtype)
+                ok = (
+                    len(tensors) == 2
+                    and first.dim() == 4
+                    and tensors[1].shape == first.shape
+                    and first.is_floating_point()
+                    and tensors[1].dtype == first.dtype
+                )
                 want = "keys and values of one shape (B, heads, M, head_dim) and one floating dtype"
             else:
-                ok = first.dim() == 3 and first.is_floating_point() and (len(tensors) == 1 or (
-                    tensors[1].shape == (*first.shape[:2], 2) and not tensors[1].is_floating_point() and not tensors[1].is_complex()
-                    and tensors[1].dtype != torch.bool))
+                ok = (
+                    first.dim() == 3
+                    and first.is_floating_point()
+                    and (
+                        len(tensors) == 1
+                        or (
+                            tensors[1].shape == (*first.shape[:2], 2)
+                            and not tensors[1].is_floating_point()
+                            and not tensors[1].is_complex()
+                            and tensors[1].dtype != torch.bool
+                        )
+                    )
+                )
                 want = "tokens (B, M, C) of a floating dtype and their integer positions (B, M, 2)"
             held = first.shape[2] if first.dim() == 4 else first.shape[1] if first.dim() == 3 else -1
             if not ok or protected > held:
@@ -892,13 +1096,19 @@ class DescriptorCache:
         slots, gained = state["slots"], state["gained"]
         _check_int("gained", gained, 0)
         if tensors:  # strictly increasing indices below `gained`, one per token: the order eviction keeps
-            ok = isinstance(slots, Tensor) and slots.dtype == torch.long and tuple(slots.shape) == (first.shape[0], held)
+            ok = (
+                isinstance(slots, Tensor) and slots.dtype == torch.long and tuple(slots.shape) == (first.shape[0], held)
+            )
             if ok and slots.device.type != "meta":
                 values = slots.cpu()
-                ok = bool((values[:, 1:] > values[:, :-1]).all()) and bool((values >= 0).all() & (values < gained).all())
+                ok = bool((values[:, 1:] > values[:, :-1]).all()) and bool(
+                    (values >= 0).all() & (values < gained).all()
+                )
             if not ok:
-                raise ValueError(f"a memory of {held} tokens holds their indices as a strictly increasing (B, {held}) long "
-                                 f"tensor below gained={gained}, got {_shape(slots)}: a damaged state")
+                raise ValueError(
+                    f"a memory of {held} tokens holds their indices as a strictly increasing (B, {held}) long "
+                    f"tensor below gained={gained}, got {_shape(slots)}: a damaged state"
+                )
         cache.frames, cache.protected, cache.evictions = frames, protected, state["evictions"]
         cache._shape = None if shape is None else tuple(shape)
         cache.tensors = [t if device is None else t.to(device) for t in tensors]
@@ -909,8 +1119,10 @@ class DescriptorCache:
     def _check_dtype(self, new: Tensor, what: str) -> None:
         """A memory restored from a state meets the chunk's keys: one dtype (else a raw torch error)."""
         if self.tensors and self.tensors[0].dtype != new.dtype:
-            raise ValueError(f"the memory holds {self.tensors[0].dtype} {what} but this chunk's are {new.dtype} "
-                             "(a state from a model or autocast of another dtype?)")
+            raise ValueError(
+                f"the memory holds {self.tensors[0].dtype} {what} but this chunk's are {new.dtype} "
+                "(a state from a model or autocast of another dtype?)"
+            )
 
     def _in_memory_dtype(self, new: Tensor, dtype: torch.dtype | None) -> Tensor:
         """Tokens joining a memory of tokens, in its dtype: under autocast the descriptors (a matmul) come in the autocast
@@ -921,8 +1133,10 @@ class DescriptorCache:
             return new
         held = self.tensors[0].dtype
         if held != dtype or torch.promote_types(held, new.dtype) != held:
-            raise ValueError(f"the memory holds {held} tokens but this chunk's are {new.dtype} "
-                             "(a state from a model or autocast of another dtype?)")
+            raise ValueError(
+                f"the memory holds {held} tokens but this chunk's are {new.dtype} "
+                "(a state from a model or autocast of another dtype?)"
+            )
         return new.to(held)
 
     def __len__(self) -> int:  # tokens in the memory
@@ -938,6 +1152,7 @@ class DescriptorCache:
 class SequenceShard:
     """This process's contiguous slice of a sequence split across a torch.distributed `group` whose ranks hold the
     frames in rank order: `rank`, this process's rank; `counts`, the frames each rank holds (Python ints >= 1)."""
+
     group: object
     rank: int
     counts: tuple
@@ -953,11 +1168,12 @@ def _all_gather(x: Tensor, shard: SequenceShard) -> Tensor:
         x = torch.cat([x, x.new_zeros(most - x.shape[0], *x.shape[1:])])
     out = x.new_empty(len(shard.counts) * most, *x.shape[1:])
     torch.distributed.all_gather_into_tensor(out, x, group=shard.group)
-    return torch.cat([out[i * most:i * most + n] for i, n in enumerate(shard.counts)])
+    return torch.cat([out[i * most : i * most + n] for i, n in enumerate(shard.counts)])
 
 
 class _GatherFrames(torch.autograd.Function):
     """All-gather along the frame axis; backward: reduce-scatter (each rank gets the sum over ranks of its frames' gradient)."""
+
     @staticmethod
     def forward(ctx, x: Tensor, shard: SequenceShard) -> Tensor:
         ctx.shard = shard
@@ -966,7 +1182,11 @@ class _GatherFrames(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: Tensor):
         shard, most = ctx.shard, max(ctx.shard.counts)
-        parts = [t for part in grad.split(list(shard.counts)) for t in (part, part.new_zeros(most - part.shape[0], *part.shape[1:]))]
+        parts = [
+            t
+            for part in grad.split(list(shard.counts))
+            for t in (part, part.new_zeros(most - part.shape[0], *part.shape[1:]))
+        ]
         out = grad.new_empty(most, *grad.shape[1:])
         torch.distributed.reduce_scatter_tensor(out, torch.cat(parts).contiguous(), group=shard.group)
         return out[: shard.frames], None
@@ -974,6 +1194,7 @@ class _GatherFrames(torch.autograd.Function):
 
 class _AllReduceSum(torch.autograd.Function):
     """Sum over the ranks of a group; backward: the sum over ranks of the gradient."""
+
     @staticmethod
     def forward(ctx, x: Tensor, group) -> Tensor:
         ctx.group = group
@@ -1016,13 +1237,17 @@ def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None
     if C != attn.dim:
         raise ValueError(f"x must have C={attn.dim} channels, got {C}")
     if layout is None:
-        raise ValueError("DescriptorAttention needs layout=FrameLayout(frames, height, width, patch_start_idx) "
-                         "(patch_vggt supplies it from the images); got layout=None")
+        raise ValueError(
+            "DescriptorAttention needs layout=FrameLayout(frames, height, width, patch_start_idx) "
+            "(patch_vggt supplies it from the images); got layout=None"
+        )
     if not isinstance(layout, FrameLayout):
         raise TypeError(f"layout must be a FrameLayout, got {type(layout).__name__}")
     if N != layout.frames * layout.tokens_per_frame:
-        raise ValueError(f"x has N={N} tokens but layout {layout} expects S*P = {layout.frames}*{layout.tokens_per_frame}"
-                         f" = {layout.frames * layout.tokens_per_frame}")
+        raise ValueError(
+            f"x has N={N} tokens but layout {layout} expects S*P = {layout.frames}*{layout.tokens_per_frame}"
+            f" = {layout.frames * layout.tokens_per_frame}"
+        )
     if pos is None:
         if attn.rope is not None:
             raise ValueError("pos must be given (B, S*P, 2) integer positions when rope is set, got None")
@@ -1045,7 +1270,9 @@ def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None
         cache.check(B, layout)
     if key_values is not None:
         if not isinstance(key_values, KeyValues):
-            raise TypeError(f"key_values must be a KeyValues (DescriptorAttention.key_values), got {type(key_values).__name__}")
+            raise TypeError(
+                f"key_values must be a KeyValues (DescriptorAttention.key_values), got {type(key_values).__name__}"
+            )
         if attn.mode == "frame":
             raise ValueError("a frame-local layer (mode='frame') attends within each frame: pass key_values=None")
         if cache is not None or shard is not None or keyframes is not None:
@@ -1054,17 +1281,29 @@ def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None
             raise ValueError(f"key_values must be projected keys/values for batch size {B}, got {_shape(key_values.k)}")
         grid = (layout.height, layout.width, layout.patch_start_idx)
         if key_values.grid is not None and tuple(key_values.grid) != grid:
-            raise ValueError(f"key_values were built from frames of (height, width, patch_start_idx) = {tuple(key_values.grid)}, "
-                             f"the queries' layout has {grid}")
+            raise ValueError(
+                f"key_values were built from frames of (height, width, patch_start_idx) = {tuple(key_values.grid)}, "
+                f"the queries' layout has {grid}"
+            )
         if (key_values.anchor is None) != (attn.chunk_size is None):
             built = "one-forward" if key_values.anchor is None else "streaming-equivalent"
             runs = "one-forward" if attn.chunk_size is None else f"chunk_size={attn.chunk_size}"
-            raise ValueError(f"key_values were built for {built} attention but this layer runs {runs} attention: "
-                             "build them with this layer's key_values()")
-        if isinstance(frame_offset, bool) or not isinstance(frame_offset, int) or not 0 <= frame_offset <= key_values.frames - layout.frames:
-            raise ValueError(f"frame_offset must be an int in [0, {key_values.frames - layout.frames}] (the set covers "
-                             f"{key_values.frames} frames, x holds {layout.frames}), got {frame_offset!r}")
+            raise ValueError(
+                f"key_values were built for {built} attention but this layer runs {runs} attention: "
+                "build them with this layer's key_values()"
+            )
+        if (
+            isinstance(frame_offset, bool)
+            or not isinstance(frame_offset, int)
+            or not 0 <= frame_offset <= key_values.frames - layout.frames
+        ):
+            raise ValueError(
+                f"frame_offset must be an int in [0, {key_values.frames - layout.frames}] (the set covers "
+                f"{key_values.frames} frames, x holds {layout.frames}), got {frame_offset!r}"
+            )
     elif frame_offset != 0:
-        raise ValueError(f"frame_offset places x in a sequence whose key_values are given: pass key_values=..., got frame_offset={frame_offset!r} alone")
+        raise ValueError(
+            f"frame_offset places x in a sequence whose key_values are given: pass key_values=..., got frame_offset={frame_offset!r} alone"
+        )
     if keyframes is not None:  # the checks a keyframe_selector's output gets
         _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total, anchors=True)

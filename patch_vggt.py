@@ -34,26 +34,73 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 try:  # inside a package: the sibling module; at a project's top level: the top-level module
-    from .flash_descriptor_attn import (DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues,
-                                        SequenceShard, _adopt, _adopted_from, _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes)
+    from .flash_descriptor_attn import (
+        DescriptorAttention,
+        DescriptorCache,
+        DescriptorOptions,
+        FrameLayout,
+        KeyValues,
+        SequenceShard,
+        _adopt,
+        _adopted_from,
+        _check_int,
+        _restore,
+        _shape,
+        choose_keyframes,
+        gather_frames,
+        num_keyframes,
+    )
 except ImportError:
-    from flash_descriptor_attn import (DescriptorAttention, DescriptorCache, DescriptorOptions, FrameLayout, KeyValues,  # type: ignore
-                                       SequenceShard, _adopt, _adopted_from, _check_int, _restore, _shape, choose_keyframes, gather_frames, num_keyframes)
+    from flash_descriptor_attn import (
+        DescriptorAttention,
+        DescriptorCache,
+        DescriptorOptions,
+        FrameLayout,
+        KeyValues,  # type: ignore
+        SequenceShard,
+        _adopt,
+        _adopted_from,
+        _check_int,
+        _restore,
+        _shape,
+        choose_keyframes,
+        gather_frames,
+        num_keyframes,
+    )
 
-__all__ = ["PRESETS", "patch_vggt", "unpatch_vggt", "stream_vggt", "infer_vggt", "INTERMEDIATES", "load_checkpoint", "resolve_options",
-           "StreamOutput", "is_patched", "get_aggregator", "DescriptorAggregator", "DescriptorBlock"]
+__all__ = [
+    "PRESETS",
+    "patch_vggt",
+    "unpatch_vggt",
+    "stream_vggt",
+    "infer_vggt",
+    "INTERMEDIATES",
+    "load_checkpoint",
+    "resolve_options",
+    "StreamOutput",
+    "is_patched",
+    "get_aggregator",
+    "DescriptorAggregator",
+    "DescriptorBlock",
+]
 
 
 # -- presets ---------------------------------------------------------------------------------------
 _RELEASE_LAYERS = tuple(range(9, 20))  # global blocks 9..19 (0-based) of VGGT's 24
-_MODEL_DEFAULTS = dict(layers=None, other_layers="dense", frames_per_chunk=None)  # options of the model, not of one layer
+_MODEL_DEFAULTS = dict(
+    layers=None, other_layers="dense", frames_per_chunk=None
+)  # options of the model, not of one layer
 STREAM_CHUNK_SIZE = 10  # stream_vggt's chunks when neither the call nor the preset says (the release's demo)
 POSE_WINDOW = 64  # once a memory budget has bound: the recent frames a chunk's online camera head sees besides frame 0
 _STREAM_STATE = ("flash-descriptor-attn/stream", 2)  # a stream state's format and version
 
 
 def _preset(options: DescriptorOptions, **model) -> dict:
-    return {**{k: v for k, v in options.as_dict().items() if k not in ("mode", "keyframe_selector")}, **_MODEL_DEFAULTS, **model}
+    return {
+        **{k: v for k, v in options.as_dict().items() if k not in ("mode", "keyframe_selector")},
+        **_MODEL_DEFAULTS,
+        **model,
+    }
 
 
 _PAPER = DescriptorOptions()  # the paper's options are the defaults
@@ -64,12 +111,19 @@ PRESETS = {
     # flashvggt.pt: r = 3, nearest, blocks 9..19, the other 13 frame-local, no keyframes below 400 frames (S // 200 clusters)
     "release": _preset(_RELEASE, layers=_RELEASE_LAYERS, other_layers="frame"),
     # flashvggt_stream.pt: the same, with a memory in blocks 9..19 that keeps every frame; chunks of 10 (its demo); no keyframes
-    "release-stream": _preset(replace(_RELEASE, keyframes=False, chunk_size=STREAM_CHUNK_SIZE, retain_every=1),
-                              layers=_RELEASE_LAYERS, other_layers="frame"),
+    "release-stream": _preset(
+        replace(_RELEASE, keyframes=False, chunk_size=STREAM_CHUNK_SIZE, retain_every=1),
+        layers=_RELEASE_LAYERS,
+        other_layers="frame",
+    ),
 }
 _PRESET_DEPTH = {"release": 24, "release-stream": 24}  # the depth a preset's `layers` are for
 
-_MODEL_OPTIONS = tuple(o for o in DescriptorAttention.OPTIONS if o != "mode") + ("layers", "other_layers", "frames_per_chunk")
+_MODEL_OPTIONS = tuple(o for o in DescriptorAttention.OPTIONS if o != "mode") + (
+    "layers",
+    "other_layers",
+    "frames_per_chunk",
+)
 _OTHER_LAYERS = ("dense", "frame")
 
 
@@ -99,8 +153,10 @@ def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict
     defaults = {k: v for k, v in DescriptorAttention.DEFAULTS.items() if k != "mode"}
     opts = {**defaults, **_MODEL_DEFAULTS, **PRESETS[name], **options}
     if "layers" not in options and name in _PRESET_DEPTH and depth != _PRESET_DEPTH[name]:
-        raise ValueError(f"preset {name!r} selects global blocks {list(PRESETS[name]['layers'])} of a {_PRESET_DEPTH[name]}"
-                         f"-layer VGGT, but this model has {depth} global blocks; pass layers=... to choose its descriptor layers")
+        raise ValueError(
+            f"preset {name!r} selects global blocks {list(PRESETS[name]['layers'])} of a {_PRESET_DEPTH[name]}"
+            f"-layer VGGT, but this model has {depth} global blocks; pass layers=... to choose its descriptor layers"
+        )
     opts["layers"] = _check_layers(opts["layers"], depth)
     if opts["frames_per_chunk"] is not None:
         _check_int("frames_per_chunk", opts["frames_per_chunk"], 1)
@@ -108,7 +164,9 @@ def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict
         raise ValueError(f"other_layers must be one of {_OTHER_LAYERS}, got {opts['other_layers']!r}")
     opts.update(DescriptorAttention.check_options(**_module_options(opts)))
     opts.pop("mode")
-    return opts, ["descriptor" if opts["layers"] is None or i in opts["layers"] else opts["other_layers"] for i in range(depth)]
+    return opts, [
+        "descriptor" if opts["layers"] is None or i in opts["layers"] else opts["other_layers"] for i in range(depth)
+    ]
 
 
 def _module_options(opts: dict) -> dict:
@@ -118,7 +176,9 @@ def _module_options(opts: dict) -> dict:
 # -- finding the model -------------------------------------------------------------------------------
 _WRAPPED = ("_checkpoint_wrapped_module", "_fsdp_wrapped_module", "module")  # where wrappers keep the module they wrap
 _MODEL_WRAPPED = _WRAPPED + ("base_model", "model")  # also PEFT's PeftModel -> LoraModel -> the model
-_STATE = "_flash_descriptor_state"  # attribute of a patched aggregator (and camera head): its _Patch (not in the state dict)
+_STATE = (
+    "_flash_descriptor_state"  # attribute of a patched aggregator (and camera head): its _Patch (not in the state dict)
+)
 
 
 def _inside(module: nn.Module, *names: str, through: tuple = _WRAPPED) -> nn.Module:
@@ -140,9 +200,11 @@ def _unwrap(model: nn.Module, compiled: str = "reject") -> nn.Module:
     inner = model
     while isinstance(getattr(inner, "_orig_mod", None), nn.Module):
         if compiled == "reject":
-            raise TypeError(f"got a torch.compile'd module ({type(model).__name__}); patch the model before compiling it: "
-                            "patch_vggt(model); model = torch.compile(model)  (its uncompiled model is ._orig_mod; to re-patch, "
-                            "patch ._orig_mod and compile again)")
+            raise TypeError(
+                f"got a torch.compile'd module ({type(model).__name__}); patch the model before compiling it: "
+                "patch_vggt(model); model = torch.compile(model)  (its uncompiled model is ._orig_mod; to re-patch, "
+                "patch ._orig_mod and compile again)"
+            )
         inner = inner._orig_mod
     return _inside(inner, "aggregator", "global_blocks", through=_MODEL_WRAPPED)
 
@@ -154,8 +216,10 @@ def get_aggregator(model: nn.Module) -> nn.Module:
         return _inside(agg, "global_blocks")
     if "global_blocks" in inner._modules:
         return inner
-    raise ValueError("expected a VGGT model (with .aggregator) or an Aggregator (with .global_blocks), "
-                     f"got {type(model).__name__} with neither")
+    raise ValueError(
+        "expected a VGGT model (with .aggregator) or an Aggregator (with .global_blocks), "
+        f"got {type(model).__name__} with neither"
+    )
 
 
 def is_patched(model: nn.Module) -> bool:
@@ -181,17 +245,25 @@ def _block(block: nn.Module) -> nn.Module:
 def _targets(agg: nn.Module) -> list[nn.Module]:
     """The global blocks (inside their wrappers): the modules whose .attn is patched and whose hooks run."""
     if not isinstance(blocks := getattr(agg, "global_blocks", None), (nn.ModuleList, list, tuple)) or len(blocks) == 0:
-        raise ValueError(f"expected aggregator.global_blocks to be a non-empty ModuleList of blocks with .attn, got {blocks!r}")
+        raise ValueError(
+            f"expected aggregator.global_blocks to be a non-empty ModuleList of blocks with .attn, got {blocks!r}"
+        )
     inner = [_block(b) for b in blocks]
     for i, block in enumerate(inner):
         if not isinstance(block._modules.get("attn"), nn.Module):
-            raise ValueError(f"expected aggregator.global_blocks[{i}] to have an .attn module, got {type(block).__name__} without one")
+            raise ValueError(
+                f"expected aggregator.global_blocks[{i}] to have an .attn module, got {type(block).__name__} without one"
+            )
     return inner
 
 
 # -- the loop: the aggregator's forward, the layout handed to each global block as an argument ---------------
 _BLOCK_PARTS = ("norm1", "attn", "ls1", "norm2", "mlp", "ls2")
-_AGGREGATOR_METHODS = ("forward", "_process_frame_attention", "_process_global_attention")  # what the loop runs instead  # VGGT's Block: x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))
+_AGGREGATOR_METHODS = (
+    "forward",
+    "_process_frame_attention",
+    "_process_global_attention",
+)  # what the loop runs instead  # VGGT's Block: x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))
 
 
 def _check_structure(agg: nn.Module) -> None:
@@ -205,15 +277,30 @@ def _check_structure(agg: nn.Module) -> None:
         if not isinstance(getattr(agg, name, None), Tensor):
             raise ValueError(f"expected the aggregator's normalisation buffer {name} (1, 1, 3, 1, 1)")
     camera, register = getattr(agg, "camera_token", None), getattr(agg, "register_token", None)
-    if not (isinstance(camera, Tensor) and isinstance(register, Tensor) and camera.dim() == 4 == register.dim()
-            and camera.shape[1] == 2 == register.shape[1] and camera.shape[2] + register.shape[2] == agg.patch_start_idx):
-        raise ValueError("expected aggregator.camera_token (1, 2, 1, C) and register_token (1, 2, R, C) with 1 + R = patch_start_idx")
+    if not (
+        isinstance(camera, Tensor)
+        and isinstance(register, Tensor)
+        and camera.dim() == 4 == register.dim()
+        and camera.shape[1] == 2 == register.shape[1]
+        and camera.shape[2] + register.shape[2] == agg.patch_start_idx
+    ):
+        raise ValueError(
+            "expected aggregator.camera_token (1, 2, 1, C) and register_token (1, 2, R, C) with 1 + R = patch_start_idx"
+        )
     frame, glob = getattr(agg, "frame_blocks", None), getattr(agg, "global_blocks", None)
     if not (isinstance(frame, nn.ModuleList) and isinstance(glob, nn.ModuleList) and len(frame) == len(glob) > 0):
         raise ValueError("expected aggregator.frame_blocks and aggregator.global_blocks: ModuleLists of equal depth")
     order, size = list(getattr(agg, "aa_order", ["frame", "global"])), getattr(agg, "aa_block_size", 1)
-    if sorted(order) != ["frame", "global"] or isinstance(size, bool) or not isinstance(size, int) or size < 1 or len(glob) % size:
-        raise ValueError(f"expected aa_order of 'frame' and 'global' and an aa_block_size dividing the depth, got {order}, {size!r}")
+    if (
+        sorted(order) != ["frame", "global"]
+        or isinstance(size, bool)
+        or not isinstance(size, int)
+        or size < 1
+        or len(glob) % size
+    ):
+        raise ValueError(
+            f"expected aa_order of 'frame' and 'global' and an aa_block_size dividing the depth, got {order}, {size!r}"
+        )
     if getattr(agg, "rope", None) is not None and not callable(getattr(agg, "position_getter", None)):
         raise ValueError("expected aggregator.position_getter beside its rope")
     _check_forward_not_overridden("the aggregator", agg, _AGGREGATOR_METHODS)
@@ -222,10 +309,14 @@ def _check_structure(agg: nn.Module) -> None:
         _check_forward_not_overridden(f"global_blocks[{i}].attn", block.attn)
     for i, block in enumerate(_targets(agg)):
         if missing := [n for n in _BLOCK_PARTS if not isinstance(block._modules.get(n), nn.Module)]:
-            raise ValueError(f"expected VGGT's Block (x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))): global_blocks[{i}] has no {missing}")
+            raise ValueError(
+                f"expected VGGT's Block (x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))): global_blocks[{i}] has no {missing}"
+            )
         if getattr(block, "sample_drop_ratio", 0.0):
-            raise ValueError(f"global_blocks[{i}] uses stochastic depth (sample_drop_ratio={block.sample_drop_ratio}), "
-                             "which a global block taking its layout does not run: build the model with drop_path=0")
+            raise ValueError(
+                f"global_blocks[{i}] uses stochastic depth (sample_drop_ratio={block.sample_drop_ratio}), "
+                "which a global block taking its layout does not run: build the model with drop_path=0"
+            )
 
 
 def _check_forward_not_overridden(name: str, module: nn.Module, methods: tuple = ("forward",)) -> None:
@@ -233,21 +324,31 @@ def _check_forward_not_overridden(name: str, module: nn.Module, methods: tuple =
     forward calls; for an attention, descriptor attention's): one set on the instance, or a subclass's that overrides
     its base class's, would be skipped silently, so it is refused (a ValueError naming both)."""
     cls = _adopted_from(module) or type(module)
-    ours = (nn.Module, DescriptorAggregator, DescriptorBlock, DescriptorAttention)  # (FSDP2 derives from patched classes)
+    ours = (
+        nn.Module,
+        DescriptorAggregator,
+        DescriptorBlock,
+        DescriptorAttention,
+    )  # (FSDP2 derives from patched classes)
     for method in methods:
         if method in module.__dict__:
-            raise ValueError(f"{name} has a {method} of its own set on the instance (e.g. accelerate's hooks): the patch, "
-                             "stream_vggt and infer_vggt run the class's computation; add such hooks after patching, as "
-                             "forward hooks, or remove them")
+            raise ValueError(
+                f"{name} has a {method} of its own set on the instance (e.g. accelerate's hooks): the patch, "
+                "stream_vggt and infer_vggt run the class's computation; add such hooks after patching, as "
+                "forward hooks, or remove them"
+            )
         owners = [c for c in cls.__mro__ if method in c.__dict__ and c not in ours]
         if len(owners) > 1 and owners[0].__dict__[method] is not owners[-1].__dict__[method]:
-            raise ValueError(f"{name} is a {cls.__name__}, whose {method} overrides {owners[1].__name__}.{method}: the patch "
-                             f"(and stream_vggt, infer_vggt) run {owners[1].__name__}'s computation in its place and would "
-                             f"skip yours; put what your {method} adds in forward hooks or in a module it calls")
+            raise ValueError(
+                f"{name} is a {cls.__name__}, whose {method} overrides {owners[1].__name__}.{method}: the patch "
+                f"(and stream_vggt, infer_vggt) run {owners[1].__name__}'s computation in its place and would "
+                f"skip yours; put what your {method} adds in forward hooks or in a module it calls"
+            )
 
 
 class _Call(NamedTuple):
     """What one forward of the loop hands its global blocks besides tokens and positions, made for this call only."""
+
     blocks: list  # the global blocks to call: the model's, or a stream's or infer_vggt's private copies
     keyframes: tuple | None = None  # (keyframe_every, min_keyframes, selector) to choose them, or None
     frames_per_chunk: int | None = None
@@ -267,12 +368,18 @@ def _check_images(images, patch_size: int, name: str = "images", batched: bool =
         raise ValueError(f"{name} must be a {want} tensor, got shape {tuple(images.shape)}")
     B, S, channels, H, W = images.shape if images.dim() == 5 else (1, *images.shape)
     if channels != 3:
-        raise ValueError(f"{name} must be RGB: 3 channels in {want}, got {channels} (shape {tuple(images.shape)}); repeat "
-                         "a grey frame's channel 3 times, drop an alpha channel")
+        raise ValueError(
+            f"{name} must be RGB: 3 channels in {want}, got {channels} (shape {tuple(images.shape)}); repeat "
+            "a grey frame's channel 3 times, drop an alpha channel"
+        )
     if not images.is_floating_point():
-        raise ValueError(f"{name} must be floating point RGB in [0, 1], got {images.dtype} (8-bit frames: images.float() / 255)")
+        raise ValueError(
+            f"{name} must be floating point RGB in [0, 1], got {images.dtype} (8-bit frames: images.float() / 255)"
+        )
     if B == 0 or S < frames:
-        raise ValueError(f"{name} must hold at least one sequence{' and one frame' if frames else ''}, got shape {tuple(images.shape)}")
+        raise ValueError(
+            f"{name} must hold at least one sequence{' and one frame' if frames else ''}, got shape {tuple(images.shape)}"
+        )
     if H % patch_size or W % patch_size:
         raise ValueError(f"image height and width must be multiples of patch_size={patch_size}, got H={H}, W={W}")
 
@@ -293,9 +400,11 @@ def _embed(agg: nn.Module, images: Tensor, first: bool) -> tuple[Tensor, Tensor]
     out = agg.patch_embed(x.reshape(B * S, *x.shape[2:]))
     patches = out["x_norm_patchtokens"] if isinstance(out, dict) else out  # (B*S, h*w, C)
     patches = patches.reshape(B, S, -1, patches.shape[-1])
+
     def slots(token: Tensor) -> Tensor:  # (1, 2, X, C) -> (B, S, X, C)
         others = token[:, 1:2].expand(B, S, *token.shape[2:])
         return torch.cat([token[:, 0:1].expand(B, 1, *token.shape[2:]), others[:, 1:]], dim=1) if first else others
+
     return torch.cat([slots(agg.camera_token), slots(agg.register_token), patches], dim=2), patches
 
 
@@ -332,6 +441,7 @@ class _FrameRotation(nn.Module):
     """The model's rope for the chunked modes (queries and keys: one frame's positions repeated): `positions` (n, P, 2),
     frame-tiled as _positions makes them. The rope is called once per dtype on a basis of every (position, channel); a call on a
     frame-aligned view of `positions` applies that linear map per position (one bmm), others go to the rope. Made per forward."""
+
     def __init__(self, rope: nn.Module, positions: Tensor):
         super().__init__()
         self.rope, self.positions, self.key, self.maps = rope, positions, _storage_key(positions), {}
@@ -339,11 +449,18 @@ class _FrameRotation(nn.Module):
 
     def _tiled(self, positions) -> bool:
         P2 = 2 * self.positions.shape[1]
-        return (not torch.compiler.is_compiling() and isinstance(positions, Tensor) and positions.dim() == 3
-                and self.key is not None and _storage_key(positions) == self.key and _version(positions) == self.version
-                and positions.stride()[1:] == (2, 1)
-                and positions.shape[1] % (P2 // 2) == 0 and positions.stride(0) % P2 == 0
-                and (positions.storage_offset() - self.positions.storage_offset()) % P2 == 0)
+        return (
+            not torch.compiler.is_compiling()
+            and isinstance(positions, Tensor)
+            and positions.dim() == 3
+            and self.key is not None
+            and _storage_key(positions) == self.key
+            and _version(positions) == self.version
+            and positions.stride()[1:] == (2, 1)
+            and positions.shape[1] % (P2 // 2) == 0
+            and positions.stride(0) % P2 == 0
+            and (positions.storage_offset() - self.positions.storage_offset()) % P2 == 0
+        )
 
     def forward(self, tokens: Tensor, positions: Tensor) -> Tensor:
         if not self._tiled(positions) or tokens.dim() != 4:
@@ -351,7 +468,9 @@ class _FrameRotation(nn.Module):
         (B, H, N, D), P = tokens.shape, self.positions.shape[1]
         if (tokens.dtype, D) not in self.maps:  # (P, D, D): row j of map[p] is the rope of e_j at position p
             basis = torch.eye(D, dtype=tokens.dtype, device=tokens.device).repeat(P, 1)[None, None]
-            self.maps[tokens.dtype, D] = self.rope(basis, self.positions[0].repeat_interleave(D, dim=0)[None]).reshape(P, D, D)
+            self.maps[tokens.dtype, D] = self.rope(basis, self.positions[0].repeat_interleave(D, dim=0)[None]).reshape(
+                P, D, D
+            )
         rows = tokens.reshape(B * H * (N // P), P, D).transpose(0, 1)  # (P, B*H*n, D)
         with _heads_autocast(tokens.device):  # (CUDA autocast off: in the tokens' dtype, as the rope's own arithmetic)
             return torch.bmm(rows, self.maps[tokens.dtype, D]).transpose(0, 1).reshape(B, H, N, D)
@@ -377,7 +496,11 @@ def _rotations(agg: nn.Module, positions: Tensor | None, tiled: bool) -> dict:
     blocks = [m for b in [*agg.frame_blocks, *agg.global_blocks] for m in (b, _block(b), _block(b).attn)]
     if _version(positions) is None and any(m._forward_pre_hooks or m._forward_hooks for m in blocks):
         return {}
-    ropes = {id(r): r for b in [*agg.frame_blocks, *agg.global_blocks] if (r := getattr(_block(b).attn, "rope", None)) is not None}
+    ropes = {
+        id(r): r
+        for b in [*agg.frame_blocks, *agg.global_blocks]
+        if (r := getattr(_block(b).attn, "rope", None)) is not None
+    }
     return {k: _FrameRotation(r, positions) for k, r in ropes.items()}
 
 
@@ -412,10 +535,10 @@ def _rows(agg: nn.Module, block: nn.Module, x: Tensor, pos: Tensor | None, step:
         return _run(agg, block, x, pos, {})
     out = None
     for start in range(0, R, step):
-        y = _run(agg, block, x[start:start + step], None if pos is None else pos[start:start + step], {})
+        y = _run(agg, block, x[start : start + step], None if pos is None else pos[start : start + step], {})
         if out is None:
             out = y.new_empty((R, *y.shape[1:]))
-        out[start:start + step] = y
+        out[start : start + step] = y
     return out
 
 
@@ -439,14 +562,21 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
     del patches
     (pos, tiled), C = _positions(agg, B * S, layout, images.device), tokens.shape[-1]
     if call.caches is not None and pos is not None and not _alike_per_frame(pos, tiled):
-        raise ValueError("stream_vggt needs a position getter that gives every frame the same positions (its chunks would "
-                         "take the positions of a chunk's frames, not of the stream's); run model(images) or infer_vggt")
+        raise ValueError(
+            "stream_vggt needs a position getter that gives every frame the same positions (its chunks would "
+            "take the positions of a chunk's frames, not of the stream's); run model(images) or infer_vggt"
+        )
     x, gpos = tokens.reshape(B * S, P, C), None if pos is None else pos.reshape(B, S * P, 2)
     arguments = dict(layout=layout, keyframes=keyframes, shard=shard, frames_per_chunk=call.frames_per_chunk)
     frame_blocks, global_blocks = list(agg.frame_blocks), call.blocks
-    if call.frames_per_chunk is not None and call.frames_per_chunk < S and not torch.compiler.is_compiling():  # rope work once
+    if (
+        call.frames_per_chunk is not None and call.frames_per_chunk < S and not torch.compiler.is_compiling()
+    ):  # rope work once
         rotations = _rotations(agg, pos, tiled)
-        frame_blocks, global_blocks = [_rotated(b, rotations) for b in frame_blocks], [_rotated(b, rotations) for b in global_blocks]
+        frame_blocks, global_blocks = (
+            [_rotated(b, rotations) for b in frame_blocks],
+            [_rotated(b, rotations) for b in global_blocks],
+        )
     cached, outputs = _cached_layers(agg), []
     for blocks, completed in _layers(agg):
         kept = {"frame": [], "global": []}
@@ -465,6 +595,7 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
 # -- the modules the patch adopts: each keeps its identity and takes a class derived from its own ----------
 class DescriptorAggregator:
     """The aggregator of a patched model: its forward is the loop above (`_aggregate`)."""
+
     def forward(self, images: Tensor, *, _call: _Call | None = None):
         return _aggregate(self, images, getattr(self, _STATE).call(self) if _call is None else _call)
 
@@ -474,35 +605,64 @@ class DescriptorBlock:
     own modules: x + ls1(attn(norm1(x), pos, **arguments)) + ls2(mlp(norm2(x))). frames_per_chunk: N frames at a time (the
     layer's whole key/value set built first, from norm1 of every frame). Called without a layout it runs its own class's
     forward, whose attention (descriptor attention) then raises for want of a layout."""
-    def forward(self, x: Tensor, pos: Tensor | None = None, *, layout: FrameLayout | None = None,
-                frames_per_chunk: int | None = None, **arguments) -> Tensor:
+
+    def forward(
+        self,
+        x: Tensor,
+        pos: Tensor | None = None,
+        *,
+        layout: FrameLayout | None = None,
+        frames_per_chunk: int | None = None,
+        **arguments,
+    ) -> Tensor:
         if layout is None:
             return super().forward(x, pos=pos)
         if not isinstance(layout, FrameLayout):
             raise TypeError(f"layout must be a FrameLayout, got {type(layout).__name__}")
         attn, n = self.attn, layout.frames
         if not isinstance(attn, DescriptorAttention):
-            raise TypeError(f"this patched global block's attn is a {type(attn).__name__}, set after patching: call "
-                            "patch_vggt(model, ...) again to adopt it (or unpatch_vggt before swapping modules)")
+            raise TypeError(
+                f"this patched global block's attn is a {type(attn).__name__}, set after patching: call "
+                "patch_vggt(model, ...) again to adopt it (or unpatch_vggt before swapping modules)"
+            )
         whole = frames_per_chunk is None or n <= frames_per_chunk or arguments.get("cache") is not None
         if not whole and attn._forward_pre_hooks:
-            warnings.warn("frames_per_chunk: a global attention has forward pre-hooks of its own, which may change its input; "
-                          "the key/value set is built from norm1(x) without them, so that block runs whole (no memory saved there)",
-                          stacklevel=2)
+            warnings.warn(
+                "frames_per_chunk: a global attention has forward pre-hooks of its own, which may change its input; "
+                "the key/value set is built from norm1(x) without them, so that block runs whole (no memory saved there)",
+                stacklevel=2,
+            )
             whole = True
         if whole or "key_values" in arguments:
             return self._residual(x, pos, layout=layout, **arguments)
         B, P, shard = x.shape[0], layout.tokens_per_frame, arguments.get("shard")
-        kv = None if attn.mode == "frame" else attn.key_values(x, pos, layout, keyframes=arguments.get("keyframes"),
-                                                               shard=shard, norm=self.norm1, frames_per_chunk=frames_per_chunk)
+        kv = (
+            None
+            if attn.mode == "frame"
+            else attn.key_values(
+                x,
+                pos,
+                layout,
+                keyframes=arguments.get("keyframes"),
+                shard=shard,
+                norm=self.norm1,
+                frames_per_chunk=frames_per_chunk,
+            )
+        )
         offset, out = (0 if shard is None else shard.offset), None
-        def frames(t: Tensor, start: int, stop: int) -> Tensor:  # (B, n*P, c) -> (B, (stop-start)*P, c), a view when B = 1
+
+        def frames(
+            t: Tensor, start: int, stop: int
+        ) -> Tensor:  # (B, n*P, c) -> (B, (stop-start)*P, c), a view when B = 1
             return t.reshape(B, n, -1, t.shape[-1])[:, start:stop].reshape(B, -1, t.shape[-1])
+
         for start in range(0, n, frames_per_chunk):
             stop = min(start + frames_per_chunk, n)
             part = FrameLayout(stop - start, layout.height, layout.width, layout.patch_start_idx)
             extra = {} if kv is None else dict(key_values=kv, frame_offset=offset + start)
-            y = self._residual(frames(x, start, stop), None if pos is None else frames(pos, start, stop), layout=part, **extra)
+            y = self._residual(
+                frames(x, start, stop), None if pos is None else frames(pos, start, stop), layout=part, **extra
+            )
             if out is None:
                 out = y.new_empty((B, n * P, y.shape[-1]))
             out.view(B, n, P, -1)[:, start:stop] = y.view(B, stop - start, P, -1)
@@ -515,6 +675,7 @@ class DescriptorBlock:
 
 class _Patch:
     """A patched model's configuration (options, each global block's mode, preset name, process group); nothing of a call."""
+
     def __init__(self, options: dict, modes: list[str], preset: str, group=None):
         self.options, self.modes, self.preset, self.group = options, modes, preset, group
 
@@ -528,8 +689,11 @@ class _Patch:
         """A ProcessGroup cannot be copied or saved: a copy runs single-process (patch it with process_group=...)."""
         state = dict(self.__dict__)
         if state["group"] is not None:
-            warnings.warn("copying a model patched with process_group: the copy runs single-process (a ProcessGroup "
-                          "cannot be copied or saved); patch_vggt(copy, process_group=...) splits it again", stacklevel=2)
+            warnings.warn(
+                "copying a model patched with process_group: the copy runs single-process (a ProcessGroup "
+                "cannot be copied or saved); patch_vggt(copy, process_group=...) splits it again",
+                stacklevel=2,
+            )
             state["group"] = None
         return state
 
@@ -559,7 +723,9 @@ def _view(module: nn.Module, mode: str, options: dict, preset: str) -> nn.Module
 
 
 # -- patch / unpatch ---------------------------------------------------------------------------------
-_NO_GROUP = object()  # process_group not given (None is refused: it is what torch.distributed.group.WORLD is before init)
+_NO_GROUP = (
+    object()
+)  # process_group not given (None is refused: it is what torch.distributed.group.WORLD is before init)
 
 
 def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO_GROUP, **options) -> nn.Module:
@@ -627,20 +793,34 @@ def _check_own_classes(agg: nn.Module, blocks: list, patched: bool) -> None:
     """Raise, before any change, what another library changed that the loop (the class's forward) or unpatching needs."""
     for name, module in [("the aggregator", agg)] + [(f"global_blocks[{i}]", b) for i, b in enumerate(blocks)]:
         if "forward" in module.__dict__:
-            raise ValueError(f"{name} has a forward of its own set on the instance (e.g. accelerate's hooks): the patch drives "
-                             "the class's forward; patch the model before adding such hooks, and remove them before unpatching")
+            raise ValueError(
+                f"{name} has a forward of its own set on the instance (e.g. accelerate's hooks): the patch drives "
+                "the class's forward; patch the model before adding such hooks, and remove them before unpatching"
+            )
         for part in (module, module._modules.get("attn")) if patched else ():
-            if isinstance(part, (DescriptorAggregator, DescriptorBlock, DescriptorAttention)) and "_adopted" not in type(part).__dict__:
-                raise ValueError(f"{name}'s class was changed after patching (now {type(part).__name__}: FSDP2's fully_shard or "
-                                 "a parametrization, say): undo that before unpatching or re-patching, or patch after it")
+            if (
+                isinstance(part, (DescriptorAggregator, DescriptorBlock, DescriptorAttention))
+                and "_adopted" not in type(part).__dict__
+            ):
+                raise ValueError(
+                    f"{name}'s class was changed after patching (now {type(part).__name__}: FSDP2's fully_shard or "
+                    "a parametrization, say): undo that before unpatching or re-patching, or patch after it"
+                )
 
 
 # -- sequence parallelism: the slices' sizes exchanged, keyframes agreed, the camera head over every frame ---------
 def _exchange(group, images) -> SequenceShard:
     """Every rank's (B, S, H, W), exchanged first: inconsistent slices raise one error on every rank, no hung collective."""
     world, rank, ok = dist.get_world_size(group), dist.get_rank(group), isinstance(images, Tensor) and images.dim() == 5
-    device = images.device if ok else (torch.device("cuda", torch.cuda.current_device())
-                                       if "nccl" in str(dist.get_backend(group)) else torch.device("cpu"))
+    device = (
+        images.device
+        if ok
+        else (
+            torch.device("cuda", torch.cuda.current_device())
+            if "nccl" in str(dist.get_backend(group))
+            else torch.device("cpu")
+        )
+    )
     mine = [1, *images.shape[:2], *images.shape[3:]] if ok else [0, 0, 0, 0, 0]
     table = torch.empty(world * 5, dtype=torch.long, device=device)
     dist.all_gather_into_tensor(table, torch.tensor(mine, dtype=torch.long, device=device), group=group)
@@ -673,11 +853,15 @@ def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> 
         except Exception as err:  # noqa: BLE001  (reported on every rank below)
             picks, error = None, f"{type(err).__name__}: {err}"
         every = torch.empty(len(shard.counts), dtype=torch.long, device=means.device)
-        dist.all_gather_into_tensor(every, torch.tensor([error is not None], dtype=torch.long, device=means.device), group=group)
+        dist.all_gather_into_tensor(
+            every, torch.tensor([error is not None], dtype=torch.long, device=means.device), group=group
+        )
         if failed := [r for r, bad in enumerate(every.tolist()) if bad]:  # a host sync, only with a process group
             messages = [None] * len(shard.counts)
             dist.all_gather_object(messages, error, group=group)
-            raise ValueError(f"keyframe selection failed on rank(s) {failed} of the sequence-parallel group: {messages[failed[0]]}")
+            raise ValueError(
+                f"keyframe selection failed on rank(s) {failed} of the sequence-parallel group: {messages[failed[0]]}"
+            )
     picks = picks.contiguous()
     dist.broadcast(picks, src=dist.get_global_rank(group, 0), group=group)
     return picks
@@ -687,18 +871,25 @@ def _check_group(group):
     if group is _NO_GROUP:
         return None
     if group is None:
-        raise ValueError("process_group=None: that is what torch.distributed.group.WORLD is before init_process_group; call "
-                         "torch.distributed.init_process_group first, or leave process_group out for a single process")
+        raise ValueError(
+            "process_group=None: that is what torch.distributed.group.WORLD is before init_process_group; call "
+            "torch.distributed.init_process_group first, or leave process_group out for a single process"
+        )
     if not dist.is_available() or not dist.is_initialized():
-        raise ValueError("process_group was given but torch.distributed is not initialised (call torch.distributed.init_process_group first)")
+        raise ValueError(
+            "process_group was given but torch.distributed is not initialised (call torch.distributed.init_process_group first)"
+        )
     if not isinstance(group, dist.ProcessGroup):
-        raise TypeError("process_group must be a torch.distributed.ProcessGroup (torch.distributed.group.WORLD or one from "
-                        f"torch.distributed.new_group), got {type(group).__name__}")
+        raise TypeError(
+            "process_group must be a torch.distributed.ProcessGroup (torch.distributed.group.WORLD or one from "
+            f"torch.distributed.new_group), got {type(group).__name__}"
+        )
     return group
 
 
 class SplitCameraHead:
     """Under a process group the camera head runs on every rank's camera tokens (all-gathered) and returns this rank's poses."""
+
     def forward(self, aggregated_tokens_list, *args, **kwargs):
         if (config := self.__dict__.get(_STATE)) is None or config.group is None:
             return super().forward(aggregated_tokens_list, *args, **kwargs)
@@ -706,7 +897,7 @@ class SplitCameraHead:
         shard = _shard_of(config.group, last.shape[1], last.device)
         every = gather_frames(last[:, :, :1], shard)  # (B, S, 1, 2C): every frame's camera token
         out = super().forward([*aggregated_tokens_list[:-1], every], *args, **kwargs)
-        own = lambda t: t[:, shard.offset:shard.offset + shard.frames] if isinstance(t, Tensor) else t  # noqa: E731
+        own = lambda t: t[:, shard.offset : shard.offset + shard.frames] if isinstance(t, Tensor) else t  # noqa: E731
         return type(out)(own(t) for t in out) if isinstance(out, (list, tuple)) else own(out)
 
 
@@ -738,38 +929,64 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
         state = checkpoint
     else:
         raise TypeError(f"checkpoint must be a path or a state dict, got {type(checkpoint).__name__}")
-    while isinstance(state, Mapping) and (nested := [k for k in ("state_dict", "model") if isinstance(state.get(k), Mapping)]):
+    while isinstance(state, Mapping) and (
+        nested := [k for k in ("state_dict", "model") if isinstance(state.get(k), Mapping)]
+    ):
         state = state[nested[0]]  # {"model": {"state_dict": ...}, "epoch": ...} and the like
     # a state dict: string keys and tensors among the values (plain entries beside them, e.g. a "version", are left out below)
-    if not (isinstance(state, Mapping) and all(isinstance(k, str) for k in state)
-            and any(isinstance(v, Tensor) for v in state.values())):
-        found = type(state).__name__ if not isinstance(state, Mapping) else f"a mapping with keys {sorted(map(str, state))[:5]}"
-        raise ValueError("the checkpoint holds no state dict (a mapping of parameter names to tensors, possibly under "
-                         f'"state_dict" or "model"); found {found}')
+    if not (
+        isinstance(state, Mapping)
+        and all(isinstance(k, str) for k in state)
+        and any(isinstance(v, Tensor) for v in state.values())
+    ):
+        found = (
+            type(state).__name__
+            if not isinstance(state, Mapping)
+            else f"a mapping with keys {sorted(map(str, state))[:5]}"
+        )
+        raise ValueError(
+            "the checkpoint holds no state dict (a mapping of parameter names to tensors, possibly under "
+            f'"state_dict" or "model"); found {found}'
+        )
     expected, state = inner.state_dict(), dict(state)
-    extra = sorted(k for k, v in state.items() if not isinstance(v, Tensor)) + sorted(k for k in state if k.endswith("n_averaged") and k not in expected)
+    extra = sorted(k for k, v in state.items() if not isinstance(v, Tensor)) + sorted(
+        k for k in state if k.endswith("n_averaged") and k not in expected
+    )
     if extra:  # plain entries beside the tensors, and torch.optim.swa_utils.AveragedModel's counter
         warnings.warn(f"load_checkpoint: left out entries that are no parameters of the model: {extra}", stacklevel=2)
         state = {k: v for k, v in state.items() if k not in extra}
     prefix = ""  # prefixes every key shares, stripped as often as they repeat (e.g. "module._orig_mod.") while no key matches
-    while not set(state) & set(expected) and (strip := next((p for p in _PREFIXES if all(k.startswith(p) for k in state)), None)):
-        state = {k[len(strip):]: v for k, v in state.items()}
+    while not set(state) & set(expected) and (
+        strip := next((p for p in _PREFIXES if all(k.startswith(p) for k in state)), None)
+    ):
+        state = {k[len(strip) :]: v for k, v in state.items()}
         prefix += strip
     if prefix:
-        warnings.warn(f"load_checkpoint: every key of the checkpoint began with {prefix!r}, which the model lacks; stripped it", stacklevel=2)
+        warnings.warn(
+            f"load_checkpoint: every key of the checkpoint began with {prefix!r}, which the model lacks; stripped it",
+            stacklevel=2,
+        )
     if unexpected := sorted(set(state) - set(expected)):
-        raise ValueError(f"the checkpoint does not fit this model: {len(unexpected)} unexpected key(s), e.g. {unexpected[:5]}")
-    if wrong := [(k, tuple(v.shape), tuple(expected[k].shape)) for k, v in state.items() if v.shape != expected[k].shape]:
+        raise ValueError(
+            f"the checkpoint does not fit this model: {len(unexpected)} unexpected key(s), e.g. {unexpected[:5]}"
+        )
+    if wrong := [
+        (k, tuple(v.shape), tuple(expected[k].shape)) for k, v in state.items() if v.shape != expected[k].shape
+    ]:
         raise ValueError(f"the checkpoint does not fit this model: shape mismatch (key, checkpoint, model) {wrong[:5]}")
     if bad := [(k, why) for k, v in state.items() for why in [_uncopyable(v, expected[k])] if why]:
-        raise ValueError(f"the checkpoint does not fit this model: {len(bad)} tensor(s) cannot be copied into it, e.g. {bad[:5]}")
+        raise ValueError(
+            f"the checkpoint does not fit this model: {len(bad)} tensor(s) cannot be copied into it, e.g. {bad[:5]}"
+        )
     missing = [k for k in expected if k not in state]
     held = {k.split(".")[0] for k in state}  # whole top-level modules (not a lone parameter) may be absent:
     absent = sorted(n for n in inner._modules if n not in held and any(k.startswith(n + ".") for k in expected))
     if partial := [k for k in missing if k.split(".")[0] not in absent]:
-        raise ValueError(f"the checkpoint does not fit this model: it leaves out {len(partial)} parameter(s) of modules it "
-                         f"holds, e.g. {partial[:5]} (a checkpoint of a model of another depth or width?); only whole top-level "
-                         "modules may be absent")
+        raise ValueError(
+            f"the checkpoint does not fit this model: it leaves out {len(partial)} parameter(s) of modules it "
+            f"holds, e.g. {partial[:5]} (a checkpoint of a model of another depth or width?); only whole top-level "
+            "modules may be absent"
+        )
     inner.load_state_dict(state, strict=False)
     return absent
 
@@ -782,21 +999,41 @@ def _read_checkpoint(path, weights_only: bool):
     try:
         return torch.load(path, map_location="cpu", weights_only=weights_only)
     except Exception as err:  # noqa: BLE001  (torch raises many kinds for a file that is not a checkpoint)
-        hint = ("; if it holds objects besides tensors and you trust it, pass weights_only=False"
-                if weights_only and "weights_only" in str(err).lower() else "")
-        raise ValueError(f"cannot read {os.fspath(path)!r} as a torch checkpoint: {type(err).__name__}: {str(err)[:300]}{hint}") from err
+        hint = (
+            "; if it holds objects besides tensors and you trust it, pass weights_only=False"
+            if weights_only and "weights_only" in str(err).lower()
+            else ""
+        )
+        raise ValueError(
+            f"cannot read {os.fspath(path)!r} as a torch checkpoint: {type(err).__name__}: {str(err)[:300]}{hint}"
+        ) from err
 
 
 def _kind(dtype: torch.dtype) -> str:
-    return "bool" if dtype == torch.bool else "complex" if dtype.is_complex else "floating" if dtype.is_floating_point else "integer"
+    return (
+        "bool"
+        if dtype == torch.bool
+        else "complex"
+        if dtype.is_complex
+        else "floating"
+        if dtype.is_floating_point
+        else "integer"
+    )
 
 
 def _uncopyable(value: Tensor, target: Tensor) -> str | None:
     """Why `value` cannot be copied into `target` by load_state_dict, or None."""
-    return (f"layout {value.layout}" if value.layout != torch.strided
-            else "a quantised tensor" if value.is_quantized
-            else "a meta tensor (no data)" if value.device.type == "meta" and target.device.type != "meta"
-            else f"{value.dtype} into {target.dtype}" if _kind(value.dtype) != _kind(target.dtype) else None)
+    return (
+        f"layout {value.layout}"
+        if value.layout != torch.strided
+        else "a quantised tensor"
+        if value.is_quantized
+        else "a meta tensor (no data)"
+        if value.device.type == "meta" and target.device.type != "meta"
+        else f"{value.dtype} into {target.dtype}"
+        if _kind(value.dtype) != _kind(target.dtype)
+        else None
+    )
 
 
 # -- chunk-recursive streaming ---------------------------------------------------------------------
@@ -804,6 +1041,7 @@ class StreamOutput(dict):
     """VGGT-style predictions with, as attributes: `cache_bytes`, the memory's size (all global layers) after the chunk
     (per-chunk outputs) or after the last chunk (the whole stream); `memory_tokens`, the tokens in each global layer's
     memory then (0 for a frame-local layer); `start`, the stream's index of the first frame they cover; and `state`."""
+
     cache_bytes, memory_tokens, start = 0, (), 0
     _state = None  # the result's state (a dict), or on a chunk's predictions what makes it while on_chunk runs
 
@@ -822,8 +1060,10 @@ class StreamOutput(dict):
 
 
 def _state_gone() -> dict:
-    raise ValueError("a chunk's predictions give their .state only while on_chunk runs (kept, they would keep every "
-                     "chunk's memory alive): take pred.state inside on_chunk, or the result's .state at the end")
+    raise ValueError(
+        "a chunk's predictions give their .state only while on_chunk runs (kept, they would keep every "
+        "chunk's memory alive): take pred.state inside on_chunk, or the result's .state at the end"
+    )
 
 
 def _as_chunks(images, chunk_size: int, patch_size: int):
@@ -833,7 +1073,9 @@ def _as_chunks(images, chunk_size: int, patch_size: int):
         yield from images.split(chunk_size, dim=1)
         return
     if not hasattr(images, "__iter__"):
-        raise TypeError(f"images must be a tensor or an iterable of (B, s, 3, H, W) chunks, got {type(images).__name__}")
+        raise TypeError(
+            f"images must be a tensor or an iterable of (B, s, 3, H, W) chunks, got {type(images).__name__}"
+        )
     pending, count, first = [], 0, None
     for chunk in images:
         _check_images(chunk, patch_size, "each chunk", batched=False, frames=0)  # (an empty chunk adds no frame)
@@ -841,8 +1083,10 @@ def _as_chunks(images, chunk_size: int, patch_size: int):
         if first is None:
             first = (chunk.shape[0], *chunk.shape[2:], chunk.dtype, chunk.device)
         elif (chunk.shape[0], *chunk.shape[2:], chunk.dtype, chunk.device) != first:
-            raise ValueError(f"every chunk must have the first chunk's (B, 3, H, W), dtype and device = {first}, got "
-                             f"{(chunk.shape[0], *chunk.shape[2:], chunk.dtype, chunk.device)}")
+            raise ValueError(
+                f"every chunk must have the first chunk's (B, 3, H, W), dtype and device = {first}, got "
+                f"{(chunk.shape[0], *chunk.shape[2:], chunk.dtype, chunk.device)}"
+            )
         pending.append(chunk)
         count += chunk.shape[1]
         while count >= chunk_size:
@@ -856,6 +1100,7 @@ def _as_chunks(images, chunk_size: int, patch_size: int):
 class _Cameras:
     """The last layer's camera tokens (B, n, 1, 2C) a stream keeps: every frame's when `keep_all` (for the final pose_enc),
     and frame 0's and the later frames' (the `window` most recent once one applies), which a chunk's online camera head sees."""
+
     def __init__(self, window: int | None, keep_all: bool, keep_outputs: bool):
         self.window, self.keep_all, self.keep_outputs, self.bound = window, keep_all, keep_outputs, False
         self.all: list[Tensor] = []  # per chunk, when keep_all
@@ -869,7 +1114,7 @@ class _Cameras:
         self.recent = self._trim(torch.cat([self.recent, cams], dim=1))
 
     def _trim(self, recent: Tensor) -> Tensor:
-        return recent if self.window is None else recent[:, recent.shape[1] - min(recent.shape[1], self.window):]
+        return recent if self.window is None else recent[:, recent.shape[1] - min(recent.shape[1], self.window) :]
 
     def bind(self, window: int) -> None:
         """The budget has bound: the window applies from now; without keep_outputs only frame 0's and the window's are kept."""
@@ -885,32 +1130,51 @@ class _Cameras:
 
     def state(self, mark: tuple | None = None) -> dict:
         every, n, keep_all, first, recent = self.mark() if mark is None else mark
-        return {"every_frame": torch.cat(every[:n], dim=1) if keep_all and n else None,
-                "first": first, "recent": None if recent is None else recent.clone()}
+        return {
+            "every_frame": torch.cat(every[:n], dim=1) if keep_all and n else None,
+            "first": first,
+            "recent": None if recent is None else recent.clone(),
+        }
 
     def restore(self, state: dict, frames: int, width: int, batch: int, device) -> None:
         """The cameras of a stream state over `frames` frames (checked), moved to `device`."""
+
         def checked(name, t, n):
-            if not (isinstance(t, Tensor) and t.dim() == 4 and t.shape[0] == batch and t.shape[2] == 1 and t.shape[3] == width
-                    and (n is None or t.shape[1] == n)):
-                raise ValueError(f"resume: the state's camera tokens {name!r} must be (batch={batch}, "
-                                 f"{'n' if n is None else n}, 1, 2C={width}), got {_shape(t)}")
+            if not (
+                isinstance(t, Tensor)
+                and t.dim() == 4
+                and t.shape[0] == batch
+                and t.shape[2] == 1
+                and t.shape[3] == width
+                and (n is None or t.shape[1] == n)
+            ):
+                raise ValueError(
+                    f"resume: the state's camera tokens {name!r} must be (batch={batch}, "
+                    f"{'n' if n is None else n}, 1, 2C={width}), got {_shape(t)}"
+                )
             first = state.get("first")
             if not t.is_floating_point() or (isinstance(first, Tensor) and t.dtype != first.dtype):
-                raise ValueError(f"resume: the state's camera tokens {name!r} must be of one floating dtype, got {t.dtype}")
+                raise ValueError(
+                    f"resume: the state's camera tokens {name!r} must be of one floating dtype, got {t.dtype}"
+                )
             return t.to(device)
+
         if frames == 0:
             return
         if self.keep_all:
             if state.get("every_frame") is None:
-                raise ValueError("resume: the state keeps the camera tokens of frame 0 and the pose window only (its "
-                                 "stream ran with keep_outputs=False and its memory_budget had bound): a final pose_enc over "
-                                 "every frame needs them all; pass keep_outputs=False")
+                raise ValueError(
+                    "resume: the state keeps the camera tokens of frame 0 and the pose window only (its "
+                    "stream ran with keep_outputs=False and its memory_budget had bound): a final pose_enc over "
+                    "every frame needs them all; pass keep_outputs=False"
+                )
             self.all = [checked("every_frame", state.get("every_frame"), frames)]
         self.first, self.recent = checked("first", state.get("first"), 1), checked("recent", state.get("recent"), None)
         expected = frames - 1 if self.window is None else min(frames - 1, self.window)
         if self.recent.shape[1] != expected:
-            raise ValueError(f"resume: the state's camera tokens after frame 0 hold {self.recent.shape[1]} frames, expected {expected}")
+            raise ValueError(
+                f"resume: the state's camera tokens after frame 0 hold {self.recent.shape[1]} frames, expected {expected}"
+            )
 
 
 def _check_device(name: str, device):
@@ -920,8 +1184,10 @@ def _check_device(name: str, device):
         device = torch.device(device)
         torch.empty(0, device=device)  # a device this machine has
     except (RuntimeError, TypeError, AssertionError) as err:
-        raise ValueError(f"{name} must be a torch.device (or device string) this machine has, got {device!r}: "
-                         f"{str(err).splitlines()[0] if str(err) else type(err).__name__}") from err
+        raise ValueError(
+            f"{name} must be a torch.device (or device string) this machine has, got {device!r}: "
+            f"{str(err).splitlines()[0] if str(err) else type(err).__name__}"
+        ) from err
     return device
 
 
@@ -939,33 +1205,64 @@ def _check_stream_state(state, settings: dict, model: dict, meta: bool = False) 
     if not isinstance(state, Mapping):
         raise TypeError(f"resume must be the .state of a stream_vggt result (a dict), got {type(state).__name__}")
     if (state.get("format"), state.get("version")) != _STREAM_STATE:
-        raise ValueError(f"resume must be the .state of a stream_vggt result (format {_STREAM_STATE[0]!r}, version "
-                         f"{_STREAM_STATE[1]}), got format {state.get('format')!r}, version {state.get('version')!r}")
-    if missing := sorted({"options", "model", "input", "frames", "chunks", "pending", "memory", "cameras"} - set(state)):
+        raise ValueError(
+            f"resume must be the .state of a stream_vggt result (format {_STREAM_STATE[0]!r}, version "
+            f"{_STREAM_STATE[1]}), got format {state.get('format')!r}, version {state.get('version')!r}"
+        )
+    if missing := sorted(
+        {"options", "model", "input", "frames", "chunks", "pending", "memory", "cameras"} - set(state)
+    ):
         raise ValueError(f"resume: the state lacks {missing}")
-    for group, expected in (("model", model), ("options", settings)):  # the model first: another model's layers differ too
+    for group, expected in (
+        ("model", model),
+        ("options", settings),
+    ):  # the model first: another model's layers differ too
         got = state[group] if isinstance(state[group], Mapping) else {}
-        if differ := [f"{k}={got.get(k)!r} in the state, {v!r} in this call" for k, v in expected.items() if got.get(k) != v]:
+        if differ := [
+            f"{k}={got.get(k)!r} in the state, {v!r} in this call" for k, v in expected.items() if got.get(k) != v
+        ]:
             what = "a stream with other options" if group == "options" else "another model"
-            raise ValueError(f"resume: the state is from {what}: " + "; ".join(differ)
-                             + (" (pass the options the stream ran with, under the autocast it ran with)" if group == "options" else ""))
+            raise ValueError(
+                f"resume: the state is from {what}: "
+                + "; ".join(differ)
+                + (
+                    " (pass the options the stream ran with, under the autocast it ran with)"
+                    if group == "options"
+                    else ""
+                )
+            )
     _check_int("resume['frames']", state["frames"], 0)
     _check_int("resume['chunks']", state["chunks"], 0)
     if not meta and any(t.device.type == "meta" for t in _tensors(state)):
         raise ValueError("resume: the state holds meta tensors (no data): it is not a stream's state")
     if not isinstance(state["memory"], (list, tuple)) or len(state["memory"]) != model["global_layers"]:
-        raise ValueError(f"resume: the state's memory must be a list of {model['global_layers']} layers, got {_shape(state['memory'])}")
+        raise ValueError(
+            f"resume: the state's memory must be a list of {model['global_layers']} layers, got {_shape(state['memory'])}"
+        )
 
 
-def _restore_caches(state, targets: list, modes: list[str], retain_every: int, store: str, budget, batch: int, layout: FrameLayout,
-                    device, chunk_size: int, positions: Tensor | None) -> list:
+def _restore_caches(
+    state,
+    targets: list,
+    modes: list[str],
+    retain_every: int,
+    store: str,
+    budget,
+    batch: int,
+    layout: FrameLayout,
+    device,
+    chunk_size: int,
+    positions: Tensor | None,
+) -> list:
     """The per-layer memories of a resume= state, checked against what the state's own record determines for the layers
     they are for: options, shapes, the tokens frame 0 keeps, each memory's length and evictions from its frames, chunk size
     and budget, and (store="tokens") its positions: a damaged state raises ValueError. positions: one frame's (P, 2)."""
     caches = []
     for i, (block, mode, memory) in enumerate(zip(targets, modes, state["memory"])):
         if (memory is None) != (mode == "frame"):
-            raise ValueError(f"resume: global layer {i} is {mode!r} but the state {'has' if memory is not None else 'has no'} memory for it")
+            raise ValueError(
+                f"resume: global layer {i} is {mode!r} but the state {'has' if memory is not None else 'has no'} memory for it"
+            )
         if memory is None:
             caches.append(None)
             continue
@@ -975,16 +1272,20 @@ def _restore_caches(state, targets: list, modes: list[str], retain_every: int, s
             raise ValueError(f"resume: layer {i}'s memory: {err}") from err
         expected = (1 if mode == "dense" else retain_every, store, budget)
         if (cache.retain_every, cache.store, cache.budget) != expected:
-            raise ValueError(f"resume: layer {i}'s memory has (retain_every, store, budget) = "
-                             f"{(cache.retain_every, cache.store, cache.budget)}, expected {expected}")
+            raise ValueError(
+                f"resume: layer {i}'s memory has (retain_every, store, budget) = "
+                f"{(cache.retain_every, cache.store, cache.budget)}, expected {expected}"
+            )
         attn, protected = block.attn, DescriptorCache.protected_length(block.attn, layout)
         per_token = (batch, attn.num_heads, attn.dim // attn.num_heads) if store == "kv" else (batch, attn.dim)
         t = cache.tensors[0] if cache.tensors else None
         got = None if t is None else (t.shape[0], t.shape[1], t.shape[3]) if store == "kv" else (t.shape[0], t.shape[2])
         if t is not None and (cache.protected != protected or got != per_token):
-            raise ValueError(f"resume: layer {i}'s memory {tuple(t.shape)} with {cache.protected} protected tokens is not that of "
-                             f"this layer for these frames: (batch, {'heads, head_dim' if store == 'kv' else 'width'}) = {per_token}, "
-                             f"{protected} tokens of frame 0")
+            raise ValueError(
+                f"resume: layer {i}'s memory {tuple(t.shape)} with {cache.protected} protected tokens is not that of "
+                f"this layer for these frames: (batch, {'heads, head_dim' if store == 'kv' else 'width'}) = {per_token}, "
+                f"{protected} tokens of frame 0"
+            )
         _check_memory_record(i, cache, attn, layout, chunk_size, positions)
         caches.append(cache)
     return caches
@@ -997,19 +1298,24 @@ def _check_memory_record(i: int, cache: DescriptorCache, attn, layout: FrameLayo
     unit's)."""
     U, chunks = attn.unit_length(layout), cache.frames // chunk_size
     anchor = cache.protected - U if cache.frames else 0
-    lengths = [anchor + j * len(range(0, chunk_size, cache.retain_every)) * U for j in range(1, chunks + 1)]  # unevicted
+    lengths = [
+        anchor + j * len(range(0, chunk_size, cache.retain_every)) * U for j in range(1, chunks + 1)
+    ]  # unevicted
     evictions = sum(n > cache.budget for n in lengths) if cache.budget is not None else 0
     length = 0 if not lengths else cache.budget if evictions else lengths[-1]
     gained = lengths[-1] if lengths else 0
     if (len(cache), cache.evictions, cache.gained) != (length, evictions, gained):
-        raise ValueError(f"resume: layer {i}'s memory holds {len(cache)} of {cache.gained} tokens after {cache.evictions} "
-                         f"evictions, but {chunks} chunks of {chunk_size} frames (budget {cache.budget}) leave {length} of "
-                         f"{gained} after {evictions}: a damaged state")
+        raise ValueError(
+            f"resume: layer {i}'s memory holds {len(cache)} of {cache.gained} tokens after {cache.evictions} "
+            f"evictions, but {chunks} chunks of {chunk_size} frames (budget {cache.budget}) leave {length} of "
+            f"{gained} after {evictions}: a damaged state"
+        )
     if not cache.tensors:
         return
     slots = cache.slots.cpu()  # (B, M): strictly increasing (from_state); frame 0's first, all of them unevicted
     if not bool((slots[:, : cache.protected] == torch.arange(cache.protected)).all()) or (
-            not evictions and not bool((slots == torch.arange(length)).all())):
+        not evictions and not bool((slots == torch.arange(length)).all())
+    ):
         raise ValueError(f"resume: layer {i}'s memory indices are not those its evictions can leave: a damaged state")
     if positions is None or cache.store != "tokens":
         return
@@ -1021,8 +1327,10 @@ def _check_memory_record(i: int, cache: DescriptorCache, attn, layout: FrameLayo
     anchors = positions[psi:] if anchor else positions[:0]  # frame 0's patches, then the units in order
     natural = torch.cat([anchors, unit.repeat((gained - len(anchors)) // U, 1)])  # (gained, 2)
     if not bool((held == natural[slots]).all()):
-        raise ValueError(f"resume: layer {i}'s memory positions are not those of frame 0's patches and of its units' "
-                         "tokens: a damaged state")
+        raise ValueError(
+            f"resume: layer {i}'s memory positions are not those of frame 0's patches and of its units' "
+            "tokens: a damaged state"
+        )
 
 
 def _after(pending: Tensor, chunks):
@@ -1031,9 +1339,15 @@ def _after(pending: Tensor, chunks):
         if pending is not None:
             if isinstance(chunk, Tensor) and chunk.dim() in (4, 5):
                 frames = chunk[None] if chunk.dim() == 4 else chunk
-                if (pending.shape[0], *pending.shape[2:], pending.dtype) != (frames.shape[0], *frames.shape[2:], frames.dtype):
-                    raise ValueError(f"resume: the state's stream had frames (B, 3, H, W) = {(pending.shape[0], *pending.shape[2:])} "
-                                     f"{pending.dtype}, these images have {(frames.shape[0], *frames.shape[2:])} {frames.dtype}")
+                if (pending.shape[0], *pending.shape[2:], pending.dtype) != (
+                    frames.shape[0],
+                    *frames.shape[2:],
+                    frames.dtype,
+                ):
+                    raise ValueError(
+                        f"resume: the state's stream had frames (B, 3, H, W) = {(pending.shape[0], *pending.shape[2:])} "
+                        f"{pending.dtype}, these images have {(frames.shape[0], *frames.shape[2:])} {frames.dtype}"
+                    )
                 pending = pending.to(chunk.device)
             yield pending
             pending = None
@@ -1052,10 +1366,23 @@ def _whole_model(caller: str, model: nn.Module, on_chunk, output_device) -> tupl
     return inner, agg, output_device
 
 
-def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_size: int | None = None,
-                retain_every: int | None = None, memory_budget: int | None = None, pose_window: int | None = None,
-                resume: dict | None = None, output_device: torch.device | str | None = None, on_chunk=None,
-                query_points: Tensor | None = None, store: str = "tokens", keep_outputs: bool = True, **options) -> StreamOutput:
+def stream_vggt(
+    model: nn.Module,
+    images,
+    *,
+    preset: str | None = None,
+    chunk_size: int | None = None,
+    retain_every: int | None = None,
+    memory_budget: int | None = None,
+    pose_window: int | None = None,
+    resume: dict | None = None,
+    output_device: torch.device | str | None = None,
+    on_chunk=None,
+    query_points: Tensor | None = None,
+    store: str = "tokens",
+    keep_outputs: bool = True,
+    **options,
+) -> StreamOutput:
     """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global attention reading a per-layer
     memory of earlier chunks' descriptors. Returns a StreamOutput over `images` (`start`: the stream's index of their first
     frame) with pose_enc over every frame of the stream, cache_bytes, memory_tokens and state.
@@ -1082,7 +1409,9 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
     if store not in DescriptorCache.STORES:
         raise ValueError(f"store must be one of {DescriptorCache.STORES}, got {store!r}")
     if "frames_per_chunk" in options:
-        raise TypeError("stream_vggt runs chunk by chunk already (chunk_size): frames_per_chunk is for patch_vggt and infer_vggt")
+        raise TypeError(
+            "stream_vggt runs chunk by chunk already (chunk_size): frames_per_chunk is for patch_vggt and infer_vggt"
+        )
     if no_keyframes := sorted(set(options) & {"keyframes", "keyframe_every", "min_keyframes", "keyframe_selector"}):
         raise TypeError(f"stream_vggt uses no keyframes (future frames are unknown); got {no_keyframes}")
     for arg, value, least in (("memory_budget", memory_budget, 1), ("pose_window", pose_window, 0)):
@@ -1093,19 +1422,39 @@ def stream_vggt(model: nn.Module, images, *, preset: str | None = None, chunk_si
     inner, agg, output_device = _whole_model("stream_vggt", model, on_chunk, output_device)
     blocks, name = _targets(agg), "paper" if preset is None else preset
     base = PRESETS.get(name, {})
-    chunk_size = _check_int("chunk_size", chunk_size if chunk_size is not None else (base.get("chunk_size") or STREAM_CHUNK_SIZE), 1)
-    retain_every = retain_every if retain_every is not None else base.get("retain_every", DescriptorOptions.retain_every)
+    chunk_size = _check_int(
+        "chunk_size", chunk_size if chunk_size is not None else (base.get("chunk_size") or STREAM_CHUNK_SIZE), 1
+    )
+    retain_every = (
+        retain_every if retain_every is not None else base.get("retain_every", DescriptorOptions.retain_every)
+    )
     _check_int("retain_every", retain_every, 1)
-    opts, modes = resolve_options(preset, {**options, "keyframes": False, "chunk_size": None, "retain_every": retain_every}, len(blocks))
+    opts, modes = resolve_options(
+        preset, {**options, "keyframes": False, "chunk_size": None, "retain_every": retain_every}, len(blocks)
+    )
     _check_structure(agg)
-    settings = {"preset": name, "chunk_size": chunk_size, "retain_every": retain_every, "store": store,
-                "memory_budget": memory_budget, "pose_window": pose_window, "autocast": _autocast(agg.camera_token.device),
-                **{k: opts[k] for k in ("ratio", "resize", "special_tokens", "first_frame")}, "layers": list(modes)}
-    model_info = {"width": int(agg.camera_token.shape[-1]), "global_layers": len(blocks), "patch_size": _patch_size(agg),
-                  "patch_start_idx": int(agg.patch_start_idx)}
+    settings = {
+        "preset": name,
+        "chunk_size": chunk_size,
+        "retain_every": retain_every,
+        "store": store,
+        "memory_budget": memory_budget,
+        "pose_window": pose_window,
+        "autocast": _autocast(agg.camera_token.device),
+        **{k: opts[k] for k in ("ratio", "resize", "special_tokens", "first_frame")},
+        "layers": list(modes),
+    }
+    model_info = {
+        "width": int(agg.camera_token.shape[-1]),
+        "global_layers": len(blocks),
+        "patch_size": _patch_size(agg),
+        "patch_start_idx": int(agg.patch_start_idx),
+    }
     if resume is not None:
         _check_stream_state(resume, settings, model_info, agg.camera_token.device.type == "meta")
-    chunks, total, skip = _stream_chunks(images, None if resume is None else resume["pending"], chunk_size, _patch_size(agg))
+    chunks, total, skip = _stream_chunks(
+        images, None if resume is None else resume["pending"], chunk_size, _patch_size(agg)
+    )
     views = [_view(block, mode, opts, name) for block, mode in zip(agg.global_blocks, modes)]
     stream = _Stream(inner, agg, views, modes, settings, model_info, output_device, keep_outputs, total, skip)
     try:
@@ -1150,7 +1499,9 @@ def _stream_chunks(images, pending, chunk_size: int, patch_size: int):
     if pending is None:
         return _as_chunks(images, chunk_size, patch_size), total, 0
     if not (isinstance(pending, Tensor) and pending.dim() == 5 and 0 < pending.shape[1] < chunk_size):
-        raise ValueError(f"resume: the state's pending frames must be (B, n, 3, H, W) with 0 < n < chunk_size, got {_shape(pending)}")
+        raise ValueError(
+            f"resume: the state's pending frames must be (B, n, 3, H, W) with 0 < n < chunk_size, got {_shape(pending)}"
+        )
     if isinstance(images, Tensor):
         images = images.split(chunk_size, dim=1)  # regrouped with the pending frames a chunk at a time
     return _as_chunks(_after(pending, images), chunk_size, patch_size), total, pending.shape[1]
@@ -1158,11 +1509,18 @@ def _stream_chunks(images, pending, chunk_size: int, patch_size: int):
 
 class _Stream:
     """One stream_vggt call: the loop over private copies of the global blocks, the layers' memories, cameras, outputs."""
+
     def __init__(self, model, agg, blocks, modes, settings, model_info, output_device, keep_outputs, total, skip):
         self.model, self.blocks, self.modes, self.settings, self.model_info = model, blocks, modes, settings, model_info
-        self.view = _adopt(_shallow(agg), DescriptorAggregator)  # the loop, with the aggregator's own hooks; the model untouched
+        self.view = _adopt(
+            _shallow(agg), DescriptorAggregator
+        )  # the loop, with the aggregator's own hooks; the model untouched
         self.chunk_size, self.retain_every = settings["chunk_size"], settings["retain_every"]
-        self.store, self.budget, self.pose_window = settings["store"], settings["memory_budget"], settings["pose_window"]
+        self.store, self.budget, self.pose_window = (
+            settings["store"],
+            settings["memory_budget"],
+            settings["pose_window"],
+        )
         self.output_device, self.keep_outputs, self.total = output_device, keep_outputs, total
         self.skip = skip  # pending frames of a resumed stream, run again: reported by the stream that stopped
         self.outputs, self.done, self.saved = {}, 0, None  # done: new frames so far; saved: before a short last chunk
@@ -1176,29 +1534,51 @@ class _Stream:
         self.shape, layout = {"batch": B, "height": H, "width": W}, FrameLayout(self.chunk_size, H // p, W // p, psi)
         if resume is not None and resume["input"] != self.shape:
             if not isinstance(had := resume["input"], Mapping):
-                raise ValueError(f"resume: the state's input must be a dict of batch, height and width, got {_shape(had)}")
-            raise ValueError(f"resume: the state's stream had (batch, height, width) = {tuple(had.get(k) for k in self.shape)}, "
-                             f"these images have {(B, H, W)}")
+                raise ValueError(
+                    f"resume: the state's input must be a dict of batch, height and width, got {_shape(had)}"
+                )
+            raise ValueError(
+                f"resume: the state's stream had (batch, height, width) = {tuple(had.get(k) for k in self.shape)}, "
+                f"these images have {(B, H, W)}"
+            )
         self.check_budget(layout)
         if resume is None:
-            self.caches = [None if m == "frame" else DescriptorCache(self.every(m), self.store, self.budget) for m in self.modes]
+            self.caches = [
+                None if m == "frame" else DescriptorCache(self.every(m), self.store, self.budget) for m in self.modes
+            ]
             self.seen, self.index = 0, 0  # frames and chunks before this call's first chunk
             self.cameras = _Cameras(self.window(), True, self.keep_outputs)
         else:
             positions = _positions(self.view, 1, layout, self.copies.device)[0]  # (the getter's device: it may cache)
-            self.caches = _restore_caches(resume, [_block(b) for b in self.blocks], self.modes, self.retain_every, self.store,
-                                          self.budget, B, layout, first.device, self.chunk_size,
-                                          None if positions is None else positions[0].cpu())
+            self.caches = _restore_caches(
+                resume,
+                [_block(b) for b in self.blocks],
+                self.modes,
+                self.retain_every,
+                self.store,
+                self.budget,
+                B,
+                layout,
+                first.device,
+                self.chunk_size,
+                None if positions is None else positions[0].cpu(),
+            )
             self.seen, self.index = resume["frames"] - self.skip, resume["chunks"]
             if self.index * self.chunk_size != self.seen:
-                raise ValueError(f"resume: the state's {self.index} chunks of {self.chunk_size} frames and {self.skip} pending "
-                                 f"frames do not make its {resume['frames']} frames: a damaged state")
+                raise ValueError(
+                    f"resume: the state's {self.index} chunks of {self.chunk_size} frames and {self.skip} pending "
+                    f"frames do not make its {resume['frames']} frames: a damaged state"
+                )
             if self.seen < 0 or any(c is not None and c.frames != self.seen for c in self.caches):
-                raise ValueError(f"resume: the state's memory has seen {[c.frames for c in self.caches if c is not None]} frames, "
-                                 f"expected {self.seen}")
+                raise ValueError(
+                    f"resume: the state's memory has seen {[c.frames for c in self.caches if c is not None]} frames, "
+                    f"expected {self.seen}"
+                )
             if not isinstance(resume["cameras"], Mapping):
                 raise ValueError(f"resume: the state's cameras must be a dict, got {_shape(resume['cameras'])}")
-            self.cameras = _Cameras(self.window(), self.keep_outputs or not self.bound(), self.keep_outputs)  # every frame's until it binds
+            self.cameras = _Cameras(
+                self.window(), self.keep_outputs or not self.bound(), self.keep_outputs
+            )  # every frame's until it binds
             self.cameras.bound = self.bound()
             self.cameras.restore(resume["cameras"], self.seen, 2 * self.model_info["width"], B, first.device)
         self.start = self.seen + self.skip  # the stream's index of this call's first new frame
@@ -1209,13 +1589,18 @@ class _Stream:
     def check_budget(self, layout: FrameLayout) -> None:
         if self.budget is None:
             return
-        floors = [(DescriptorCache.smallest_budget(_block(b).attn, layout, self.chunk_size, self.every(m)), i)
-                  for i, (b, m) in enumerate(zip(self.blocks, self.modes)) if m != "frame"]
+        floors = [
+            (DescriptorCache.smallest_budget(_block(b).attn, layout, self.chunk_size, self.every(m)), i)
+            for i, (b, m) in enumerate(zip(self.blocks, self.modes))
+            if m != "frame"
+        ]
         need, layer = max(floors, key=lambda f: f[0], default=(0, None))
         if self.budget < need:
-            raise ValueError(f"memory_budget={self.budget} is smaller than global layer {layer}'s memory after one chunk "
-                             f"({need} tokens: frame 0's anchor and the units a chunk of {self.chunk_size} frames retains at "
-                             f"{self.shape['height']}x{self.shape['width']}); pass memory_budget >= {need}")
+            raise ValueError(
+                f"memory_budget={self.budget} is smaller than global layer {layer}'s memory after one chunk "
+                f"({need} tokens: frame 0's anchor and the units a chunk of {self.chunk_size} frames retains at "
+                f"{self.shape['height']}x{self.shape['width']}); pass memory_budget >= {need}"
+            )
 
     def bound(self) -> bool:  # the memory budget has bound (evicted) in some layer
         return any(c is not None and c.evictions > 0 for c in self.caches)
@@ -1231,16 +1616,24 @@ class _Stream:
         if s < self.chunk_size:  # the last chunk: a resumed stream runs it again with the frames that follow
             self.saved = self.snapshot(chunk.clone())
         tokens, psi = self.view(chunk, _call=_Call(self.blocks, caches=self.caches, first=self.seen == 0))
-        cams = tokens[-1][:, :, :1].clone()  # (B, s, 1, 2C): what the camera head reads; a copy, not a view of the layer
+        cams = tokens[-1][
+            :, :, :1
+        ].clone()  # (B, s, 1, 2C): what the camera head reads; a copy, not a view of the layer
         if self.cameras.first is not None and self.cameras.first.dtype != cams.dtype:
-            raise ValueError(f"resume: the state's camera tokens are {self.cameras.first.dtype}, this stream's {cams.dtype}")
+            raise ValueError(
+                f"resume: the state's camera tokens are {self.cameras.first.dtype}, this stream's {cams.dtype}"
+            )
         if not self.cameras.bound and self.bound():
             self.cameras.bind(self.window())  # this chunk's retention evicted for the first time
         predictions = StreamOutput(_dense_heads(self.model, tokens, chunk, psi))  # on the device: moved by keep / moved
         del tokens
-        before = [] if self.cameras.first is None else [self.cameras.first, self.cameras.recent]  # frame 0's, the later ones'
+        before = (
+            [] if self.cameras.first is None else [self.cameras.first, self.cameras.recent]
+        )  # frame 0's, the later ones'
         if (poses := _camera(self.model, torch.cat([*before, cams], dim=1), len(self.blocks))) is not None:
-            predictions["pose_enc"] = poses[-1][:, -s:]  # online: frame 0, the frames before the chunk (or the window), the chunk
+            predictions["pose_enc"] = poses[-1][
+                :, -s:
+            ]  # online: frame 0, the frames before the chunk (or the window), the chunk
         self.cameras.add(cams)
         predictions.cache_bytes, predictions.memory_tokens, predictions.start = *self.sizes(), self.seen
         self.keep(predictions, s, chunk.device)
@@ -1249,8 +1642,11 @@ class _Stream:
 
     def keep(self, predictions: StreamOutput, s: int, device) -> None:
         """The chunk's per-frame outputs, copied (never aliasing on_chunk's) into the result on the output device, unblocking."""
-        drop, device = min(self.skip, s), self.output_device or device  # pending frames run again: not this call's outputs
-        for key, value in (predictions.items() if self.keep_outputs else ()):
+        drop, device = (
+            min(self.skip, s),
+            self.output_device or device,
+        )  # pending frames run again: not this call's outputs
+        for key, value in predictions.items() if self.keep_outputs else ():
             value = value[:, drop:]
             if key == "pose_enc" or value.shape[1] == 0:  # the whole stream's pose_enc comes at the end
                 continue
@@ -1259,15 +1655,26 @@ class _Stream:
                 self.outputs.setdefault(key, []).append(moved.clone() if moved is value else moved)
                 continue
             if key not in self.outputs:  # known number: written in place, no second copy
-                shape, host = (value.shape[0], self.total, *value.shape[2:]), self.copies.cuda and torch.device(device).type == "cpu"
-                self.outputs[key] = self.copies.host(shape, value.dtype) if host else value.new_empty(shape, device=device)
-            self.copies.download(value, self.outputs[key][:, self.done:self.done + value.shape[1]])
+                shape, host = (
+                    (value.shape[0], self.total, *value.shape[2:]),
+                    self.copies.cuda and torch.device(device).type == "cpu",
+                )
+                self.outputs[key] = (
+                    self.copies.host(shape, value.dtype) if host else value.new_empty(shape, device=device)
+                )
+            self.copies.download(value, self.outputs[key][:, self.done : self.done + value.shape[1]])
         self.skip, self.done = self.skip - drop, self.done + s - drop
 
     def moved(self, predictions: StreamOutput, device) -> StreamOutput:
         """The chunk's predictions on the output device, for on_chunk (the copies to the host waited for)."""
-        out = StreamOutput({k: _compact(self.copies.to(v, self.output_device or device), v) for k, v in predictions.items()})
-        out.cache_bytes, out.memory_tokens, out.start = predictions.cache_bytes, predictions.memory_tokens, predictions.start
+        out = StreamOutput(
+            {k: _compact(self.copies.to(v, self.output_device or device), v) for k, v in predictions.items()}
+        )
+        out.cache_bytes, out.memory_tokens, out.start = (
+            predictions.cache_bytes,
+            predictions.memory_tokens,
+            predictions.start,
+        )
         self.copies.wait()
         return out
 
@@ -1276,9 +1683,18 @@ class _Stream:
         `stream_vggt(..., resume=)` continues from), from what the stream holds now: nothing is kept per chunk to make it."""
         memory, mark, pending, frames, chunks = self.saved if self.saved is not None else self.snapshot(None)
         frames += 0 if pending is None else pending.shape[1]
-        return {"format": _STREAM_STATE[0], "version": _STREAM_STATE[1], "options": dict(self.settings),
-                "model": dict(self.model_info), "input": dict(self.shape), "frames": frames, "chunks": chunks, "pending": pending,
-                "memory": memory, "cameras": self.cameras.state(mark)}
+        return {
+            "format": _STREAM_STATE[0],
+            "version": _STREAM_STATE[1],
+            "options": dict(self.settings),
+            "model": dict(self.model_info),
+            "input": dict(self.shape),
+            "frames": frames,
+            "chunks": chunks,
+            "pending": pending,
+            "memory": memory,
+            "cameras": self.cameras.state(mark),
+        }
 
     def own_state(self) -> dict:
         """`state`, with copies of the tensors the stream goes on with (its memories, camera tokens): the caller's own."""
@@ -1286,11 +1702,19 @@ class _Stream:
 
     def snapshot(self, pending: Tensor | None) -> tuple:
         """(each layer's memory state, the cameras' mark, pending frames, frames seen, chunks run): where a state resumes."""
-        return [None if c is None else c.state() for c in self.caches], self.cameras.mark(), pending, self.seen, self.index
+        return (
+            [None if c is None else c.state() for c in self.caches],
+            self.cameras.mark(),
+            pending,
+            self.seen,
+            self.index,
+        )
 
     def sizes(self) -> tuple[int, tuple]:
         """(cache_bytes, memory_tokens): the memories' bytes, and each layer's tokens (0 for a frame-local layer)."""
-        return sum(c.nbytes for c in self.caches if c is not None), tuple(0 if c is None else len(c) for c in self.caches)
+        return sum(c.nbytes for c in self.caches if c is not None), tuple(
+            0 if c is None else len(c) for c in self.caches
+        )
 
     # -- the end ----------------------------------------------------------------------------------
     def result(self) -> StreamOutput:
@@ -1299,9 +1723,13 @@ class _Stream:
         result = StreamOutput()
         if self.cameras.keep_all:
             cam_tokens = torch.cat(self.cameras.all, dim=1)  # (B, S, 1, 2C): every frame of the stream
-            result.update(_poses(self.model, cam_tokens, len(self.blocks), self.copies, self.output_device or cam_tokens.device))
+            result.update(
+                _poses(self.model, cam_tokens, len(self.blocks), self.copies, self.output_device or cam_tokens.device)
+            )
         for key, values in self.outputs.items():
-            result[key] = values if self.total is not None else values[0] if len(values) == 1 else torch.cat(values, dim=1)
+            result[key] = (
+                values if self.total is not None else values[0] if len(values) == 1 else torch.cat(values, dim=1)
+            )
         result.cache_bytes, result.memory_tokens, result.start = *self.sizes(), self.start
         result._state = self.state()  # a plain dict: the result holds nothing of the stream (model, block copies)
         return result
@@ -1339,7 +1767,9 @@ def _dense_heads(model: nn.Module, tokens_list: list, images: Tensor, psi: int) 
     with _heads_autocast(images.device):
         for name, keys in _DENSE_HEADS:
             if (head := getattr(model, name, None)) is not None:
-                out[keys[0]], out[keys[1]] = head(tokens_list, images=images, patch_start_idx=psi)  # (prediction, confidence)
+                out[keys[0]], out[keys[1]] = head(
+                    tokens_list, images=images, patch_start_idx=psi
+                )  # (prediction, confidence)
     return out
 
 
@@ -1355,7 +1785,11 @@ def _camera(model: nn.Module, cams: Tensor, depth: int) -> list | None:
 def _poses(model: nn.Module, cams: Tensor, depth: int, copies: _Copies, device) -> dict:
     """pose_enc and pose_enc_list over every frame's camera tokens (B, S, 1, 2C), to `device` through `copies` ({}: no head)."""
     poses = _camera(model, cams, depth)
-    return {} if poses is None else {"pose_enc": copies.to(poses[-1], device), "pose_enc_list": [copies.to(p, device) for p in poses]}
+    return (
+        {}
+        if poses is None
+        else {"pose_enc": copies.to(poses[-1], device), "pose_enc_list": [copies.to(p, device) for p in poses]}
+    )
 
 
 # -- copies between host and device ---------------------------------------------------------------------------
@@ -1365,6 +1799,7 @@ class _Copies:
     host buffers the library page-locks at their exact size (`host`, cudaHostRegister: no power-of-two rounding, no pinned
     cache) and releases in `finish`, which waits once for the copies to the host. Elsewhere plain copies (emulated CUDA: the
     CUDA path without streams)."""
+
     def __init__(self, device: torch.device):
         self.device, self.cuda = device, device.type == "cuda"
         self.side = torch.cuda.Stream(device) if self.cuda and torch.cuda.is_available() else None
@@ -1378,7 +1813,11 @@ class _Copies:
         if self.device.type == "meta":
             return torch.empty(shape, dtype=dtype, device="meta")
         t = torch.empty(shape, dtype=dtype)
-        if self.side is not None and t.numel() and int(torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.nbytes, 0)) == 0:
+        if (
+            self.side is not None
+            and t.numel()
+            and int(torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.nbytes, 0)) == 0
+        ):
             self.registered.append(t)
         return t
 
@@ -1408,7 +1847,11 @@ class _Copies:
         if event is not None:
             current = torch.cuda.current_stream(self.device)
             current.wait_event(event)
-            for u in [u for t in (out if isinstance(out, (list, tuple)) else [out]) for u in (t if isinstance(t, list) else [t])]:
+            for u in [
+                u
+                for t in (out if isinstance(out, (list, tuple)) else [out])
+                for u in (t if isinstance(t, list) else [t])
+            ]:
                 if isinstance(u, Tensor) and u.is_cuda:
                     u.record_stream(current)  # made on the side stream, used on this one
         return out
@@ -1454,8 +1897,16 @@ class _Copies:
 INTERMEDIATES = ("device", "cpu", "recompute")
 
 
-def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, intermediates: str = "device",
-               output_device: torch.device | str | None = None, on_chunk=None, query_points: Tensor | None = None) -> dict:
+def infer_vggt(
+    model: nn.Module,
+    images: Tensor,
+    *,
+    frames_per_chunk: int = 32,
+    intermediates: str = "device",
+    output_device: torch.device | str | None = None,
+    on_chunk=None,
+    query_points: Tensor | None = None,
+) -> dict:
     """One full-context forward of a VGGT model in bounded memory, under torch.no_grad(): the predictions (every key) of
     `model(images)`. model: a VGGT, patched or not (dense global attention); neither changed nor reconfigured. images:
     (S, 3, H, W) or (B, S, 3, H, W), on any device (each chunk is moved to the model's). The loop is layer-major: per
@@ -1475,7 +1926,9 @@ def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, 
     images = images[None] if images.dim() == 4 else images
     _check_structure(agg)
     if (config := agg.__dict__.get(_STATE)) is not None and config.group is not None:
-        raise ValueError("infer_vggt runs in one process: this model is patched with a process_group (patch it without one)")
+        raise ValueError(
+            "infer_vggt runs in one process: this model is patched with a process_group (patch it without one)"
+        )
     run = _Inference(inner, agg, config, images, frames_per_chunk, intermediates, output_device, on_chunk)
     try:
         with torch.no_grad():
@@ -1486,13 +1939,27 @@ def infer_vggt(model: nn.Module, images: Tensor, *, frames_per_chunk: int = 32, 
 
 class _Inference:
     """One infer_vggt call: the loop layer-major over private copies of the global blocks, the residual stream in place."""
+
     def __init__(self, model, agg, config, images, chunk, mode, output_device, on_chunk):
-        self.model, self.agg, self.images, self.mode, self.on_chunk, self.chunk = model, agg, images, mode, on_chunk, chunk
-        self.device, self.out_device = agg.camera_token.device, output_device if output_device is not None else images.device
+        self.model, self.agg, self.images, self.mode, self.on_chunk, self.chunk = (
+            model,
+            agg,
+            images,
+            mode,
+            on_chunk,
+            chunk,
+        )
+        self.device, self.out_device = (
+            agg.camera_token.device,
+            output_device if output_device is not None else images.device,
+        )
         self.copies = _Copies(self.device)
         (B, S, _, H, W), p = images.shape, _patch_size(agg)
         self.B, self.S, self.layout = B, S, FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
-        self.P, self.chunks = self.layout.tokens_per_frame, [(start, min(start + chunk, S)) for start in range(0, S, chunk)]
+        self.P, self.chunks = (
+            self.layout.tokens_per_frame,
+            [(start, min(start + chunk, S)) for start in range(0, S, chunk)],
+        )
         if config is not None:
             opts, modes, preset, self.wanted = config.options, config.modes, config.preset, config.call(agg).keyframes
         else:  # unpatched: dense global attention
@@ -1500,15 +1967,25 @@ class _Inference:
         self.blocks = [_view(block, mode, opts, preset) for block, mode in zip(agg.global_blocks, modes)]
         for i, view in enumerate(self.blocks):
             if _block(view).attn._forward_pre_hooks or _block(view)._forward_pre_hooks:
-                warnings.warn(f"infer_vggt: global block {i} or its attention has forward pre-hooks: they see each chunk, while "
-                              "the layer's key/value set is built from the block's input without them; if they change the "
-                              "input, the predictions differ from model(images)", stacklevel=3)
-        if mode == "recompute" and any(_block(b)._forward_pre_hooks or _block(b).attn._forward_pre_hooks for b in agg.frame_blocks):
-            warnings.warn("infer_vggt(intermediates='recompute'): a frame block or its attention has forward pre-hooks: "
-                          "they run twice (the aggregator runs twice); if they change their input in place, the predictions "
-                          "differ from model(images)", stacklevel=3)
+                warnings.warn(
+                    f"infer_vggt: global block {i} or its attention has forward pre-hooks: they see each chunk, while "
+                    "the layer's key/value set is built from the block's input without them; if they change the "
+                    "input, the predictions differ from model(images)",
+                    stacklevel=3,
+                )
+        if mode == "recompute" and any(
+            _block(b)._forward_pre_hooks or _block(b).attn._forward_pre_hooks for b in agg.frame_blocks
+        ):
+            warnings.warn(
+                "infer_vggt(intermediates='recompute'): a frame block or its attention has forward pre-hooks: "
+                "they run twice (the aggregator runs twice); if they change their input in place, the predictions "
+                "differ from model(images)",
+                stacklevel=3,
+            )
         self.depth, self.keep = len(self.blocks), sorted(_cached_layers(agg))
-        self.order = [step for steps, _ in _layers(agg) for step in steps]  # (kind, block index) in the aggregator's order
+        self.order = [
+            step for steps, _ in _layers(agg) for step in steps
+        ]  # (kind, block index) in the aggregator's order
         rows, tiled = _positions(agg, B * S, self.layout, self.device)  # (B*S, P, 2)
         self.pos_rows, self.pos_all = rows, None if rows is None else rows.view(B, S * self.P, 2)
         self.alike = rows is None or len(self.chunks) == 1 or _alike_per_frame(rows, tiled)
@@ -1527,7 +2004,7 @@ class _Inference:
         if self.pos_rows is not None and B > 1 and self.alike:  # alike: the first rows (a view the rope map knows)
             pos = self.pos_rows[: B * n]
         elif self.pos_rows is not None:  # the chunk's own frames' positions (a view when B = 1: a hook's edit stays)
-            pos = self.pos_rows.view(B, self.S, P, 2)[:, start:start + n].reshape(B * n, P, 2)
+            pos = self.pos_rows.view(B, self.S, P, 2)[:, start : start + n].reshape(B * n, P, 2)
         if kind == "frame":
             return self.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
         layout = FrameLayout(n, self.layout.height, self.layout.width, self.layout.patch_start_idx)
@@ -1539,9 +2016,18 @@ class _Inference:
         """Global layer i's key/value set over the whole residual stream x (B, S, P, C), before projection."""
         if (block := _block(self.blocks[i])).attn.mode == "frame":
             return None
-        kv = block.attn.key_values(x.view(x.shape[0], -1, x.shape[-1]), self.pos_all, self.layout, keyframes=keyframes,
-                                   norm=block.norm1, frames_per_chunk=self.chunk, project=False)
-        return kv._replace(tokens=kv.tokens.clone()) if _storage_key(kv.tokens) == _storage_key(x) else kv  # never alias x
+        kv = block.attn.key_values(
+            x.view(x.shape[0], -1, x.shape[-1]),
+            self.pos_all,
+            self.layout,
+            keyframes=keyframes,
+            norm=block.norm1,
+            frames_per_chunk=self.chunk,
+            project=False,
+        )
+        return (
+            kv._replace(tokens=kv.tokens.clone()) if _storage_key(kv.tokens) == _storage_key(x) else kv
+        )  # never alias x
 
     def project(self, i: int, kv: KeyValues | None) -> KeyValues | None:
         return None if kv is None else _block(self.blocks[i]).attn.project_key_values(kv, self.chunk * self.P)
@@ -1549,7 +2035,9 @@ class _Inference:
     # -- the run --------------------------------------------------------------------------------
     def run(self) -> dict:
         B, S, P, x, means = self.B, self.S, self.P, None, []
-        for (start, stop), images in zip(self.chunks, self.copies.ahead(self.upload, self.chunks)):  # the encoder, per chunk
+        for (start, stop), images in zip(
+            self.chunks, self.copies.ahead(self.upload, self.chunks)
+        ):  # the encoder, per chunk
             tokens, patches = _embed(self.agg, images, start == 0)
             if x is None:
                 x = tokens.new_empty((B, S, P, tokens.shape[-1]))
@@ -1577,12 +2065,18 @@ class _Inference:
                 if not recompute and i == last:  # the camera tokens: this half of cams
                     if cams is None:
                         cams = y.new_empty((B, S, 1, 2 * y.shape[-1]))
-                    cams[:, start:stop, :, half * y.shape[-1]:(half + 1) * y.shape[-1]] = y[:, :, :1]
+                    cams[:, start:stop, :, half * y.shape[-1] : (half + 1) * y.shape[-1]] = y[:, :, :1]
             del kv
         del x
         outputs, host = {}, self.copies.cuda and torch.device(self.out_device).type == "cpu"
-        def load(a: int, b: int) -> tuple:  # on the side stream: the images, and the layer outputs from the host ("cpu")
-            return self.upload(a, b), [self.bring_back(kept[i], a, b) for i in self.keep] if self.mode == "cpu" else None
+
+        def load(
+            a: int, b: int
+        ) -> tuple:  # on the side stream: the images, and the layer outputs from the host ("cpu")
+            return self.upload(a, b), [
+                self.bring_back(kept[i], a, b) for i in self.keep
+            ] if self.mode == "cpu" else None
+
         loads = self.copies.ahead(load, self.chunks)  # (next(), not zip: a zip's reused tuple would keep a third chunk)
         for index, (start, stop) in enumerate(self.chunks):
             images, kept_layers = next(loads)
@@ -1600,7 +2094,9 @@ class _Inference:
             for key, value in predictions.items():  # to the outputs (on the host: page-locked, without blocking)
                 if key not in outputs:
                     shape = (value.shape[0], S, *value.shape[2:])
-                    outputs[key] = self.copies.host(shape, value.dtype) if host else value.new_empty(shape, device=self.out_device)
+                    outputs[key] = (
+                        self.copies.host(shape, value.dtype) if host else value.new_empty(shape, device=self.out_device)
+                    )
                 self.copies.download(value, outputs[key][:, start:stop])
             if self.on_chunk is not None:  # its own copies, on the output device
                 if host:
@@ -1609,7 +2105,9 @@ class _Inference:
                 else:
                     own = {k: v.to(self.out_device) for k, v in predictions.items()}
                 self.on_chunk(index, own)
-            images = kept_layers = tokens_list = tokens = predictions = value = own = None  # before the chunk after next loads
+            images = kept_layers = tokens_list = tokens = predictions = value = own = (
+                None  # before the chunk after next loads
+            )
         del stores, kept
         return {**_poses(self.model, cams, self.depth, self.copies, self.out_device), **outputs, "images": self.images}
 

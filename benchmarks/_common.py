@@ -68,16 +68,21 @@ def code_version() -> dict:
     Read-only: `git rev-parse` and `git show`, never `git status` (which may write the index)."""
     info = {}
     try:
-        info["git_head"] = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10
-        ).stdout.strip() or "unknown"
+        info["git_head"] = (
+            subprocess.run(
+                ["git", "rev-parse", "--short", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+            or "unknown"
+        )
     except (OSError, subprocess.SubprocessError):
         info["git_head"] = "unknown"
     for name in ("flash_descriptor_attn.py", "patch_vggt.py"):
         try:
             with open(os.path.join(REPO_ROOT, name), "rb") as f:
                 local = f.read()
-            head = subprocess.run(["git", "show", f"HEAD:{name}"], cwd=REPO_ROOT, capture_output=True, timeout=10).stdout
+            head = subprocess.run(
+                ["git", "show", f"HEAD:{name}"], cwd=REPO_ROOT, capture_output=True, timeout=10
+            ).stdout
             info[name] = _sha(local) + ("" if head == local else " (modified vs HEAD)")
         except (OSError, subprocess.SubprocessError):
             info[name] = "unknown"
@@ -144,8 +149,18 @@ def pyplot():
 #                    infer_vggt(model, images, frames_per_chunk=chunk, intermediates=...), model patched as `patched`
 #   stream           stream_vggt(model, images) with the paper's options, unpatched model
 #   stream-budget    the same with memory_budget=...
-VARIANTS = ("dense", "patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu", "infer-recompute",
-            "stream", "stream-budget")
+VARIANTS = (
+    "dense",
+    "patched",
+    "release",
+    "release-stream",
+    "drop-in",
+    "infer-device",
+    "infer-cpu",
+    "infer-recompute",
+    "stream",
+    "stream-budget",
+)
 CHUNKED = ("drop-in", "infer-device", "infer-cpu", "infer-recompute")  # the given options, frames in chunks
 
 
@@ -296,8 +311,15 @@ def plot_flops(ax, rows: list[dict], paper: bool = True) -> None:
     if paper:
         ps = [s for s in PAPER_FRAMES if PAPER_PFLOPS_VGGT[s] is not None]
         ax.plot(ps, [PAPER_PFLOPS_VGGT[s] for s in ps], "x", color="tab:red", markersize=9, mew=2, label="paper: VGGT")
-        ax.plot(PAPER_FRAMES, [PAPER_PFLOPS_FLASH[s] for s in PAPER_FRAMES], "x", color="tab:blue", markersize=9, mew=2,
-                label="paper: FlashVGGT")
+        ax.plot(
+            PAPER_FRAMES,
+            [PAPER_PFLOPS_FLASH[s] for s in PAPER_FRAMES],
+            "x",
+            color="tab:blue",
+            markersize=9,
+            mew=2,
+            label="paper: FlashVGGT",
+        )
     ax.set_yscale("log")
     ax.set_xlabel("frames S (392x518)")
     ax.set_ylabel("PFLOPs per forward")

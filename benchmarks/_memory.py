@@ -21,13 +21,12 @@ from __future__ import annotations
 import gc
 import weakref
 
+import _common
 import torch
 import torch.nn.functional as F
 from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode, _disable_current_modes
 from torch.utils._pytree import tree_leaves
-
-import _common
 
 GIB = 2**30
 
@@ -100,6 +99,7 @@ class LiveBytes(TorchDispatchMode):
     def watch(self, modules) -> list:
         """Record, over all calls of `modules`, the largest rise of live bytes above the level at
         the call's entry (the call's working set) in `self.working_set`."""
+
         def enter(module, args):
             self.window_peak = self.entry = self.current
 
@@ -143,8 +143,14 @@ def measure(fn, resident=(), watch=(), on_mode=None) -> dict:
         for h in handles:
             h.remove()
         gc.enable()
-    return dict(resident=mode.resident, activations=mode.peak, total=mode.resident + mode.peak, peak_op=mode.peak_op,
-                outputs=outputs, working_set=mode.working_set)
+    return dict(
+        resident=mode.resident,
+        activations=mode.peak,
+        total=mode.resident + mode.peak,
+        peak_op=mode.peak_op,
+        outputs=outputs,
+        working_set=mode.working_set,
+    )
 
 
 def peak_memory(module: torch.nn.Module, images: torch.Tensor, watch=()) -> dict:

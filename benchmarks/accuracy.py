@@ -62,17 +62,16 @@ import time
 
 import numpy as np
 import torch
-import torch.nn.functional as F
-
 from _common import REPO_ROOT, describe_machine, preset_options, pyplot, write_csv
 
 sys.path.insert(0, os.path.join(REPO_ROOT, "examples"))
 
 import finetune  # noqa: E402  (examples/finetune.py: the fine-tuning recipe)
 import metrics  # noqa: E402  (examples/metrics.py)
-from patch_vggt import get_aggregator, patch_vggt  # noqa: E402
 from reconstruct import cameras  # noqa: E402  (examples/reconstruct.py: pose encoding -> extrinsics, intrinsics)
 from reference_vggt import tiny_vggt  # noqa: E402
+
+from patch_vggt import get_aggregator, patch_vggt  # noqa: E402
 
 H, W = 84, 112
 LR = 1e-3  # peak learning rate of the dense training
@@ -94,8 +93,14 @@ PATCH_OPTIONS = {  # name -> patch_vggt options on the 8-layer model
 def _texture(rng: np.random.Generator) -> dict:
     grid = rng.random((9, 9))
     angle = rng.uniform(0, math.pi)
-    return dict(grid=grid, cell=rng.uniform(0.15, 0.6), freq=rng.uniform(3.0, 12.0), dir=(math.cos(angle), math.sin(angle)),
-                mix=rng.uniform(0.2, 0.6), colours=rng.uniform(0.05, 0.95, size=(2, 3)))
+    return dict(
+        grid=grid,
+        cell=rng.uniform(0.15, 0.6),
+        freq=rng.uniform(3.0, 12.0),
+        dir=(math.cos(angle), math.sin(angle)),
+        mix=rng.uniform(0.2, 0.6),
+        colours=rng.uniform(0.05, 0.95, size=(2, 3)),
+    )
 
 
 def _shade(tex: dict, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -108,8 +113,12 @@ def _shade(tex: dict, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     def at(i, j):
         return g[i % 9, j % 9]
 
-    noise = (at(i0, j0) * (1 - fu) * (1 - fv) + at(i0 + 1, j0) * fu * (1 - fv) + at(i0, j0 + 1) * (1 - fu) * fv
-             + at(i0 + 1, j0 + 1) * fu * fv)
+    noise = (
+        at(i0, j0) * (1 - fu) * (1 - fv)
+        + at(i0 + 1, j0) * fu * (1 - fv)
+        + at(i0, j0 + 1) * (1 - fu) * fv
+        + at(i0 + 1, j0 + 1) * fu * fv
+    )
     grating = 0.5 + 0.5 * np.sin(tex["freq"] * (tex["dir"][0] * u + tex["dir"][1] * v))
     t = (1 - tex["mix"]) * noise + tex["mix"] * grating
     c0, c1 = tex["colours"]
@@ -176,13 +185,17 @@ def _intersect(scene: dict, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.nd
     return t, face, normals
 
 
-def render(scene: dict, rotation: np.ndarray, centre: np.ndarray, K: np.ndarray, supersample: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render(
+    scene: dict, rotation: np.ndarray, centre: np.ndarray, K: np.ndarray, supersample: int = 2
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Image (H, W, 3) in [0, 1], depth (H, W) and world points (H, W, 3) of one camera."""
     light = np.array([0.4, 0.8, 0.3]) / np.linalg.norm([0.4, 0.8, 0.3])
     Kinv = np.linalg.inv(K)
     n = supersample
     offsets = (np.arange(n) + 0.5) / n - 0.5
-    v, u = np.meshgrid((np.arange(H)[:, None] + offsets).ravel(), (np.arange(W)[:, None] + offsets).ravel(), indexing="ij")
+    v, u = np.meshgrid(
+        (np.arange(H)[:, None] + offsets).ravel(), (np.arange(W)[:, None] + offsets).ravel(), indexing="ij"
+    )
     pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], -1)
     dirs = (pix @ Kinv.T) @ rotation.T  # z = 1 in the camera: t is the depth
     t, face, normal = _intersect(scene, centre, dirs)
@@ -214,8 +227,13 @@ def render_sequence(seed: int, index: int, frames: int) -> dict:
     images, depth, points = zip(*(render(scene, R, c, K) for R, c in zip(rotations, centres)))
     R = rotations.transpose(0, 2, 1)
     extrinsics = np.concatenate([R, -np.einsum("sab,sb->sa", R, centres)[:, :, None]], 2)
-    return dict(images=np.stack(images).transpose(0, 3, 1, 2).astype(np.float32), depth=np.stack(depth),
-                extrinsics=extrinsics, intrinsics=K, points=np.stack(points))
+    return dict(
+        images=np.stack(images).transpose(0, 3, 1, 2).astype(np.float32),
+        depth=np.stack(depth),
+        extrinsics=extrinsics,
+        intrinsics=K,
+        points=np.stack(points),
+    )
 
 
 # -- targets -------------------------------------------------------------------------------------------
@@ -225,9 +243,21 @@ def _quaternion(R: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) rotations -> (..., 4) unit quaternions x, y, z, w with w >= 0."""
     m = R
     w = 0.5 * torch.sqrt((1 + m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]).clamp_min(0))
-    x = 0.5 * torch.sqrt((1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2]).clamp_min(0)) * torch.sign(m[..., 2, 1] - m[..., 1, 2])
-    y = 0.5 * torch.sqrt((1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2]).clamp_min(0)) * torch.sign(m[..., 0, 2] - m[..., 2, 0])
-    z = 0.5 * torch.sqrt((1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]).clamp_min(0)) * torch.sign(m[..., 1, 0] - m[..., 0, 1])
+    x = (
+        0.5
+        * torch.sqrt((1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2]).clamp_min(0))
+        * torch.sign(m[..., 2, 1] - m[..., 1, 2])
+    )
+    y = (
+        0.5
+        * torch.sqrt((1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2]).clamp_min(0))
+        * torch.sign(m[..., 0, 2] - m[..., 2, 0])
+    )
+    z = (
+        0.5
+        * torch.sqrt((1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]).clamp_min(0))
+        * torch.sign(m[..., 1, 0] - m[..., 0, 1])
+    )
     q = torch.stack([x, y, z, w], -1)
     return q / q.norm(dim=-1, keepdim=True)
 
@@ -247,8 +277,12 @@ def targets(seq: dict, index: torch.Tensor) -> dict:
     fov_w = 2 * torch.atan((W / 2) / K[0, 0])
     S = len(index)
     pose = torch.cat([t, _quaternion(R), fov_h.expand(S, 1), fov_w.expand(S, 1)], -1)
-    return dict(images=seq["images"][index], depth=seq["depth"][index] / scale, pose_enc=pose.float(),
-                extrinsics=torch.cat([R, t[:, :, None]], -1))
+    return dict(
+        images=seq["images"][index],
+        depth=seq["depth"][index] / scale,
+        pose_enc=pose.float(),
+        extrinsics=torch.cat([R, t[:, :, None]], -1),
+    )
 
 
 def supervised_loss(pred: dict, batch: dict) -> torch.Tensor:
@@ -275,10 +309,16 @@ def evaluate(model, scenes: list[dict]) -> dict:
         extr, K = cameras(out["pose_enc"][0].double(), H, W)
         depth = out["depth"][0, ..., 0].double()
         gt_K = seq["intrinsics"].expand(len(depth), 3, 3)
-        row = {**metrics.pose_metrics(extr, batch["extrinsics"]), **metrics.pair_metrics(extr, batch["extrinsics"]),
-               **metrics.depth_metrics(depth, batch["depth"]),
-               **metrics.point_metrics(metrics.unproject(depth, extr, K), metrics.unproject(batch["depth"], batch["extrinsics"], gt_K),
-                                       max_points=8000)}
+        row = {
+            **metrics.pose_metrics(extr, batch["extrinsics"]),
+            **metrics.pair_metrics(extr, batch["extrinsics"]),
+            **metrics.depth_metrics(depth, batch["depth"]),
+            **metrics.point_metrics(
+                metrics.unproject(depth, extr, K),
+                metrics.unproject(batch["depth"], batch["extrinsics"], gt_K),
+                max_points=8000,
+            ),
+        }
         rows.append({k: v for k, v in row.items() if isinstance(v, (int, float))})
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
@@ -351,23 +391,36 @@ def fine_tune(teacher, options: dict, scenes: list[dict], steps: int, seed: int,
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train-scenes", type=int, default=320)
     ap.add_argument("--test-scenes", type=int, default=16)
     ap.add_argument("--frames", type=int, default=12, help="frames per scene (default 12)")
     ap.add_argument("--steps", type=int, default=3000, help="dense training steps (default 3000)")
-    ap.add_argument("--finetune-steps", type=int, default=100, help="fine-tuning steps per variant and mode (default 100)")
+    ap.add_argument(
+        "--finetune-steps", type=int, default=100, help="fine-tuning steps per variant and mode (default 100)"
+    )
     ap.add_argument("--variants", default=",".join(PATCH_OPTIONS), help="comma list of: " + ", ".join(PATCH_OPTIONS))
     ap.add_argument("--no-lora", action="store_true", help="skip the LoRA fine-tunes")
-    ap.add_argument("--quick", action="store_true", help="a smoke run: 24 scenes, 6 frames, 40 steps, 5 fine-tuning steps")
+    ap.add_argument(
+        "--quick", action="store_true", help="a smoke run: 24 scenes, 6 frames, 40 steps, 5 fine-tuning steps"
+    )
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    ap.add_argument("--work", default=os.path.join(os.path.expanduser("~"), ".cache", "flash_descriptor_attn"),
-                    help="where the trained dense weights are kept and reused")
-    ap.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "accuracy"),
-                    help="folder for accuracy.csv / .png / .json (default: outside the repository, in the system's temp dir; "
-                         "the committed figures: --out benchmarks)")
+    ap.add_argument(
+        "--work",
+        default=os.path.join(os.path.expanduser("~"), ".cache", "flash_descriptor_attn"),
+        help="where the trained dense weights are kept and reused",
+    )
+    ap.add_argument(
+        "--out",
+        default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "accuracy"),
+        help="folder for accuracy.csv / .png / .json (default: outside the repository, in the system's temp dir; "
+        "the committed figures: --out benchmarks)",
+    )
     args = ap.parse_args(argv)
     if args.quick:
         args.train_scenes, args.test_scenes, args.frames, args.steps, args.finetune_steps = 24, 3, 6, 40, 5
@@ -391,11 +444,19 @@ def main(argv=None) -> int:
         out = []
         for i in range(first, first + count):
             seq = render_sequence(args.seed, i, args.frames)
-            out.append({k: torch.from_numpy(np.asarray(v)).float() if k == "images" else torch.from_numpy(np.asarray(v)).double()
-                        for k, v in seq.items()})
+            out.append(
+                {
+                    k: torch.from_numpy(np.asarray(v)).float()
+                    if k == "images"
+                    else torch.from_numpy(np.asarray(v)).double()
+                    for k, v in seq.items()
+                }
+            )
         return out
 
-    log(f"rendering {args.train_scenes} training and {args.test_scenes} held-out scenes of {args.frames} frames at {W}x{H}")
+    log(
+        f"rendering {args.train_scenes} training and {args.test_scenes} held-out scenes of {args.frames} frames at {W}x{H}"
+    )
     train = sequences(0, args.train_scenes)
     test = sequences(10**6, args.test_scenes)
     for seq in train:  # training tensors in float32 (targets() keeps the dtype it is given)
@@ -404,7 +465,9 @@ def main(argv=None) -> int:
     log(f"  done in {time.time() - t_start:.0f} s")
 
     # the cache key of the trained weights: bump `version` with any change to the scenes or to the training
-    config = dict(MODEL, seed=args.seed, train_scenes=args.train_scenes, frames=args.frames, steps=args.steps, version=1)
+    config = dict(
+        MODEL, seed=args.seed, train_scenes=args.train_scenes, frames=args.frames, steps=args.steps, version=1
+    )
     key = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
     path = os.path.join(args.work, f"accuracy_dense_{key}.pt")
     torch.manual_seed(args.seed)
@@ -418,8 +481,12 @@ def main(argv=None) -> int:
     else:
         log(f"training the dense model ({sum(p.numel() for p in dense.parameters()):,} parameters, {args.steps} steps)")
         losses = train_dense(dense, train, args.steps, args.seed, log)
-        trained = dict(train_seconds=time.time() - t_train, machine=describe_machine(),
-                       loss_first_100=float(np.mean(losses[:100])), loss_last_100=float(np.mean(losses[-100:])))
+        trained = dict(
+            train_seconds=time.time() - t_train,
+            machine=describe_machine(),
+            loss_first_100=float(np.mean(losses[:100])),
+            loss_last_100=float(np.mean(losses[-100:])),
+        )
         os.makedirs(args.work, exist_ok=True)
         torch.save(dense.state_dict(), path)
         with open(path + ".json", "w") as f:
@@ -434,8 +501,10 @@ def main(argv=None) -> int:
         t0 = time.time()
         m = evaluate(model, test)
         rows.append(dict(variant=variant, mode=mode, **m, eval_seconds=time.time() - t0))
-        log(f"  {variant:24s} {mode:10s} APE {m['ape']:.4f}  ARE {m['are']:6.2f}  AUC@30 {m['auc@30']:.3f}  "
-            f"AbsRel {m['abs_rel']:.4f}  tau {m['tau_1_25']:.3f}  CD {m['chamfer']:.4f}  NC {m['nc']:.3f}")
+        log(
+            f"  {variant:24s} {mode:10s} APE {m['ape']:.4f}  ARE {m['are']:6.2f}  AUC@30 {m['auc@30']:.3f}  "
+            f"AbsRel {m['abs_rel']:.4f}  tau {m['tau_1_25']:.3f}  CD {m['chamfer']:.4f}  NC {m['nc']:.3f}"
+        )
 
     log("held-out evaluation (mean over scenes)")
     torch.manual_seed(args.seed)
@@ -447,8 +516,9 @@ def main(argv=None) -> int:
         zero = patch_vggt(copy.deepcopy(dense), **PATCH_OPTIONS[name]).eval()
         record(name, "zero-shot", zero)
         for mode in ("aggregator", "lora") if lora else ("aggregator",):
-            student = fine_tune(dense, PATCH_OPTIONS[name], train, args.finetune_steps, args.seed + 1 + i,
-                                lora=mode == "lora")
+            student = fine_tune(
+                dense, PATCH_OPTIONS[name], train, args.finetune_steps, args.seed + 1 + i, lora=mode == "lora"
+            )
             record(name, f"ft-{mode}", student)
     total = time.time() - t_start
 
@@ -458,18 +528,38 @@ def main(argv=None) -> int:
     for n in names:
         variants[n] = {k: list(v) if isinstance(v, range) else v for k, v in PATCH_OPTIONS[n].items()}
     with open(os.path.join(args.out, "accuracy.json"), "w") as f:
-        json.dump(dict(machine=describe_machine(), seed=args.seed, config=config, trained=trained, variants=variants,
-                       train_seconds=train_seconds, total_seconds=total, finetune_steps=args.finetune_steps, rows=rows),
-                  f, indent=1)
+        json.dump(
+            dict(
+                machine=describe_machine(),
+                seed=args.seed,
+                config=config,
+                trained=trained,
+                variants=variants,
+                train_seconds=train_seconds,
+                total_seconds=total,
+                finetune_steps=args.finetune_steps,
+                rows=rows,
+            ),
+            f,
+            indent=1,
+        )
     plt = pyplot()
     if plt is not None:
         fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-        modes = sorted({r["mode"] for r in rows if r["variant"] in names}, key=["zero-shot", "ft-aggregator", "ft-lora"].index)
-        for ax, key, label in zip(axes, ("ape", "abs_rel", "chamfer"), ("APE (aligned)", "depth Abs Rel", "Chamfer distance")):
+        modes = sorted(
+            {r["mode"] for r in rows if r["variant"] in names}, key=["zero-shot", "ft-aggregator", "ft-lora"].index
+        )
+        for ax, key, label in zip(
+            axes, ("ape", "abs_rel", "chamfer"), ("APE (aligned)", "depth Abs Rel", "Chamfer distance")
+        ):
             x = np.arange(len(names))
             for j, mode in enumerate(modes):
-                ax.bar(x + (j - (len(modes) - 1) / 2) * 0.25, [next(r[key] for r in rows if r["variant"] == n and r["mode"] == mode)
-                                                            for n in names], 0.25, label=mode)
+                ax.bar(
+                    x + (j - (len(modes) - 1) / 2) * 0.25,
+                    [next(r[key] for r in rows if r["variant"] == n and r["mode"] == mode) for n in names],
+                    0.25,
+                    label=mode,
+                )
             ax.axhline(rows[1][key], color="k", ls="--", label="dense")
             ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
             ax.set_title(label)

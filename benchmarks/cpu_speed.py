@@ -44,13 +44,12 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402  (sets up import paths)
-
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
+from reference_vggt import Attention, PositionGetter, RotaryPositionEmbedding2D  # noqa: E402
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout  # noqa: E402
 from patch_vggt import patch_vggt  # noqa: E402
-from reference_vggt import Attention, PositionGetter, RotaryPositionEmbedding2D  # noqa: E402
 
 PSI = 5  # camera + 4 register tokens
 
@@ -154,11 +153,15 @@ def layer_setup(args, S: int):
 
 def bench_layer(args, S: int) -> dict:
     attn, desc, layout, x, pos = layer_setup(args, S)
-    release = DescriptorAttention.from_attention(attn, ratio=3, resize="nearest", keyframe_every=200, min_keyframes=2).eval()
+    release = DescriptorAttention.from_attention(
+        attn, ratio=3, resize="nearest", keyframe_every=200, min_keyframes=2
+    ).eval()
     frame = DescriptorAttention.from_attention(attn, mode="frame").eval()
     with torch.no_grad():
         kv, kv_pos = desc.key_values(x, pos, layout, project=False)[:2]
-        torch.testing.assert_close(release_order(attn, x, pos, layout), release(x, pos, layout=layout), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(
+            release_order(attn, x, pos, layout), release(x, pos, layout=layout), rtol=1e-4, atol=1e-5
+        )
         fns = dict(
             dense=lambda: attn(x, pos),
             descriptor=lambda: desc(x, pos, layout=layout),
@@ -174,18 +177,31 @@ def bench_layer(args, S: int) -> dict:
     ms = {k: v["median"] * 1e3 for k, v in t.items()}
     bare = ms["bare"]
     return dict(
-        bench="layer", frames=S, tokens=x.shape[1], kv_len=kv.shape[1], threads=torch.get_num_threads(),
-        repeats=t["dense"]["repeats"], dense_ms=ms["dense"], patched_ms=ms["descriptor"],
-        speedup=ms["dense"] / ms["descriptor"], flop_ratio=fd / fp,
-        bare_ms=bare, bare_norm_rope_ms=ms["bare_norm_rope"], kv_tokens_ms=ms["kv_tokens"],
+        bench="layer",
+        frames=S,
+        tokens=x.shape[1],
+        kv_len=kv.shape[1],
+        threads=torch.get_num_threads(),
+        repeats=t["dense"]["repeats"],
+        dense_ms=ms["dense"],
+        patched_ms=ms["descriptor"],
+        speedup=ms["dense"] / ms["descriptor"],
+        flop_ratio=fd / fp,
+        bare_ms=bare,
+        bare_norm_rope_ms=ms["bare_norm_rope"],
+        kv_tokens_ms=ms["kv_tokens"],
         overhead_pct=100 * (ms["descriptor"] / bare - 1),
         norm_rope_pct=100 * (ms["bare_norm_rope"] / bare - 1),
         kv_tokens_pct=100 * ms["kv_tokens"] / bare,
-        dense_min_ms=t["dense"]["min"] * 1e3, patched_min_ms=t["descriptor"]["min"] * 1e3,
+        dense_min_ms=t["dense"]["min"] * 1e3,
+        patched_min_ms=t["descriptor"]["min"] * 1e3,
         bare_min_ms=t["bare"]["min"] * 1e3,
         overhead_min_pct=100 * (t["descriptor"]["min"] / t["bare"]["min"] - 1),  # fastest runs: least disturbed
-        release_ms=ms["release"], release_order_ms=ms["release_order"], frame_ms=ms["frame"],
-        release_kv_len=release.kv_length(layout), release_vs_release_order=ms["release_order"] / ms["release"],
+        release_ms=ms["release"],
+        release_order_ms=ms["release_order"],
+        frame_ms=ms["frame"],
+        release_kv_len=release.kv_length(layout),
+        release_vs_release_order=ms["release_order"] / ms["release"],
     )
 
 
@@ -203,17 +219,26 @@ def bench_aggregator(args, S: int, model) -> dict:
     fd, fp = aggregator_flops(args.cfg, S, args.image, args.ratio)
     g = args.image // 14
     row = dict(
-        bench="aggregator", frames=S, tokens=S * (PSI + g * g),
+        bench="aggregator",
+        frames=S,
+        tokens=S * (PSI + g * g),
         kv_len=patched.aggregator.global_blocks[0].attn.kv_length(FrameLayout(S, g, g, PSI)),
-        threads=torch.get_num_threads(), repeats=t["dense"]["repeats"],
-        dense_ms=t["dense"]["median"] * 1e3, patched_ms=t["patched"]["median"] * 1e3,
-        speedup=t["dense"]["median"] / t["patched"]["median"], flop_ratio=fd / fp,
-        dense_min_ms=t["dense"]["min"] * 1e3, patched_min_ms=t["patched"]["min"] * 1e3,
+        threads=torch.get_num_threads(),
+        repeats=t["dense"]["repeats"],
+        dense_ms=t["dense"]["median"] * 1e3,
+        patched_ms=t["patched"]["median"] * 1e3,
+        speedup=t["dense"]["median"] / t["patched"]["median"],
+        flop_ratio=fd / fp,
+        dense_min_ms=t["dense"]["min"] * 1e3,
+        patched_min_ms=t["patched"]["min"] * 1e3,
     )
     if "release" in t:
         fr = aggregator_flops(args.cfg, S, args.image, args.ratio, preset="release")[1]
-        row.update(release_ms=t["release"]["median"] * 1e3, release_speedup=t["dense"]["median"] / t["release"]["median"],
-                   release_flop_ratio=fd / fr)
+        row.update(
+            release_ms=t["release"]["median"] * 1e3,
+            release_speedup=t["dense"]["median"] / t["release"]["median"],
+            release_flop_ratio=fd / fr,
+        )
     return row
 
 
@@ -247,8 +272,10 @@ def profile_layer(args, S: int) -> None:
             for _ in range(args.repeats):
                 with record_function("## DescriptorAttention.forward (total)"):
                     desc(x, pos, layout=layout)
-    print(f"\nprofile of DescriptorAttention.forward, S={S}, N={x.shape[1]}, {args.repeats} calls, "
-          f"threads={torch.get_num_threads()} (stages '## ...'; nested stages overlap):")
+    print(
+        f"\nprofile of DescriptorAttention.forward, S={S}, N={x.shape[1]}, {args.repeats} calls, "
+        f"threads={torch.get_num_threads()} (stages '## ...'; nested stages overlap):"
+    )
     print(prof.key_averages().table(sort_by="cpu_time_total", row_limit=40))
 
 
@@ -257,55 +284,100 @@ def table(rows: list[dict]) -> str:
     layer = [r for r in rows if r["bench"] == "layer"]
     agg = [r for r in rows if r["bench"] == "aggregator"]
     if layer:
-        out += ["(a) one global attention layer, ms (median):", "",
-                "| S | N | L | dense | descriptor | speed-up | FLOP ratio |", "|---|---|---|---|---|---|---|"]
-        out += [f"| {r['frames']} | {r['tokens']} | {r['kv_len']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | "
-                f"{r['speedup']:.2f}x | {r['flop_ratio']:.2f}x |" for r in layer]
-        out += ["", "(a') the release's layers, ms (median): its descriptor layer (r = 3, nearest) ours vs in the release's "
-                "order (project every token, then subsample k/v), and a frame-local layer:", "",
-                "| S | L | dense | release layer, ours | release layer, release's order | ours faster by | frame-local layer |",
-                "|---|---|---|---|---|---|---|"]
-        out += [f"| {r['frames']} | {r['release_kv_len']} | {r['dense_ms']:.1f} | {r['release_ms']:.1f} | {r['release_order_ms']:.1f} | "
-                f"{r['release_vs_release_order']:.2f}x | {r['frame_ms']:.1f} |" for r in layer]
-        out += ["", "(c) DescriptorAttention vs the irreducible work (bare = q/kv/out projections + SDPA on N x L), ms:", "",
-                "| S | descriptor | bare | bare+qk-norm+RoPE | kv_tokens | overhead vs bare | qk-norm+RoPE | kv_tokens | rest "
-                "| overhead, min-based |",
-                "|---|---|---|---|---|---|---|---|---|---|"]
-        out += [f"| {r['frames']} | {r['patched_ms']:.1f} | {r['bare_ms']:.1f} | {r['bare_norm_rope_ms']:.1f} | "
-                f"{r['kv_tokens_ms']:.2f} | {r['overhead_pct']:+.1f} % | {r['norm_rope_pct']:+.1f} % | "
-                f"{r['kv_tokens_pct']:+.1f} % | {r['overhead_pct'] - r['norm_rope_pct'] - r['kv_tokens_pct']:+.1f} % | "
-                f"{r['overhead_min_pct']:+.1f} % |"
-                for r in layer]
+        out += [
+            "(a) one global attention layer, ms (median):",
+            "",
+            "| S | N | L | dense | descriptor | speed-up | FLOP ratio |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        out += [
+            f"| {r['frames']} | {r['tokens']} | {r['kv_len']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | "
+            f"{r['speedup']:.2f}x | {r['flop_ratio']:.2f}x |"
+            for r in layer
+        ]
+        out += [
+            "",
+            "(a') the release's layers, ms (median): its descriptor layer (r = 3, nearest) ours vs in the release's "
+            "order (project every token, then subsample k/v), and a frame-local layer:",
+            "",
+            "| S | L | dense | release layer, ours | release layer, release's order | ours faster by | frame-local layer |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        out += [
+            f"| {r['frames']} | {r['release_kv_len']} | {r['dense_ms']:.1f} | {r['release_ms']:.1f} | {r['release_order_ms']:.1f} | "
+            f"{r['release_vs_release_order']:.2f}x | {r['frame_ms']:.1f} |"
+            for r in layer
+        ]
+        out += [
+            "",
+            "(c) DescriptorAttention vs the irreducible work (bare = q/kv/out projections + SDPA on N x L), ms:",
+            "",
+            "| S | descriptor | bare | bare+qk-norm+RoPE | kv_tokens | overhead vs bare | qk-norm+RoPE | kv_tokens | rest "
+            "| overhead, min-based |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        out += [
+            f"| {r['frames']} | {r['patched_ms']:.1f} | {r['bare_ms']:.1f} | {r['bare_norm_rope_ms']:.1f} | "
+            f"{r['kv_tokens_ms']:.2f} | {r['overhead_pct']:+.1f} % | {r['norm_rope_pct']:+.1f} % | "
+            f"{r['kv_tokens_pct']:+.1f} % | {r['overhead_pct'] - r['norm_rope_pct'] - r['kv_tokens_pct']:+.1f} % | "
+            f"{r['overhead_min_pct']:+.1f} % |"
+            for r in layer
+        ]
     if agg:
-        out += ["", "(b) whole aggregator, ms (median):", "",
-                "| S | N | L | dense | patched | speed-up | FLOP ratio |", "|---|---|---|---|---|---|---|"]
-        out += [f"| {r['frames']} | {r['tokens']} | {r['kv_len']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | "
-                f"{r['speedup']:.2f}x | {r['flop_ratio']:.2f}x |" for r in agg]
+        out += [
+            "",
+            "(b) whole aggregator, ms (median):",
+            "",
+            "| S | N | L | dense | patched | speed-up | FLOP ratio |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        out += [
+            f"| {r['frames']} | {r['tokens']} | {r['kv_len']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | "
+            f"{r['speedup']:.2f}x | {r['flop_ratio']:.2f}x |"
+            for r in agg
+        ]
         if any("release_ms" in r for r in agg):
-            out += ["", "(b') whole aggregator, the release preset (depth 24), ms (median):", "",
-                    "| S | dense | paper preset | release preset | paper speed-up | release speed-up | release FLOP ratio |",
-                    "|---|---|---|---|---|---|---|"]
-            out += [f"| {r['frames']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | {r['release_ms']:.1f} | {r['speedup']:.2f}x | "
-                    f"{r['release_speedup']:.2f}x | {r['release_flop_ratio']:.2f}x |" for r in agg if "release_ms" in r]
+            out += [
+                "",
+                "(b') whole aggregator, the release preset (depth 24), ms (median):",
+                "",
+                "| S | dense | paper preset | release preset | paper speed-up | release speed-up | release FLOP ratio |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            out += [
+                f"| {r['frames']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | {r['release_ms']:.1f} | {r['speedup']:.2f}x | "
+                f"{r['release_speedup']:.2f}x | {r['release_flop_ratio']:.2f}x |"
+                for r in agg
+                if "release_ms" in r
+            ]
     return "\n".join(out)
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--frames", type=int, nargs="+", default=[8, 16, 32, 64, 128])
     ap.add_argument("--repeats", type=int, default=5, help="at least this many interleaved rounds (default 5)")
     ap.add_argument("--min-time", type=float, default=1.0, help="cheap calls: add rounds up to this many seconds each")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: leave torch's)")
     ap.add_argument("--dim", type=int, default=128)
     ap.add_argument("--heads", type=int, default=4)
-    ap.add_argument("--depth", type=int, default=2, help="frame + global block pairs of the aggregator (default 2; "
-                    "RESULTS.md used 4, which takes ~11 min on a loaded 2-core machine)")
+    ap.add_argument(
+        "--depth",
+        type=int,
+        default=2,
+        help="frame + global block pairs of the aggregator (default 2; "
+        "RESULTS.md used 4, which takes ~11 min on a loaded 2-core machine)",
+    )
     ap.add_argument("--image", type=int, default=224, help="square image side, a multiple of 14")
     ap.add_argument("--ratio", type=int, default=4)
     ap.add_argument("--only", choices=("layer", "aggregator"), default=None)
     ap.add_argument("--profile", action="store_true", help="also profile DescriptorAttention at the largest S")
     ap.add_argument("--csv", default=None, help="CSV output (default: none, or OUT/cpu_speed.csv with --out)")
-    ap.add_argument("--out", default=None, help="write cpu_speed.csv into this folder (e.g. benchmarks: the committed results)")
+    ap.add_argument(
+        "--out", default=None, help="write cpu_speed.csv into this folder (e.g. benchmarks: the committed results)"
+    )
     args = ap.parse_args(argv)
     if args.repeats < 1 or any(s < 1 for s in args.frames) or args.image % 14 or args.dim % args.heads:
         ap.error("need --repeats >= 1, --frames >= 1, --image a multiple of 14, --dim divisible by --heads")
@@ -315,29 +387,45 @@ def main(argv=None) -> int:
 
     info = _common.describe_machine()
     print("machine: " + ", ".join(f"{k}={v}" for k, v in info.items()))
-    print(f"config: C={args.dim}, heads={args.heads}, depth={args.depth}, {args.image}x{args.image} "
-          f"({args.image // 14}x{args.image // 14} grid), ratio={args.ratio}, float32, eval, no_grad; "
-          f"threads={torch.get_num_threads()}; load average at start {loadavg()}")
+    print(
+        f"config: C={args.dim}, heads={args.heads}, depth={args.depth}, {args.image}x{args.image} "
+        f"({args.image // 14}x{args.image // 14} grid), ratio={args.ratio}, float32, eval, no_grad; "
+        f"threads={torch.get_num_threads()}; load average at start {loadavg()}"
+    )
     t0 = time.perf_counter()
     rows = []
     if args.only in (None, "layer"):
         for S in args.frames:
             rows.append(bench_layer(args, S))
             r = rows[-1]
-            print(f"layer S={S}: dense {r['dense_ms']:.1f} ms, descriptor {r['patched_ms']:.1f} ms, "
-                  f"bare {r['bare_ms']:.1f} ms ({r['repeats']} rounds, {time.perf_counter() - t0:.0f} s)", flush=True)
+            print(
+                f"layer S={S}: dense {r['dense_ms']:.1f} ms, descriptor {r['patched_ms']:.1f} ms, "
+                f"bare {r['bare_ms']:.1f} ms ({r['repeats']} rounds, {time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
     if args.only in (None, "aggregator"):
         torch.manual_seed(0)
         model = _common.build_vggt(args.cfg)
         for S in args.frames:
             rows.append(bench_aggregator(args, S, model))
             r = rows[-1]
-            print(f"aggregator S={S}: dense {r['dense_ms']:.1f} ms, patched {r['patched_ms']:.1f} ms "
-                  f"({r['repeats']} rounds, {time.perf_counter() - t0:.0f} s)", flush=True)
-    print(f"\nthreads={torch.get_num_threads()}, load average at end {loadavg()}, total {time.perf_counter() - t0:.0f} s\n")
+            print(
+                f"aggregator S={S}: dense {r['dense_ms']:.1f} ms, patched {r['patched_ms']:.1f} ms "
+                f"({r['repeats']} rounds, {time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
+    print(
+        f"\nthreads={torch.get_num_threads()}, load average at end {loadavg()}, total {time.perf_counter() - t0:.0f} s\n"
+    )
     for r in rows:  # the configuration, in every CSV row
-        r.update(dim=args.dim, heads=args.heads, depth=args.depth if r["bench"] == "aggregator" else 1, image=args.image,
-                 ratio=args.ratio, cpu=info["cpu"])
+        r.update(
+            dim=args.dim,
+            heads=args.heads,
+            depth=args.depth if r["bench"] == "aggregator" else 1,
+            image=args.image,
+            ratio=args.ratio,
+            cpu=info["cpu"],
+        )
     print(table(rows))
     csv_path = args.csv or (os.path.join(args.out, "cpu_speed.csv") if args.out else None)
     if csv_path:

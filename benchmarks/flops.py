@@ -37,11 +37,16 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402  (sets up import paths)
-
 import torch  # noqa: E402
-
-from _common import (PAPER_FRAMES, PAPER_MEM_FLASH, PAPER_MEM_VGGT, PAPER_PFLOPS_FLASH, PAPER_PFLOPS_VGGT,  # noqa: E402
-                     PF, count_flops)
+from _common import (
+    PAPER_FRAMES,
+    PAPER_MEM_FLASH,
+    PAPER_MEM_VGGT,
+    PAPER_PFLOPS_FLASH,
+    PAPER_PFLOPS_VGGT,  # noqa: E402
+    PF,
+    count_flops,
+)
 from _memory import GIB, peak_memory  # noqa: E402  (the shared peak count)
 
 from patch_vggt import unpatch_vggt  # noqa: E402
@@ -84,8 +89,19 @@ def breakdown(counts: dict, model: torch.nn.Module) -> dict:
     return out
 
 
-def analytic(cfg: dict, S: int, H: int, W: int, *, modes=None, ratio: int = 4, keyframe_every: int = 200,
-             min_keyframes: int = 1, psi: int = 5, resize: str = "bilinear") -> dict:
+def analytic(
+    cfg: dict,
+    S: int,
+    H: int,
+    W: int,
+    *,
+    modes=None,
+    ratio: int = 4,
+    keyframe_every: int = 200,
+    min_keyframes: int = 1,
+    psi: int = 5,
+    resize: str = "bilinear",
+) -> dict:
     """Closed-form matmul/conv FLOPs of encoder, frame blocks and global blocks (heads excluded).
 
     modes: each global block's mode ("dense", "frame" or "descriptor"; None: all dense).
@@ -115,8 +131,15 @@ def analytic(cfg: dict, S: int, H: int, W: int, *, modes=None, ratio: int = 4, k
         if mode == "descriptor" and resize != "nearest" and ratio > 1:  # the unit matrix (U, P) on every frame
             attn += 2 * S * (psi + max(1, h // ratio) * max(1, w // ratio)) * P * C
     mlp = depth * N * 2 * m * C * C
-    return dict(encoder=enc, frame_blocks=frame, global_proj=proj, global_attn=attn, global_mlp=mlp,
-                kv_len=L if "descriptor" in modes else N, total=enc + frame + proj + attn + mlp)
+    return dict(
+        encoder=enc,
+        frame_blocks=frame,
+        global_proj=proj,
+        global_attn=attn,
+        global_mlp=mlp,
+        kv_len=L if "descriptor" in modes else N,
+        total=enc + frame + proj + attn + mlp,
+    )
 
 
 def paper_style(cfg: dict, S: int, H: int, W: int, *, patched: bool, ratio: int) -> float:
@@ -133,15 +156,25 @@ def paper_style(cfg: dict, S: int, H: int, W: int, *, patched: bool, ratio: int)
 # -- the sweep ----------------------------------------------------------------------------------
 
 
-def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 200, memory: bool = True,
-          variants=VARIANTS, log=print) -> list[dict]:
+def sweep(
+    frames,
+    *,
+    tiny: bool = False,
+    ratio: int = 4,
+    keyframe_every: int = 200,
+    memory: bool = True,
+    variants=VARIANTS,
+    log=print,
+) -> list[dict]:
     cfg = _common.TINY if tiny else _common.VGGT_1B
     H, W = _common.TINY_IMAGE if tiny else _common.VGGT_1B_IMAGE
     paper = dict(ratio=ratio, keyframe_every=keyframe_every)  # the options of "patched"
     t0 = time.perf_counter()
     model = _common.build_vggt(cfg, "meta")
-    log(f"built {'tiny' if tiny else 'VGGT-1B-sized'} reference model on meta: "
-        f"{sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters ({time.perf_counter() - t0:.1f} s)")
+    log(
+        f"built {'tiny' if tiny else 'VGGT-1B-sized'} reference model on meta: "
+        f"{sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters ({time.perf_counter() - t0:.1f} s)"
+    )
     rows = []
     for S in frames:
         images = torch.empty(1, S, 3, H, W, device="meta")
@@ -158,11 +191,23 @@ def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 2
             modes = [getattr(a, "mode", "dense") for a in attns]
             for mode in ("dense", "frame", "descriptor"):  # attention matmuls of the global blocks, by mode
                 row[f"{name}_global_attn_{mode}"] = sum(
-                    v for i, m in enumerate(modes) if m == mode
-                    for op, v in counts.get(f"{type(model).__name__}.aggregator.global_blocks.{i}.attn", {}).items() if _is_attention_op(op))
+                    v
+                    for i, m in enumerate(modes)
+                    if m == mode
+                    for op, v in counts.get(f"{type(model).__name__}.aggregator.global_blocks.{i}.attn", {}).items()
+                    if _is_attention_op(op)
+                )
             first = next((a for a in attns if getattr(a, "mode", None) == "descriptor"), None)
-            opts = dict(ratio=first.ratio, keyframe_every=first.keyframe_every, min_keyframes=first.min_keyframes,
-                        resize=first.resize) if first else {}
+            opts = (
+                dict(
+                    ratio=first.ratio,
+                    keyframe_every=first.keyframe_every,
+                    min_keyframes=first.min_keyframes,
+                    resize=first.resize,
+                )
+                if first
+                else {}
+            )
             ana = analytic(cfg, S, H, W, modes=modes, **opts)
             row[f"{name}_analytic"] = ana["total"]
             row[f"{name}_kv_len"] = ana["kv_len"]
@@ -177,8 +222,11 @@ def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 2
         row["paper_mem_vggt_gb"] = PAPER_MEM_VGGT.get(S)
         row["paper_mem_flash_gb"] = PAPER_MEM_FLASH.get(S)
         rows.append(row)
-        log(f"S={S}: " + ", ".join(f"{n} {row[f'{n}_flops'] / PF:.3f} PFLOPs" for n in variants)
-            + f" ({sum(row[f'{n}_count_s'] for n in variants):.1f} s)")
+        log(
+            f"S={S}: "
+            + ", ".join(f"{n} {row[f'{n}_flops'] / PF:.3f} PFLOPs" for n in variants)
+            + f" ({sum(row[f'{n}_count_s'] for n in variants):.1f} s)"
+        )
 
     if memory:  # bf16 weights and activations
         model = model.to(torch.bfloat16)
@@ -197,7 +245,10 @@ def sweep(frames, *, tiny: bool = False, ratio: int = 4, keyframe_every: int = 2
                 row[f"{name}_global_attn_working_set_bytes"] = full["working_set"]
                 row[f"{name}_mem_s"] = round(time.perf_counter() - t, 2)
             unpatch_vggt(model)
-            log(f"S={row['frames']}: est. peak bf16 " + ", ".join(f"{n} {row[f'{n}_peak_bytes'] / GIB:.2f} GiB" for n in variants))
+            log(
+                f"S={row['frames']}: est. peak bf16 "
+                + ", ".join(f"{n} {row[f'{n}_peak_bytes'] / GIB:.2f} GiB" for n in variants)
+            )
     return rows
 
 
@@ -219,9 +270,14 @@ def gap_terms(row: dict, cfg: dict, *, patched: bool) -> dict:
     frame = depth * S * 4 * P * P * C
     glob = row[f"{name}_global_attn"]
     per_frame = depth * 4 * C * S * hw * hw
-    return dict(linear=row[f"{name}_flops"] - enc - frame - glob, encoder_attn=enc, frame_attn=frame, global_attn=glob,
-                paper_frame=per_frame, paper_global=paper_style(cfg, S, row["height"], row["width"], patched=patched,
-                                                                 ratio=row["ratio"]) - per_frame)
+    return dict(
+        linear=row[f"{name}_flops"] - enc - frame - glob,
+        encoder_attn=enc,
+        frame_attn=frame,
+        global_attn=glob,
+        paper_frame=per_frame,
+        paper_global=paper_style(cfg, S, row["height"], row["width"], patched=patched, ratio=row["ratio"]) - per_frame,
+    )
 
 
 def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> str:
@@ -237,8 +293,10 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
         sep += "---|---|---|"
     lines += [head, sep]
     for r in rows:
-        line = (f"| {r['frames']} | {r['dense_flops'] / U:.2f} | {r['patched_flops'] / U:.2f} | "
-                f"{r['ratio_dense_patched']:.1f}x | {r['patched_kv_len']} of {r['dense_kv_len']} |")
+        line = (
+            f"| {r['frames']} | {r['dense_flops'] / U:.2f} | {r['patched_flops'] / U:.2f} | "
+            f"{r['ratio_dense_patched']:.1f}x | {r['patched_kv_len']} of {r['dense_kv_len']} |"
+        )
         if paper:
             pv, pf = r["paper_vggt_pflops"], r["paper_flash_pflops"]
             line += f" {_f(pv)} | {_f(pf)} | {_f(pv / pf if pv and pf else None, '.1f')}{'x' if pv and pf else ''} |"
@@ -246,65 +304,101 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
 
     variants = [v for v in VARIANTS if f"{v}_flops" in rows[0]]
     if "release" in variants:
-        lines += ["", f"The release preset (flashvggt.pt: r = 3, nearest, descriptor layers 9..19, 13 frame-local layers, "
-                  f"keyframes from 400 frames) beside the paper's (r = 4, every layer), {u}:", ""]
-        lines += ["| S | dense | paper preset | release preset | dense/release | release/paper | L (release) | global attn: "
-                  "release, descriptor layers | release, frame-local layers | paper, descriptor layers |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"The release preset (flashvggt.pt: r = 3, nearest, descriptor layers 9..19, 13 frame-local layers, "
+            f"keyframes from 400 frames) beside the paper's (r = 4, every layer), {u}:",
+            "",
+        ]
+        lines += [
+            "| S | dense | paper preset | release preset | dense/release | release/paper | L (release) | global attn: "
+            "release, descriptor layers | release, frame-local layers | paper, descriptor layers |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for r in rows:
-            lines.append(f"| {r['frames']} | {r['dense_flops'] / U:.2f} | {r['patched_flops'] / U:.2f} | {r['release_flops'] / U:.2f} | "
-                         f"{r['ratio_dense_release']:.1f}x | {r['release_flops'] / r['patched_flops']:.2f} | {r['release_kv_len']} | "
-                         f"{r['release_global_attn_descriptor'] / U:.3f} | {r['release_global_attn_frame'] / U:.3f} | "
-                         f"{r['patched_global_attn_descriptor'] / U:.3f} |")
+            lines.append(
+                f"| {r['frames']} | {r['dense_flops'] / U:.2f} | {r['patched_flops'] / U:.2f} | {r['release_flops'] / U:.2f} | "
+                f"{r['ratio_dense_release']:.1f}x | {r['release_flops'] / r['patched_flops']:.2f} | {r['release_kv_len']} | "
+                f"{r['release_global_attn_descriptor'] / U:.3f} | {r['release_global_attn_frame'] / U:.3f} | "
+                f"{r['patched_global_attn_descriptor'] / U:.3f} |"
+            )
 
     lines += ["", f"Breakdown ({u}; 'global attn' = Q K^T + A V matmuls, 'global proj' = q, k/v, out projections):", ""]
     parts = ("encoder", "frame_blocks", "global_proj", "global_attn", "global_mlp", "heads", "aggregator_other")
-    lines.append("| S | model | " + " | ".join(p.replace("_", " ") for p in parts) + " | counted | analytic (no heads) | diff |")
+    lines.append(
+        "| S | model | " + " | ".join(p.replace("_", " ") for p in parts) + " | counted | analytic (no heads) | diff |"
+    )
     lines.append("|---|---|" + "---|" * len(parts) + "---|---|---|")
     for r in rows:
         for name in variants:
             vals = " | ".join(f"{r[f'{name}_{p}'] / U:.4f}" for p in parts)
             ana = r[f"{name}_analytic"]
-            diff = (r[f"{name}_flops"] - r[f"{name}_heads"] - r[f"{name}_aggregator_other"] - r[f"{name}_other"]) / ana - 1
-            lines.append(f"| {r['frames']} | {name} | {vals} | {r[f'{name}_flops'] / U:.4f} | {ana / U:.4f} | {100 * diff:+.3f} % |")
+            diff = (
+                r[f"{name}_flops"] - r[f"{name}_heads"] - r[f"{name}_aggregator_other"] - r[f"{name}_other"]
+            ) / ana - 1
+            lines.append(
+                f"| {r['frames']} | {name} | {vals} | {r[f'{name}_flops'] / U:.4f} | {ana / U:.4f} | {100 * diff:+.3f} % |"
+            )
 
     if paper:
-        lines += ["", "Paper-style count (attention matmuls only, patch tokens only, N/r^2 keys; see RESULTS.md), PFLOPs:", ""]
+        lines += [
+            "",
+            "Paper-style count (attention matmuls only, patch tokens only, N/r^2 keys; see RESULTS.md), PFLOPs:",
+            "",
+        ]
         lines += ["| S | VGGT guess | paper VGGT | FlashVGGT guess | paper FlashVGGT |", "|---|---|---|---|---|"]
         for r in rows:
-            lines.append(f"| {r['frames']} | {r['dense_paper_style'] / PF:.3f} | {_f(r['paper_vggt_pflops'])} | "
-                         f"{r['patched_paper_style'] / PF:.3f} | {_f(r['paper_flash_pflops'])} |")
+            lines.append(
+                f"| {r['frames']} | {r['dense_paper_style'] / PF:.3f} | {_f(r['paper_vggt_pflops'])} | "
+                f"{r['patched_paper_style'] / PF:.3f} | {_f(r['paper_flash_pflops'])} |"
+            )
 
     if paper:
-        lines += ["", "Where counted and paper differ (PFLOPs): counted = linear layers + heads + encoder attention + "
-                  "frame attention + global attention; the paper-style count keeps one per-frame attention term "
-                  "24*4*C*S*(hw)^2 and the global attention with P = hw and N/r^2 keys:", ""]
-        lines += ["| S | model | counted | linear + heads | encoder attn | frame attn | global attn | paper-style global attn "
-                  "| paper-style per-frame term | paper |", "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "Where counted and paper differ (PFLOPs): counted = linear layers + heads + encoder attention + "
+            "frame attention + global attention; the paper-style count keeps one per-frame attention term "
+            "24*4*C*S*(hw)^2 and the global attention with P = hw and N/r^2 keys:",
+            "",
+        ]
+        lines += [
+            "| S | model | counted | linear + heads | encoder attn | frame attn | global attn | paper-style global attn "
+            "| paper-style per-frame term | paper |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for r in rows:
             for name in ("dense", "patched"):
                 g = gap_terms(r, cfg, patched=name == "patched")
                 paper_value = r["paper_vggt_pflops"] if name == "dense" else r["paper_flash_pflops"]
-                lines.append(f"| {r['frames']} | {name} | {r[f'{name}_flops'] / PF:.3f} | {g['linear'] / PF:.3f} | "
-                             f"{g['encoder_attn'] / PF:.3f} | {g['frame_attn'] / PF:.3f} | {g['global_attn'] / PF:.3f} | "
-                             f"{g['paper_global'] / PF:.3f} | {g['paper_frame'] / PF:.3f} | {_f(paper_value)} |")
+                lines.append(
+                    f"| {r['frames']} | {name} | {r[f'{name}_flops'] / PF:.3f} | {g['linear'] / PF:.3f} | "
+                    f"{g['encoder_attn'] / PF:.3f} | {g['frame_attn'] / PF:.3f} | {g['global_attn'] / PF:.3f} | "
+                    f"{g['paper_global'] / PF:.3f} | {g['paper_frame'] / PF:.3f} | {_f(paper_value)} |"
+                )
 
     if "release_peak_bytes" in rows[0]:
-        lines += ["", f"Estimated peak memory of the release preset, bf16, {mu}: whole model "
-                  + ", ".join(f"S={r['frames']}: {r['release_peak_bytes'] / M:.2f}" for r in rows)]
+        lines += [
+            "",
+            f"Estimated peak memory of the release preset, bf16, {mu}: whole model "
+            + ", ".join(f"S={r['frames']}: {r['release_peak_bytes'] / M:.2f}" for r in rows),
+        ]
     if "dense_peak_bytes" in rows[0]:
         lines += ["", f"Estimated peak memory, bf16 (weights + live tensors on meta, fused attention), {mu}:", ""]
-        head = ("| S | weights + input | dense: aggregator | dense: whole model | patched: aggregator | patched: whole model "
-                "| global attn working set, dense | ... patched |")
+        head = (
+            "| S | weights + input | dense: aggregator | dense: whole model | patched: aggregator | patched: whole model "
+            "| global attn working set, dense | ... patched |"
+        )
         sep = "|---|---|---|---|---|---|---|---|"
         if paper:
             head += " paper VGGT (GB) | paper FlashVGGT (GB) |"
             sep += "---|---|"
         lines += [head, sep]
         for r in rows:
-            line = (f"| {r['frames']} | {r['dense_weights_bytes'] / M:.2f} | {r['dense_aggregator_peak_bytes'] / M:.2f} | "
-                    f"{r['dense_peak_bytes'] / M:.2f} | {r['patched_aggregator_peak_bytes'] / M:.2f} | {r['patched_peak_bytes'] / M:.2f} | "
-                    f"{r['dense_global_attn_working_set_bytes'] / M:.2f} | {r['patched_global_attn_working_set_bytes'] / M:.2f} |")
+            line = (
+                f"| {r['frames']} | {r['dense_weights_bytes'] / M:.2f} | {r['dense_aggregator_peak_bytes'] / M:.2f} | "
+                f"{r['dense_peak_bytes'] / M:.2f} | {r['patched_aggregator_peak_bytes'] / M:.2f} | {r['patched_peak_bytes'] / M:.2f} | "
+                f"{r['dense_global_attn_working_set_bytes'] / M:.2f} | {r['patched_global_attn_working_set_bytes'] / M:.2f} |"
+            )
             if paper:
                 line += f" {_f(r['paper_mem_vggt_gb'])} | {_f(r['paper_mem_flash_gb'])} |"
             lines.append(line)
@@ -326,16 +420,26 @@ def plot(rows: list[dict], path: str, paper: bool = True) -> bool:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, nargs="+", default=list(PAPER_FRAMES), help="sequence lengths S (default: the paper's)")
-    ap.add_argument("--tiny", action="store_true", help="a tiny model (C=64, depth 2, 112x112) instead of the VGGT-1B-sized one")
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--frames", type=int, nargs="+", default=list(PAPER_FRAMES), help="sequence lengths S (default: the paper's)"
+    )
+    ap.add_argument(
+        "--tiny", action="store_true", help="a tiny model (C=64, depth 2, 112x112) instead of the VGGT-1B-sized one"
+    )
     ap.add_argument("--ratio", type=int, default=4)
     ap.add_argument("--keyframe-every", type=int, default=200)
     ap.add_argument("--csv", default=None, help="CSV output (default: none, or OUT/flops.csv with --out)")
-    ap.add_argument("--out", default=None, help="write flops.csv into this folder (e.g. benchmarks: the committed results)")
+    ap.add_argument(
+        "--out", default=None, help="write flops.csv into this folder (e.g. benchmarks: the committed results)"
+    )
     ap.add_argument("--plot", default=None, help="PNG of PFLOPs vs frames (needs matplotlib)")
     ap.add_argument("--no-memory", dest="memory", action="store_false", help="skip the peak-memory estimate")
-    ap.add_argument("--from-csv", default=None, help="print the tables (and --plot) from a CSV of an earlier run; count nothing")
+    ap.add_argument(
+        "--from-csv", default=None, help="print the tables (and --plot) from a CSV of an earlier run; count nothing"
+    )
     args = ap.parse_args(argv)
     if args.from_csv:
         rows = _common.read_csv(args.from_csv)

@@ -63,7 +63,6 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402  (sets up import paths)
 import _memory  # noqa: E402
-
 import torch  # noqa: E402
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout  # noqa: E402
@@ -137,7 +136,9 @@ def first_line(err: BaseException, limit: int = 500) -> str:
 
 def is_oom(err: BaseException) -> bool:
     oom = getattr(torch, "OutOfMemoryError", None) or getattr(torch.cuda, "OutOfMemoryError", None)
-    return (oom is not None and isinstance(err, oom)) or (isinstance(err, RuntimeError) and "out of memory" in str(err).lower())
+    return (oom is not None and isinstance(err, oom)) or (
+        isinstance(err, RuntimeError) and "out of memory" in str(err).lower()
+    )
 
 
 class Timer:
@@ -161,31 +162,54 @@ class Timer:
 
 
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--device", default="cuda", help="cuda, cuda:N or cpu (default cuda)")
     ap.add_argument("--tiny", action="store_true", help="tiny model (C=64, depth 2, 112x112) for smoke tests")
     ap.add_argument("--frames", type=int, nargs="+", default=None, help="default 200 400 1000 (tiny: 2 4)")
     ap.add_argument("--height", type=int, default=None, help="default 392 (tiny: 112)")
     ap.add_argument("--width", type=int, default=None, help="default 518 (tiny: 112)")
-    ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=["patched", "release", "release-stream", *CHUNKED, "dense"],
-                    help="measured in this order at each S (default: all, dense last, so a long dense run cannot starve the others)")
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        choices=VARIANTS,
+        default=["patched", "release", "release-stream", *CHUNKED, "dense"],
+        help="measured in this order at each S (default: all, dense last, so a long dense run cannot starve the others)",
+    )
     ap.add_argument("--chunk", type=int, default=32, help="frames_per_chunk of drop-in and infer-* (default 32)")
-    ap.add_argument("--precision", choices=("bf16", "autocast", "fp32"), default="bf16",
-                    help="bf16: model.to(bfloat16) (default); autocast: fp32 weights + torch.autocast(bfloat16); fp32")
+    ap.add_argument(
+        "--precision",
+        choices=("bf16", "autocast", "fp32"),
+        default="bf16",
+        help="bf16: model.to(bfloat16) (default); autocast: fp32 weights + torch.autocast(bfloat16); fp32",
+    )
     ap.add_argument("--ratio", type=int, default=4)
     ap.add_argument("--keyframe-every", type=int, default=200)
     ap.add_argument("--warmup", type=int, default=1, help="warm-up forwards per measurement (default 1)")
-    ap.add_argument("--warmup-frames", type=int, default=None, help="frames of the first warm-up (default max(2 * --chunk + 1, --keyframe-every))")
-    ap.add_argument("--check", action="store_true", help="SDPA pinned to flash / memory-efficient; sync-debug forwards first")
+    ap.add_argument(
+        "--warmup-frames",
+        type=int,
+        default=None,
+        help="frames of the first warm-up (default max(2 * --chunk + 1, --keyframe-every))",
+    )
+    ap.add_argument(
+        "--check", action="store_true", help="SDPA pinned to flash / memory-efficient; sync-debug forwards first"
+    )
     ap.add_argument("--out", default=None, help="also write every record to this file as one JSON list")
     ap.add_argument("--repeats", type=int, default=3, help="at most this many timed forwards per measurement")
-    ap.add_argument("--per-measurement", type=float, default=60.0, help="seconds of timed forwards to aim for per measurement")
+    ap.add_argument(
+        "--per-measurement", type=float, default=60.0, help="seconds of timed forwards to aim for per measurement"
+    )
     ap.add_argument("--budget", type=float, default=360.0, help="seconds for all measurements (default 360)")
     ap.add_argument("--long", type=float, default=20.0, help="no own warm-up for forwards estimated over this (s)")
-    ap.add_argument("--meta-estimate", action="store_true",
-                    help="add the meta-device peak-memory estimate (benchmarks/_memory.py)")
+    ap.add_argument(
+        "--meta-estimate", action="store_true", help="add the meta-device peak-memory estimate (benchmarks/_memory.py)"
+    )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads for CPU runs (default: leave torch's)")
+    ap.add_argument(
+        "--threads", type=int, default=None, help="torch.set_num_threads for CPU runs (default: leave torch's)"
+    )
     ap.add_argument("--fail-at", default=None, help=argparse.SUPPRESS)  # "variant:frames": raise an OOM there (tests)
     args = ap.parse_args(argv)
     H0, W0 = _common.TINY_IMAGE if args.tiny else _common.VGGT_1B_IMAGE
@@ -195,10 +219,21 @@ def parse_args(argv=None):
     if any(s < 1 for s in args.frames):
         ap.error(f"--frames must be >= 1, got {args.frames}")
     if args.height % 14 or args.width % 14 or args.height < 14 or args.width < 14:
-        ap.error(f"--height and --width must be positive multiples of the patch size 14, got {args.height}x{args.width}")
+        ap.error(
+            f"--height and --width must be positive multiples of the patch size 14, got {args.height}x{args.width}"
+        )
     args.warmup_frames = args.warmup_frames or max(2 * args.chunk + 1, args.keyframe_every)  # chunks, and k-means
-    if args.warmup < 0 or args.repeats < 1 or args.ratio < 1 or args.keyframe_every < 1 or args.chunk < 1 or args.warmup_frames < 1:
-        ap.error("need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1, --chunk >= 1, --warmup-frames >= 1")
+    if (
+        args.warmup < 0
+        or args.repeats < 1
+        or args.ratio < 1
+        or args.keyframe_every < 1
+        or args.chunk < 1
+        or args.warmup_frames < 1
+    ):
+        ap.error(
+            "need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1, --chunk >= 1, --warmup-frames >= 1"
+        )
     if args.budget < 0 or args.per_measurement <= 0:
         ap.error("need --budget >= 0 and --per-measurement > 0")
     if args.threads is not None and args.threads < 1:
@@ -221,7 +256,10 @@ def resolve_device(name: str) -> tuple[torch.device | None, str | None]:
         return None, f"invalid --device {name!r}: {err}"
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            return None, "CUDA is not available (torch.cuda.is_available() is False); use --device cpu --tiny for a smoke test"
+            return (
+                None,
+                "CUDA is not available (torch.cuda.is_available() is False); use --device cpu --tiny for a smoke test",
+            )
         index = 0 if device.index is None else device.index
         if index >= torch.cuda.device_count():
             return None, f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)"
@@ -260,8 +298,13 @@ def kv_length(model, variant: str, layout: FrameLayout, args) -> int:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    base = dict(bench="vggt_forward", model="tiny" if args.tiny else "vggt-1b-ref", device=args.device,
-                precision=args.precision, torch=torch.__version__)
+    base = dict(
+        bench="vggt_forward",
+        model="tiny" if args.tiny else "vggt-1b-ref",
+        device=args.device,
+        precision=args.precision,
+        torch=torch.__version__,
+    )
     device, problem = resolve_device(args.device)
     if device is None:
         emit(dict(base, status="error", error=problem))
@@ -279,7 +322,9 @@ def main(argv=None) -> int:
     H, W = args.height, args.width
     g = (H // cfg["patch_size"], W // cfg["patch_size"])
     dtype = torch.bfloat16 if args.precision == "bf16" else torch.float32
-    base.update(dtype=str(dtype).replace("torch.", ""), height=H, width=W, ratio=args.ratio, keyframe_every=args.keyframe_every)
+    base.update(
+        dtype=str(dtype).replace("torch.", ""), height=H, width=W, ratio=args.ratio, keyframe_every=args.keyframe_every
+    )
 
     t_start = time.perf_counter()
     torch.manual_seed(args.seed)
@@ -291,8 +336,10 @@ def main(argv=None) -> int:
         emit(dict(base, status="oom" if is_oom(err) else "error", error=first_line(err)))
         return 1
     weights = sum(p.numel() * p.element_size() for p in model.parameters())
-    log(f"{base['model']} on {base['device_name']}: {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
-        f"{args.precision}, built in {time.perf_counter() - t_start:.1f} s")
+    log(
+        f"{base['model']} on {base['device_name']}: {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
+        f"{args.precision}, built in {time.perf_counter() - t_start:.1f} s"
+    )
     timer = Timer(device)
     use_amp = args.precision == "autocast"
 
@@ -331,8 +378,14 @@ def main(argv=None) -> int:
             forward(small)
         if args.check:  # a bad user-given keyframe index: a ValueError from the host check, not a device assert
             unpatch_vggt(model)
-            patch_vggt(model, ratio=args.ratio, keyframe_every=1, keyframe_selector=lambda f, k: torch.full(
-                (f.shape[0], k), f.shape[1], dtype=torch.long, device=f.device))
+            patch_vggt(
+                model,
+                ratio=args.ratio,
+                keyframe_every=1,
+                keyframe_selector=lambda f, k: torch.full(
+                    (f.shape[0], k), f.shape[1], dtype=torch.long, device=f.device
+                ),
+            )
             try:
                 forward(small)
                 checks["bad keyframe"] = "not refused"
@@ -352,13 +405,28 @@ def main(argv=None) -> int:
     for S in args.frames:
         for variant in args.variants:
             set_variant(variant)
-            rec = dict(base, variant=variant, frames=S, tokens=S * (model.aggregator.patch_start_idx + g[0] * g[1]),
-                       kv_len=None, time_ms=None, time_ms_all=[], repeats=0, warmup=0, weights_bytes=weights,
-                       max_memory_allocated_bytes=None, max_memory_reserved_bytes=None, pinned_host_peak_bytes=None,
-                       sdpa_pinned=bool(cuda and args.check), **checks.get(variant, {}))
+            rec = dict(
+                base,
+                variant=variant,
+                frames=S,
+                tokens=S * (model.aggregator.patch_start_idx + g[0] * g[1]),
+                kv_len=None,
+                time_ms=None,
+                time_ms_all=[],
+                repeats=0,
+                warmup=0,
+                weights_bytes=weights,
+                max_memory_allocated_bytes=None,
+                max_memory_reserved_bytes=None,
+                pinned_host_peak_bytes=None,
+                sdpa_pinned=bool(cuda and args.check),
+                **checks.get(variant, {}),
+            )
             layout = FrameLayout(S, g[0], g[1], model.aggregator.patch_start_idx)
             rec["kv_len"] = kv_length(model, variant, layout, args)
-            rec["preset"] = {"dense": None, "release": "release", "release-stream": "release-stream"}.get(variant, "paper")
+            rec["preset"] = {"dense": None, "release": "release", "release-stream": "release-stream"}.get(
+                variant, "paper"
+            )
             rec["frames_per_chunk"] = args.chunk if variant in CHUNKED else None
             rec["ratio"] = None if variant == "dense" else 3 if variant.startswith("release") else args.ratio
             if args.meta_estimate and args.precision != "autocast":
@@ -383,8 +451,14 @@ def main(argv=None) -> int:
                 emit(dict(rec, status="skipped", reason=f"time budget of {args.budget:.0f} s spent"))
                 continue
             if est is not None and elapsed + est * (warmup + 1) > args.budget:
-                emit(dict(rec, status="skipped", reason=f"estimated {est * (warmup + 1):.0f} s would exceed the time budget "
-                                                          f"({args.budget - elapsed:.0f} s left)"))
+                emit(
+                    dict(
+                        rec,
+                        status="skipped",
+                        reason=f"estimated {est * (warmup + 1):.0f} s would exceed the time budget "
+                        f"({args.budget - elapsed:.0f} s left)",
+                    )
+                )
                 continue
             log(f"{variant} S={S}: estimated {'?' if est is None else f'{est:.1f}'} s a forward, warm-up {warmup}")
             images = None
@@ -393,7 +467,8 @@ def main(argv=None) -> int:
                 images = torch.rand(1, S, 3, H, W, device=device, dtype=dtype)
                 if args.fail == (variant, S):
                     raise (getattr(torch, "OutOfMemoryError", None) or torch.cuda.OutOfMemoryError)(
-                        "simulated out of memory (--fail-at)")
+                        "simulated out of memory (--fail-at)"
+                    )
                 host = 0
                 for i in range(warmup):
                     if counted and i == 0:
@@ -410,8 +485,12 @@ def main(argv=None) -> int:
                 left = args.budget - (time.perf_counter() - t_bench)
                 n = max(1, min(args.repeats, math.floor(fit), math.floor(left / times[0]) if left > 0 else 1))
                 times += [timer(lambda: forward(images)) for _ in range(n - 1)]
-                rec.update(status="ok", time_ms=statistics.median(times) * 1e3, time_ms_all=[t * 1e3 for t in times],
-                           repeats=len(times))
+                rec.update(
+                    status="ok",
+                    time_ms=statistics.median(times) * 1e3,
+                    time_ms_all=[t * 1e3 for t in times],
+                    repeats=len(times),
+                )
                 if cuda:
                     rec["max_memory_allocated_bytes"] = torch.cuda.max_memory_allocated(device)
                     rec["max_memory_reserved_bytes"] = torch.cuda.max_memory_reserved(device)

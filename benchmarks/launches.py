@@ -32,7 +32,6 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402  (sets up import paths)
-
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from torch.overrides import TorchFunctionMode  # noqa: E402
@@ -41,7 +40,16 @@ from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
 from patch_vggt import unpatch_vggt  # noqa: E402
 
 VARIANTS = _common.variants("dense", "patched", "release", *_common.CHUNKED, "stream", "stream-budget")
-_NO_KERNEL = {"_unsafe_view", "empty", "empty_strided", "new_empty", "new_empty_strided", "detach", "alias", "lift_fresh"}
+_NO_KERNEL = {
+    "_unsafe_view",
+    "empty",
+    "empty_strided",
+    "new_empty",
+    "new_empty_strided",
+    "detach",
+    "alias",
+    "lift_fresh",
+}
 
 
 class Launches(TorchDispatchMode):
@@ -59,7 +67,11 @@ class Launches(TorchDispatchMode):
         if name in ("_to_copy", "copy_"):
             source = args[1] if name == "copy_" else args[0]
             target = args[0].device if name == "copy_" else kwargs.get("device", source.device)
-            if isinstance(source, torch.Tensor) and target is not None and torch.device(target).type != source.device.type:
+            if (
+                isinstance(source, torch.Tensor)
+                and target is not None
+                and torch.device(target).type != source.device.type
+            ):
                 nb = args[2] if name == "copy_" and len(args) > 2 else kwargs.get("non_blocking", False)
                 self.asynchronous += bool(nb)
                 self.blocking += not nb
@@ -81,7 +93,9 @@ class OneKernelAttention(TorchFunctionMode):
         return func(*args, **(kwargs or {}))
 
 
-def count_all(variants, frames: int, *, tiny: bool = False, chunk: int = 32, dtype=torch.bfloat16, log=None) -> list[dict]:
+def count_all(
+    variants, frames: int, *, tiny: bool = False, chunk: int = 32, dtype=torch.bfloat16, log=None
+) -> list[dict]:
     """The counts of one forward of each variant over `frames` frames on emulated CUDA (one fake model for all)."""
     from torch._subclasses.fake_tensor import FakeTensorMode
 
@@ -97,8 +111,11 @@ def count_all(variants, frames: int, *, tiny: bool = False, chunk: int = 32, dty
         images = torch.empty(1, frames, 3, H, W, device="cuda", dtype=dtype)
         budget = _floor(model, H, W)  # stream-budget: the smallest budget, binding from the second chunk
         ropes = [0]
-        hooks = [m.register_forward_pre_hook(lambda *a: ropes.__setitem__(0, ropes[0] + 1))
-                 for m in model.modules() if type(m).__name__ == "RotaryPositionEmbedding2D"]
+        hooks = [
+            m.register_forward_pre_hook(lambda *a: ropes.__setitem__(0, ropes[0] + 1))
+            for m in model.modules()
+            if type(m).__name__ == "RotaryPositionEmbedding2D"
+        ]
         for variant in variants:
             counter, ropes[0], reads, start = Launches(), 0, "none", time.perf_counter()
             try:
@@ -109,10 +126,20 @@ def count_all(variants, frames: int, *, tiny: bool = False, chunk: int = 32, dty
                 reads = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:300]
             finally:
                 unpatch_vggt(model)
-            rows.append(dict(variant=variant, frames=frames, chunk=chunk if variant in _common.CHUNKED else None,
-                             memory_budget=budget if variant == "stream-budget" else None, launches=counter.launches,
-                             rope_calls=ropes[0], blocking_transfers=counter.blocking, async_transfers=counter.asynchronous,
-                             host_reads=reads, seconds=round(time.perf_counter() - start, 1)))
+            rows.append(
+                dict(
+                    variant=variant,
+                    frames=frames,
+                    chunk=chunk if variant in _common.CHUNKED else None,
+                    memory_budget=budget if variant == "stream-budget" else None,
+                    launches=counter.launches,
+                    rope_calls=ropes[0],
+                    blocking_transfers=counter.blocking,
+                    async_transfers=counter.asynchronous,
+                    host_reads=reads,
+                    seconds=round(time.perf_counter() - start, 1),
+                )
+            )
             if log is not None:
                 log(rows[-1])
         for h in hooks:
@@ -130,7 +157,9 @@ def _floor(model, H: int, W: int) -> int:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--chunk", type=int, default=32, help="frames_per_chunk of drop-in and infer-* (default 32)")
     ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
@@ -138,14 +167,21 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.frames < 1 or args.chunk < 1:
         ap.error(f"--frames and --chunk must be >= 1, got {args.frames}, {args.chunk}")
-    rows = count_all(args.variants, args.frames, tiny=args.tiny, chunk=args.chunk, log=lambda r: print(json.dumps(r), flush=True))
+    rows = count_all(
+        args.variants, args.frames, tiny=args.tiny, chunk=args.chunk, log=lambda r: print(json.dumps(r), flush=True)
+    )
     base = next((r for r in rows if r["variant"] == "patched"), None)
-    print(f"\n| variant | launches | x patched | RoPE calls | blocking / async transfers | host reads |", file=sys.stderr)
+    print(
+        "\n| variant | launches | x patched | RoPE calls | blocking / async transfers | host reads |", file=sys.stderr
+    )
     print("|---|---|---|---|---|---|", file=sys.stderr)
     for r in rows:
         ratio = f"{r['launches'] / base['launches']:.2f}" if base else "-"
-        print(f"| {r['variant']} | {r['launches']:,} | {ratio} | {r['rope_calls']} | {r['blocking_transfers']} / "
-              f"{r['async_transfers']} | {r['host_reads']} |", file=sys.stderr)
+        print(
+            f"| {r['variant']} | {r['launches']:,} | {ratio} | {r['rope_calls']} | {r['blocking_transfers']} / "
+            f"{r['async_transfers']} | {r['host_reads']} |",
+            file=sys.stderr,
+        )
     return 1 if any(r["host_reads"] != "none" for r in rows) else 0
 
 

@@ -36,7 +36,6 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402  (sets up import paths)
 import _memory  # noqa: E402
-
 import torch  # noqa: E402
 
 import patch_vggt as pv  # noqa: E402
@@ -53,8 +52,11 @@ def sweep(frames, *, tiny=False, preset="paper", chunk=32, variants=VARIANTS, de
     options = _common.preset_options(preset, len(model.aggregator.global_blocks))  # of every variant but dense
     rows = []
     for S in frames:
-        images = torch.rand(1, S, 3, H, W, device=device).to(torch.bfloat16) if device.type != "meta" else \
-            torch.empty(1, S, 3, H, W, device=device, dtype=torch.bfloat16)
+        images = (
+            torch.rand(1, S, 3, H, W, device=device).to(torch.bfloat16)
+            if device.type != "meta"
+            else torch.empty(1, S, 3, H, W, device=device, dtype=torch.bfloat16)
+        )
         row = dict(frames=S, preset=preset, chunk=chunk, height=H, width=W)
         for name in variants:
             if S >= big and name not in _common.CHUNKED:
@@ -68,20 +70,29 @@ def sweep(frames, *, tiny=False, preset="paper", chunk=32, variants=VARIANTS, de
             row[f"{name}_s"] = round(time.perf_counter() - t, 1)
         row["weights_bytes"] = r["resident"] - images.numel() * images.element_size()
         rows.append(row)
-        log(f"S={S}: " + ", ".join(f"{n} {row[f'{n}_peak_bytes'] / GIB:.2f} GiB" for n in variants if f"{n}_peak_bytes" in row)
-            + f" ({sum(row.get(f'{n}_s', 0) for n in variants):.0f} s)")
+        log(
+            f"S={S}: "
+            + ", ".join(f"{n} {row[f'{n}_peak_bytes'] / GIB:.2f} GiB" for n in variants if f"{n}_peak_bytes" in row)
+            + f" ({sum(row.get(f'{n}_s', 0) for n in variants):.0f} s)"
+        )
     return rows
 
 
 def table(rows, unit=GIB) -> str:
     names = [n for n in VARIANTS if any(f"{n}_peak_bytes" in r for r in rows)]
-    lines = ["| frames | " + " | ".join(names) + " | outputs (in each peak) | infer-cpu host memory |",
-             "|---|" + "---|" * (len(names) + 2)]
+    lines = [
+        "| frames | " + " | ".join(names) + " | outputs (in each peak) | infer-cpu host memory |",
+        "|---|" + "---|" * (len(names) + 2),
+    ]
     for r in rows:
         cells = [f"{r[f'{n}_peak_bytes'] / unit:.2f}" if f"{n}_peak_bytes" in r else "-" for n in names]
         out = r.get("infer-device_outputs_bytes", r.get("drop-in_outputs_bytes", 0))
         host = r.get("infer-cpu_host_bytes")
-        lines.append(f"| {r['frames']} | " + " | ".join(cells) + f" | {out / unit:.2f} | {'-' if host is None else f'{host / unit:.2f}'} |")
+        lines.append(
+            f"| {r['frames']} | "
+            + " | ".join(cells)
+            + f" | {out / unit:.2f} | {'-' if host is None else f'{host / unit:.2f}'} |"
+        )
     return "\n".join(lines)
 
 
@@ -89,7 +100,11 @@ def frames_that_fit(rows, variant: str, budget_gib: float) -> int | None:
     """The most frames whose counted peak (plus weights) stays under budget_gib: linear between
     the counted sizes, and past the largest along its last segment (memory grows linearly in S
     for the chunked variants). None with fewer than two counts."""
-    pts = [(r["frames"], (r[f"{variant}_peak_bytes"] + r["weights_bytes"]) / GIB) for r in rows if f"{variant}_peak_bytes" in r]
+    pts = [
+        (r["frames"], (r[f"{variant}_peak_bytes"] + r["weights_bytes"]) / GIB)
+        for r in rows
+        if f"{variant}_peak_bytes" in r
+    ]
     if len(pts) < 2:
         return None
     for (s0, m0), (s1, m1) in zip(pts, pts[1:]):
@@ -107,11 +122,20 @@ def plot(rows, path: str) -> bool:
         return False
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for name in VARIANTS:
-        pts = [(r["frames"], (r[f"{name}_peak_bytes"] + r["weights_bytes"]) / GIB) for r in rows if f"{name}_peak_bytes" in r]
+        pts = [
+            (r["frames"], (r[f"{name}_peak_bytes"] + r["weights_bytes"]) / GIB)
+            for r in rows
+            if f"{name}_peak_bytes" in r
+        ]
         if pts:
             same = name == "dense" and all(r.get("dense_peak_bytes") == r.get("patched_peak_bytes") for r in rows)
-            ax.plot(*zip(*pts), marker="o", label="dense (= patched)" if same else name, linestyle="--" if same else "-",
-                    zorder=3 if same else 2)
+            ax.plot(
+                *zip(*pts),
+                marker="o",
+                label="dense (= patched)" if same else name,
+                linestyle="--" if same else "-",
+                zorder=3 if same else 2,
+            )
     for gb, style in ((24, ":"), (80, "--")):
         ax.axhline(gb * 1e9 / GIB, color="grey", linestyle=style, linewidth=1)
         ax.text(rows[0]["frames"], gb * 1e9 / GIB, f" {gb} GB", va="bottom", color="grey")
@@ -143,19 +167,31 @@ def time_calls(S: int, chunk: int, repeats: int, min_time: float) -> dict:
         def run():
             with torch.no_grad():
                 fn()
+
         return run
 
     fns = {"patched": call(lambda: whole(images)), "drop-in": call(lambda: chunked(images))}
     for mode in pv.INTERMEDIATES:
-        fns[f"infer-{mode}"] = call(lambda mode=mode: pv.infer_vggt(whole, images, frames_per_chunk=chunk, intermediates=mode))
+        fns[f"infer-{mode}"] = call(
+            lambda mode=mode: pv.infer_vggt(whole, images, frames_per_chunk=chunk, intermediates=mode)
+        )
     return _common.interleaved(fns, repeats, min_time)
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, nargs="+", default=None,
-                    help="sequence lengths S (default 200 1000 2000 3000; with --time 64)")
-    ap.add_argument("--preset", default="paper", choices=sorted(pv.PRESETS), help="patch_vggt preset of every variant but dense")
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--frames",
+        type=int,
+        nargs="+",
+        default=None,
+        help="sequence lengths S (default 200 1000 2000 3000; with --time 64)",
+    )
+    ap.add_argument(
+        "--preset", default="paper", choices=sorted(pv.PRESETS), help="patch_vggt preset of every variant but dense"
+    )
     ap.add_argument("--chunk", type=int, default=32, help="frames_per_chunk of the chunked variants (default 32)")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS, help="what to count")
     ap.add_argument("--tiny", action="store_true", help="the tiny model (tests)")
@@ -172,35 +208,53 @@ def main(argv=None) -> int:
     if args.time:
         if args.threads is not None:
             torch.set_num_threads(args.threads)
-        print(f"# CPU time, reference model C=128 depth 4 224x224 float32, paper options, chunks of {args.chunk}; "
-              f"machine: {_common.describe_machine()}")
-        print("| frames | patched (whole) s | drop-in s | infer-device s | infer-cpu s | infer-recompute s | drop-in / whole | "
-              "recompute / whole | rounds |")
+        print(
+            f"# CPU time, reference model C=128 depth 4 224x224 float32, paper options, chunks of {args.chunk}; "
+            f"machine: {_common.describe_machine()}"
+        )
+        print(
+            "| frames | patched (whole) s | drop-in s | infer-device s | infer-cpu s | infer-recompute s | drop-in / whole | "
+            "recompute / whole | rounds |"
+        )
         print("|---|---|---|---|---|---|---|---|---|")
         for S in args.frames:
             t = time_calls(S, args.chunk, args.repeats, min_time=10.0)
             m = {k: v["median"] for k, v in t.items()}
-            print(f"| {S} | {m['patched']:.3f} | {m['drop-in']:.3f} | {m['infer-device']:.3f} | {m['infer-cpu']:.3f} | "
-                  f"{m['infer-recompute']:.3f} | {m['drop-in'] / m['patched']:.3f} | {m['infer-recompute'] / m['patched']:.3f} | "
-                  f"{t['patched']['repeats']} |")
+            print(
+                f"| {S} | {m['patched']:.3f} | {m['drop-in']:.3f} | {m['infer-device']:.3f} | {m['infer-cpu']:.3f} | "
+                f"{m['infer-recompute']:.3f} | {m['drop-in'] / m['patched']:.3f} | {m['infer-recompute'] / m['patched']:.3f} | "
+                f"{t['patched']['repeats']} |"
+            )
         return 0
-    print(f"# peak memory (bf16, {args.device} count), {'tiny' if args.tiny else 'VGGT-1B-sized'} model, preset {args.preset}, "
-          f"chunks of {args.chunk}; machine: {_common.describe_machine()}")
+    print(
+        f"# peak memory (bf16, {args.device} count), {'tiny' if args.tiny else 'VGGT-1B-sized'} model, preset {args.preset}, "
+        f"chunks of {args.chunk}; machine: {_common.describe_machine()}"
+    )
     if args.from_csv:
         # a variant not counted at some size (dense at 10,000 frames) has no keys in that row
         rows = [{k: v for k, v in r.items() if v is not None} for r in _common.read_csv(args.from_csv)]
         args.variants = [v for v in VARIANTS if any(f"{v}_peak_bytes" in r for r in rows)]
     else:
-        rows = sweep(sorted(args.frames), tiny=args.tiny, preset=args.preset, chunk=args.chunk, variants=args.variants,
-                     device=args.device)
+        rows = sweep(
+            sorted(args.frames),
+            tiny=args.tiny,
+            preset=args.preset,
+            chunk=args.chunk,
+            variants=args.variants,
+            device=args.device,
+        )
     print()
     unit, name = (2**20, "MiB") if args.tiny else (GIB, "GiB")
     print(f"peak device memory minus weights and input, {name}:")
     print(table(rows, unit))
-    for variant in [v for v in ("patched", "drop-in", "infer-device", "infer-cpu", "infer-recompute") if v in args.variants]:
+    for variant in [
+        v for v in ("patched", "drop-in", "infer-device", "infer-cpu", "infer-recompute") if v in args.variants
+    ]:
         fits = {gb: frames_that_fit(rows, variant, gb * 1e9 / GIB) for gb in (24, 48, 80)}
-        print(f"frames that fit ({variant}, weights included, linear between counted sizes): "
-              + ", ".join(f"{gb} GB: {'-' if n is None else n}" for gb, n in fits.items()))
+        print(
+            f"frames that fit ({variant}, weights included, linear between counted sizes): "
+            + ", ".join(f"{gb} GB: {'-' if n is None else n}" for gb, n in fits.items())
+        )
     if args.out:
         os.makedirs(args.out, exist_ok=True)
         path = os.path.join(args.out, "memory.csv")

@@ -40,20 +40,32 @@ def main(argv=None) -> int:
         ax2.plot(S, [r["dense_ms"] / 1e3 for r in rows], "o-", color="tab:red", label="dense aggregator")
         ax2.plot(S, [r["patched_ms"] / 1e3 for r in rows], "o-", color="tab:blue", label="patched (r=4)")
         for r in rows:
-            ax2.annotate(f"{r['speedup']:.1f}x", (r["frames"], r["patched_ms"] / 1e3), textcoords="offset points",
-                         xytext=(0, 8), ha="center", fontsize=8, color="tab:blue")
+            ax2.annotate(
+                f"{r['speedup']:.1f}x",
+                (r["frames"], r["patched_ms"] / 1e3),
+                textcoords="offset points",
+                xytext=(0, 8),
+                ha="center",
+                fontsize=8,
+                color="tab:blue",
+            )
         ax2.set_xscale("log", base=2)
         ax2.set_yscale("log")
         ax2.set_xticks(S, [str(s) for s in S])
         r0 = rows[0]
-        ax2.set_title(f"CPU wall time, reference aggregator\n(C={r0.get('dim', '?')}, depth {r0.get('depth', '?')}, "
-                      f"224x224, {r0.get('threads')} thread(s); labels: speed-up)", fontsize=10)
+        ax2.set_title(
+            f"CPU wall time, reference aggregator\n(C={r0.get('dim', '?')}, depth {r0.get('depth', '?')}, "
+            f"224x224, {r0.get('threads')} thread(s); labels: speed-up)",
+            fontsize=10,
+        )
         ax2.set_xlabel("frames S")
         ax2.set_ylabel("seconds per forward (median)")
         ax2.grid(True, which="both", alpha=0.3)
         ax2.legend(fontsize=8)
     else:
-        ax2.text(0.5, 0.5, f"no aggregator rows in {os.path.basename(args.cpu_csv)}", ha="center", transform=ax2.transAxes)
+        ax2.text(
+            0.5, 0.5, f"no aggregator rows in {os.path.basename(args.cpu_csv)}", ha="center", transform=ax2.transAxes
+        )
     fig.tight_layout()
     fig.savefig(args.out, dpi=120)
     plt.close(fig)

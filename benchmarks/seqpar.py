@@ -36,7 +36,6 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common  # noqa: E402  (sets up import paths)
-
 import torch  # noqa: E402
 import torch.distributed as dist  # noqa: E402
 
@@ -50,8 +49,23 @@ GB = 1e9
 # -- the closed form -------------------------------------------------------------------------------
 
 
-def bytes_per_forward(S, ranks, *, h, w, C, depth, ratio=4, keyframe_every=200, min_keyframes=1, batch=1,
-                      element=2, modes=None, dense_baseline=False, rank=1) -> int:
+def bytes_per_forward(
+    S,
+    ranks,
+    *,
+    h,
+    w,
+    C,
+    depth,
+    ratio=4,
+    keyframe_every=200,
+    min_keyframes=1,
+    batch=1,
+    element=2,
+    modes=None,
+    dense_baseline=False,
+    rank=1,
+) -> int:
     """Bytes one rank receives in one forward of patch_vggt(model, process_group=...) with
     contiguous slices of at most ceil(S/n) frames (the all-gathers pad to that size).
 
@@ -72,7 +86,9 @@ def bytes_per_forward(S, ranks, *, h, w, C, depth, ratio=4, keyframe_every=200, 
     k = num_keyframes(S, keyframe_every, min_keyframes)
     total = (n - 1) * 5 * 8 + (n - 1) * 8  # slice sizes; the camera head's frame counts
     if k and "descriptor" in modes:
-        total += gather * C * max(element, 4) + (k * 8 * batch if rank != 0 else 0)  # per-frame means (float32 or wider), picks
+        total += gather * C * max(element, 4) + (
+            k * 8 * batch if rank != 0 else 0
+        )  # per-frame means (float32 or wider), picks
     total += gather * 2 * C * element  # the camera head's tokens
     U = _common.kv_length(S, h, w, PSI, unit=True, ratio=ratio)  # tokens of a frame's unit
     for mode in modes:
@@ -121,11 +137,15 @@ class Counter:
             elif dist.get_rank() != (args[1] if len(args) > 1 else kwargs["src"]):
                 self.bytes += size
             return fn(*args, **kwargs)
+
         return counted
 
 
 COUNT_CASES = [  # (S, batch, grid, ratio, keyframe_every, preset)
-    (7, 1, 4, 2, 100, None), (9, 2, 5, 2, 3, None), (10, 1, 6, 3, 2, "release"), (8, 1, 4, 4, 2, None),
+    (7, 1, 4, 2, 100, None),
+    (9, 2, 5, 2, 3, None),
+    (10, 1, 6, 3, 2, "release"),
+    (8, 1, 4, 4, 2, None),
 ]
 
 
@@ -142,17 +162,42 @@ def count_worker(rank, world, port):
         model = tiny_vggt(depth=depth, img_size=14 * g).eval()
         counts = [S // world + (r < S % world) for r in range(world)]
         first = sum(counts[:rank])
-        images = torch.rand(B, S, 3, 14 * g, 14 * g)[:, first:first + counts[rank]]
+        images = torch.rand(B, S, 3, 14 * g, 14 * g)[:, first : first + counts[rank]]
         options = dict(preset=preset, keyframe_every=every) if preset else dict(ratio=ratio, keyframe_every=every)
         patch_vggt(model, process_group=dist.group.WORLD, **options)
         modes = [b.attn.mode for b in model.aggregator.global_blocks]
         attn = next(b.attn for b in model.aggregator.global_blocks if b.attn.mode == "descriptor")
         with torch.no_grad(), Counter(dist.group.WORLD) as counter:
             model(images)
-        formula = bytes_per_forward(S, world, h=g, w=g, C=32, depth=depth, ratio=attn.ratio, keyframe_every=every,
-                                    min_keyframes=attn.min_keyframes, batch=B, element=4, modes=modes, rank=rank)
-        rows.append(dict(S=S, batch=B, grid=g, ratio=attn.ratio, preset=preset or "paper", world=world, rank=rank,
-                         counted=counter.bytes, formula=formula, calls=counter.calls))
+        formula = bytes_per_forward(
+            S,
+            world,
+            h=g,
+            w=g,
+            C=32,
+            depth=depth,
+            ratio=attn.ratio,
+            keyframe_every=every,
+            min_keyframes=attn.min_keyframes,
+            batch=B,
+            element=4,
+            modes=modes,
+            rank=rank,
+        )
+        rows.append(
+            dict(
+                S=S,
+                batch=B,
+                grid=g,
+                ratio=attn.ratio,
+                preset=preset or "paper",
+                world=world,
+                rank=rank,
+                counted=counter.bytes,
+                formula=formula,
+                calls=counter.calls,
+            )
+        )
     return rows  # the process group stays up: the worker leaves with os._exit
 
 
@@ -172,7 +217,9 @@ def time_worker(rank, world, port, S, repeats):
     model = _common.build_vggt(TIME_MODEL)
     counts = [S // world + (r < S % world) for r in range(world)]
     first = sum(counts[:rank])
-    images = torch.rand(1, S, 3, 224, 224, generator=torch.Generator().manual_seed(1))[:, first:first + counts[rank]].clone()
+    images = torch.rand(1, S, 3, 224, 224, generator=torch.Generator().manual_seed(1))[
+        :, first : first + counts[rank]
+    ].clone()
     patch_vggt(model, ratio=4, process_group=group)
     from _memory import LiveBytes
 
@@ -192,8 +239,15 @@ def time_worker(rank, world, port, S, repeats):
                 dist.barrier()  # the slowest rank decides
             times.append(time.perf_counter() - t)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return dict(rank=rank, world=world, frames=S, local_frames=counts[rank], seconds=statistics.median(times),
-                activations_mib=live.peak / 2**20, peak_rss_mib=max(peak, peak_before))
+    return dict(
+        rank=rank,
+        world=world,
+        frames=S,
+        local_frames=counts[rank],
+        seconds=statistics.median(times),
+        activations_mib=live.peak / 2**20,
+        peak_rss_mib=max(peak, peak_before),
+    )
 
 
 # -- driving ----------------------------------------------------------------------------------------------------
@@ -208,8 +262,16 @@ def free_port() -> int:
 def launch(world: int, *args) -> list[dict]:
     port = free_port()
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    procs = [subprocess.Popen([sys.executable, __file__, "--worker", *map(str, (r, world, port, *args))], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for r in range(world)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, __file__, "--worker", *map(str, (r, world, port, *args))],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for r in range(world)
+    ]
     out = []
     for p in procs:
         stdout, stderr = p.communicate(timeout=1800)
@@ -225,18 +287,23 @@ def fmt_bytes(b: float) -> str:
 
 def bytes_tables(frames, ranks) -> str:
     h, w, C, depth = 28, 37, 1024, 24
-    lines = ["(2) computed: bytes one rank receives per forward, VGGT-1B size (392x518, 24 global layers, C=1024, bf16), "
-             "B = 1; dense baseline = all-gather of every token's keys and values in every global layer", "",
-             "| frames | ranks | paper preset (r=4, every layer) | release preset | dense SP baseline | baseline / paper | baseline / release |",
-             "|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "(2) computed: bytes one rank receives per forward, VGGT-1B size (392x518, 24 global layers, C=1024, bf16), "
+        "B = 1; dense baseline = all-gather of every token's keys and values in every global layer",
+        "",
+        "| frames | ranks | paper preset (r=4, every layer) | release preset | dense SP baseline | baseline / paper | baseline / release |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     release_modes = ["frame"] * 9 + ["descriptor"] * 11 + ["frame"] * 4
     for S in frames:
         for n in ranks:
             paper = bytes_per_forward(S, n, h=h, w=w, C=C, depth=depth)
             release = bytes_per_forward(S, n, h=h, w=w, C=C, depth=depth, ratio=3, min_keyframes=2, modes=release_modes)
             dense = bytes_per_forward(S, n, h=h, w=w, C=C, depth=depth, dense_baseline=True)
-            lines.append(f"| {S} | {n} | {fmt_bytes(paper)} | {fmt_bytes(release)} | {fmt_bytes(dense)} | "
-                         f"{dense / paper:.1f}x | {dense / release:.1f}x |")
+            lines.append(
+                f"| {S} | {n} | {fmt_bytes(paper)} | {fmt_bytes(release)} | {fmt_bytes(dense)} | "
+                f"{dense / paper:.1f}x | {dense / release:.1f}x |"
+            )
     return "\n".join(lines)
 
 
@@ -256,11 +323,14 @@ def memory_table(frames, ranks) -> str:
         return cache[frames_]
 
     U, P = PSI + (h // 4) * (w // 4), PSI + h * w
-    lines = ["(2') computed: estimated peak memory per rank, bf16 (meta-device estimate of benchmarks/flops.py for the "
-             "rank's S/n frames, plus one layer's gathered units and their keys/values: 3 S U C bytes x 2; the dense "
-             "baseline adds every token's keys and values, 2 S P C x 2 bytes, instead)", "",
-             "| frames | one process | " + " | ".join(f"{n} ranks: ours / dense SP" for n in ranks) + " |",
-             "|---:|---:|" + "---:|" * len(ranks)]
+    lines = [
+        "(2') computed: estimated peak memory per rank, bf16 (meta-device estimate of benchmarks/flops.py for the "
+        "rank's S/n frames, plus one layer's gathered units and their keys/values: 3 S U C bytes x 2; the dense "
+        "baseline adds every token's keys and values, 2 S P C x 2 bytes, instead)",
+        "",
+        "| frames | one process | " + " | ".join(f"{n} ranks: ours / dense SP" for n in ranks) + " |",
+        "|---:|---:|" + "---:|" * len(ranks),
+    ]
     for S in frames:
         cells = []
         for n in ranks:
@@ -273,7 +343,9 @@ def memory_table(frames, ranks) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--only", choices=("bytes", "time"), default=None)
     ap.add_argument("--frames", type=int, nargs="+", default=[200, 500, 1000, 2000, 3000])
     ap.add_argument("--ranks", type=int, nargs="+", default=[2, 4, 8])
@@ -294,13 +366,17 @@ def main(argv=None) -> int:
     print("machine: " + ", ".join(f"{k}={v}" for k, v in info.items()), flush=True)
     if args.only in (None, "bytes"):
         rows = [r for world in (2, 3) for ranks in [launch(world)] for rank in ranks for r in rank]
-        print("\n(1) counted on the collectives vs the closed form, gloo, bytes one rank receives per forward "
-              "(reference VGGT, C=32, float32):\n")
+        print(
+            "\n(1) counted on the collectives vs the closed form, gloo, bytes one rank receives per forward "
+            "(reference VGGT, C=32, float32):\n"
+        )
         print("| frames | batch | grid | preset | r | ranks | rank | counted | closed form | collectives |")
         print("|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
         for r in rows:
-            print(f"| {r['S']} | {r['batch']} | {r['grid']}x{r['grid']} | {r['preset']} | {r['ratio']} | {r['world']} | {r['rank']} | "
-                  f"{r['counted']:.0f} | {r['formula']} | {r['calls']} |")
+            print(
+                f"| {r['S']} | {r['batch']} | {r['grid']}x{r['grid']} | {r['preset']} | {r['ratio']} | {r['world']} | {r['rank']} | "
+                f"{r['counted']:.0f} | {r['formula']} | {r['calls']} |"
+            )
         bad = [r for r in rows if abs(r["counted"] - r["formula"]) > 0.5]
         print(f"\ncounted == closed form in {len(rows) - len(bad)} of {len(rows)} cases")
         print()
@@ -311,9 +387,13 @@ def main(argv=None) -> int:
         if bad:
             return 1
     if args.only in (None, "time"):
-        print("\n(3) measured: CPU, gloo, reference VGGT (C=128, 4 layers, 224x224, r=4), 1 thread per process, "
-              f"median of {args.repeats} forwards:\n")
-        print("| frames | 1 process | 2 processes | speed-up | peak activations, 1 process | ... each rank of 2 | peak RSS, 1 process | ... each rank of 2 |")
+        print(
+            "\n(3) measured: CPU, gloo, reference VGGT (C=128, 4 layers, 224x224, r=4), 1 thread per process, "
+            f"median of {args.repeats} forwards:\n"
+        )
+        print(
+            "| frames | 1 process | 2 processes | speed-up | peak activations, 1 process | ... each rank of 2 | peak RSS, 1 process | ... each rank of 2 |"
+        )
         print("|---:|---:|---:|---:|---:|---:|---:|---:|")
         for S in args.time_frames:
             one = launch(1, S, args.repeats)[0]
@@ -321,8 +401,11 @@ def main(argv=None) -> int:
             t2 = max(r["seconds"] for r in two)
             rises = " / ".join(f"{r['activations_mib']:.0f}" for r in two)
             peaks = " / ".join(f"{r['peak_rss_mib']:.0f}" for r in two)
-            print(f"| {S} | {one['seconds']:.2f} s | {t2:.2f} s | {one['seconds'] / t2:.2f}x | {one['activations_mib']:.0f} MiB | "
-                  f"{rises} MiB | {one['peak_rss_mib']:.0f} MiB | {peaks} MiB |", flush=True)
+            print(
+                f"| {S} | {one['seconds']:.2f} s | {t2:.2f} s | {one['seconds'] / t2:.2f}x | {one['activations_mib']:.0f} MiB | "
+                f"{rises} MiB | {one['peak_rss_mib']:.0f} MiB | {peaks} MiB |",
+                flush=True,
+            )
     return 0
 
 

@@ -52,7 +52,9 @@ def frames(n: int, chunk: int, seed: int = 0):
     for start in range(0, n, chunk):
         s = min(chunk, n - start)
         coarse = torch.rand(1, s, 3, 8, 8, generator=g)
-        yield torch.nn.functional.interpolate(coarse.flatten(0, 1), size=(SIZE, SIZE), mode="bilinear").view(1, s, 3, SIZE, SIZE)
+        yield torch.nn.functional.interpolate(coarse.flatten(0, 1), size=(SIZE, SIZE), mode="bilinear").view(
+            1, s, 3, SIZE, SIZE
+        )
 
 
 def rss_mib() -> float:
@@ -62,9 +64,9 @@ def rss_mib() -> float:
 def child(n: int, ratio: int, retain: int, store: str) -> dict:
     """One stream in this process; returns the measurements."""
     import torch
+    from reference_vggt import VGGT
 
     from patch_vggt import stream_vggt
-    from reference_vggt import VGGT
 
     torch.manual_seed(0)
     model = VGGT(**CONFIG).eval()
@@ -77,13 +79,30 @@ def child(n: int, ratio: int, retain: int, store: str) -> dict:
         sizes.append(pred.cache_bytes)
         outputs.append(sum(v.numel() * v.element_size() for v in pred.values()))
 
-    out = stream_vggt(model, frames(n, CHUNK), chunk_size=CHUNK, retain_every=retain, ratio=ratio, store=store,
-                      on_chunk=consume, keep_outputs=False)
+    out = stream_vggt(
+        model,
+        frames(n, CHUNK),
+        chunk_size=CHUNK,
+        retain_every=retain,
+        ratio=ratio,
+        store=store,
+        on_chunk=consume,
+        keep_outputs=False,
+    )
     seconds = time.perf_counter() - t0
     outputs = sum(outputs)
-    return dict(frames=n, ratio=ratio, retain_every=retain, store=store, cache_bytes=out.cache_bytes,
-                output_bytes=outputs, rss_before_mib=round(before, 1), peak_rss_mib=round(rss_mib(), 1),
-                seconds=round(seconds, 2), cache_after_first_chunk=sizes[0])
+    return dict(
+        frames=n,
+        ratio=ratio,
+        retain_every=retain,
+        store=store,
+        cache_bytes=out.cache_bytes,
+        output_bytes=outputs,
+        rss_before_mib=round(before, 1),
+        peak_rss_mib=round(rss_mib(), 1),
+        seconds=round(seconds, 2),
+        cache_after_first_chunk=sizes[0],
+    )
 
 
 def run_child(n: int, ratio: int, retain: int, store: str) -> dict:
@@ -100,9 +119,9 @@ def streamvggt_bytes(n: int) -> int:
 def time_stores(n: int, repeats: int) -> dict:
     """Both cache stores, interleaved in this process: median seconds per stream of n frames."""
     import torch
+    from reference_vggt import VGGT
 
     from patch_vggt import stream_vggt
-    from reference_vggt import VGGT
 
     torch.manual_seed(0)
     model = VGGT(**CONFIG).eval()
@@ -133,7 +152,10 @@ def plot(rows: list[dict], path: str) -> bool:
     ax.set_xlabel("frames streamed")
     ax.set_ylabel("cache size, MiB (all layers)")
     ax.set_yscale("log")
-    ax.set_title(f"Streaming cache, reference VGGT (C={CONFIG['embed_dim']}, {CONFIG['depth']} layers, {SIZE}x{SIZE})", fontsize=9)
+    ax.set_title(
+        f"Streaming cache, reference VGGT (C={CONFIG['embed_dim']}, {CONFIG['depth']} layers, {SIZE}x{SIZE})",
+        fontsize=9,
+    )
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -148,9 +170,9 @@ E_SIZE, E_CHUNK, E_RETAIN, E_RATIO, E_BUDGET = 112, 4, 1, 2, 400
 def endless_child(n: int, budget: int | None) -> dict:
     """One endless-setting stream of n frames in this process: per chunk, its seconds and memory."""
     import torch
+    from reference_vggt import VGGT
 
     from patch_vggt import stream_vggt
-    from reference_vggt import VGGT
 
     torch.manual_seed(0)
     model = VGGT(**ENDLESS).eval()
@@ -166,12 +188,22 @@ def endless_child(n: int, budget: int | None) -> dict:
 
     def consume(index, pred):
         now = time.perf_counter()
-        rows.append((pred.start + pred["depth"].shape[1], round(now - last[0], 5), pred.cache_bytes, pred.memory_tokens[0]))
+        rows.append(
+            (pred.start + pred["depth"].shape[1], round(now - last[0], 5), pred.cache_bytes, pred.memory_tokens[0])
+        )
         last[0] = now
 
     before = rss_mib()
-    stream_vggt(model, source(), chunk_size=E_CHUNK, retain_every=E_RETAIN, ratio=E_RATIO, memory_budget=budget,
-                on_chunk=consume, keep_outputs=False)
+    stream_vggt(
+        model,
+        source(),
+        chunk_size=E_CHUNK,
+        retain_every=E_RETAIN,
+        ratio=E_RATIO,
+        memory_budget=budget,
+        on_chunk=consume,
+        keep_outputs=False,
+    )
     return dict(budget=budget, rows=rows, rss_before_mib=round(before, 1), peak_rss_mib=round(rss_mib(), 1))
 
 
@@ -189,7 +221,10 @@ def endless_plot(rows: list[dict], path: str) -> bool:
         window = 25  # chunks: the median of each run of 100 frames
         frames = [int(r["frames"]) for r in mine]
         ms = [float(r["chunk_seconds"]) * 1000 for r in mine]
-        medians = [(frames[min(i + window, len(frames)) - 1], statistics.median(ms[i:i + window])) for i in range(0, len(ms), window)]
+        medians = [
+            (frames[min(i + window, len(frames)) - 1], statistics.median(ms[i : i + window]))
+            for i in range(0, len(ms), window)
+        ]
         left.plot(*zip(*medians), "-", color=colour, label=name)
         right.plot(frames, [int(r["cache_bytes"]) / 2**20 for r in mine], "-", color=colour, label=name)
     left.set_ylabel("time per chunk of 4 frames, ms (median of 25)")
@@ -199,8 +234,11 @@ def endless_plot(rows: list[dict], path: str) -> bool:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         ax.set_ylim(bottom=0)
-    fig.suptitle(f"Endless stream, reference VGGT (C={ENDLESS['embed_dim']}, {ENDLESS['depth']} layers, {E_SIZE}x{E_SIZE}, "
-                 f"chunks of {E_CHUNK}, retain_every={E_RETAIN}, ratio={E_RATIO})", fontsize=9)
+    fig.suptitle(
+        f"Endless stream, reference VGGT (C={ENDLESS['embed_dim']}, {ENDLESS['depth']} layers, {E_SIZE}x{E_SIZE}, "
+        f"chunks of {E_CHUNK}, retain_every={E_RETAIN}, ratio={E_RATIO})",
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     return True
@@ -212,15 +250,30 @@ def endless(args) -> None:
     if args.endless_from_csv:
         rows = _common.read_csv(args.endless_from_csv)
     else:
-        print(f"reference VGGT {ENDLESS}, {E_SIZE}x{E_SIZE}, chunk_size={E_CHUNK}, retain_every={E_RETAIN}, ratio={E_RATIO},"
-              f" {args.endless} frames, {torch.get_num_threads()} threads, {_common.cpu_model()}")
+        print(
+            f"reference VGGT {ENDLESS}, {E_SIZE}x{E_SIZE}, chunk_size={E_CHUNK}, retain_every={E_RETAIN}, ratio={E_RATIO},"
+            f" {args.endless} frames, {torch.get_num_threads()} threads, {_common.cpu_model()}"
+        )
         rows = []
         for budget in (None, args.budget):
             cmd = [sys.executable, __file__, "--endless-child", str(args.endless), str(budget)]
-            out = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
-            print(f"budget={budget}: peak RSS {out['peak_rss_mib']:.0f} MiB (before streaming {out['rss_before_mib']:.0f} MiB)")
-            rows += [dict(budget="none" if budget is None else budget, frames=f, chunk_seconds=t, cache_bytes=b, memory_tokens=m,
-                          peak_rss_mib=out["peak_rss_mib"]) for f, t, b, m in out["rows"]]
+            out = json.loads(
+                subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
+            )
+            print(
+                f"budget={budget}: peak RSS {out['peak_rss_mib']:.0f} MiB (before streaming {out['rss_before_mib']:.0f} MiB)"
+            )
+            rows += [
+                dict(
+                    budget="none" if budget is None else budget,
+                    frames=f,
+                    chunk_seconds=t,
+                    cache_bytes=b,
+                    memory_tokens=m,
+                    peak_rss_mib=out["peak_rss_mib"],
+                )
+                for f, t, b, m in out["rows"]
+            ]
         if args.csv:
             _common.write_csv(args.csv, rows)
             print(f"wrote {args.csv}")
@@ -235,8 +288,10 @@ def endless(args) -> None:
         for b in budgets:
             mine = [r for r in rows if r["budget"] == b]
             at = next(i for i, r in enumerate(mine) if int(r["frames"]) == m)
-            ms = statistics.median(float(r["chunk_seconds"]) * 1000 for r in mine[max(0, at - 24):at + 1])
-            cells.append(f"{ms:.0f} | {int(mine[at]['cache_bytes']) / 2**20:.2f} MiB ({mine[at]['memory_tokens']} tokens/layer)")
+            ms = statistics.median(float(r["chunk_seconds"]) * 1000 for r in mine[max(0, at - 24) : at + 1])
+            cells.append(
+                f"{ms:.0f} | {int(mine[at]['cache_bytes']) / 2**20:.2f} MiB ({mine[at]['memory_tokens']} tokens/layer)"
+            )
         print(f"| {m:,} | " + " | ".join(cells) + " |")
 
 
@@ -246,12 +301,19 @@ def main() -> None:
     ap.add_argument("--check-frames", type=int, default=100, help="N for the measured r=1, p=1 stream (0: skip)")
     ap.add_argument("--store-frames", type=int, default=200, help="N for timing kv vs tokens stores (0: skip)")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", default=None, help="write stream_memory.csv and stream_memory.png into this folder (e.g. benchmarks)")
+    ap.add_argument(
+        "--out", default=None, help="write stream_memory.csv and stream_memory.png into this folder (e.g. benchmarks)"
+    )
     ap.add_argument("--csv", default=None, help="CSV output (default: none, or OUT/stream_memory.csv)")
     ap.add_argument("--plot", default=None, help="PNG, needs matplotlib (default: none, or OUT/stream_memory.png)")
     ap.add_argument("--from-csv", action="store_true", help="only redraw the plot from --csv")
-    ap.add_argument("--endless", type=int, default=0, metavar="N",
-                    help="instead: stream N frames without and with --budget, time and memory per chunk")
+    ap.add_argument(
+        "--endless",
+        type=int,
+        default=0,
+        metavar="N",
+        help="instead: stream N frames without and with --budget, time and memory per chunk",
+    )
     ap.add_argument("--budget", type=int, default=E_BUDGET, help="memory_budget for --endless (tokens a layer)")
     ap.add_argument("--endless-from-csv", default=None, help="with --endless: only redraw/print from this CSV")
     ap.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
@@ -307,26 +369,34 @@ def main() -> None:
         else:
             print("matplotlib is not installed (pip install matplotlib): no plot", file=sys.stderr)
 
-    print("\n| frames | cache, kv store | cache, tokens store | StreamVGGT-style cache (r=1, p=1) | kv / StreamVGGT | peak RSS kv / tokens | time kv / tokens |")
+    print(
+        "\n| frames | cache, kv store | cache, tokens store | StreamVGGT-style cache (r=1, p=1) | kv / StreamVGGT | peak RSS kv / tokens | time kv / tokens |"
+    )
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     mib = lambda b: f"{b / 2**20:.2f} MiB"  # noqa: E731
     for n in args.frames:
         kv = next(r for r in rows if r["frames"] == n and r["store"] == "kv" and r["ratio"] == RATIO)
         tok = next(r for r in rows if r["frames"] == n and r["store"] == "tokens" and r["ratio"] == RATIO)
-        print(f"| {n} | {mib(kv['cache_bytes'])} | {mib(tok['cache_bytes'])} | {mib(kv['streamvggt_bytes'])} |"
-              f" 1/{kv['streamvggt_bytes'] / kv['cache_bytes']:.0f} | {kv['peak_rss_mib']:.0f} / {tok['peak_rss_mib']:.0f} MiB |"
-              f" {kv['seconds']:.1f} / {tok['seconds']:.1f} s |")
+        print(
+            f"| {n} | {mib(kv['cache_bytes'])} | {mib(tok['cache_bytes'])} | {mib(kv['streamvggt_bytes'])} |"
+            f" 1/{kv['streamvggt_bytes'] / kv['cache_bytes']:.0f} | {kv['peak_rss_mib']:.0f} / {tok['peak_rss_mib']:.0f} MiB |"
+            f" {kv['seconds']:.1f} / {tok['seconds']:.1f} s |"
+        )
     ns = [n for n in args.frames]
     if len(ns) > 1:
         kv = {r["frames"]: r["cache_bytes"] for r in rows if r["store"] == "kv" and r["ratio"] == RATIO}
         growth = (kv[ns[-1]] - kv[ns[0]]) / (ns[-1] - ns[0])
         sv = streamvggt_bytes(2) - streamvggt_bytes(1)
-        print(f"\ncache growth per frame: ours {growth:.0f} B, StreamVGGT-style {sv} B -> 1/{sv / growth:.1f}"
-              f" (bound 1/(p r^2) = 1/{RETAIN * RATIO**2})")
+        print(
+            f"\ncache growth per frame: ours {growth:.0f} B, StreamVGGT-style {sv} B -> 1/{sv / growth:.1f}"
+            f" (bound 1/(p r^2) = 1/{RETAIN * RATIO**2})"
+        )
     if args.store_frames:
         t = time_stores(args.store_frames, args.repeats)
-        print(f"\nstores side by side, {args.store_frames} frames, median of {args.repeats}: kv {t['kv']:.2f} s,"
-              f" tokens {t['tokens']:.2f} s (tokens/kv = {t['tokens'] / t['kv']:.3f})")
+        print(
+            f"\nstores side by side, {args.store_frames} frames, median of {args.repeats}: kv {t['kv']:.2f} s,"
+            f" tokens {t['tokens']:.2f} s (tokens/kv = {t['tokens'] / t['kv']:.3f})"
+        )
 
 
 if __name__ == "__main__":

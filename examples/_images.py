@@ -65,8 +65,9 @@ def _decode_png(data: bytes, path: str) -> np.ndarray:
     bpp = channels * depth // 8  # bytes per pixel
     pixels = zlib.decompress(b"".join(idat))
     if len(pixels) != h * (1 + w * bpp):
-        raise ValueError(f"{path}: a broken or truncated PNG ({len(pixels)} bytes of pixel data, {w}x{h} needs "
-                         f"{h * (1 + w * bpp)})")
+        raise ValueError(
+            f"{path}: a broken or truncated PNG ({len(pixels)} bytes of pixel data, {w}x{h} needs {h * (1 + w * bpp)})"
+        )
     raw = np.frombuffer(pixels, np.uint8).reshape(h, 1 + w * bpp)
     img = _unfilter(raw[:, 1:].reshape(h, w, bpp), raw[:, 0], path)
     if depth == 16:
@@ -160,8 +161,10 @@ def read_npy(path: str) -> np.ndarray:
     if np.issubdtype(img.dtype, np.floating):
         lo, hi = (float(img.min()), float(img.max())) if img.size else (0.0, 0.0)
         if not (0.0 <= lo and hi <= 1.0):  # (also NaN)
-            raise ValueError(f"{path}: a float frame must lie in [0, 1], got values {lo:.4g}..{hi:.4g} (a 0..255 "
-                             "image: save it as uint8)")
+            raise ValueError(
+                f"{path}: a float frame must lie in [0, 1], got values {lo:.4g}..{hi:.4g} (a 0..255 "
+                "image: save it as uint8)"
+            )
         return (img.astype(np.float64) * 255.0 + 0.5).astype(np.uint8)
     raise ValueError(f"{path}: a frame must be uint8, uint16 or float in [0, 1], got {img.dtype}")
 
@@ -206,7 +209,9 @@ def read_image(path: str) -> np.ndarray:
     elif suffix in (".ppm", ".pgm"):
         img = read_pnm(path)
     else:
-        raise ValueError(f"{path}: reading {suffix} files needs Pillow (pip install pillow); PNG, PPM/PGM and .npy need nothing")
+        raise ValueError(
+            f"{path}: reading {suffix} files needs Pillow (pip install pillow); PNG, PPM/PGM and .npy need nothing"
+        )
     return to_rgb(img)
 
 
@@ -223,7 +228,9 @@ def image_names(folder: str) -> list[str]:
     names = sorted((n for n in os.listdir(folder) if os.path.splitext(n)[1].lower() in IMAGE_SUFFIXES), key=natural_key)
     if not names:
         raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
-    if _pillow() is None and (other := sorted({os.path.splitext(n)[1].lower() for n in names} - {".png", ".ppm", ".pgm", ".npy"})):
+    if _pillow() is None and (
+        other := sorted({os.path.splitext(n)[1].lower() for n in names} - {".png", ".ppm", ".pgm", ".npy"})
+    ):
         raise ValueError(f"{folder} holds {', '.join(other)} files: reading them needs Pillow (pip install pillow)")
     return names
 
@@ -249,8 +256,9 @@ def image_size(path: str) -> tuple[int, int]:
     return read_image(path).shape[:2]
 
 
-def read_frames(images: str | None = None, video: str | None = None, every: int = 1,
-                on_frame=None) -> tuple[list[np.ndarray], list[str]]:
+def read_frames(
+    images: str | None = None, video: str | None = None, every: int = 1, on_frame=None
+) -> tuple[list[np.ndarray], list[str]]:
     """The frames of a folder (in natural order) or of a video (every `every`-th), (H, W, 3) uint8 each, and their
     names. on_frame(done, total), if given, after each image of a folder is read."""
     if images is not None:
@@ -276,13 +284,16 @@ def video_reader() -> str | None:
             return name
     try:
         from torchvision.io import read_video  # noqa: F401  (newer torchvision has none)
+
         return "torchvision"
     except Exception:  # noqa: BLE001
         return None
 
 
-VIDEO_HELP = ("reading a video needs PyAV (pip install av) or OpenCV (pip install opencv-python-headless); or extract its "
-              "frames first: ffmpeg -i video.mp4 -vf fps=2 frames/%05d.png")
+VIDEO_HELP = (
+    "reading a video needs PyAV (pip install av) or OpenCV (pip install opencv-python-headless); or extract its "
+    "frames first: ffmpeg -i video.mp4 -vf fps=2 frames/%05d.png"
+)
 
 
 def read_video(path: str) -> list[np.ndarray]:
@@ -330,4 +341,6 @@ def write_png(path: str, img: np.ndarray) -> None:
 
     head = struct.pack(">IIBBBBB", w, h, depth, ctype, 0, 0, 0)
     with open(path, "wb") as f:
-        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", head) + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+        f.write(
+            b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", head) + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+        )

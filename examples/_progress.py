@@ -34,8 +34,15 @@ class Progress:
     after_first=True, from the first step on (when work before the first step is not per unit: infer_vggt runs its whole
     aggregator before the first chunk's heads)."""
 
-    def __init__(self, total: int, unit: str, start: float | None = None, after_first: bool = False,
-                 bar: bool | None = None, lines: int | None = None):
+    def __init__(
+        self,
+        total: int,
+        unit: str,
+        start: float | None = None,
+        after_first: bool = False,
+        bar: bool | None = None,
+        lines: int | None = None,
+    ):
         self.total, self.unit, self.after_first = total, unit, after_first
         self.every = 1 if lines is None else max(1, -(-total // lines))  # plain lines: at most about `lines` of them
         self.start = time.perf_counter() if start is None else start

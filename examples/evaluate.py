@@ -62,18 +62,40 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "examples")]
 
 import _images  # noqa: E402  (examples/_images.py)
-from metrics import PAIR_CONVENTIONS, depth_metrics, pair_metrics, point_metrics, pose_metrics, unproject  # noqa: E402
-from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
 from _progress import Progress  # noqa: E402  (examples/_progress.py)
-from reconstruct import (PATCH, UserError, add_sizing_arguments, cameras, check_before_work, dense_model,  # noqa: E402
-                         pick_device, preprocess, reading_progress, size_note)
+from metrics import PAIR_CONVENTIONS, depth_metrics, pair_metrics, point_metrics, pose_metrics, unproject  # noqa: E402
+from reconstruct import (
+    PATCH,
+    UserError,
+    add_sizing_arguments,
+    cameras,
+    check_before_work,
+    dense_model,  # noqa: E402
+    pick_device,
+    preprocess,
+    reading_progress,
+    size_note,
+)
+
+from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
 
 DEFAULT_OUT = os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "evaluation")
 VARIANTS = ("dense", *sorted(PRESETS))
-COLUMNS = (("APE", "pose", "ape"), ("ARE", "pose", "are"), ("RPE-t", "pose", "rpe_trans"), ("RPE-r", "pose", "rpe_rot"),
-           ("RRA@30", "pairs", "rra@30"), ("RTA@30", "pairs", "rta@30"), ("AUC@30", "pairs", "auc@30"),
-           ("AbsRel", "depth", "abs_rel"), ("tau", "depth", "tau_1_25"), ("Acc", "points", "acc"),
-           ("Comp", "points", "comp"), ("CD", "points", "chamfer"), ("NC", "points", "nc"))
+COLUMNS = (
+    ("APE", "pose", "ape"),
+    ("ARE", "pose", "are"),
+    ("RPE-t", "pose", "rpe_trans"),
+    ("RPE-r", "pose", "rpe_rot"),
+    ("RRA@30", "pairs", "rra@30"),
+    ("RTA@30", "pairs", "rta@30"),
+    ("AUC@30", "pairs", "auc@30"),
+    ("AbsRel", "depth", "abs_rel"),
+    ("tau", "depth", "tau_1_25"),
+    ("Acc", "points", "acc"),
+    ("Comp", "points", "comp"),
+    ("CD", "points", "chamfer"),
+    ("NC", "points", "nc"),
+)
 
 
 # -- the ground truth ------------------------------------------------------------------------------
@@ -91,9 +113,9 @@ def read_png16(path: str) -> np.ndarray:
     data = open(path, "rb").read()
     pos, idat, head = 8, [], None
     while data[:8] == b"\x89PNG\r\n\x1a\n" and pos + 8 <= len(data):
-        n, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]
-        head = struct.unpack(">IIBBBBB", data[pos + 8:pos + 21]) if kind == b"IHDR" else head
-        idat += [data[pos + 8:pos + 8 + n]] if kind == b"IDAT" else []
+        n, kind = int.from_bytes(data[pos : pos + 4], "big"), data[pos + 4 : pos + 8]
+        head = struct.unpack(">IIBBBBB", data[pos + 8 : pos + 21]) if kind == b"IHDR" else head
+        idat += [data[pos + 8 : pos + 8 + n]] if kind == b"IDAT" else []
         pos = len(data) if kind == b"IEND" else pos + 12 + n
     if head is None or head[2] not in (8, 16) or head[3] != 0 or head[6]:
         raise UserError(f"{path}: a depth map must be an 8- or 16-bit grey PNG, not interlaced")
@@ -114,7 +136,9 @@ def read_ground_truth(folder: str) -> dict:
         raise UserError(f"{flag} is not a folder")
     path = os.path.join(folder, "cameras.json")
     if not os.path.isfile(path):
-        raise UserError(f"{flag} has no cameras.json (the format of reconstruct.py's output: cameras.json, depth/NNNNN.png)")
+        raise UserError(
+            f"{flag} has no cameras.json (the format of reconstruct.py's output: cameras.json, depth/NNNNN.png)"
+        )
     try:
         with open(path) as f:
             record = json.load(f)
@@ -123,13 +147,23 @@ def read_ground_truth(folder: str) -> dict:
         K = np.array([fr["intrinsic"] for fr in frames], dtype=np.float64)
         scale, w, h = float(record["depth_png_scale"]), int(record["width"]), int(record["height"])
     except (ValueError, KeyError, TypeError, IndexError) as err:  # (json.JSONDecodeError is a ValueError)
-        raise UserError(f"{path} is not a cameras.json with frames[i].extrinsic (3x4), frames[i].intrinsic (3x3), "
-                        f"depth_png_scale, width and height: {type(err).__name__}: {err}") from None
+        raise UserError(
+            f"{path} is not a cameras.json with frames[i].extrinsic (3x4), frames[i].intrinsic (3x3), "
+            f"depth_png_scale, width and height: {type(err).__name__}: {err}"
+        ) from None
     E = E[:, :3] if E.ndim == 3 and E.shape[1:] == (4, 4) else E
-    if not frames or E.shape != (len(frames), 3, 4) or K.shape != (len(frames), 3, 3) or not np.isfinite(E).all() \
-            or not np.isfinite(K).all() or not (math.isfinite(scale) and scale > 0):
-        raise UserError(f"{path}: want frames[i].extrinsic 3x4 and intrinsic 3x3 (finite, at least one frame) and "
-                        f"depth_png_scale > 0; got extrinsics {E.shape}, intrinsics {K.shape}, depth_png_scale {scale}")
+    if (
+        not frames
+        or E.shape != (len(frames), 3, 4)
+        or K.shape != (len(frames), 3, 3)
+        or not np.isfinite(E).all()
+        or not np.isfinite(K).all()
+        or not (math.isfinite(scale) and scale > 0)
+    ):
+        raise UserError(
+            f"{path}: want frames[i].extrinsic 3x4 and intrinsic 3x3 (finite, at least one frame) and "
+            f"depth_png_scale > 0; got extrinsics {E.shape}, intrinsics {K.shape}, depth_png_scale {scale}"
+        )
     values, images = [], []
     for i, frame in enumerate(frames):
         depth_file = frame.get("depth") if isinstance(frame, dict) else None
@@ -154,14 +188,20 @@ def fit_ground_truth(gt: dict, H: int, W: int) -> dict:
     values, K = gt["values"], gt["K"].copy()
     h, w = values.shape[1:]
     if (h, w) != (H, W):
-        values = F.interpolate(torch.from_numpy(values).double()[:, None], size=(H, W), mode="nearest-exact")[:, 0].numpy()
+        values = F.interpolate(torch.from_numpy(values).double()[:, None], size=(H, W), mode="nearest-exact")[
+            :, 0
+        ].numpy()
         K[:, 0] *= W / w
         K[:, 1] *= H / h
         odd = abs(w / h - W / H) > 0.05 * W / H
-        print(f"ground truth {w}x{h} resized to {W}x{H} (nearest neighbour), its intrinsics scaled"
-              + ("; its aspect ratio differs from the frames' (cropped frames, or another camera?)" if odd else ""))
+        print(
+            f"ground truth {w}x{h} resized to {W}x{H} (nearest neighbour), its intrinsics scaled"
+            + ("; its aspect ratio differs from the frames' (cropped frames, or another camera?)" if odd else "")
+        )
     depth = (values * gt["scale"]).astype(np.float32)
-    return dict(extrinsic=gt["extrinsic"], K=K, depth=depth, valid=values > 0, points=unproject(depth, gt["extrinsic"], K))
+    return dict(
+        extrinsic=gt["extrinsic"], K=K, depth=depth, valid=values > 0, points=unproject(depth, gt["extrinsic"], K)
+    )
 
 
 # -- running and measuring -------------------------------------------------------------------------
@@ -178,7 +218,9 @@ def resident_bytes() -> int | None:
 
 def run_variant(model, images: torch.Tensor, name: str, args, device: torch.device) -> dict:
     """One run's predictions on the host: dense always as model(images), a preset as --run says."""
-    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
+    amp = (
+        torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
+    )
     with torch.no_grad(), amp:
         if name == "dense" or args.run == "forward":
             return {k: v.cpu() for k, v in model(images[None].to(device)).items() if k in ("pose_enc", "depth")}
@@ -226,22 +268,30 @@ def measure(run, device: torch.device) -> tuple[dict, float, int | None]:
 def predictions(out: dict, H: int, W: int) -> dict:
     extrinsic, K = (x.numpy() for x in cameras(out["pose_enc"][0].double(), H, W))
     depth = out["depth"][0, ..., 0].float().numpy()  # float32 maps (the metrics sample them in float64)
-    return dict(extrinsic=extrinsic, K=K, depth=depth, valid=np.isfinite(depth) & (depth > 0),
-                points=unproject(depth, extrinsic, K))
+    return dict(
+        extrinsic=extrinsic,
+        K=K,
+        depth=depth,
+        valid=np.isfinite(depth) & (depth > 0),
+        points=unproject(depth, extrinsic, K),
+    )
 
 
 def compare(pred: dict, ref: dict, convention: str = "i_to_j") -> dict:
     """metrics.py's dicts of a prediction against the reference (a group that cannot be computed: its error); the pairs
     in `convention` (metrics.pair_metrics)."""
+
     def pairs():
         if len(pred["depth"]) < 2:
             return None
         return pair_metrics(pred["extrinsic"], ref["extrinsic"], convention=convention)
 
-    groups = dict(pose=lambda: pose_metrics(pred["extrinsic"], ref["extrinsic"]),
-                  pairs=pairs,
-                  depth=lambda: depth_metrics(pred["depth"], ref["depth"], valid=ref["valid"]),
-                  points=lambda: point_metrics(pred["points"], ref["points"], valid=pred["valid"] & ref["valid"]))
+    groups = dict(
+        pose=lambda: pose_metrics(pred["extrinsic"], ref["extrinsic"]),
+        pairs=pairs,
+        depth=lambda: depth_metrics(pred["depth"], ref["depth"], valid=ref["valid"]),
+        points=lambda: point_metrics(pred["points"], ref["points"], valid=pred["valid"] & ref["valid"]),
+    )
     out = {}
     for group, compute in groups.items():
         try:
@@ -260,18 +310,30 @@ def compact(v) -> str:
 
 
 def size(n: int | None) -> str:
-    return "-" if n is None else next(f"{n / 2 ** e:.3g} {u}" for e, u in ((30, "GiB"), (20, "MiB"), (10, "KiB"), (0, "B"))
-                                      if n >= 2 ** e or e == 0)
+    return (
+        "-"
+        if n is None
+        else next(
+            f"{n / 2**e:.3g} {u}" for e, u in ((30, "GiB"), (20, "MiB"), (10, "KiB"), (0, "B")) if n >= 2**e or e == 0
+        )
+    )
 
 
 def table(rows: dict, memory_kind: str) -> str:
     lines = [["variant", "time s", memory_kind, *(c[0] for c in COLUMNS)]]
     for name, r in rows.items():
-        lines.append([name, compact(r["time_s"]), size(r["memory_bytes"]),
-                      *(compact((r[group] or {}).get(key)) for _, group, key in COLUMNS)])
+        lines.append(
+            [
+                name,
+                compact(r["time_s"]),
+                size(r["memory_bytes"]),
+                *(compact((r[group] or {}).get(key)) for _, group, key in COLUMNS),
+            ]
+        )
     widths = [max(len(line[i]) for line in lines) for i in range(len(lines[0]))]
-    return "\n".join("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths)))
-                     for line in lines)
+    return "\n".join(
+        "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths))) for line in lines
+    )
 
 
 def plain(x):
@@ -287,16 +349,22 @@ def write_svg(path: str, series: dict) -> None:
     """Two panels, per-frame APE and depth Abs Rel against the frame index: a polyline per variant, a legend."""
     colours = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
     Wd, Ph, L, R, T, gap = 770, 220, 70, 150, 30, 60
-    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{Wd}" height="{T + 2 * Ph + gap + 40}" font-family="sans-serif" '
-           'font-size="11"><rect width="100%" height="100%" fill="white"/>']
-    for p, title in enumerate(("APE per frame (camera position error after Sim(3) alignment)", "depth Abs Rel per frame")):
+    out = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{Wd}" height="{T + 2 * Ph + gap + 40}" font-family="sans-serif" '
+        'font-size="11"><rect width="100%" height="100%" fill="white"/>'
+    ]
+    for p, title in enumerate(
+        ("APE per frame (camera position error after Sim(3) alignment)", "depth Abs Rel per frame")
+    ):
         top = T + p * (Ph + gap)
         finite = [v for s in series.values() for v in s[p] if v is not None and math.isfinite(v)]
         ymax, n = max(finite, default=0.0) or 1.0, max(len(s[p]) for s in series.values())
         x = lambda i: L + (Wd - L - R) * i / max(1, n - 1)  # noqa: E731
         y = lambda v: top + Ph * (1 - v / ymax)  # noqa: E731
-        out.append(f'<text x="{L}" y="{top - 10}" font-size="13">{title}</text>'
-                   f'<rect x="{L}" y="{top}" width="{Wd - L - R}" height="{Ph}" fill="none" stroke="#888"/>')
+        out.append(
+            f'<text x="{L}" y="{top - 10}" font-size="13">{title}</text>'
+            f'<rect x="{L}" y="{top}" width="{Wd - L - R}" height="{Ph}" fill="none" stroke="#888"/>'
+        )
         for v in (0, ymax / 2, ymax):
             out.append(f'<text x="{L - 5}" y="{y(v) + 4:.1f}" text-anchor="end">{compact(v)}</text>')
         for i in sorted({0, (n - 1) // 2, n - 1}):
@@ -309,12 +377,16 @@ def write_svg(path: str, series: dict) -> None:
                     segment.append(f"{x(i):.1f},{y(v):.1f}")
                     out.append(f'<circle cx="{x(i):.1f}" cy="{y(v):.1f}" r="2" fill="{colour}"/>')
                 elif segment:
-                    out.append(f'<polyline points="{" ".join(segment)}" fill="none" stroke="{colour}" stroke-width="1.5"/>')
+                    out.append(
+                        f'<polyline points="{" ".join(segment)}" fill="none" stroke="{colour}" stroke-width="1.5"/>'
+                    )
                     segment = []
     for k, name in enumerate(series):
         yk = T + 10 + 18 * k
-        out.append(f'<line x1="{Wd - R + 15}" y1="{yk}" x2="{Wd - R + 40}" y2="{yk}" stroke="{colours[k % len(colours)]}" '
-                   f'stroke-width="2"/><text x="{Wd - R + 46}" y="{yk + 4}">{html.escape(name)}</text>')
+        out.append(
+            f'<line x1="{Wd - R + 15}" y1="{yk}" x2="{Wd - R + 40}" y2="{yk}" stroke="{colours[k % len(colours)]}" '
+            f'stroke-width="2"/><text x="{Wd - R + 46}" y="{yk + 4}">{html.escape(name)}</text>'
+        )
     with open(path, "w") as f:
         f.write("\n".join(out + ["</svg>\n"]))
 
@@ -329,27 +401,48 @@ def build_model(args, names: list[str]):
 
 
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="\n\n".join(__doc__.split("\n\n")[1:]),
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", help="folder of frames, read in natural order (f2 before f10)")
     src.add_argument("--video", help="a video file (needs PyAV or OpenCV: pip install av)")
     ap.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame (default 1)")
     ap.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
-    ap.add_argument("--presets", default="dense,paper",
-                    help=f"comma-separated variants, each of {', '.join(VARIANTS)} (default dense,paper); without "
-                         "--ground-truth, dense (the reference) runs first even when left out")
-    ap.add_argument("--run", choices=("forward", "infer", "stream"), default="forward",
-                    help="how the presets run: forward: model(images) (default); infer: infer_vggt; stream: stream_vggt. "
-                         "Dense always runs as model(images): infer_vggt equals it, stream_vggt needs a preset")
+    ap.add_argument(
+        "--presets",
+        default="dense,paper",
+        help=f"comma-separated variants, each of {', '.join(VARIANTS)} (default dense,paper); without "
+        "--ground-truth, dense (the reference) runs first even when left out",
+    )
+    ap.add_argument(
+        "--run",
+        choices=("forward", "infer", "stream"),
+        default="forward",
+        help="how the presets run: forward: model(images) (default); infer: infer_vggt; stream: stream_vggt. "
+        "Dense always runs as model(images): infer_vggt equals it, stream_vggt needs a preset",
+    )
     ap.add_argument("--frames-per-chunk", type=int, default=32, help="--run infer: frames per chunk (default 32)")
-    ap.add_argument("--chunk-size", type=int, default=None, help="--run stream: frames per chunk (default: the preset's, 10)")
-    ap.add_argument("--ground-truth", help="compare with this folder (reconstruct.py's format: cameras.json, depth/NNNNN.png), "
-                                           "resized to the frames' size with nearest neighbour (intrinsics scaled)")
-    ap.add_argument("--pair-convention", choices=PAIR_CONVENTIONS, default="i_to_j",
-                    help="RRA/RTA/AUC pairs: i_to_j (default) compares each pair's E_j E_i^-1, vggt its E_i E_j^-1 as "
-                         "VGGT's released evaluation does (same RRA; RTA and AUC can differ: examples/metrics.py)")
-    ap.add_argument("--vggt-checkpoint", help="upstream VGGT's state dict (VGGT-1B's model.pt); default: the reference model")
+    ap.add_argument(
+        "--chunk-size", type=int, default=None, help="--run stream: frames per chunk (default: the preset's, 10)"
+    )
+    ap.add_argument(
+        "--ground-truth",
+        help="compare with this folder (reconstruct.py's format: cameras.json, depth/NNNNN.png), "
+        "resized to the frames' size with nearest neighbour (intrinsics scaled)",
+    )
+    ap.add_argument(
+        "--pair-convention",
+        choices=PAIR_CONVENTIONS,
+        default="i_to_j",
+        help="RRA/RTA/AUC pairs: i_to_j (default) compares each pair's E_j E_i^-1, vggt its E_i E_j^-1 as "
+        "VGGT's released evaluation does (same RRA; RTA and AUC can differ: examples/metrics.py)",
+    )
+    ap.add_argument(
+        "--vggt-checkpoint", help="upstream VGGT's state dict (VGGT-1B's model.pt); default: the reference model"
+    )
     ap.add_argument("--flashvggt-checkpoint", help="an official FlashVGGT checkpoint loaded into the preset variants")
     add_sizing_arguments(ap)
     ap.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
@@ -361,7 +454,9 @@ def check_options(args) -> list[str]:
     names = list(dict.fromkeys(p.strip() for p in args.presets.split(",") if p.strip()))
     if not names or (bad := [p for p in names if p not in VARIANTS]):
         unknown = f"unknown {', '.join(map(repr, bad))}" if names else "no variant"
-        raise UserError(f"--presets {args.presets!r}: {unknown}; choose a comma-separated list of {', '.join(VARIANTS)}")
+        raise UserError(
+            f"--presets {args.presets!r}: {unknown}; choose a comma-separated list of {', '.join(VARIANTS)}"
+        )
     if args.width < PATCH or args.width % PATCH:
         raise UserError(f"--width must be a positive multiple of {PATCH}, got {args.width}")
     if args.frames_per_chunk < 1 or args.every < 1 or (args.chunk_size is not None and args.chunk_size < 1):
@@ -376,11 +471,15 @@ def main(argv=None) -> int:
     try:
         device = pick_device(args.device)
         names = check_options(args)
-        check_before_work(argparse.Namespace(**vars(args), memory_budget=None))  # reconstruct.py's checks (frames, checkpoints)
+        check_before_work(
+            argparse.Namespace(**vars(args), memory_budget=None)
+        )  # reconstruct.py's checks (frames, checkpoints)
         gt = read_ground_truth(args.ground_truth) if args.ground_truth is not None else None
         frames, frame_names = _images.read_frames(args.images, args.video, args.every, on_frame=reading_progress())
         if gt is not None and len(gt["values"]) != len(frames):
-            raise UserError(f"--ground-truth {args.ground_truth!r} has {len(gt['values'])} frames, {len(frames)} were read")
+            raise UserError(
+                f"--ground-truth {args.ground_truth!r} has {len(gt['values'])} frames, {len(frames)} were read"
+            )
     except (ValueError, OSError) as err:  # (UserError; the readers: a file that is not an image, no frames)
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -396,15 +495,19 @@ def main(argv=None) -> int:
         differ = [i for i, name in enumerate(gt["images"]) if name is not None and name != frame_names[i]]
         if differ:
             i = differ[0]
-            print(f"note: {len(differ)} ground-truth frame(s) name another image than the frame compared with them "
-                  f"(frame {i}: {frame_names[i]}, the ground truth's {gt['images'][i]}); frames pair up by their order")
+            print(
+                f"note: {len(differ)} ground-truth frame(s) name another image than the frame compared with them "
+                f"(frame {i}: {frame_names[i]}, the ground truth's {gt['images'][i]}); frames pair up by their order"
+            )
     ref = fit_ground_truth(gt, H, W) if gt is not None else None
     dense = build_model(args, names)
     flash = dense
     if args.flashvggt_checkpoint and any(p != "dense" for p in names):
         flash = copy.deepcopy(dense)
-        print(f"loaded {args.flashvggt_checkpoint} into the preset variants; kept VGGT's weights in: "
-              f"{load_checkpoint(flash, args.flashvggt_checkpoint)}")
+        print(
+            f"loaded {args.flashvggt_checkpoint} into the preset variants; kept VGGT's weights in: "
+            f"{load_checkpoint(flash, args.flashvggt_checkpoint)}"
+        )
     runs = (["dense"] if "dense" in names or gt is None else []) + [p for p in names if p != "dense"]
     memory_kind = "peak alloc" if device.type == "cuda" else "peak RSS+"
     how = dict(forward="model(images)", infer="infer_vggt", stream="stream_vggt")[args.run]
@@ -416,7 +519,9 @@ def main(argv=None) -> int:
             patch_vggt(model, preset=name)
         model = model.to(device).eval()
         label = name if name in names else f"{name} (reference)"
-        print(f"[{i}/{len(runs)}] {label}: running {'model(images)' if name == 'dense' else how} ...", end=" ", flush=True)
+        print(
+            f"[{i}/{len(runs)}] {label}: running {'model(images)' if name == 'dense' else how} ...", end=" ", flush=True
+        )
         run_variant(model, images[:1], name, args, device)  # untimed: start-up costs
         out, took, memory = measure(functools.partial(run_variant, model, images, name, args, device), device)
         model = None  # (its memory back before the next variant's copy)
@@ -430,7 +535,10 @@ def main(argv=None) -> int:
         row = dict(time_s=took, memory_bytes=memory, memory_kind=memory_kind, **metrics_row)
         if name in names:
             rows[name] = row
-            series[name] = ((row["pose"] or {}).get("ape_per_frame", []), (row["depth"] or {}).get("abs_rel_per_frame", []))
+            series[name] = (
+                (row["pose"] or {}).get("ape_per_frame", []),
+                (row["depth"] or {}).get("abs_rel_per_frame", []),
+            )
         else:
             reference_run = dict(time_s=took, memory_bytes=memory, memory_kind=memory_kind)
         progress.step(i)  # (after its metrics: on a CPU they can take longer than the run)
@@ -438,17 +546,33 @@ def main(argv=None) -> int:
     print()
     print(table(rows, memory_kind))
     if reference_run is not None:
-        print(f"(reference dense: {compact(reference_run['time_s'])} s, {memory_kind} {size(reference_run['memory_bytes'])})")
+        print(
+            f"(reference dense: {compact(reference_run['time_s'])} s, {memory_kind} {size(reference_run['memory_bytes'])})"
+        )
     os.makedirs(args.out, exist_ok=True)
-    record = dict(reference=reference, variants=rows, reference_run=reference_run,
-                  produced_by=dict(source=os.path.abspath(args.images or args.video), every=args.every, frames=S, width=W,
-                                   height=H, mode=args.mode, run=args.run, presets=names,
-                                   pair_convention=args.pair_convention,
-                                   frames_per_chunk=args.frames_per_chunk if args.run == "infer" else None,
-                                   chunk_size=args.chunk_size if args.run == "stream" else None,
-                                   ground_truth=args.ground_truth and os.path.abspath(args.ground_truth),
-                                   vggt_checkpoint=args.vggt_checkpoint, flashvggt_checkpoint=args.flashvggt_checkpoint,
-                                   device=str(device), torch=torch.__version__))
+    record = dict(
+        reference=reference,
+        variants=rows,
+        reference_run=reference_run,
+        produced_by=dict(
+            source=os.path.abspath(args.images or args.video),
+            every=args.every,
+            frames=S,
+            width=W,
+            height=H,
+            mode=args.mode,
+            run=args.run,
+            presets=names,
+            pair_convention=args.pair_convention,
+            frames_per_chunk=args.frames_per_chunk if args.run == "infer" else None,
+            chunk_size=args.chunk_size if args.run == "stream" else None,
+            ground_truth=args.ground_truth and os.path.abspath(args.ground_truth),
+            vggt_checkpoint=args.vggt_checkpoint,
+            flashvggt_checkpoint=args.flashvggt_checkpoint,
+            device=str(device),
+            torch=torch.__version__,
+        ),
+    )
     with open(os.path.join(args.out, "metrics.json"), "w") as f:
         json.dump(plain(record), f, indent=1, allow_nan=False)
     write_svg(os.path.join(args.out, "errors.svg"), series)

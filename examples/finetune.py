@@ -98,13 +98,17 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for _p in (_ROOT, os.path.join(_ROOT, "tests"), os.path.join(_ROOT, "examples")):  # patch_vggt.py; tests/reference_vggt.py; _images.py
+for _p in (
+    _ROOT,
+    os.path.join(_ROOT, "tests"),
+    os.path.join(_ROOT, "examples"),
+):  # patch_vggt.py; tests/reference_vggt.py; _images.py
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
-from patch_vggt import PRESETS, get_aggregator, patch_vggt  # noqa: E402
-
 from _images import VIDEO_HELP, image_names, read_frames, video_reader  # noqa: E402  (examples/_images.py)
+
+from patch_vggt import PRESETS, get_aggregator, patch_vggt  # noqa: E402
 
 # reference-model presets (tests/reference_vggt.py); all use patch_size 14
 MODELS = {
@@ -126,16 +130,54 @@ class _Help(argparse.HelpFormatter):
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=_Help)
-    p.add_argument("--model", default="tiny", choices=sorted(MODELS), help="reference VGGT preset (ignored with --vggt-checkpoint)")
-    p.add_argument("--init-values", type=float, default=1.0, help="LayerScale init of the reference model (VGGT's is 0.01; see the docstring)")
+    p.add_argument(
+        "--model", default="tiny", choices=sorted(MODELS), help="reference VGGT preset (ignored with --vggt-checkpoint)"
+    )
+    p.add_argument(
+        "--init-values",
+        type=float,
+        default=1.0,
+        help="LayerScale init of the reference model (VGGT's is 0.01; see the docstring)",
+    )
     p.add_argument("--vggt-checkpoint", default=None, help="state dict of upstream VGGT (needs `vggt` importable)")
-    p.add_argument("--stage", default="global", choices=["global", "causal"], help="global: descriptor attention; causal: streaming-equivalent mode")
-    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="patch_vggt preset: paper, release (flashvggt.pt), release-stream")
-    p.add_argument("--ratio", type=int, default=None, help="descriptor compression r (default: the preset's; the paper's 4)")
-    p.add_argument("--keyframe-every", type=int, default=None, help="one k-means keyframe per this many frames (default: the preset's 200: none for <= 24 frames)")
-    p.add_argument("--chunk-size", type=int, default=None, help="frames per chunk (--stage causal; default the preset's, else 1: with --retain-every 1 the paper's causal stage)")
-    p.add_argument("--retain-every", type=int, default=None, help="keep every p-th frame's descriptors in the memory (--stage causal; default the preset's, else 1)")
-    p.add_argument("--init-student", default=None, help="plain state dict to start the student from (e.g. the global stage's --out before --stage causal)")
+    p.add_argument(
+        "--stage",
+        default="global",
+        choices=["global", "causal"],
+        help="global: descriptor attention; causal: streaming-equivalent mode",
+    )
+    p.add_argument(
+        "--preset",
+        default="paper",
+        choices=sorted(PRESETS),
+        help="patch_vggt preset: paper, release (flashvggt.pt), release-stream",
+    )
+    p.add_argument(
+        "--ratio", type=int, default=None, help="descriptor compression r (default: the preset's; the paper's 4)"
+    )
+    p.add_argument(
+        "--keyframe-every",
+        type=int,
+        default=None,
+        help="one k-means keyframe per this many frames (default: the preset's 200: none for <= 24 frames)",
+    )
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        help="frames per chunk (--stage causal; default the preset's, else 1: with --retain-every 1 the paper's causal stage)",
+    )
+    p.add_argument(
+        "--retain-every",
+        type=int,
+        default=None,
+        help="keep every p-th frame's descriptors in the memory (--stage causal; default the preset's, else 1)",
+    )
+    p.add_argument(
+        "--init-student",
+        default=None,
+        help="plain state dict to start the student from (e.g. the global stage's --out before --stage causal)",
+    )
     p.add_argument("--steps", type=int, default=300, help="optimizer steps")
     p.add_argument("--lr", type=float, default=3e-4, help="peak lr (paper: 4e-6 for VGGT-1B)")
     p.add_argument("--weight-decay", type=float, default=0.05, help="AdamW weight decay")
@@ -145,18 +187,32 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-frames", type=int, default=24, help="most frames in a training sequence")
     p.add_argument("--batch-size", type=int, default=4, help="sequences per rank per step")
     p.add_argument("--image-size", type=int, default=56, help="square frames; a multiple of 14 (518 for VGGT-1B)")
-    p.add_argument("--clips", type=int, default=0, help="cycle through this many synthetic clips per rank (0: a fresh clip every step)")
-    p.add_argument("--images", default=None, help="folder of ordered frames (any image Pillow reads; without it PNG, PPM/PGM, .npy) "
-                                                  "instead of synthetic clips")
+    p.add_argument(
+        "--clips",
+        type=int,
+        default=0,
+        help="cycle through this many synthetic clips per rank (0: a fresh clip every step)",
+    )
+    p.add_argument(
+        "--images",
+        default=None,
+        help="folder of ordered frames (any image Pillow reads; without it PNG, PPM/PGM, .npy) "
+        "instead of synthetic clips",
+    )
     p.add_argument("--video", default=None, help="a video's frames instead (needs PyAV or OpenCV: pip install av)")
     p.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame")
     p.add_argument("--seed", type=int, default=0, help="random seed (data, initialisation)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: torch's default)")
     p.add_argument("--log-every", type=int, default=10, help="print the loss every N steps")
-    p.add_argument("--eval-every", type=int, default=25, help="held-out distillation loss every N steps on rank 0 (0: never)")
+    p.add_argument(
+        "--eval-every", type=int, default=25, help="held-out distillation loss every N steps on rank 0 (0: never)"
+    )
     p.add_argument("--max-seconds", type=float, default=None, help="stop early after this many seconds of training")
-    p.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "finetuned_vggt.pt"),
-                   help="where rank 0 saves the plain state dict (default: outside the repository, in the system's temp dir)")
+    p.add_argument(
+        "--out",
+        default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "finetuned_vggt.pt"),
+        help="where rank 0 saves the plain state dict (default: outside the repository, in the system's temp dir)",
+    )
     p.add_argument("--curve", default=None, help="CSV of the per-step loss curve (rank 0)")
     args = p.parse_args(argv)
     if args.image_size % 14 or args.image_size < 14:
@@ -180,8 +236,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("pass --images or --video, not both")
     try:  # the inputs, before any frame is decoded or a model built
         if args.images and len(names := image_names(args.images)) < 2:
-            raise ValueError(f"--images {args.images!r} holds {len(names)} frame ({names[0]}): training needs at "
-                             "least 2 (and the held-out clips would be the training frame itself)")
+            raise ValueError(
+                f"--images {args.images!r} holds {len(names)} frame ({names[0]}): training needs at "
+                "least 2 (and the held-out clips would be the training frame itself)"
+            )
         if args.video and video_reader() is None:
             raise ValueError(VIDEO_HELP)
         if args.video and not os.path.isfile(args.video):
@@ -190,8 +248,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(str(err))
     depth = None if args.vggt_checkpoint else MODELS[args.model]["depth"]
     if depth is not None and PRESETS[args.preset]["layers"] and max(PRESETS[args.preset]["layers"]) >= depth:
-        p.error(f"--preset {args.preset} is for VGGT-1B's 24 layers (its layers {min(PRESETS[args.preset]['layers'])}.."
-                f"{max(PRESETS[args.preset]['layers'])}); --model {args.model} has {depth}: pass --vggt-checkpoint model.pt, or --preset paper")
+        p.error(
+            f"--preset {args.preset} is for VGGT-1B's 24 layers (its layers {min(PRESETS[args.preset]['layers'])}.."
+            f"{max(PRESETS[args.preset]['layers'])}); --model {args.model} has {depth}: pass --vggt-checkpoint model.pt, or --preset paper"
+        )
     warning = warmup_warning(args.steps, args.warmup, args.lr)
     if warning and os.environ.get("RANK", "0") == "0":
         print(warning, file=sys.stderr)
@@ -232,7 +292,9 @@ def build_model(args: argparse.Namespace, load: bool = True) -> nn.Module:
         try:
             from vggt.models.vggt import VGGT as UpstreamVGGT
         except ImportError as e:
-            raise SystemExit(f"error: --vggt-checkpoint needs upstream VGGT importable (`from vggt.models.vggt import VGGT`): {e}")
+            raise SystemExit(
+                f"error: --vggt-checkpoint needs upstream VGGT importable (`from vggt.models.vggt import VGGT`): {e}"
+            )
         model = UpstreamVGGT()
         if load:
             model.load_state_dict(torch.load(args.vggt_checkpoint, map_location="cpu", weights_only=True), strict=True)
@@ -330,7 +392,9 @@ def load_frames(args: argparse.Namespace, size: int) -> Tensor:
         h, w = x.shape[1:]
         m = min(h, w)
         x = x[:, (h - m) // 2 : (h - m) // 2 + m, (w - m) // 2 : (w - m) // 2 + m]
-        frames.append(F.interpolate(x[None], size=(size, size), mode="bilinear", antialias=True, align_corners=False)[0])
+        frames.append(
+            F.interpolate(x[None], size=(size, size), mode="bilinear", antialias=True, align_corners=False)[0]
+        )
     return torch.stack(frames).clamp(0, 1)
 
 
@@ -378,8 +442,10 @@ def warmup_warning(steps: int, warmup: int, lr: float) -> str | None:
     if warmup <= steps:
         return None
     reached = lr * steps / warmup
-    return (f"warning: --warmup {warmup} is longer than --steps {steps}: the learning rate only reaches {reached:.2e} "
-            f"of --lr {lr:.2e} and never decays; pass --warmup {steps} or less")
+    return (
+        f"warning: --warmup {warmup} is longer than --steps {steps}: the learning rate only reaches {reached:.2e} "
+        f"of --lr {lr:.2e} and never decays; pass --warmup {steps} or less"
+    )
 
 
 def loss_summary(curve: list[dict]) -> tuple[str, float, float]:
@@ -428,7 +494,9 @@ def main(argv: list[str] | None = None) -> dict:
     params = freeze_all_but_aggregator(student)  # and train mode: gradient checkpointing
     model = student
     if world > 1:
-        model = nn.parallel.DistributedDataParallel(student, device_ids=[device.index] if device.type == "cuda" else None)
+        model = nn.parallel.DistributedDataParallel(
+            student, device_ids=[device.index] if device.type == "cuda" else None
+        )
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(args.warmup, args.steps))
 
@@ -437,8 +505,10 @@ def main(argv: list[str] | None = None) -> dict:
     except ValueError as err:  # a file that is not an image, a video without frames
         raise SystemExit(f"error: {err}") from None
     if frames is not None and frames.shape[0] < 2:
-        raise SystemExit(f"error: {args.images or args.video} gave {frames.shape[0]} frame: training needs at least 2 "
-                         "(and the held-out clips would be the training frame itself)")
+        raise SystemExit(
+            f"error: {args.images or args.video} gave {frames.shape[0]} frame: training needs at least 2 "
+            "(and the held-out clips would be the training frame itself)"
+        )
     max_frames = args.max_frames if frames is None else min(args.max_frames, frames.shape[0])
     min_frames = min(args.min_frames, max_frames)
     count_gen = torch.Generator().manual_seed(args.seed)  # same frame counts on every rank
@@ -457,23 +527,31 @@ def main(argv: list[str] | None = None) -> dict:
     heldout = []
     for n in lengths if evaluate else ():
         gen = step_generator(args.seed, 2**32 - 1, n)
-        clip = (synthetic_clip(2, n, args.image_size, gen) if frames is None else real_clip(frames, 2, n, gen)).to(device)
+        clip = (synthetic_clip(2, n, args.image_size, gen) if frames is None else real_clip(frames, 2, n, gen)).to(
+            device
+        )
         with torch.no_grad(), amp:
             heldout.append((clip, teacher(clip)))
 
     n_train = sum(p.numel() for p in params)
     n_all = sum(p.numel() for p in student.parameters())
-    name = "upstream VGGT" if args.vggt_checkpoint else f"reference VGGT '{args.model}' (init_values={args.init_values})"
-    log(f"{name}: {n_train:,} of {n_all:,} parameters train (the aggregator); stage={args.stage} preset={args.preset} ratio={get_aggregator(student).global_blocks[-1].attn.ratio}"
-        f" world_size={world} device={device} amp={'bf16' if device.type == 'cuda' else 'none'}")
+    name = (
+        "upstream VGGT" if args.vggt_checkpoint else f"reference VGGT '{args.model}' (init_values={args.init_values})"
+    )
+    log(
+        f"{name}: {n_train:,} of {n_all:,} parameters train (the aggregator); stage={args.stage} preset={args.preset} ratio={get_aggregator(student).global_blocks[-1].attn.ratio}"
+        f" world_size={world} device={device} amp={'bf16' if device.type == 'cuda' else 'none'}"
+    )
 
     curve, start = [], time.time()
     initial = heldout_loss(student, heldout, amp) if evaluate else None
     if evaluate:
         log(f"held-out loss before training {initial:.5f} (frames {lengths})")
         if frames is not None:
-            log("(the held-out clips are fixed windows of the same frames the steps train on: they show the fit to "
-                "these frames, not to frames never seen)")
+            log(
+                "(the held-out clips are fixed windows of the same frames the steps train on: they show the fit to "
+                "these frames, not to frames never seen)"
+            )
     for step in range(args.steps):
         S = int(torch.randint(min_frames, max_frames + 1, (1,), generator=count_gen))
         images = batch_for(step, S)  # (B, S, 3, H, W)
@@ -491,17 +569,32 @@ def main(argv: list[str] | None = None) -> dict:
 
         elapsed = time.time() - start
         stop = args.max_seconds is not None and elapsed >= args.max_seconds
-        stats = torch.stack([loss.detach().float(), *[t.detach().float() for t in terms.values()], torch.tensor(float(stop), device=loss.device)])
+        stats = torch.stack(
+            [
+                loss.detach().float(),
+                *[t.detach().float() for t in terms.values()],
+                torch.tensor(float(stop), device=loss.device),
+            ]
+        )
         if world > 1:  # mean loss over ranks; stop when any rank is out of time (all ranks agree)
             stats = stats.to(device)
             dist.all_reduce(stats)
             stats[:-1] /= world
         stats = stats.cpu().tolist()
-        row = dict(step=step, frames=S, loss=stats[0], **{k: v for k, v in zip(terms, stats[1:-1])},
-                   lr=lr, grad_norm=float(grad_norm), elapsed=elapsed)
+        row = dict(
+            step=step,
+            frames=S,
+            loss=stats[0],
+            **{k: v for k, v in zip(terms, stats[1:-1])},
+            lr=lr,
+            grad_norm=float(grad_norm),
+            elapsed=elapsed,
+        )
         stop = stats[-1] > 0
         last_step = stop or step == args.steps - 1
-        row["heldout"] = heldout_loss(student, heldout, amp) if evaluate and (step % args.eval_every == 0 or last_step) else ""
+        row["heldout"] = (
+            heldout_loss(student, heldout, amp) if evaluate and (step % args.eval_every == 0 or last_step) else ""
+        )
         curve.append(row)
         if step % args.log_every == 0 or last_step:
             ev = f"  heldout {row['heldout']:.5f}" if row["heldout"] != "" else ""
@@ -513,11 +606,19 @@ def main(argv: list[str] | None = None) -> dict:
     result = dict(curve=curve, steps=len(curve), seconds=time.time() - start, out=args.out)
     if world > 1:  # DDP keeps the replicas identical: check it with a checksum of the trained weights
         flat = torch.cat([p.detach().double().flatten() for p in params])
-        check = torch.stack([flat.sum(), (flat * flat).sum(), (flat * torch.arange(flat.numel(), dtype=flat.dtype, device=flat.device)).sum()])
+        check = torch.stack(
+            [
+                flat.sum(),
+                (flat * flat).sum(),
+                (flat * torch.arange(flat.numel(), dtype=flat.dtype, device=flat.device)).sum(),
+            ]
+        )
         gathered = [torch.zeros_like(check) for _ in range(world)]
         dist.all_gather(gathered, check)
         spread = max(float((g - gathered[0]).abs().max()) for g in gathered)
-        log(f"DDP: trained parameters {'identical' if spread == 0 else f'differ by {spread:.3g}'} on all {world} ranks (checksum)")
+        log(
+            f"DDP: trained parameters {'identical' if spread == 0 else f'differ by {spread:.3g}'} on all {world} ranks (checksum)"
+        )
         result["rank_spread"] = spread
     if is_main:
         if args.curve:

@@ -69,16 +69,31 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["umeyama", "rotation_angle", "camera_centres", "pose_metrics", "pair_metrics", "depth_metrics",
-           "point_metrics", "point_normals", "unproject", "nearest_distances"]
+__all__ = [
+    "umeyama",
+    "rotation_angle",
+    "camera_centres",
+    "pose_metrics",
+    "pair_metrics",
+    "depth_metrics",
+    "point_metrics",
+    "point_normals",
+    "unproject",
+    "nearest_distances",
+]
 
 
 def _array(x, name: str, shape_tail: tuple | None = None) -> np.ndarray:
     if isinstance(x, torch.Tensor):
         x = x.detach().cpu().double().numpy()
     x = np.asarray(x, dtype=np.float64)
-    if shape_tail is not None and (x.ndim < len(shape_tail) or any(t is not None and a != t for a, t in zip(x.shape[-len(shape_tail):], shape_tail))):
-        raise ValueError(f"{name} must have shape (..., {', '.join('*' if t is None else str(t) for t in shape_tail)}), got {x.shape}")
+    if shape_tail is not None and (
+        x.ndim < len(shape_tail)
+        or any(t is not None and a != t for a, t in zip(x.shape[-len(shape_tail) :], shape_tail))
+    ):
+        raise ValueError(
+            f"{name} must have shape (..., {', '.join('*' if t is None else str(t) for t in shape_tail)}), got {x.shape}"
+        )
     return x
 
 
@@ -158,9 +173,15 @@ def pose_metrics(pred, ref) -> dict:
     Wp, Wr = np.einsum("ab,scb->sac", Q, Rp), np.einsum("ab,scb->sac", np.eye(3), Rr)
     ape_frame = np.linalg.norm(cr - aligned, axis=-1)
     are_frame = rotation_angle(Wp, Wr)
-    out = dict(ape=float(np.sqrt((ape_frame ** 2).mean())), are=float(are_frame.mean()),
-               rpe_trans=0.0, rpe_rot=0.0, ape_per_frame=ape_frame.tolist(), are_per_frame=are_frame.tolist(),
-               sim3=dict(s=s, R=Q.tolist(), t=u.tolist()))
+    out = dict(
+        ape=float(np.sqrt((ape_frame**2).mean())),
+        are=float(are_frame.mean()),
+        rpe_trans=0.0,
+        rpe_rot=0.0,
+        ape_per_frame=ape_frame.tolist(),
+        are_per_frame=are_frame.tolist(),
+        sim3=dict(s=s, R=Q.tolist(), t=u.tolist()),
+    )
     if len(cp) >= 2:
         # relative motion A_i^-1 A_{i+1} (camera-to-world A = [W | c]): rotation W_i^T W_{i+1}, translation W_i^T (c_{i+1} - c_i)
         dWp = np.einsum("sji,sjk->sik", Wp[:-1], Wp[1:])
@@ -240,7 +261,7 @@ def depth_metrics(pred, ref, valid=None) -> dict:
     counts = mask.reshape(len(mask), -1).sum(1)
     offsets = np.concatenate([[0], np.cumsum(counts)])
     for k in range(len(mask)):
-        per_frame.append(float(rel[offsets[k]:offsets[k + 1]].mean()) if counts[k] else float("nan"))
+        per_frame.append(float(rel[offsets[k] : offsets[k + 1]].mean()) if counts[k] else float("nan"))
     return dict(abs_rel=float(rel.mean()), tau_1_25=float((ratio < 1.25).mean()), scale=s, abs_rel_per_frame=per_frame)
 
 
@@ -306,7 +327,9 @@ def nearest_distances(query: np.ndarray, target: np.ndarray, chunk: int = 2048) 
     t = torch.from_numpy(np.ascontiguousarray(target, dtype=np.float64))
     dist, idx = [], []
     for start in range(0, len(q), chunk):
-        d = torch.cdist(q[start:start + chunk], t, compute_mode="donot_use_mm_for_euclid_dist")  # exact: 0 for equal points
+        d = torch.cdist(
+            q[start : start + chunk], t, compute_mode="donot_use_mm_for_euclid_dist"
+        )  # exact: 0 for equal points
         m, k = d.min(dim=1)
         dist.append(m)
         idx.append(k)
@@ -315,8 +338,9 @@ def nearest_distances(query: np.ndarray, target: np.ndarray, chunk: int = 2048) 
     return torch.cat(dist).numpy(), torch.cat(idx).numpy()
 
 
-def point_metrics(pred, ref, valid=None, *, align: bool = True, max_points: int = 20000, seed: int = 0,
-                  chunk: int = 2048) -> dict:
+def point_metrics(
+    pred, ref, valid=None, *, align: bool = True, max_points: int = 20000, seed: int = 0, chunk: int = 2048
+) -> dict:
     """Acc, Comp, Chamfer and NC of point maps `pred` against `ref` (S, H, W, 3) (module docstring),
     on at most `max_points` pixels valid in both (finite, and `valid` where given); `align=False`
     compares them as given. NC counts the sampled pixels whose normal is defined in both maps
@@ -351,5 +375,6 @@ def point_metrics(pred, ref, valid=None, *, align: bool = True, max_points: int 
     nc_acc = _abs_cos(n_p, n_r[k_acc])[both_acc].mean() if both_acc.any() else float("nan")
     nc_comp = _abs_cos(n_r, n_p[k_comp])[both_comp].mean() if both_comp.any() else float("nan")
     acc, comp = float(d_acc.mean()), float(d_comp.mean())
-    return dict(acc=acc, comp=comp, chamfer=(acc + comp) / 2, nc=float((nc_acc + nc_comp) / 2), points=int(len(index)),
-                scale=s)
+    return dict(
+        acc=acc, comp=comp, chamfer=(acc + comp) / 2, nc=float((nc_acc + nc_comp) / 2), points=int(len(index)), scale=s
+    )

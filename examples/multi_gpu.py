@@ -70,20 +70,33 @@ def build_model(args, device):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--images", help="folder of frames (needs upstream VGGT's loader); default: random frames")
     ap.add_argument("--frames", type=int, default=24, help="random frames (default 24)")
-    ap.add_argument("--size", type=int, default=112, help="random frames' side in pixels, a multiple of 14 (default 112)")
+    ap.add_argument(
+        "--size", type=int, default=112, help="random frames' side in pixels, a multiple of 14 (default 112)"
+    )
     ap.add_argument("--dim", type=int, default=64, help="reference model width (default 64)")
     ap.add_argument("--depth", type=int, default=4, help="reference model layers (default 4; 24 for --preset release)")
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper",
-                    help="patch_vggt preset: paper (default), release (flashvggt.pt), release-stream")
+    ap.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="paper",
+        help="patch_vggt preset: paper (default), release (flashvggt.pt), release-stream",
+    )
     ap.add_argument("--vggt-checkpoint", help="upstream VGGT state dict (needs `import vggt`)")
     ap.add_argument("--flashvggt-checkpoint", help="official FlashVGGT checkpoint to load on top (load_checkpoint)")
-    ap.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "multi_gpu_outputs.pt"),
-                    help="where rank 0 saves every rank's outputs (default: outside the repository, in the system's temp dir: "
-                         "%(default)s)")
-    ap.add_argument("--check", action="store_true", help="rank 0 also runs the whole sequence in one process and compares")
+    ap.add_argument(
+        "--out",
+        default=os.path.join(tempfile.gettempdir(), "flash_descriptor_attn", "multi_gpu_outputs.pt"),
+        help="where rank 0 saves every rank's outputs (default: outside the repository, in the system's temp dir: "
+        "%(default)s)",
+    )
+    ap.add_argument(
+        "--check", action="store_true", help="rank 0 also runs the whole sequence in one process and compares"
+    )
     args = ap.parse_args(argv)
 
     cuda = torch.cuda.is_available()
@@ -101,7 +114,7 @@ def main(argv=None) -> int:
         images = torch.rand(1, args.frames, 3, args.size, args.size, generator=g).to(device)
     counts = split(images.shape[1], world)
     first = sum(counts[:rank])
-    mine = images[:, first:first + counts[rank]]
+    mine = images[:, first : first + counts[rank]]
     patch_vggt(model, preset=args.preset, process_group=group)
 
     if cuda:
@@ -114,7 +127,10 @@ def main(argv=None) -> int:
         torch.cuda.synchronize()
     seconds = time.perf_counter() - t
     memory = f", peak {torch.cuda.max_memory_allocated() / 2**30:.2f} GiB" if cuda else ""
-    print(f"[rank {rank}] frames {first}..{first + counts[rank] - 1} of {images.shape[1]}: forward {seconds:.2f} s{memory}", flush=True)
+    print(
+        f"[rank {rank}] frames {first}..{first + counts[rank] - 1} of {images.shape[1]}: forward {seconds:.2f} s{memory}",
+        flush=True,
+    )
 
     shard = SequenceShard(group, rank, tuple(counts))
     every = {k: gather_frames(v.contiguous(), shard) for k, v in out.items()}  # every rank's frames, in order
@@ -128,8 +144,12 @@ def main(argv=None) -> int:
             with torch.no_grad():
                 single = model(images)
             diffs = {k: ((every[k] - single[k]).norm() / single[k].norm()).item() for k in every}
-            print("one process vs", world, "ranks, relative difference per output: "
-                  + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()), flush=True)
+            print(
+                "one process vs",
+                world,
+                "ranks, relative difference per output: " + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()),
+                flush=True,
+            )
     dist.barrier()
     if tuple(int(v) for v in torch.__version__.split("+")[0].split(".")[:2]) >= (2, 4):
         dist.destroy_process_group()  # (torch 2.3.1 can deadlock here: there the group stays up until os._exit)

@@ -39,8 +39,10 @@ def synthetic_frames(frames: int, size: int, seed: int = 0) -> torch.Tensor:
     """A camera panning over a smooth random texture: (1, S, 3, size, size) in [0, 1]."""
     g = torch.Generator().manual_seed(seed)
     coarse = torch.rand(1, 3, 16, 16 + frames, generator=g)
-    texture = torch.nn.functional.interpolate(coarse, size=(size, size + 4 * frames), mode="bicubic", align_corners=False)
-    views = [texture[..., 4 * s:4 * s + size] for s in range(frames)]
+    texture = torch.nn.functional.interpolate(
+        coarse, size=(size, size + 4 * frames), mode="bicubic", align_corners=False
+    )
+    views = [texture[..., 4 * s : 4 * s + size] for s in range(frames)]
     return torch.stack(views, dim=1).clamp(0, 1)
 
 
@@ -62,9 +64,15 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=48, help="number of synthetic frames (default 48)")
     ap.add_argument("--size", type=int, default=224, help="synthetic image size in pixels (default 224: 16x16 patches)")
     ap.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="patch_vggt preset (default paper)")
-    ap.add_argument("--ratio", type=int, default=None, help="descriptor compression r (default: the preset's, 4 for the paper)")
-    ap.add_argument("--keyframe-every", type=int, default=None,
-                    help="one k-means keyframe per this many frames (default: the preset's, 200: none below 200 frames)")
+    ap.add_argument(
+        "--ratio", type=int, default=None, help="descriptor compression r (default: the preset's, 4 for the paper)"
+    )
+    ap.add_argument(
+        "--keyframe-every",
+        type=int,
+        default=None,
+        help="one k-means keyframe per this many frames (default: the preset's, 200: none below 200 frames)",
+    )
     ap.add_argument("--depth", type=int, default=4, help="layers of the reference model (default 4)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per model, interleaved (default 3)")
     ap.add_argument("--vggt-checkpoint", help="path to an upstream VGGT state dict (needs `import vggt`)")
@@ -95,11 +103,17 @@ def main() -> None:
 
         model = VGGT(img_size=args.size, embed_dim=128, depth=args.depth, num_heads=4, init_values=1.0).eval()
         images = synthetic_frames(args.frames, args.size)  # (1, S, 3, H, W)
-        print(f"reference VGGT (C=128, {args.depth} layers, random weights); {args.frames} synthetic frames at {args.size}x{args.size}")
+        print(
+            f"reference VGGT (C=128, {args.depth} layers, random weights); {args.frames} synthetic frames at {args.size}x{args.size}"
+        )
         if PRESETS[args.preset]["layers"] is not None and args.depth != 24:  # the release's 9..19 are of 24 layers
-            options["layers"] = tuple(range(round(9 * args.depth / 24), max(round(20 * args.depth / 24), round(9 * args.depth / 24) + 1)))
-            print(f"preset {args.preset!r} uses global blocks 9..19 of VGGT's 24; on {args.depth} layers the same share: "
-                  f"blocks {list(options['layers'])}")
+            options["layers"] = tuple(
+                range(round(9 * args.depth / 24), max(round(20 * args.depth / 24), round(9 * args.depth / 24) + 1))
+            )
+            print(
+                f"preset {args.preset!r} uses global blocks 9..19 of VGGT's 24; on {args.depth} layers the same share: "
+                f"blocks {list(options['layers'])}"
+            )
 
     agg = model.aggregator
     S, H, W = images.shape[1], images.shape[-2], images.shape[-1]
@@ -116,9 +130,13 @@ def main() -> None:
         dense_kv, kv = S * layout.tokens_per_frame, attn.kv_length(layout)
 
         print(f"\nr=1 vs dense, relative difference per output: {fmt(rel_diff(exact, dense))}")
-        print(f"{args.preset} (r={attn.ratio}) vs dense, relative difference per output: {fmt(rel_diff(patched, dense))}")
-        print(f"\nkeys/values per descriptor layer: dense {dense_kv}, descriptor {kv} ({dense_kv / kv:.1f}x fewer);"
-              f" queries {S * layout.tokens_per_frame}")
+        print(
+            f"{args.preset} (r={attn.ratio}) vs dense, relative difference per output: {fmt(rel_diff(patched, dense))}"
+        )
+        print(
+            f"\nkeys/values per descriptor layer: dense {dense_kv}, descriptor {kv} ({dense_kv / kv:.1f}x fewer);"
+            f" queries {S * layout.tokens_per_frame}"
+        )
 
         times = {"dense": [], "patched": []}
         for _ in range(args.repeats):  # interleaved, so both see the same machine load
@@ -127,12 +145,14 @@ def main() -> None:
             patch_vggt(model, preset=args.preset, **options)
             times["patched"] += timed(run, 1)
     td, tp = statistics.median(times["dense"]), statistics.median(times["patched"])
-    print(f"\nforward time (median of {args.repeats}, {torch.get_num_threads()} threads):"
-          f" dense {td:.3f} s, patched {tp:.3f} s -> {verdict(td, tp)}")
+    print(
+        f"\nforward time (median of {args.repeats}, {torch.get_num_threads()} threads):"
+        f" dense {td:.3f} s, patched {tp:.3f} s -> {verdict(td, tp)}"
+    )
 
 
 def verdict(dense: float, patched: float) -> str:
-    """"speed-up 1.23 (1.23x faster)" or "speed-up 0.81 (1.23x slower)": decided on the printed
+    """ "speed-up 1.23 (1.23x faster)" or "speed-up 0.81 (1.23x slower)": decided on the printed
     speed-up (dense / patched, rounded), so the words never disagree with the number shown."""
     speedup = round(dense / patched, 2)
     if speedup >= 1:

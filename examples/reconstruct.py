@@ -58,6 +58,7 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "examples"
 
 from _images import VIDEO_HELP, image_names, image_size, read_frames, video_reader, write_png  # noqa: E402  (examples/_images.py)
 from _progress import Progress  # noqa: E402  (examples/_progress.py)
+
 from flash_descriptor_attn import DescriptorAttention, DescriptorCache, FrameLayout  # noqa: E402
 from patch_vggt import PRESETS, STREAM_CHUNK_SIZE, infer_vggt, load_checkpoint, patch_vggt, stream_vggt  # noqa: E402
 
@@ -77,12 +78,20 @@ MODES = ("crop", "pad")
 
 def add_sizing_arguments(ap) -> None:
     """--width and --mode, as reconstruct.py and evaluate.py take them."""
-    ap.add_argument("--width", type=int, default=518,
-                    help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, "
-                         "as upstream: minutes on a CPU; 112 finishes in seconds)")
-    ap.add_argument("--mode", choices=MODES, default="crop",
-                    help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side "
-                         "--width, padded with white to a square (upstream's two modes)")
+    ap.add_argument(
+        "--width",
+        type=int,
+        default=518,
+        help="frame width in pixels (--mode pad: the longer side), a multiple of 14 (default 518, "
+        "as upstream: minutes on a CPU; 112 finishes in seconds)",
+    )
+    ap.add_argument(
+        "--mode",
+        choices=MODES,
+        default="crop",
+        help="crop (default): --width wide, centre-cropped to --width if taller; pad: the longer side "
+        "--width, padded with white to a square (upstream's two modes)",
+    )
 
 
 def resized_size(h0: int, w0: int, width: int, mode: str = "crop") -> tuple[int, int]:
@@ -133,7 +142,9 @@ def check_checkpoint(path: str, flag: str) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except Exception as err:  # noqa: BLE001  (not a torch checkpoint, or not plain data)
-        raise UserError(f"{flag} {path!r} cannot be read as a checkpoint: {str(err).splitlines()[0] if str(err) else type(err).__name__}")
+        raise UserError(
+            f"{flag} {path!r} cannot be read as a checkpoint: {str(err).splitlines()[0] if str(err) else type(err).__name__}"
+        )
     state = state.get("model", state) if isinstance(state, dict) else state
     if not isinstance(state, dict):
         raise UserError(f"{flag} {path!r} holds a {type(state).__name__}, not a state dict")
@@ -145,9 +156,11 @@ def check_vggt_1b(shapes: dict, path: str) -> None:
     token = shapes.get("aggregator.camera_token")
     blocks = len({k.split(".")[2] for k in shapes if k.startswith("aggregator.global_blocks.")})
     if token != (1, 2, 1, 1024) or blocks != 24:
-        raise UserError(f"--vggt-checkpoint {path!r} is not VGGT-1B's model.pt (aggregator.camera_token {token}, expected "
-                        f"(1, 2, 1, 1024); {blocks} global blocks, expected 24): get it with "
-                        "huggingface_hub.hf_hub_download('facebook/VGGT-1B', 'model.pt')")
+        raise UserError(
+            f"--vggt-checkpoint {path!r} is not VGGT-1B's model.pt (aggregator.camera_token {token}, expected "
+            f"(1, 2, 1, 1024); {blocks} global blocks, expected 24): get it with "
+            "huggingface_hub.hf_hub_download('facebook/VGGT-1B', 'model.pt')"
+        )
 
 
 def check_before_work(args) -> None:
@@ -165,24 +178,32 @@ def check_before_work(args) -> None:
         try:
             import vggt  # noqa: F401
         except ImportError:
-            raise UserError("--vggt-checkpoint needs upstream VGGT: pip install git+https://github.com/facebookresearch/vggt "
-                            "(and huggingface_hub einops pillow torchvision)") from None
+            raise UserError(
+                "--vggt-checkpoint needs upstream VGGT: pip install git+https://github.com/facebookresearch/vggt "
+                "(and huggingface_hub einops pillow torchvision)"
+            ) from None
     if args.flashvggt_checkpoint:
         shapes = check_checkpoint(args.flashvggt_checkpoint, "--flashvggt-checkpoint")
         if shapes.get("aggregator.camera_token", (1024,))[-1] != 1024:
-            raise UserError(f"--flashvggt-checkpoint {args.flashvggt_checkpoint!r} is not for VGGT-1B "
-                            f"(aggregator.camera_token {shapes.get('aggregator.camera_token')})")
+            raise UserError(
+                f"--flashvggt-checkpoint {args.flashvggt_checkpoint!r} is not for VGGT-1B "
+                f"(aggregator.camera_token {shapes.get('aggregator.camera_token')})"
+            )
     if args.run == "stream" and args.memory_budget is not None and sizes is not None:
         H, W = batch_size_of(sizes, args.width, getattr(args, "mode", "crop"))
         layout = FrameLayout(1, H // PATCH, W // PATCH, 5)
         chunk = args.chunk_size or PRESETS[args.preset].get("chunk_size") or STREAM_CHUNK_SIZE
-        options = {k: v for k, v in PRESETS[args.preset].items() if k in DescriptorAttention.OPTIONS and k != "chunk_size"}
+        options = {
+            k: v for k, v in PRESETS[args.preset].items() if k in DescriptorAttention.OPTIONS and k != "chunk_size"
+        }
         attn = DescriptorAttention(64, num_heads=1, **options)
         floor = DescriptorCache.smallest_budget(attn, layout, chunk, options.get("retain_every", attn.retain_every))
         if args.memory_budget < floor:
-            raise UserError(f"--memory-budget {args.memory_budget} is below one chunk's memory at {W}x{H} "
-                            f"({floor} tokens: frame 0's anchor and the units a chunk of "
-                            f"{chunk} frames retains); pass --memory-budget {floor} or more")
+            raise UserError(
+                f"--memory-budget {args.memory_budget} is below one chunk's memory at {W}x{H} "
+                f"({floor} tokens: frame 0's anchor and the units a chunk of "
+                f"{chunk} frames retains); pass --memory-budget {floor} or more"
+            )
 
 
 def _pad(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
@@ -204,7 +225,7 @@ def preprocess(frames: list[np.ndarray], width: int, mode: str = "crop") -> torc
         x = F.interpolate(x, size=(H, W), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)[0]
         if mode == "crop" and H > width:  # portrait: keep the centre
             top = (H - width) // 2
-            x = x[:, top:top + width]
+            x = x[:, top : top + width]
         elif mode == "pad":
             x = _pad(x, width, width)
         out.append(x)
@@ -221,8 +242,10 @@ def size_note(frames: list[np.ndarray], width: int, mode: str) -> str | None:
         return None
     H, W = batch_size_of(sizes, width, mode)
     listed = ", ".join(f"{w}x{h}" for h, w in sizes[:4]) + (", ..." if len(sizes) > 4 else "")
-    return (f"frames of {len(sizes)} sizes ({listed}): each sized by --mode {mode}, then padded with white, centred, "
-            f"to {W}x{H} (as upstream VGGT does); --mode pad gives every frame the same square")
+    return (
+        f"frames of {len(sizes)} sizes ({listed}): each sized by --mode {mode}, then padded with white, centred, "
+        f"to {W}x{H} (as upstream VGGT does); --mode pad gives every frame the same square"
+    )
 
 
 def depth_names(names: list[str]) -> list[str]:
@@ -240,11 +263,20 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """(..., 4) quaternions (x, y, z, w), real part last -> (..., 3, 3) rotation matrices."""
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     x, y, z, w = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(*q.shape[:-1], 3, 3)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - z * w),
+            2 * (x * z + y * w),
+            2 * (x * y + z * w),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - x * w),
+            2 * (x * z - y * w),
+            2 * (y * z + x * w),
+            1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(*q.shape[:-1], 3, 3)
 
 
 def cameras(pose_enc: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -272,13 +304,17 @@ def unproject(depth: torch.Tensor, extrinsic: torch.Tensor, K: torch.Tensor) -> 
 
 def write_ply(path: str, points: np.ndarray, colours: np.ndarray) -> None:
     """Binary little-endian PLY: float x, y, z and uchar red, green, blue per vertex."""
-    vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+    vertex = np.empty(
+        len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
+    )
     vertex["x"], vertex["y"], vertex["z"] = points[:, 0], points[:, 1], points[:, 2]
     vertex["r"], vertex["g"], vertex["b"] = colours[:, 0], colours[:, 1], colours[:, 2]
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(points)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(points)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
     with open(path, "wb") as f:
         f.write(header.encode("ascii"))
         f.write(vertex.tobytes())
@@ -295,8 +331,10 @@ def dense_model(vggt_checkpoint: str | None, width: int, layers: int, purpose: s
 
         torch.manual_seed(0)
         model = tiny_vggt(depth=layers, img_size=width)
-        print("no --vggt-checkpoint: the small reference VGGT from tests/ on RANDOM weights (the outputs mean nothing; "
-              f"pass --vggt-checkpoint model.pt for a real {purpose})")
+        print(
+            "no --vggt-checkpoint: the small reference VGGT from tests/ on RANDOM weights (the outputs mean nothing; "
+            f"pass --vggt-checkpoint model.pt for a real {purpose})"
+        )
         return model
     from vggt.models.vggt import VGGT
 
@@ -317,28 +355,58 @@ def build_model(args, device: torch.device):
 
 
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="\n\n".join(__doc__.split("\n\n")[1:]),
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", help="folder of frames, read in natural order (f2 before f10)")
     src.add_argument("--video", help="a video file (needs PyAV or OpenCV: pip install av)")
     ap.add_argument("--every", type=int, default=1, help="with --video: keep every N-th frame (default 1)")
     ap.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
-    ap.add_argument("--vggt-checkpoint", help="upstream VGGT's state dict (VGGT-1B's model.pt); default: the reference model")
-    ap.add_argument("--flashvggt-checkpoint", help="an official FlashVGGT checkpoint loaded on top (flashvggt.pt, flashvggt_stream.pt)")
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="paper",
-                    help="patch_vggt preset (default paper; release for flashvggt.pt, release-stream for flashvggt_stream.pt)")
-    ap.add_argument("--run", choices=("infer", "forward", "stream"), default="infer",
-                    help="infer: infer_vggt, bounded memory (default); forward: model(images); stream: stream_vggt")
+    ap.add_argument(
+        "--vggt-checkpoint", help="upstream VGGT's state dict (VGGT-1B's model.pt); default: the reference model"
+    )
+    ap.add_argument(
+        "--flashvggt-checkpoint",
+        help="an official FlashVGGT checkpoint loaded on top (flashvggt.pt, flashvggt_stream.pt)",
+    )
+    ap.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="paper",
+        help="patch_vggt preset (default paper; release for flashvggt.pt, release-stream for flashvggt_stream.pt)",
+    )
+    ap.add_argument(
+        "--run",
+        choices=("infer", "forward", "stream"),
+        default="infer",
+        help="infer: infer_vggt, bounded memory (default); forward: model(images); stream: stream_vggt",
+    )
     ap.add_argument("--frames-per-chunk", type=int, default=32, help="--run infer: frames per chunk (default 32)")
-    ap.add_argument("--intermediates", choices=("device", "cpu", "recompute"), default="recompute",
-                    help="--run infer: where the heads' layer outputs live (default recompute: nowhere)")
-    ap.add_argument("--chunk-size", type=int, default=None, help="--run stream: frames per chunk (default: the preset's, 10)")
-    ap.add_argument("--memory-budget", type=int, default=None,
-                    help="--run stream: at most this many memory tokens per layer (default: none, the memory keeps growing)")
+    ap.add_argument(
+        "--intermediates",
+        choices=("device", "cpu", "recompute"),
+        default="recompute",
+        help="--run infer: where the heads' layer outputs live (default recompute: nowhere)",
+    )
+    ap.add_argument(
+        "--chunk-size", type=int, default=None, help="--run stream: frames per chunk (default: the preset's, 10)"
+    )
+    ap.add_argument(
+        "--memory-budget",
+        type=int,
+        default=None,
+        help="--run stream: at most this many memory tokens per layer (default: none, the memory keeps growing)",
+    )
     add_sizing_arguments(ap)
-    ap.add_argument("--conf-percentile", type=float, default=50.0,
-                    help="keep the points whose depth confidence is at or above this percentile (default 50)")
+    ap.add_argument(
+        "--conf-percentile",
+        type=float,
+        default=50.0,
+        help="keep the points whose depth confidence is at or above this percentile (default 50)",
+    )
     ap.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
     args = ap.parse_args(argv)
     if args.width < PATCH or args.width % PATCH:
@@ -402,31 +470,55 @@ def main(argv=None) -> int:
         print(note)
     model = build_model(args, device)
 
-    chunk = args.frames_per_chunk if args.run == "infer" else (args.chunk_size or PRESETS[args.preset].get("chunk_size")
-                                                               or STREAM_CHUNK_SIZE)
+    chunk = (
+        args.frames_per_chunk
+        if args.run == "infer"
+        else (args.chunk_size or PRESETS[args.preset].get("chunk_size") or STREAM_CHUNK_SIZE)
+    )
     chunks = -(-S // chunk) if args.run != "forward" else 1
     if args.run == "infer":
-        print(f"infer_vggt: the aggregator over all {S} frames first, then the heads {chunks} chunk(s) of {chunk} "
-              "frames; the estimate of the time left starts with the first chunk", flush=True)
+        print(
+            f"infer_vggt: the aggregator over all {S} frames first, then the heads {chunks} chunk(s) of {chunk} "
+            "frames; the estimate of the time left starts with the first chunk",
+            flush=True,
+        )
     elif args.run == "stream":
         print(f"stream_vggt: {chunks} chunk(s) of {chunk} frames", flush=True)
     else:
-        print(f"model(images): one forward over all {S} frames (no progress until it ends: --run infer or stream "
-              "shows it per chunk)", flush=True)
+        print(
+            f"model(images): one forward over all {S} frames (no progress until it ends: --run infer or stream "
+            "shows it per chunk)",
+            flush=True,
+        )
     start = time.perf_counter()
     progress = Progress(chunks, "chunk", start=start, after_first=args.run == "infer")
 
     def on_chunk(index, predictions):
         progress.step(index + 1, f"chunk {index}: frames up to {min(S, (index + 1) * chunk)} of {S}")
 
-    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
+    amp = (
+        torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
+    )
     with torch.no_grad(), amp:
         if args.run == "infer":
-            out = infer_vggt(model, images[None], frames_per_chunk=args.frames_per_chunk, intermediates=args.intermediates,
-                             output_device="cpu", on_chunk=on_chunk)
+            out = infer_vggt(
+                model,
+                images[None],
+                frames_per_chunk=args.frames_per_chunk,
+                intermediates=args.intermediates,
+                output_device="cpu",
+                on_chunk=on_chunk,
+            )
         elif args.run == "stream":
-            out = stream_vggt(model, images[None].to(device), preset=args.preset, chunk_size=args.chunk_size,
-                              memory_budget=args.memory_budget, output_device="cpu", on_chunk=on_chunk)
+            out = stream_vggt(
+                model,
+                images[None].to(device),
+                preset=args.preset,
+                chunk_size=args.chunk_size,
+                memory_budget=args.memory_budget,
+                output_device="cpu",
+                on_chunk=on_chunk,
+            )
         else:
             out = {k: v.cpu() for k, v in model(images[None].to(device)).items() if isinstance(v, torch.Tensor)}
     progress.close()
@@ -450,21 +542,47 @@ def main(argv=None) -> int:
     for i in range(S):
         d = (depth[i].nan_to_num(0.0).clamp(0, top) / scale).round().to(torch.int64).numpy().astype(np.uint16)
         write_png(os.path.join(args.out, depth_files[i]), d)
-    record = dict(width=W, height=H, depth_png_scale=scale, conf_threshold=threshold, preset=args.preset, run=args.run,
-                  produced_by=dict(source=os.path.abspath(args.images or args.video), every=args.every, preset=args.preset,
-                                   run=args.run, frames_per_chunk=args.frames_per_chunk if args.run == "infer" else None,
-                                   intermediates=args.intermediates if args.run == "infer" else None,
-                                   chunk_size=args.chunk_size if args.run == "stream" else None,
-                                   memory_budget=args.memory_budget if args.run == "stream" else None, width=args.width,
-                                   mode=args.mode,
-                                   conf_percentile=args.conf_percentile, vggt_checkpoint=args.vggt_checkpoint,
-                                   flashvggt_checkpoint=args.flashvggt_checkpoint, device=str(device), torch=torch.__version__),
-                  frames=[dict(image=names[i], depth=depth_files[i], extrinsic=extrinsic[i].tolist(),
-                               intrinsic=K[i].tolist(), pose_enc=pose[i].tolist()) for i in range(S)])
+    record = dict(
+        width=W,
+        height=H,
+        depth_png_scale=scale,
+        conf_threshold=threshold,
+        preset=args.preset,
+        run=args.run,
+        produced_by=dict(
+            source=os.path.abspath(args.images or args.video),
+            every=args.every,
+            preset=args.preset,
+            run=args.run,
+            frames_per_chunk=args.frames_per_chunk if args.run == "infer" else None,
+            intermediates=args.intermediates if args.run == "infer" else None,
+            chunk_size=args.chunk_size if args.run == "stream" else None,
+            memory_budget=args.memory_budget if args.run == "stream" else None,
+            width=args.width,
+            mode=args.mode,
+            conf_percentile=args.conf_percentile,
+            vggt_checkpoint=args.vggt_checkpoint,
+            flashvggt_checkpoint=args.flashvggt_checkpoint,
+            device=str(device),
+            torch=torch.__version__,
+        ),
+        frames=[
+            dict(
+                image=names[i],
+                depth=depth_files[i],
+                extrinsic=extrinsic[i].tolist(),
+                intrinsic=K[i].tolist(),
+                pose_enc=pose[i].tolist(),
+            )
+            for i in range(S)
+        ],
+    )
     with open(os.path.join(args.out, "cameras.json"), "w") as f:
         json.dump(record, f, indent=1)
-    print(f"wrote {os.path.join(args.out, 'points.ply')} ({int(keep.sum())} points, confidence >= {threshold:.3g}), "
-          f"{os.path.join(args.out, 'cameras.json')}, {S} depth maps in {os.path.join(args.out, 'depth')}")
+    print(
+        f"wrote {os.path.join(args.out, 'points.ply')} ({int(keep.sum())} points, confidence >= {threshold:.3g}), "
+        f"{os.path.join(args.out, 'cameras.json')}, {S} depth maps in {os.path.join(args.out, 'depth')}"
+    )
     return 0
 
 

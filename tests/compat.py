@@ -3,6 +3,7 @@
 The suite runs on the newest torch and on torch 2.3.1 (the version upstream VGGT pins); a test that
 depends on one of these says what it checks in each case.
 """
+
 from __future__ import annotations
 
 import contextlib

@@ -1,4 +1,5 @@
 """Pytest configuration: make `tests/` and the repository root importable."""
+
 from __future__ import annotations
 
 import os
@@ -13,10 +14,10 @@ for _p in (_TESTS_DIR, _REPO_ROOT):
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
+from reference_vggt import Attention, RotaryPositionEmbedding2D, tiny_vggt  # noqa: E402
 
 from flash_descriptor_attn import FrameLayout  # noqa: E402
 from patch_vggt import get_aggregator, patch_vggt  # noqa: E402
-from reference_vggt import Attention, RotaryPositionEmbedding2D, tiny_vggt  # noqa: E402
 
 # -- shared helpers (imported by the test modules: `from conftest import ...`) ---------------------------
 
@@ -78,10 +79,15 @@ def grad_error(got, ref) -> float:
     if isinstance(ref, dict):
         assert set(got) == set(ref), sorted(set(got) ^ set(ref))
     pairs = [(got[n], ref[n]) for n in names]
-    pairs = [(torch.zeros_like(r) if g is None else g, torch.zeros_like(g) if r is None else r) for g, r in pairs
-             if g is not None or r is not None]
+    pairs = [
+        (torch.zeros_like(r) if g is None else g, torch.zeros_like(g) if r is None else r)
+        for g, r in pairs
+        if g is not None or r is not None
+    ]
     total = torch.cat([r.detach().double().flatten() for _, r in pairs]).norm()
-    return max(((g.double() - r.double()).norm() / torch.maximum(r.double().norm(), 1e-6 * total)).item() for g, r in pairs)
+    return max(
+        ((g.double() - r.double()).norm() / torch.maximum(r.double().norm(), 1e-6 * total)).item() for g, r in pairs
+    )
 
 
 def hook_count(model):

@@ -9,6 +9,7 @@ VGGT (e.g. replacing `model.aggregator.global_blocks[i].attn`, hooking
 tested on CPU, on the meta device and under torch.compile. Written from a
 structural description; no upstream code. Torch only.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -70,9 +71,11 @@ class RotaryPositionEmbedding2D(nn.Module):
             raise RuntimeError("RotaryPositionEmbedding2D.table_size is not set (the Aggregator sets it in forward)")
         cdtype = torch.float64 if dtype == torch.float64 else torch.float32
         exponents = torch.arange(0, dim, 2, device=device, dtype=cdtype) / dim  # (dim/2,)
-        inv_freq = 1.0 / (self.base_frequency ** exponents)  # (dim/2,)
+        inv_freq = 1.0 / (self.base_frequency**exponents)  # (dim/2,)
         t = torch.arange(int(self.table_size), device=device, dtype=cdtype)  # (T,)
-        angles = t[:, None] * torch.cat((inv_freq, inv_freq))[None, :]  # (T, dim); cat first: torch 2.3.1's inductor mis-compiles cat(outer, outer)
+        angles = (
+            t[:, None] * torch.cat((inv_freq, inv_freq))[None, :]
+        )  # (T, dim); cat first: torch 2.3.1's inductor mis-compiles cat(outer, outer)
         return angles.cos().to(dtype), angles.sin().to(dtype)
 
     @staticmethod
@@ -149,7 +152,7 @@ class Attention(nn.Module):
         assert dim % num_heads == 0, "dim must be divisible by num_heads"
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
-        self.scale = self.head_dim ** -0.5
+        self.scale = self.head_dim**-0.5
         self.fused_attn = fused_attn
         self.qkv = nn.Linear(dim, dim * 3, bias=qkv_bias)
         self.q_norm = norm_layer(self.head_dim) if qk_norm else nn.Identity()
@@ -479,9 +482,13 @@ class Aggregator(nn.Module):
             global_inter: list[torch.Tensor] = []
             for kind in self.aa_order:
                 if kind == "frame":
-                    tokens, frame_idx, frame_inter = self._process_frame_attention(tokens, B, S, P, C, frame_idx, pos=pos)
+                    tokens, frame_idx, frame_inter = self._process_frame_attention(
+                        tokens, B, S, P, C, frame_idx, pos=pos
+                    )
                 else:
-                    tokens, global_idx, global_inter = self._process_global_attention(tokens, B, S, P, C, global_idx, pos=pos)
+                    tokens, global_idx, global_inter = self._process_global_attention(
+                        tokens, B, S, P, C, global_idx, pos=pos
+                    )
             for i in range(self.aa_block_size):
                 layer = len(output_list)
                 if layer in self.cached_layer_indices:
@@ -650,12 +657,8 @@ class VGGT(nn.Module):
         layers = sorted(self.aggregator.cached_layer_indices)
         dim_in = 2 * embed_dim
         self.camera_head = CameraHead(dim_in=dim_in, num_heads=num_heads) if enable_camera else None
-        self.depth_head = (
-            DenseHead(dim_in, 2, layers, patch_size, activation="exp") if enable_depth else None
-        )
-        self.point_head = (
-            DenseHead(dim_in, 4, layers, patch_size, activation="linear") if enable_point else None
-        )
+        self.depth_head = DenseHead(dim_in, 2, layers, patch_size, activation="exp") if enable_depth else None
+        self.point_head = DenseHead(dim_in, 4, layers, patch_size, activation="linear") if enable_point else None
         self.track_head = None
 
     def forward(self, images: torch.Tensor, query_points: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

@@ -29,8 +29,23 @@ class ReleaseGlobalAttention(nn.Module):
     frame 0's patches, the units of frames 0, p, 2p, ... of every earlier chunk of `chunk`
     frames, and all units of its own chunk; no keyframes)."""
 
-    def __init__(self, attn, S, h, w, psi, *, kind="descriptor", ratio=3, resize="nearest", keyframes=None,
-                 special=True, first=True, chunk=None, retain=1):
+    def __init__(
+        self,
+        attn,
+        S,
+        h,
+        w,
+        psi,
+        *,
+        kind="descriptor",
+        ratio=3,
+        resize="nearest",
+        keyframes=None,
+        special=True,
+        first=True,
+        chunk=None,
+        retain=1,
+    ):
         super().__init__()
         self.attn = attn
         self.S, self.h, self.w, self.psi = S, h, w, psi
@@ -46,7 +61,7 @@ class ReleaseGlobalAttention(nn.Module):
         a = self.attn
         C = x.shape[-1]
         full = a.qkv(x)
-        q, k, v = (self.heads(full[:, i * C:(i + 1) * C]) for i in range(3))
+        q, k, v = (self.heads(full[:, i * C : (i + 1) * C]) for i in range(3))
         q, k = a.q_norm(q), a.k_norm(k)
         if a.rope is not None:
             q, k = a.rope(q[None], pos[None])[0], a.rope(k[None], pos[None])[0]
@@ -66,23 +81,23 @@ class ReleaseGlobalAttention(nn.Module):
         lo = s * P
         ks, vs = [], []
         if self.special:
-            ks.append(k[:, lo:lo + psi]), vs.append(v[:, lo:lo + psi])
+            ks.append(k[:, lo : lo + psi]), vs.append(v[:, lo : lo + psi])
         if self.resize == "nearest":  # the release: subsample the projected, rotated k and v grids
             for t, out in ((k, ks), (v, vs)):
-                grid = t[:, lo + psi:lo + P].transpose(1, 2).reshape(1, -1, h, w)  # (1, H*D, h, w)
+                grid = t[:, lo + psi : lo + P].transpose(1, 2).reshape(1, -1, h, w)  # (1, H*D, h, w)
                 # the release rounds to float32 here: exact for bf16/fp16/fp32 keys, lossy for float64,
                 # which these float64 tests keep (nearest only selects, whatever the dtype)
                 work = torch.promote_types(t.dtype, torch.float32)
                 sub = F.interpolate(grid.to(work), size=(hd, wd), mode="nearest").to(t.dtype)
                 out.append(sub.reshape(t.shape[0], -1, hd * wd).transpose(1, 2))
         else:  # the paper: resize the tokens, then project; positions of the nearest tokens
-            grid = x[lo + psi:lo + P].T.reshape(1, -1, h, w).to(torch.promote_types(x.dtype, torch.float32))
+            grid = x[lo + psi : lo + P].T.reshape(1, -1, h, w).to(torch.promote_types(x.dtype, torch.float32))
             if self.resize == "bilinear":
                 d = F.interpolate(grid, size=(hd, wd), mode="bilinear", align_corners=False)
             else:
                 d = F.adaptive_avg_pool2d(grid, (hd, wd))
             d = d.to(x.dtype).reshape(-1, hd * wd).T
-            gp = pos[lo + psi:lo + P].T.reshape(1, 2, h, w).float()
+            gp = pos[lo + psi : lo + P].T.reshape(1, 2, h, w).float()
             dp = F.interpolate(gp, size=(hd, wd), mode="nearest").reshape(2, -1).T.to(pos.dtype)
             kd, vd = self.kv(d, dp)
             ks.append(kd), vs.append(vd)
@@ -96,15 +111,24 @@ class ReleaseGlobalAttention(nn.Module):
             xb, pb = x[b], pos[b]
             q, k, v = self.qkv(xb, pb)
             if self.kind == "frame":
-                o = torch.cat([self.softmax_attention(q[:, s * P:(s + 1) * P], k[:, s * P:(s + 1) * P], v[:, s * P:(s + 1) * P])
-                               for s in range(self.S)], dim=1)
+                o = torch.cat(
+                    [
+                        self.softmax_attention(
+                            q[:, s * P : (s + 1) * P], k[:, s * P : (s + 1) * P], v[:, s * P : (s + 1) * P]
+                        )
+                        for s in range(self.S)
+                    ],
+                    dim=1,
+                )
             elif self.kind == "dense" or self.r == 1:
                 o = self.softmax_attention(q, k, v)
             else:
                 units = [self.frame_units(xb, pb, k, v, s) for s in range(self.S)]
-                anchors = ([0] if self.first else []) + ([] if self.keyframes is None or self.chunk else [int(i) for i in self.keyframes[b]])
-                ak = [k[:, s * P + psi:(s + 1) * P] for s in anchors]
-                av = [v[:, s * P + psi:(s + 1) * P] for s in anchors]
+                anchors = ([0] if self.first else []) + (
+                    [] if self.keyframes is None or self.chunk else [int(i) for i in self.keyframes[b]]
+                )
+                ak = [k[:, s * P + psi : (s + 1) * P] for s in anchors]
+                av = [v[:, s * P + psi : (s + 1) * P] for s in anchors]
                 if self.chunk is None:  # anchors first, as the release places them
                     kk = torch.cat(ak + [u[0] for u in units], 1)
                     vv = torch.cat(av + [u[1] for u in units], 1)
@@ -113,10 +137,12 @@ class ReleaseGlobalAttention(nn.Module):
                     c, p, parts = self.chunk, self.retain, []
                     for s in range(self.S):
                         j = s // c
-                        seen = [t for t in range(j * c) if (t - (t // c) * c) % p == 0] + list(range(j * c, min(j * c + c, self.S)))
+                        seen = [t for t in range(j * c) if (t - (t // c) * c) % p == 0] + list(
+                            range(j * c, min(j * c + c, self.S))
+                        )
                         kk = torch.cat(ak + [units[t][0] for t in seen], 1)
                         vv = torch.cat(av + [units[t][1] for t in seen], 1)
-                        parts.append(self.softmax_attention(q[:, s * P:(s + 1) * P], kk, vv))
+                        parts.append(self.softmax_attention(q[:, s * P : (s + 1) * P], kk, vv))
                     o = torch.cat(parts, 1)
             outs.append(self.attn.proj(o.transpose(0, 1).reshape(N, C)))
         return torch.stack(outs)

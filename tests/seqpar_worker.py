@@ -25,12 +25,11 @@ sys.path[:0] = [HERE, os.path.dirname(HERE)]
 
 import torch  # noqa: E402
 import torch.distributed as dist  # noqa: E402
-
-from patch_vggt import infer_vggt, is_patched, patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
-from reference_vggt import tiny_vggt  # noqa: E402
-
 from conftest import KEYS, rel  # noqa: E402
 from conftest import grad_error as grad_error_of  # noqa: E402  (relative to the model's gradient scale)
+from reference_vggt import tiny_vggt  # noqa: E402
+
+from patch_vggt import infer_vggt, is_patched, patch_vggt, stream_vggt, unpatch_vggt  # noqa: E402
 
 
 def model_and_images(B, S, dtype=torch.float32, depth=2, h=3, w=4, seed=0):
@@ -94,6 +93,7 @@ def count_collectives(fn):
         def wrapper(*args, **kwargs):
             calls[name] += 1
             return originals[name](*args, **kwargs)
+
         return wrapper
 
     for n in names:
@@ -119,8 +119,9 @@ def expect_error(fn):
 def main(rank: int, world: int, rendezvous: str) -> dict:
     torch.set_num_threads(1)
     # the timeout only turns a hang into an error; generous, so a loaded machine is never mistaken for one
-    dist.init_process_group("gloo", init_method=f"file://{rendezvous}", rank=rank, world_size=world,
-                            timeout=datetime.timedelta(seconds=300))
+    dist.init_process_group(
+        "gloo", init_method=f"file://{rendezvous}", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=300)
+    )
     group = dist.group.WORLD
     uneven = {2: [3, 4], 3: [2, 1, 4]}[world]
     results = {}
@@ -133,28 +134,77 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
 
     # outputs equal the single-process patched forward: uneven slices, B in {1, 2}, keyframes on
     for B in (1, 2):
-        case(f"forward_B{B}", lambda B=B: forward_case(rank, group, uneven, B, torch.float32, dict(ratio=2, keyframe_every=2)))
-    case("forward_f64_flags", lambda: forward_case(rank, group, uneven, 2, torch.float64,
-                                                   dict(ratio=2, keyframe_every=3, special_tokens=False, resize="area")))
-    case("forward_release_layers", lambda: forward_case(rank, group, uneven, 1, torch.float64,
-                                                        dict(preset="release", keyframe_every=2, layers=[1], depth=3)))
-    case("forward_dense_layers", lambda: forward_case(rank, group, uneven, 1, torch.float64,
-                                                      dict(ratio=2, keyframe_every=2, layers=[0], other_layers="dense")))
-    case("forward_chunked", lambda: forward_case(rank, group, uneven, 2, torch.float64, dict(ratio=2, chunk_size=2, retain_every=2)))
+        case(
+            f"forward_B{B}",
+            lambda B=B: forward_case(rank, group, uneven, B, torch.float32, dict(ratio=2, keyframe_every=2)),
+        )
+    case(
+        "forward_f64_flags",
+        lambda: forward_case(
+            rank, group, uneven, 2, torch.float64, dict(ratio=2, keyframe_every=3, special_tokens=False, resize="area")
+        ),
+    )
+    case(
+        "forward_release_layers",
+        lambda: forward_case(
+            rank, group, uneven, 1, torch.float64, dict(preset="release", keyframe_every=2, layers=[1], depth=3)
+        ),
+    )
+    case(
+        "forward_dense_layers",
+        lambda: forward_case(
+            rank, group, uneven, 1, torch.float64, dict(ratio=2, keyframe_every=2, layers=[0], other_layers="dense")
+        ),
+    )
+    case(
+        "forward_chunked",
+        lambda: forward_case(rank, group, uneven, 2, torch.float64, dict(ratio=2, chunk_size=2, retain_every=2)),
+    )
     # each rank's blocks in chunks of frames: the same outputs and gradients
-    case("forward_frames_per_chunk", lambda: forward_case(rank, group, uneven, 2, torch.float64, dict(ratio=2, keyframe_every=2),
-                                                          group_options=dict(frames_per_chunk=1)))
-    case("train_frames_per_chunk", lambda: forward_case(rank, group, uneven, 1, torch.float64, dict(ratio=2, chunk_size=2, retain_every=2),
-                                                        train=True, group_options=dict(frames_per_chunk=1)))
+    case(
+        "forward_frames_per_chunk",
+        lambda: forward_case(
+            rank,
+            group,
+            uneven,
+            2,
+            torch.float64,
+            dict(ratio=2, keyframe_every=2),
+            group_options=dict(frames_per_chunk=1),
+        ),
+    )
+    case(
+        "train_frames_per_chunk",
+        lambda: forward_case(
+            rank,
+            group,
+            uneven,
+            1,
+            torch.float64,
+            dict(ratio=2, chunk_size=2, retain_every=2),
+            train=True,
+            group_options=dict(frames_per_chunk=1),
+        ),
+    )
     # training: gradients with checkpointing (train mode) and without (eval mode, grad enabled)
-    case("train_checkpointing", lambda: forward_case(rank, group, uneven, 1, torch.float64, dict(ratio=2, keyframe_every=2), train=True))
-    case("train_chunked", lambda: forward_case(rank, group, uneven, 2, torch.float64, dict(ratio=2, chunk_size=3, retain_every=1), train=True))
+    case(
+        "train_checkpointing",
+        lambda: forward_case(rank, group, uneven, 1, torch.float64, dict(ratio=2, keyframe_every=2), train=True),
+    )
+    case(
+        "train_chunked",
+        lambda: forward_case(
+            rank, group, uneven, 2, torch.float64, dict(ratio=2, chunk_size=3, retain_every=1), train=True
+        ),
+    )
 
     def train_without_checkpointing():
         model, images = model_and_images(1, sum(uneven), torch.float64)
         params = list(model.parameters())
         patch_vggt(model, ratio=2, keyframe_every=2)
-        expect = torch.autograd.grad(sum(v.sum() for k, v in model(images).items() if k in KEYS), params, allow_unused=True)
+        expect = torch.autograd.grad(
+            sum(v.sum() for k, v in model(images).items() if k in KEYS), params, allow_unused=True
+        )
         patch_vggt(model, ratio=2, keyframe_every=2, process_group=group)
         out = model(images[:, slices(uneven)[rank]])
         grads = torch.autograd.grad(sum(v.sum() for k, v in out.items() if k in KEYS), params, allow_unused=True)
@@ -217,8 +267,11 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
             plain = patch_vggt(model_and_images(1, sum(uneven))[0], ratio=2, keyframe_every=2)(images)
         saved.seek(0)
         loaded = torch.load(saved, weights_only=False)  # our own bytes, just written
-        return {"warned": sum("single-process" in str(w.message) for w in caught) == 2, "patched": is_patched(twin) and is_patched(loaded),
-                **{f"out_{k}": rel(alone[k], plain[k]) for k in KEYS}}
+        return {
+            "warned": sum("single-process" in str(w.message) for w in caught) == 2,
+            "patched": is_patched(twin) and is_patched(loaded),
+            **{f"out_{k}": rel(alone[k], plain[k]) for k in KEYS},
+        }
 
     case("copy", copied)
 
@@ -250,7 +303,10 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
                 g = mine[name].grad
                 grads.append(g.full_tensor() if hasattr(g, "full_tensor") else g)
                 ref_grads.append(p.grad)
-        result = {"grad": grad_error_of(grads, ref_grads), **{f"out_{k}": rel(out[k].detach(), expect[k].detach()) for k in KEYS}}
+        result = {
+            "grad": grad_error_of(grads, ref_grads),
+            **{f"out_{k}": rel(out[k].detach(), expect[k].detach()) for k in KEYS},
+        }
         # streams and infer_vggt run on (private copies of) sharded global blocks; unpatching a model sharded
         # after patching is refused, unchanged
         sharded = patch_vggt(model_and_images(1, 5, torch.float64)[0], ratio=2, keyframe_every=2)
@@ -258,8 +314,10 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
             fully_shard(block)
         ref.eval()
         with torch.no_grad():
-            for name, fn in (("stream", lambda m: stream_vggt(m, images, chunk_size=2)),
-                             ("infer", lambda m: infer_vggt(m, images, frames_per_chunk=2))):
+            for name, fn in (
+                ("stream", lambda m: stream_vggt(m, images, chunk_size=2)),
+                ("infer", lambda m: infer_vggt(m, images, frames_per_chunk=2)),
+            ):
                 got, want = fn(sharded), fn(ref)
                 result[f"{name}_same"] = all(rel(got[k], want[k]) <= 1e-12 for k in KEYS)
         try:
@@ -296,7 +354,9 @@ def main(rank: int, world: int, rendezvous: str) -> dict:
 
         for name, selector in (("failing", failing_selector), ("misshapen", misshapen_selector)):
             patch_vggt(model, ratio=2, keyframe_every=2, keyframe_selector=selector, process_group=group)
-            results[f"bad_selector_{name}"] = expect_error(lambda: model(images[:, slices([4, 4] if world == 2 else [3, 3, 2])[rank]]))
+            results[f"bad_selector_{name}"] = expect_error(
+                lambda: model(images[:, slices([4, 4] if world == 2 else [3, 3, 2])[rank]])
+            )
         patch_vggt(model, ratio=2, process_group=group)
         out = model(images[:, slices([4, 4] if world == 2 else [3, 3, 2])[rank]])  # the ranks are still in step
         results["after_errors"] = tuple(out["depth"].shape)

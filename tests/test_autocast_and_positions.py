@@ -6,10 +6,10 @@ import copy
 
 import pytest
 import torch
-
-from patch_vggt import get_aggregator, infer_vggt, patch_vggt, stream_vggt
 from compat import cpu_bf16_attention
 from conftest import KEYS, make_images, make_model, rel, run
+
+from patch_vggt import get_aggregator, infer_vggt, patch_vggt, stream_vggt
 
 STREAM = dict(chunk_size=3, retain_every=2, ratio=2)  # the streaming-equivalent mode: the same, keyframes off
 
@@ -40,7 +40,10 @@ def test_every_entry_point_runs_under_autocast_and_equals_its_own_reference_with
     assert 0 < rounding < 0.1
     chunked = patch_vggt(copy.deepcopy(model), ratio=2, keyframe_every=3, frames_per_chunk=3)
     exact = run(paper, images)
-    for got in (under(dtype, lambda: chunked(images)), under(dtype, lambda: infer_vggt(paper, images, frames_per_chunk=3))):
+    for got in (
+        under(dtype, lambda: chunked(images)),
+        under(dtype, lambda: infer_vggt(paper, images, frames_per_chunk=3)),
+    ):
         # two roundings in one dtype differ by up to twice either's distance from float32, and are as accurate
         assert worst(got, one) <= 2 * rounding
         assert worst(got, exact) <= 1.5 * rounding
@@ -73,7 +76,9 @@ def per_frame_positions(model):
     """The model's position getter, each frame's grid shifted by its index modulo 3: positions differ per frame."""
     agg = get_aggregator(model)
     grid = agg.position_getter
-    agg.position_getter = lambda n, h, w, device: grid(n, h, w, device) + (torch.arange(n, device=device) % 3)[:, None, None]
+    agg.position_getter = lambda n, h, w, device: (
+        grid(n, h, w, device) + (torch.arange(n, device=device) % 3)[:, None, None]
+    )
     return model
 
 

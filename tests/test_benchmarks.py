@@ -3,6 +3,7 @@
 No timing is asserted. The two scripts run in subprocesses started together (their start-up,
 mostly importing torch, overlaps); the error paths of gpu.py are checked in-process.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -18,7 +19,6 @@ import sys
 
 import pytest
 import torch
-
 from compat import CPU_BF16_SDPA, FAKE_CUDA, cpu_bf16_attention
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -29,9 +29,30 @@ BENCH = os.path.join(ROOT, "benchmarks")
 PRECISION = "bf16" if CPU_BF16_SDPA else "fp32"
 
 EXPECTED_KEYS = {
-    "bench", "status", "model", "variant", "frames", "height", "width", "tokens", "kv_len", "device",
-    "device_name", "precision", "dtype", "threads", "time_ms", "time_ms_all", "repeats", "warmup",
-    "weights_bytes", "max_memory_allocated_bytes", "max_memory_reserved_bytes", "torch", "pinned_host_peak_bytes", "sdpa_pinned",
+    "bench",
+    "status",
+    "model",
+    "variant",
+    "frames",
+    "height",
+    "width",
+    "tokens",
+    "kv_len",
+    "device",
+    "device_name",
+    "precision",
+    "dtype",
+    "threads",
+    "time_ms",
+    "time_ms_all",
+    "repeats",
+    "warmup",
+    "weights_bytes",
+    "max_memory_allocated_bytes",
+    "max_memory_reserved_bytes",
+    "torch",
+    "pinned_host_peak_bytes",
+    "sdpa_pinned",
 }
 
 
@@ -41,11 +62,23 @@ def scripts(tmp_path_factory):
     csv_path = str(tmp_path_factory.mktemp("flops") / "flops.csv")
     env = dict(os.environ, OMP_NUM_THREADS="1")  # a loaded 2-core machine: one thread is faster and steadier
     cmds = {
-        "gpu": [sys.executable, os.path.join(BENCH, "gpu.py"), "--device", "cpu", "--tiny", "--threads", "1", "--precision", PRECISION],
+        "gpu": [
+            sys.executable,
+            os.path.join(BENCH, "gpu.py"),
+            "--device",
+            "cpu",
+            "--tiny",
+            "--threads",
+            "1",
+            "--precision",
+            PRECISION,
+        ],
         "flops": [sys.executable, os.path.join(BENCH, "flops.py"), "--tiny", "--frames", "8", "--csv", csv_path],
     }
-    procs = {k: subprocess.Popen(c, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for k, c in cmds.items()}
+    procs = {
+        k: subprocess.Popen(c, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for k, c in cmds.items()
+    }
     results = {}
     try:
         for k, p in procs.items():
@@ -84,14 +117,27 @@ def test_gpu_smoke_mode_prints_one_json_line_per_measurement(scripts):
     assert rc == 0, err
     lines = [line for line in out.splitlines() if line.strip()]
     records = [json.loads(line) for line in lines]  # every stdout line is JSON
-    variants = ("dense", "patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu", "infer-recompute")
+    variants = (
+        "dense",
+        "patched",
+        "release",
+        "release-stream",
+        "drop-in",
+        "infer-device",
+        "infer-cpu",
+        "infer-recompute",
+    )
     assert len(records) == 2 * len(variants)
     assert {(r["variant"], r["frames"]) for r in records} == {(v, s) for v in variants for s in (2, 4)}
     for r in records:
         assert EXPECTED_KEYS <= r.keys(), EXPECTED_KEYS - r.keys()
         assert r["status"] == "ok"
         assert r["bench"] == "vggt_forward" and r["model"] == "tiny" and r["device"] == "cpu"
-        assert r["dtype"] == {"bf16": "bfloat16", "fp32": "float32"}[PRECISION] and r["precision"] == PRECISION and r["threads"] == 1
+        assert (
+            r["dtype"] == {"bf16": "bfloat16", "fp32": "float32"}[PRECISION]
+            and r["precision"] == PRECISION
+            and r["threads"] == 1
+        )
         # the format of the timings, never their size (a duration depends on the machine's load)
         assert r["repeats"] == len(r["time_ms_all"]) >= 1
         assert all(isinstance(t, float) and math.isfinite(t) for t in r["time_ms_all"])
@@ -124,20 +170,44 @@ def test_flops_script_counts_patched_below_dense(scripts):
         assert int(row[f"{name}_peak_bytes"]) > int(row[f"{name}_weights_bytes"]) > 0
     assert int(row["patched_global_attn"]) < int(row["dense_global_attn"])
     # the release's global attention: its descriptor layers plus its frame-local layers, nothing dense
-    assert int(row["release_global_attn"]) == int(row["release_global_attn_descriptor"]) + int(row["release_global_attn_frame"])
+    assert int(row["release_global_attn"]) == int(row["release_global_attn_descriptor"]) + int(
+        row["release_global_attn_frame"]
+    )
     assert int(row["release_global_attn_frame"]) > 0 and int(row["release_global_attn_dense"]) == 0
     assert int(row["patched_kv_len"]) < int(row["dense_kv_len"])
     assert int(row["patched_global_attn_working_set_bytes"]) < int(row["dense_global_attn_working_set_bytes"])
 
 
 def test_gpu_reports_out_of_memory_and_skips_that_variant_at_larger_frames():
-    rc, records = _run_gpu_main(["--device", "cpu", "--tiny", "--threads", "1", "--frames", "2", "4",
-                                 "--warmup", "0", "--repeats", "1", "--fail-at", "dense:2"])
+    rc, records = _run_gpu_main(
+        [
+            "--device",
+            "cpu",
+            "--tiny",
+            "--threads",
+            "1",
+            "--frames",
+            "2",
+            "4",
+            "--warmup",
+            "0",
+            "--repeats",
+            "1",
+            "--fail-at",
+            "dense:2",
+        ]
+    )
     assert rc == 0
     status = {(r["variant"], r["frames"]): r["status"] for r in records}
-    assert status == {("dense", 2): "oom", ("dense", 4): "skipped",
-                      **{(v, s): "ok" for v in ("patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu",
-                                                "infer-recompute") for s in (2, 4)}}
+    assert status == {
+        ("dense", 2): "oom",
+        ("dense", 4): "skipped",
+        **{
+            (v, s): "ok"
+            for v in ("patched", "release", "release-stream", "drop-in", "infer-device", "infer-cpu", "infer-recompute")
+            for s in (2, 4)
+        },
+    }
     oom = next(r for r in records if r["status"] == "oom")
     assert "out of memory" in oom["error"] and oom["time_ms"] is None
     for r in records:
@@ -151,10 +221,34 @@ def test_gpu_check_runs_a_warm_up_with_chunks_and_keyframes_and_writes_one_json(
 
     chosen = []
     original = flash_descriptor_attn.select_keyframes
-    monkeypatch.setattr(flash_descriptor_attn, "select_keyframes", lambda f, k, *a: (chosen.append(f.shape[1]), original(f, k, *a))[1])
+    monkeypatch.setattr(
+        flash_descriptor_attn, "select_keyframes", lambda f, k, *a: (chosen.append(f.shape[1]), original(f, k, *a))[1]
+    )
     out = tmp_path / "gpu.json"
-    rc, records = _run_gpu_main(["--device", "cpu", "--tiny", "--threads", "1", "--frames", "2", "--warmup", "0", "--repeats", "1",
-                                 "--chunk", "2", "--keyframe-every", "2", "--check", "--out", str(out), "--precision", "fp32"])
+    rc, records = _run_gpu_main(
+        [
+            "--device",
+            "cpu",
+            "--tiny",
+            "--threads",
+            "1",
+            "--frames",
+            "2",
+            "--warmup",
+            "0",
+            "--repeats",
+            "1",
+            "--chunk",
+            "2",
+            "--keyframe-every",
+            "2",
+            "--check",
+            "--out",
+            str(out),
+            "--precision",
+            "fp32",
+        ]
+    )
     assert rc == 0
     assert json.loads(out.read_text()) == records and len(records) == 9
     assert records[0]["variant"] == "bad keyframe" and records[0]["keyframe_check"] == "ok"
@@ -244,15 +338,18 @@ def test_gpu_without_cuda_says_so_as_json():
     assert r["status"] == "error" and "CUDA is not available" in r["error"]
 
 
-@pytest.mark.parametrize("argv", [
-    ["--frames", "0"],
-    ["--height", "100"],
-    ["--repeats", "0"],
-    ["--budget", "-1"],
-    ["--device", "cpu", "--threads", "0"],
-    ["--precision", "fp8"],
-    ["--fail-at", "dense"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--frames", "0"],
+        ["--height", "100"],
+        ["--repeats", "0"],
+        ["--budget", "-1"],
+        ["--device", "cpu", "--threads", "0"],
+        ["--precision", "fp8"],
+        ["--fail-at", "dense"],
+    ],
+)
 def test_gpu_rejects_bad_arguments(argv):
     gpu = _load_gpu_module()
     with contextlib.redirect_stderr(io.StringIO()), pytest.raises(SystemExit) as exc:
@@ -268,8 +365,20 @@ def test_gpu_rejects_unknown_devices():
 def test_seqpar_counts_equal_the_closed_form():
     """benchmarks/seqpar.py: the bytes counted on the collectives (gloo, 2 and 3 processes) equal
     the closed form used for the VGGT-1B-size table; it exits non-zero otherwise."""
-    cmd = [sys.executable, os.path.join(BENCH, "seqpar.py"), "--only", "bytes", "--no-memory", "--frames", "200", "--ranks", "2"]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    cmd = [
+        sys.executable,
+        os.path.join(BENCH, "seqpar.py"),
+        "--only",
+        "bytes",
+        "--no-memory",
+        "--frames",
+        "200",
+        "--ranks",
+        "2",
+    ]
+    out = subprocess.run(
+        cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=dict(os.environ, OMP_NUM_THREADS="1")
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "counted == closed form in 20 of 20 cases" in out.stdout
     row = next(line for line in out.stdout.splitlines() if line.startswith("| 200 | 2 |"))
@@ -280,8 +389,22 @@ def test_stream_memory_endless_mode_is_flat_with_a_budget(tmp_path):
     """--endless: one stream without and one with a budget; the budget's memory stops growing."""
     out = tmp_path / "endless.csv"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    run = subprocess.run([sys.executable, os.path.join(BENCH, "stream_memory.py"), "--endless", "40", "--budget", "200",
-                          "--csv", str(out)], capture_output=True, text=True, timeout=600, env=env)
+    run = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(BENCH, "stream_memory.py"),
+            "--endless",
+            "40",
+            "--budget",
+            "200",
+            "--csv",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     rows = list(csv.DictReader(open(out)))
     free = [r for r in rows if r["budget"] == "none"]
@@ -290,7 +413,9 @@ def test_stream_memory_endless_mode_is_flat_with_a_budget(tmp_path):
     tokens = [int(r["memory_tokens"]) for r in free]
     assert tokens == [64 + 21 * f for f in range(4, 41, 4)]  # 8x8 grid, ratio 2: 64 patches, units of 5 + 16
     assert [int(r["memory_tokens"]) for r in bound] == [min(200, t) for t in tokens]
-    assert len({r["cache_bytes"] for r in bound[2:]}) == 1 and int(free[-1]["cache_bytes"]) > int(bound[-1]["cache_bytes"])
+    assert len({r["cache_bytes"] for r in bound[2:]}) == 1 and int(free[-1]["cache_bytes"]) > int(
+        bound[-1]["cache_bytes"]
+    )
     assert "ms/chunk, budget none" in run.stdout and "ms/chunk, budget 200" in run.stdout
 
 
@@ -314,7 +439,10 @@ def test_accuracy_scenes_have_exact_ground_truth_in_vggts_normalisation():
     seq = A.render_sequence(0, 0, 4)
     assert seq["images"].shape == (4, 3, A.H, A.W) and 0 <= seq["images"].min() and seq["images"].max() <= 1
     K = np.broadcast_to(seq["intrinsics"], (4, 3, 3))
-    assert np.abs(metrics.unproject(seq["depth"], seq["extrinsics"], K) - seq["points"]).max() < 1e-9 * np.abs(seq["points"]).max()
+    assert (
+        np.abs(metrics.unproject(seq["depth"], seq["extrinsics"], K) - seq["points"]).max()
+        < 1e-9 * np.abs(seq["points"]).max()
+    )
     assert seq["depth"].min() > 0 and np.isfinite(seq["depth"]).all()
     s = {k: torch.from_numpy(np.asarray(v)).double() for k, v in seq.items()}
     t = A.targets(s, torch.tensor([1, 2, 3]))
@@ -322,21 +450,54 @@ def test_accuracy_scenes_have_exact_ground_truth_in_vggts_normalisation():
     pts = metrics.unproject(t["depth"], t["extrinsics"], K[:3])
     assert abs(np.linalg.norm(pts, axis=-1).mean() - 1.0) < 1e-9
     E, Kp = cameras(t["pose_enc"].double(), A.H, A.W)
-    assert torch.allclose(E, t["extrinsics"], atol=1e-6) and torch.allclose(Kp, s["intrinsics"].expand(3, 3, 3), rtol=1e-6)
+    assert torch.allclose(E, t["extrinsics"], atol=1e-6) and torch.allclose(
+        Kp, s["intrinsics"].expand(3, 3, 3), rtol=1e-6
+    )
     assert (t["pose_enc"][:, 6] >= 0).all()  # w >= 0
 
 
 def test_accuracy_script_trains_evaluates_and_writes_its_table(tmp_path):
-    run = subprocess.run([sys.executable, os.path.join(BENCH, "accuracy.py"), "--train-scenes", "3", "--test-scenes", "1",
-                          "--frames", "3", "--steps", "2", "--finetune-steps", "1", "--variants", "paper,release",
-                          "--no-lora", "--threads", "1", "--work", str(tmp_path / "work"), "--out", str(tmp_path / "out")],
-                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    run = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(BENCH, "accuracy.py"),
+            "--train-scenes",
+            "3",
+            "--test-scenes",
+            "1",
+            "--frames",
+            "3",
+            "--steps",
+            "2",
+            "--finetune-steps",
+            "1",
+            "--variants",
+            "paper,release",
+            "--no-lora",
+            "--threads",
+            "1",
+            "--work",
+            str(tmp_path / "work"),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     with open(tmp_path / "out" / "accuracy.csv") as f:
         rows = list(csv.DictReader(f))
     assert [(r["variant"], r["mode"]) for r in rows] == [
-        ("untrained", "initial"), ("dense", "trained"), ("no global attention", "zero-shot"), ("paper", "zero-shot"),
-        ("paper", "ft-aggregator"), ("release", "zero-shot"), ("release", "ft-aggregator")]
+        ("untrained", "initial"),
+        ("dense", "trained"),
+        ("no global attention", "zero-shot"),
+        ("paper", "zero-shot"),
+        ("paper", "ft-aggregator"),
+        ("release", "zero-shot"),
+        ("release", "ft-aggregator"),
+    ]
     assert all(math.isfinite(float(r[k])) for r in rows for k in ("ape", "are", "auc@30", "abs_rel", "chamfer", "nc"))
     record = json.loads((tmp_path / "out" / "accuracy.json").read_text())
     assert record["seed"] == 0 and record["train_seconds"] > 0 and len(record["rows"]) == 7

@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import copy
-
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import HEADS, PSI, C, make_attention, make_inputs  # noqa: F401  (shared helpers)
+from reference_vggt import Attention, RotaryPositionEmbedding2D  # noqa: F401
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, num_keyframes, select_keyframes
-from reference_vggt import Attention, RotaryPositionEmbedding2D  # noqa: F401
-from conftest import C, HEADS, PSI, make_attention, make_inputs  # noqa: F401  (shared helpers)
-
 
 
 def reference_descriptor_attention(attn, x, pos, layout, r, keyframes, special=True, first=True):
@@ -23,25 +20,27 @@ def reference_descriptor_attention(attn, x, pos, layout, r, keyframes, special=T
     for b in range(B):
         toks, poss = [], []
         for s in range(S):
-            fr = x[b, s * (psi + h * w):(s + 1) * (psi + h * w)]
-            fp = pos[b, s * (psi + h * w):(s + 1) * (psi + h * w)]
+            fr = x[b, s * (psi + h * w) : (s + 1) * (psi + h * w)]
+            fp = pos[b, s * (psi + h * w) : (s + 1) * (psi + h * w)]
             g = fr[psi:].T.reshape(1, C, h, w).to(torch.promote_types(x.dtype, torch.float32))
             d = F.interpolate(g, size=(hd, wd), mode="bilinear", align_corners=False).to(x.dtype)
             gp = fp[psi:].T.reshape(1, 2, h, w).float()
             dp = F.interpolate(gp, size=(hd, wd), mode="nearest").long()
             if special:
-                toks.append(fr[:psi]); poss.append(fp[:psi])
-            toks.append(d.reshape(C, -1).T); poss.append(dp.reshape(2, -1).T)
+                toks.append(fr[:psi])
+                poss.append(fp[:psi])
+            toks.append(d.reshape(C, -1).T)
+            poss.append(dp.reshape(2, -1).T)
         anchors = ([0] if first else []) + [int(i) for i in keyframes[b]]
         for s in anchors:
-            toks.append(x[b, s * (psi + h * w) + psi:(s + 1) * (psi + h * w)])
-            poss.append(pos[b, s * (psi + h * w) + psi:(s + 1) * (psi + h * w)])
+            toks.append(x[b, s * (psi + h * w) + psi : (s + 1) * (psi + h * w)])
+            poss.append(pos[b, s * (psi + h * w) + psi : (s + 1) * (psi + h * w)])
         kv, kvp = torch.cat(toks)[None], torch.cat(poss)[None]
-        qkv = attn.qkv(x[b:b + 1])
+        qkv = attn.qkv(x[b : b + 1])
         q = qkv[..., :C].view(1, N, HEADS, -1).transpose(1, 2)
         kvp_ = attn.qkv(kv)[..., C:].view(1, -1, 2, HEADS, C // HEADS).permute(2, 0, 3, 1, 4)
         k, v = kvp_[0], kvp_[1]
-        q, k = attn.rope(attn.q_norm(q), pos[b:b + 1]), attn.rope(attn.k_norm(k), kvp)
+        q, k = attn.rope(attn.q_norm(q), pos[b : b + 1]), attn.rope(attn.k_norm(k), kvp)
         a = ((q @ k.transpose(-1, -2)) * attn.scale).softmax(-1) @ v
         outs.append(attn.proj(a.transpose(1, 2).reshape(1, N, C)))
     return torch.cat(outs)
@@ -61,7 +60,9 @@ def test_ratio_one_equals_dense(dtype, tol, fused, flags):
     x, pos, layout = make_inputs(2, 3, 4, 5, dtype)
     attn = make_attention(4, 5, dtype, fused)
     special, first, kf = flags
-    da = DescriptorAttention.from_attention(attn, ratio=1, keyframe_every=1, special_tokens=special, first_frame=first, keyframes=kf)
+    da = DescriptorAttention.from_attention(
+        attn, ratio=1, keyframe_every=1, special_tokens=special, first_frame=first, keyframes=kf
+    )
     with torch.no_grad():
         ref = dense(attn, x, pos)
         out = da(x, pos, layout=layout)
@@ -72,10 +73,14 @@ def test_ratio_one_equals_dense(dtype, tol, fused, flags):
 
 
 @pytest.mark.parametrize("S,h,w,r", [(1, 4, 4, 4), (3, 5, 7, 4), (7, 3, 9, 2), (2, 2, 3, 4), (4, 6, 6, 3)])
-@pytest.mark.parametrize("special,first,kf", [(True, True, True), (False, True, True), (True, False, True), (True, True, False)])
+@pytest.mark.parametrize(
+    "special,first,kf", [(True, True, True), (False, True, True), (True, False, True), (True, True, False)]
+)
 def test_kv_count(S, h, w, r, special, first, kf):
     x, pos, layout = make_inputs(1, S, h, w)
-    da = DescriptorAttention(C, HEADS, ratio=r, keyframe_every=2, special_tokens=special, first_frame=first, keyframes=kf)
+    da = DescriptorAttention(
+        C, HEADS, ratio=r, keyframe_every=2, special_tokens=special, first_frame=first, keyframes=kf
+    )
     k = num_keyframes(S, 2) if kf else 0
     expect = S * ((PSI if special else 0) + (h // r or 1) * (w // r or 1)) + (int(first) + k) * h * w
     kv, kv_pos = da.key_values(x, pos, layout, project=False)[:2]
@@ -112,7 +117,9 @@ def test_flags_off_match_reference():
     da = DescriptorAttention.from_attention(attn, ratio=2, special_tokens=False, first_frame=False, keyframes=False)
     with torch.no_grad():
         out = da(x, pos, layout=layout)
-        ref = reference_descriptor_attention(attn, x, pos, layout, 2, torch.zeros(1, 0, dtype=torch.long), special=False, first=False)
+        ref = reference_descriptor_attention(
+            attn, x, pos, layout, 2, torch.zeros(1, 0, dtype=torch.long), special=False, first=False
+        )
     torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
 
 
@@ -352,7 +359,11 @@ def tie_inputs(seed, B=2):
     """S = 4 frames: frame 0 and three candidates, two of them mirror images about a point, so
     that a 2-member cluster's centre is exactly equidistant from both (an exact tie)."""
     g = torch.Generator().manual_seed(seed)
-    centre, offset, far = torch.randn(B, 1, 16, generator=g), torch.randn(B, 1, 16, generator=g), 10 * torch.randn(B, 1, 16, generator=g)
+    centre, offset, far = (
+        torch.randn(B, 1, 16, generator=g),
+        torch.randn(B, 1, 16, generator=g),
+        10 * torch.randn(B, 1, 16, generator=g),
+    )
     return torch.cat([torch.randn(B, 1, 16, generator=g), centre + offset, centre - offset, centre + far], dim=1)
 
 
@@ -360,7 +371,14 @@ def tie_inputs(seed, B=2):
 def test_keyframe_ties_resolve_by_frame_index(seed):
     feats = tie_inputs(seed)
     picks = select_keyframes(feats, 2)
-    for variant in (feats * (1 + 1e-7), feats * 1e3, feats * 1e-3, feats.double(), feats.double() * (1 + 1e-9), feats + 5.0):
+    for variant in (
+        feats * (1 + 1e-7),
+        feats * 1e3,
+        feats * 1e-3,
+        feats.double(),
+        feats.double() * (1 + 1e-9),
+        feats + 5.0,
+    ):
         assert torch.equal(select_keyframes(variant, 2), picks)
     # the mirrored pair (frames 1 and 2) forms one cluster; its tie goes to the lower frame, 1
     assert picks.tolist() == [[1, 3]] * feats.shape[0]

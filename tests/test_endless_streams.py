@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import KEYS, make_attention, make_images, make_inputs, make_model, rel
 
 from flash_descriptor_attn import DescriptorAttention, DescriptorCache, FrameLayout
 from patch_vggt import POSE_WINDOW, stream_vggt
-from conftest import KEYS, make_attention, make_images, make_inputs, make_model, rel
 
 OPTS = dict(chunk_size=3, retain_every=1, ratio=2)  # 42x56 frames: a 3x4 grid, units of 5 + 1*2 = 7 tokens
 ANCHOR, UNIT = 12, 7
@@ -61,7 +61,7 @@ def test_budget_bounds_every_layer_and_cost_is_flat(store, monkeypatch):
     assert out.memory_tokens == (budget, budget)
     bytes_ = [pred.cache_bytes for _, pred in seen]
     assert len(set(bytes_[2:])) == 1  # flat once the budget binds (from chunk 2 on)
-    per_chunk = [lengths[i:i + 2] for i in range(0, len(lengths), 2)]  # 2 global layers a chunk
+    per_chunk = [lengths[i : i + 2] for i in range(0, len(lengths), 2)]  # 2 global layers a chunk
     assert len(per_chunk) == 10
     # each chunk attends to the memory (<= budget) and its own 3 frames' units: flat once bound
     assert all(max(c) <= budget + 3 * UNIT for c in per_chunk)
@@ -99,7 +99,9 @@ def test_eviction_is_deterministic_and_keeps_frame_0(store):
     runs = [stream_vggt(model, images, memory_budget=budget, store=store, **OPTS) for _ in range(2)]
     for key in KEYS:
         assert torch.equal(runs[0][key], runs[1][key])
-    first = stream_vggt(model, images[:, :3], store=store, **OPTS)  # frame 0's anchor and unit as the first chunk left them
+    first = stream_vggt(
+        model, images[:, :3], store=store, **OPTS
+    )  # frame 0's anchor and unit as the first chunk left them
     for layer in range(2):
         kept, anchor = runs[0].state["memory"][layer], first.state["memory"][layer]
         assert kept["protected"] == ANCHOR + UNIT
@@ -200,13 +202,15 @@ def test_online_pose_is_the_camera_head_over_the_frames_so_far():
     out, seen = collect(model, images)
     for t, (_, pred) in enumerate(seen):
         upto = stream_vggt(model, images[:, : 3 * (t + 1)], **OPTS)["pose_enc"]
-        assert rel(pred["pose_enc"], upto[:, 3 * t:]) <= 1e-6
+        assert rel(pred["pose_enc"], upto[:, 3 * t :]) <= 1e-6
     assert out["pose_enc"].shape == (1, 9, 9)  # the whole stream's: the camera head over every frame
     assert rel(seen[-1][1]["pose_enc"], out["pose_enc"][:, 6:]) <= 1e-6  # the last chunk saw every frame too
     assert rel(seen[0][1]["pose_enc"], out["pose_enc"][:, :3]) > 1e-4  # an early chunk did not (about 5e-3)
 
 
-@pytest.mark.parametrize("window, budget, expect", [(None, None, None), (2, None, 2), (None, FLOOR, POSE_WINDOW), (0, FLOOR, 0)])
+@pytest.mark.parametrize(
+    "window, budget, expect", [(None, None, None), (2, None, 2), (None, FLOOR, POSE_WINDOW), (0, FLOOR, 0)]
+)
 def test_pose_window_bounds_what_the_camera_head_sees(window, budget, expect):
     model = make_model()
     frames = []
@@ -217,8 +221,10 @@ def test_pose_window_bounds_what_the_camera_head_sees(window, budget, expect):
         handle.remove()
     online = frames[:5]  # one call per chunk; then, where every frame is kept, the final head over all
     starts = [0, 3, 6, 9, 12]
-    assert online == [s + min(3, 14 - s) if s == 0 else 1 + (s - 1 if expect is None else min(expect, s - 1)) + min(3, 14 - s)
-                      for s in starts]
+    assert online == [
+        s + min(3, 14 - s) if s == 0 else 1 + (s - 1 if expect is None else min(expect, s - 1)) + min(3, 14 - s)
+        for s in starts
+    ]
     assert frames[5:] == ([14] if budget is None else [])
 
 
@@ -228,7 +234,7 @@ def test_pose_window_bounds_what_the_camera_head_sees(window, budget, expect):
 def chunks_of(images, sizes):
     start = 0
     for n in sizes:
-        yield images[:, start:start + n]
+        yield images[:, start : start + n]
         start += n
 
 
@@ -271,7 +277,7 @@ def test_resume_twice_and_from_a_short_first_part():
         part = stream_vggt(model, images[:, a:b], resume=state, **OPTS)
         done = b if b == 10 else b // 3 * 3  # frames whose chunk is whole (or the stream's own last chunk)
         assert part["depth"].shape[1] == b - a
-        assert torch.equal(part["depth"][:, : max(0, done - a)], whole["depth"][:, a:max(a, done)])
+        assert torch.equal(part["depth"][:, : max(0, done - a)], whole["depth"][:, a : max(a, done)])
         state = saved(part.state)
     assert state["frames"] == 10 and state["chunks"] == 3 and state["pending"].shape[1] == 1
     assert (part["pose_enc"] - whole["pose_enc"]).abs().max() <= 1e-6
@@ -307,20 +313,25 @@ def test_keep_outputs_false_with_a_budget_keeps_no_growing_state():
     assert out.state["cameras"]["recent"].shape[1] == 4 and out.state["cameras"]["every_frame"] is None
     with pytest.raises(ValueError, match="pass keep_outputs=False"):
         stream_vggt(model, make_images(1, 3), resume=out.state, memory_budget=FLOOR, pose_window=4, **OPTS)
-    more = stream_vggt(model, make_images(1, 3), resume=out.state, memory_budget=FLOOR, pose_window=4, keep_outputs=False, **OPTS)
+    more = stream_vggt(
+        model, make_images(1, 3), resume=out.state, memory_budget=FLOOR, pose_window=4, keep_outputs=False, **OPTS
+    )
     assert more.state["frames"] == 33
 
 
-@pytest.mark.parametrize("change, message", [
-    (dict(ratio=4), "ratio=2 in the state, 4 in this call"),
-    (dict(chunk_size=4), "chunk_size=3 in the state, 4"),
-    (dict(retain_every=2), "retain_every"),
-    (dict(store="kv"), "store='tokens' in the state, 'kv'"),
-    (dict(memory_budget=FLOOR + 1), "memory_budget"),
-    (dict(pose_window=3), "pose_window"),
-    (dict(preset="release-stream", layers=[1]), "preset='paper' in the state"),
-    (dict(layers=[0]), "layers"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(ratio=4), "ratio=2 in the state, 4 in this call"),
+        (dict(chunk_size=4), "chunk_size=3 in the state, 4"),
+        (dict(retain_every=2), "retain_every"),
+        (dict(store="kv"), "store='tokens' in the state, 'kv'"),
+        (dict(memory_budget=FLOOR + 1), "memory_budget"),
+        (dict(pose_window=3), "pose_window"),
+        (dict(preset="release-stream", layers=[1]), "preset='paper' in the state"),
+        (dict(layers=[0]), "layers"),
+    ],
+)
 def test_resume_with_other_options_raises(change, message):
     model = make_model()
     state = stream_vggt(model, make_images(1, 6), memory_budget=FLOOR, **OPTS).state
@@ -336,12 +347,17 @@ def test_resume_with_another_model_or_input_raises():
     deeper = saved(stream_vggt(make_model(depth=3), make_images(2, 6), **OPTS).state)  # another depth: named as such
     with pytest.raises(ValueError, match="another model: global_layers=3 in the state, 2 in this call"):
         stream_vggt(model, make_images(2, 3), resume=deeper, **OPTS)
-    with pytest.raises(ValueError, match=r"had \(batch, height, width\) = \(2, 42, 56\), these images have \(2, 56, 56\)"):
+    with pytest.raises(
+        ValueError, match=r"had \(batch, height, width\) = \(2, 42, 56\), these images have \(2, 56, 56\)"
+    ):
         stream_vggt(model, make_images(2, 3, 4, 4), resume=state, **OPTS)
     with pytest.raises(ValueError, match=r"\(2, 42, 56\), these images have \(1, 42, 56\)"):
         stream_vggt(model, make_images(1, 3), resume=state, **OPTS)
     pending = saved(stream_vggt(model, make_images(2, 4), **OPTS).state)  # one frame pending
-    with pytest.raises(ValueError, match=r"had frames \(B, 3, H, W\) = \(2, 3, 42, 56\) torch.float32, these images have \(2, 3, 56, 56\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"had frames \(B, 3, H, W\) = \(2, 3, 42, 56\) torch.float32, these images have \(2, 3, 56, 56\)",
+    ):
         stream_vggt(model, make_images(2, 3, 4, 4), resume=pending, **OPTS)
     with pytest.raises(ValueError, match=r"these images have \(1, 3, 42, 56\)"):
         stream_vggt(model, make_images(1, 3), resume=pending, **OPTS)
@@ -354,17 +370,20 @@ def test_resume_with_another_model_or_input_raises():
         stream_vggt(model, make_images(2, 3), resume=broken, **OPTS)
 
 
-@pytest.mark.parametrize("kw, error, message", [
-    (dict(memory_budget=0), ValueError, "memory_budget must be >= 1"),
-    (dict(memory_budget=True), TypeError, "memory_budget must be an int"),
-    (dict(memory_budget=400.0), TypeError, "memory_budget must be an int"),
-    (dict(memory_budget="400"), TypeError, "memory_budget must be an int"),
-    (dict(pose_window=-1), ValueError, "pose_window must be >= 0"),
-    (dict(pose_window=2.5), TypeError, "pose_window must be an int"),
-    (dict(keep_outputs="no"), TypeError, "keep_outputs must be a bool"),
-    (dict(on_chunk=3), TypeError, "on_chunk must be None or a callable"),
-    (dict(output_device="nowhere"), ValueError, "output_device must be a torch.device"),
-])
+@pytest.mark.parametrize(
+    "kw, error, message",
+    [
+        (dict(memory_budget=0), ValueError, "memory_budget must be >= 1"),
+        (dict(memory_budget=True), TypeError, "memory_budget must be an int"),
+        (dict(memory_budget=400.0), TypeError, "memory_budget must be an int"),
+        (dict(memory_budget="400"), TypeError, "memory_budget must be an int"),
+        (dict(pose_window=-1), ValueError, "pose_window must be >= 0"),
+        (dict(pose_window=2.5), TypeError, "pose_window must be an int"),
+        (dict(keep_outputs="no"), TypeError, "keep_outputs must be a bool"),
+        (dict(on_chunk=3), TypeError, "on_chunk must be None or a callable"),
+        (dict(output_device="nowhere"), ValueError, "output_device must be a torch.device"),
+    ],
+)
 def test_bad_arguments(kw, error, message):
     with pytest.raises(error, match=message):
         stream_vggt(make_model(), make_images(1, 3), **{**OPTS, **kw})
@@ -399,7 +418,9 @@ def test_a_tampered_state_raises_a_clear_error_before_any_work(store):
     cases = {
         "second tensor shorter": lambda m: dict(m, tensors=[m["tensors"][0], cut(m["tensors"][1])]),
         "second tensor missing": lambda m: dict(m, tensors=m["tensors"][:1]) if store == "kv" else None,
-        "keys of another dtype": lambda m: dict(m, tensors=[t.double() if t.is_floating_point() else t for t in m["tensors"]]),
+        "keys of another dtype": lambda m: dict(
+            m, tensors=[t.double() if t.is_floating_point() else t for t in m["tensors"]]
+        ),
         "integer tokens": lambda m: dict(m, tensors=[m["tensors"][0].long(), *m["tensors"][1:]]),
         "frame 0 unprotected": lambda m: dict(m, protected=0),
         "another batch": lambda m: dict(m, tensors=[t.expand(2, *t.shape[1:]) for t in m["tensors"]]),
@@ -409,12 +430,19 @@ def test_a_tampered_state_raises_a_clear_error_before_any_work(store):
         if fn(dict(state["memory"][0])) is None:
             continue
         with pytest.raises(ValueError, match="resume|memory"):
-            stream_vggt(model, make_images(1, 3), resume=_tampered(state, fn), on_chunk=lambda *a: calls.append(a), **kw)
+            stream_vggt(
+                model, make_images(1, 3), resume=_tampered(state, fn), on_chunk=lambda *a: calls.append(a), **kw
+            )
     cams = state["cameras"]
-    for bad in ({"cameras": "garbage"}, {"cameras": dict(cams, first=cams["first"].double())},
-                {"cameras": dict(cams, every_frame=cams["every_frame"][:, :2])}, {"input": [1, 42, 56]},
-                {"pending": state["pending"].double()}, {"pending": state["pending"].to(torch.uint8)},
-                {"pending": state["pending"][:, :, :2]}):
+    for bad in (
+        {"cameras": "garbage"},
+        {"cameras": dict(cams, first=cams["first"].double())},
+        {"cameras": dict(cams, every_frame=cams["every_frame"][:, :2])},
+        {"input": [1, 42, 56]},
+        {"pending": state["pending"].double()},
+        {"pending": state["pending"].to(torch.uint8)},
+        {"pending": state["pending"][:, :, :2]},
+    ):
         with pytest.raises(ValueError, match="resume"):
             stream_vggt(model, make_images(1, 3), resume={**state, **bad}, on_chunk=lambda *a: calls.append(a), **kw)
     assert calls == []
@@ -431,9 +459,16 @@ def test_each_chunk_carries_the_state_to_resume_from(budget):
     images = make_images(1, 13)
     whole = stream_vggt(model, images, memory_budget=budget, **OPTS)
     checkpoints = {}
-    stream_vggt(model, images[:, :8], memory_budget=budget, **OPTS,
-                on_chunk=lambda i, pred: checkpoints.__setitem__(i, saved(pred.state)))
-    assert sorted(checkpoints) == [0, 1, 2] and checkpoints[1]["frames"] == 6 and checkpoints[2]["pending"].shape[1] == 2
+    stream_vggt(
+        model,
+        images[:, :8],
+        memory_budget=budget,
+        **OPTS,
+        on_chunk=lambda i, pred: checkpoints.__setitem__(i, saved(pred.state)),
+    )
+    assert (
+        sorted(checkpoints) == [0, 1, 2] and checkpoints[1]["frames"] == 6 and checkpoints[2]["pending"].shape[1] == 2
+    )
     for i, state in checkpoints.items():
         n = state["frames"]
         rest = stream_vggt(model, images[:, n:], memory_budget=budget, resume=state, **OPTS)
@@ -458,5 +493,7 @@ def test_the_default_pose_window_applies_once_the_budget_binds():
         tight = stream_vggt(model, images, memory_budget=4 + 3 * (5 + 1) + 6, **kw)  # 2x2 grid: binds after chunk 1
     finally:
         handle.remove()
-    assert dict(tight) == {} and max(frames) == 1 + POSE_WINDOW + 3 and frames[-1] == 1 + POSE_WINDOW + 2  # 74 frames: a last chunk of 2
+    assert (
+        dict(tight) == {} and max(frames) == 1 + POSE_WINDOW + 3 and frames[-1] == 1 + POSE_WINDOW + 2
+    )  # 74 frames: a last chunk of 2
     assert tight.state["cameras"]["every_frame"] is None and tight.state["cameras"]["recent"].shape[1] == POSE_WINDOW

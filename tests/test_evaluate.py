@@ -22,7 +22,9 @@ sys.path.insert(0, os.path.join(ROOT, "examples"))
 import _images  # noqa: E402
 import metrics  # noqa: E402
 
-_spec = importlib.util.spec_from_file_location("evaluate_example", SCRIPT)  # ("evaluate" may be another installed package)
+_spec = importlib.util.spec_from_file_location(
+    "evaluate_example", SCRIPT
+)  # ("evaluate" may be another installed package)
 evaluate = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(evaluate)
 
@@ -41,8 +43,12 @@ def png_frames(folder, n=5):
 
 def flat(row):
     """Every scalar metric of a metrics.json row, by name."""
-    return {k: v for group in ("pose", "pairs", "depth", "points") for k, v in row[group].items()
-            if isinstance(v, (int, float)) and k not in ("pairs", "points", "scale")}
+    return {
+        k: v
+        for group in ("pose", "pairs", "depth", "points")
+        for k, v in row[group].items()
+        if isinstance(v, (int, float)) and k not in ("pairs", "points", "scale")
+    }
 
 
 def run_main(capsys, *args):
@@ -55,8 +61,24 @@ def run_main(capsys, *args):
 def test_presets_against_dense_write_a_table_metrics_and_a_plot(tmp_path):
     frames = png_frames(tmp_path / "frames")
     out = tmp_path / "eval"
-    run = subprocess.run([sys.executable, SCRIPT, "--images", str(frames), "--presets", "dense,paper", "--width", "56",
-                          "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    run = subprocess.run(
+        [
+            sys.executable,
+            SCRIPT,
+            "--images",
+            str(frames),
+            "--presets",
+            "dense,paper",
+            "--width",
+            "56",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     assert "RANDOM weights" in run.stdout and "5 frames at 56x42" in run.stdout
     assert re.search(r"\[1/2\] dense: running model\(images\) \.\.\. done in [0-9.]+ s", run.stdout)
@@ -64,8 +86,26 @@ def test_presets_against_dense_write_a_table_metrics_and_a_plot(tmp_path):
     assert re.search(r"\n  1 of 2 variants, [0-9.]+ s so far, about [0-9.]+ s left\n", run.stdout)  # an estimate
     assert re.search(r"\n  2 of 2 variants, [0-9.]+ s so far\n", run.stdout)
     header = next(line for line in run.stdout.splitlines() if line.startswith("variant"))
-    assert header.split() == ["variant", "time", "s", "peak", "RSS+", "APE", "ARE", "RPE-t", "RPE-r", "RRA@30", "RTA@30",
-                              "AUC@30", "AbsRel", "tau", "Acc", "Comp", "CD", "NC"]
+    assert header.split() == [
+        "variant",
+        "time",
+        "s",
+        "peak",
+        "RSS+",
+        "APE",
+        "ARE",
+        "RPE-t",
+        "RPE-r",
+        "RRA@30",
+        "RTA@30",
+        "AUC@30",
+        "AbsRel",
+        "tau",
+        "Acc",
+        "Comp",
+        "CD",
+        "NC",
+    ]
     dense_line = next(line for line in run.stdout.splitlines() if line.startswith("dense "))
     assert dense_line.split()[4:] == ["0"] * 4 + ["1"] * 3 + ["0", "1"] + ["0"] * 3 + ["1"]
 
@@ -84,14 +124,20 @@ def test_presets_against_dense_write_a_table_metrics_and_a_plot(tmp_path):
     svg = xml.dom.minidom.parse(str(out / "errors.svg"))
     assert len(svg.getElementsByTagName("polyline")) == 4  # two panels, a line per variant
     texts = [t.firstChild.data for t in svg.getElementsByTagName("text")]
-    assert "dense" in texts and "paper" in texts and any("APE" in t for t in texts) and any("Abs Rel" in t for t in texts)
+    assert (
+        "dense" in texts and "paper" in texts and any("APE" in t for t in texts) and any("Abs Rel" in t for t in texts)
+    )
     assert str(out / "metrics.json") in run.stdout and str(out / "errors.svg") in run.stdout
 
 
 def write_ground_truth(folder, extrinsic, K, values, scale, width, height):
     (folder / "depth").mkdir(parents=True)
-    frames = [dict(image=f"{i:03d}.png", extrinsic=extrinsic[i].tolist(), intrinsic=K[i].tolist()) for i in range(len(values))]
-    (folder / "cameras.json").write_text(json.dumps(dict(width=width, height=height, depth_png_scale=scale, frames=frames)))
+    frames = [
+        dict(image=f"{i:03d}.png", extrinsic=extrinsic[i].tolist(), intrinsic=K[i].tolist()) for i in range(len(values))
+    ]
+    (folder / "cameras.json").write_text(
+        json.dumps(dict(width=width, height=height, depth_png_scale=scale, frames=frames))
+    )
     for i, v in enumerate(values):
         _images.write_png(str(folder / "depth" / f"{i:05d}.png"), v.astype(np.uint16))
 
@@ -122,15 +168,31 @@ def test_ground_truth_metrics_equal_metrics_py_on_the_same_arrays(tmp_path, caps
     E, Kp = (x.numpy() for x in cameras(out["pose_enc"][0].double(), H, W))
     depth = out["depth"][0, ..., 0].float().numpy()  # float32 maps, as evaluate.py keeps them
     gt_depth, valid = (values * scale).astype(np.float32), values > 0
-    want = {**metrics.pose_metrics(E, extrinsic), **metrics.pair_metrics(E, extrinsic),
-            **metrics.depth_metrics(depth, gt_depth, valid=valid),
-            **metrics.point_metrics(metrics.unproject(depth, E, Kp), metrics.unproject(gt_depth, extrinsic, K), valid=valid)}
+    want = {
+        **metrics.pose_metrics(E, extrinsic),
+        **metrics.pair_metrics(E, extrinsic),
+        **metrics.depth_metrics(depth, gt_depth, valid=valid),
+        **metrics.point_metrics(
+            metrics.unproject(depth, E, Kp), metrics.unproject(gt_depth, extrinsic, K), valid=valid
+        ),
+    }
 
     for gt, pillow in (("gt", True), ("gt2", False)):  # with Pillow at the frames' size; numpy's PNG reader, resized
         if not pillow:
             monkeypatch.setattr(_images, "_pillow", lambda: None)
-        code, stdout, err = run_main(capsys, "--images", frames, "--presets", "dense", "--width", W, "--ground-truth",
-                                     tmp_path / gt, "--out", tmp_path / f"out_{gt}")
+        code, stdout, err = run_main(
+            capsys,
+            "--images",
+            frames,
+            "--presets",
+            "dense",
+            "--width",
+            W,
+            "--ground-truth",
+            tmp_path / gt,
+            "--out",
+            tmp_path / f"out_{gt}",
+        )
         assert code == 0, err
         assert ("resized to 56x42 (nearest neighbour)" in stdout) == (gt == "gt2")
         record = json.loads((tmp_path / f"out_{gt}" / "metrics.json").read_text())
@@ -176,11 +238,24 @@ def test_ground_truth_depth_maps_are_found_by_the_names_cameras_json_gives(tmp_p
     (tmp_path / "frames").mkdir()
     for i in range(S):
         _images.write_png(str(tmp_path / "frames" / f"f{i}.png"), np.full((60, 80, 3), 50 * i, np.uint8))
-    code, out, err = run_main(capsys, "--images", tmp_path / "frames", "--presets", "dense", "--width", W,
-                              "--ground-truth", tmp_path / "gt", "--out", tmp_path / "out")
+    code, out, err = run_main(
+        capsys,
+        "--images",
+        tmp_path / "frames",
+        "--presets",
+        "dense",
+        "--width",
+        W,
+        "--ground-truth",
+        tmp_path / "gt",
+        "--out",
+        tmp_path / "out",
+    )
     assert code == 0, err
-    assert "note: 1 ground-truth frame(s) name another image than the frame compared with them (frame 1: f1.png, the " \
-           "ground truth's other.png)" in out
+    assert (
+        "note: 1 ground-truth frame(s) name another image than the frame compared with them (frame 1: f1.png, the "
+        "ground truth's other.png)" in out
+    )
     frames[1]["depth"] = 7
     record = dict(width=W, height=H, depth_png_scale=0.001, frames=frames)
     (tmp_path / "gt" / "cameras.json").write_text(json.dumps(record))
@@ -228,8 +303,20 @@ def test_user_mistakes_are_one_error_line_before_any_model(tmp_path, capsys):
 def test_infer_and_stream_runs_give_finite_metrics(tmp_path, capsys):
     frames = png_frames(tmp_path / "frames", n=3)
     for run, extra in (("infer", ["--frames-per-chunk", "2"]), ("stream", ["--chunk-size", "2"])):
-        code, out, err = run_main(capsys, "--images", frames, "--presets", "paper", "--width", 56, "--run", run, *extra,
-                                  "--out", tmp_path / run)
+        code, out, err = run_main(
+            capsys,
+            "--images",
+            frames,
+            "--presets",
+            "paper",
+            "--width",
+            56,
+            "--run",
+            run,
+            *extra,
+            "--out",
+            tmp_path / run,
+        )
         assert code == 0, err
         assert "[1/2] dense (reference): running model(images)" in out and f"[2/2] paper: running {run}_vggt" in out
         record = json.loads((tmp_path / run / "metrics.json").read_text())

@@ -13,7 +13,16 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_quickstart_default_path():
-    cmd = [sys.executable, os.path.join(ROOT, "examples", "quickstart.py"), "--frames", "5", "--size", "56", "--repeats", "1"]
+    cmd = [
+        sys.executable,
+        os.path.join(ROOT, "examples", "quickstart.py"),
+        "--frames",
+        "5",
+        "--size",
+        "56",
+        "--repeats",
+        "1",
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     exact = re.search(r"r=1 vs dense.*?: (.*)", out.stdout).group(1)
@@ -23,7 +32,9 @@ def test_quickstart_default_path():
     assert max(float(v) for v in re.findall(r"[-+0-9.]+e[-+]\d+", compressed)) > 1e-6
     kv = re.search(r"dense (\d+), descriptor (\d+)", out.stdout)
     assert int(kv.group(2)) < int(kv.group(1))
-    timing = re.search(r"dense [0-9.]+ s, patched [0-9.]+ s -> speed-up ([0-9.]+) \(([0-9.]+)x (faster|slower)\)", out.stdout)
+    timing = re.search(
+        r"dense [0-9.]+ s, patched [0-9.]+ s -> speed-up ([0-9.]+) \(([0-9.]+)x (faster|slower)\)", out.stdout
+    )
     assert timing, out.stdout
     # the words follow the speed-up the script printed (not timings re-read from rounded figures)
     assert timing.group(3) == ("faster" if float(timing.group(1)) >= 1 else "slower")
@@ -46,9 +57,25 @@ def test_multi_gpu_example_under_torchrun_on_cpu(tmp_path):
     """torchrun --nproc_per_node=2 examples/multi_gpu.py (gloo): rank 0 saves every frame's outputs,
     equal to one process on the whole sequence."""
     out = tmp_path / "outputs.pt"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           os.path.join(ROOT, "examples", "multi_gpu.py"), "--frames", "7", "--size", "56", "--dim", "32", "--depth", "2",
-           "--check", "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        os.path.join(ROOT, "examples", "multi_gpu.py"),
+        "--frames",
+        "7",
+        "--size",
+        "56",
+        "--dim",
+        "32",
+        "--depth",
+        "2",
+        "--check",
+        "--out",
+        str(out),
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT, env=env)
     assert run.returncode == 0, (run.stdout[-2000:], run.stderr[-3000:])
@@ -66,8 +93,15 @@ EXAMPLES = ("quickstart", "finetune", "multi_gpu", "reconstruct", "evaluate")
 
 def test_every_example_has_a_clean_help():
     """--help exits 0, shows each default once, leaves no option unexplained and joins no lines."""
-    procs = {name: subprocess.Popen([sys.executable, os.path.join(ROOT, "examples", f"{name}.py"), "--help"],
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for name in EXAMPLES}  # side by side
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, os.path.join(ROOT, "examples", f"{name}.py"), "--help"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for name in EXAMPLES
+    }  # side by side
     for name, proc in procs.items():
         text, err = proc.communicate(timeout=300)
         assert proc.returncode == 0, (name, err[-2000:])
@@ -99,10 +133,25 @@ def test_reconstruct_writes_a_point_cloud_cameras_and_depth_maps(tmp_path):
 
     frames = png_frames(tmp_path / "frames")
     from _images import read_png  # examples/ is on the path now
+
     out = tmp_path / "scene"
-    run = subprocess.run([sys.executable, os.path.join(ROOT, "examples", "reconstruct.py"), "--images", str(frames),
-                          "--out", str(out), "--width", "112", "--frames-per-chunk", "2"],
-                         capture_output=True, text=True, timeout=600)
+    run = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "examples", "reconstruct.py"),
+            "--images",
+            str(frames),
+            "--out",
+            str(out),
+            "--width",
+            "112",
+            "--frames-per-chunk",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     assert "RANDOM weights" in run.stdout and "chunk 2: frames up to 5 of 5 (3 of 3 chunks" in run.stdout
     progress = r"chunk 1: frames up to 4 of 5 \(2 of 3 chunks, [0-9.]+ s so far, about [0-9.]+ s left\)"
@@ -128,26 +177,64 @@ def test_reconstruct_runs_a_plain_forward(tmp_path):
     """--run forward keeps the model's tensors (its pose_enc_list, a list, is left out) and writes the same files."""
     frames = png_frames(tmp_path / "frames")
     out = tmp_path / "scene"
-    run = subprocess.run([sys.executable, os.path.join(ROOT, "examples", "reconstruct.py"), "--images", str(frames),
-                          "--out", str(out), "--width", "56", "--run", "forward"], capture_output=True, text=True, timeout=600)
+    run = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "examples", "reconstruct.py"),
+            "--images",
+            str(frames),
+            "--out",
+            str(out),
+            "--width",
+            "56",
+            "--run",
+            "forward",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     assert (out / "points.ply").exists() and len(os.listdir(out / "depth")) == 5
 
 
 def test_reconstruct_streams_under_a_memory_budget(tmp_path):
     frames = png_frames(tmp_path / "frames")
-    cmd = [sys.executable, os.path.join(ROOT, "examples", "reconstruct.py"), "--images", str(frames), "--width", "112",
-           "--run", "stream", "--chunk-size", "2"]
+    cmd = [
+        sys.executable,
+        os.path.join(ROOT, "examples", "reconstruct.py"),
+        "--images",
+        str(frames),
+        "--width",
+        "112",
+        "--run",
+        "stream",
+        "--chunk-size",
+        "2",
+    ]
     # 112x84: an 8x6 grid, r = 4: units of 5 + 2 tokens; a chunk of 2 keeps one frame: 48 + 7 = 55 tokens at least
-    runs = {budget: subprocess.Popen(cmd + ["--out", str(tmp_path / str(budget)), "--memory-budget", str(budget)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for budget in (55, 54)}
+    runs = {
+        budget: subprocess.Popen(
+            cmd + ["--out", str(tmp_path / str(budget)), "--memory-budget", str(budget)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for budget in (55, 54)
+    }
     out, err = runs[55].communicate(timeout=600)  # the floor itself: the script's early check agrees with stream_vggt's
     assert runs[55].returncode == 0, err[-3000:]
     assert "chunk 2: frames up to 5 of 5" in out and (tmp_path / "55" / "points.ply").exists()
     out, err = runs[54].communicate(timeout=600)  # refused before any frame is decoded: one error line
-    assert runs[54].returncode == 2 and err.strip() == (
-        "error: --memory-budget 54 is below one chunk's memory at 112x84 (55 tokens: frame 0's anchor and the units a chunk "
-        "of 2 frames retains); pass --memory-budget 55 or more") and out == ""
+    assert (
+        runs[54].returncode == 2
+        and err.strip()
+        == (
+            "error: --memory-budget 54 is below one chunk's memory at 112x84 (55 tokens: frame 0's anchor and the units a chunk "
+            "of 2 frames retains); pass --memory-budget 55 or more"
+        )
+        and out == ""
+    )
 
 
 @pytest.mark.quick
@@ -160,13 +247,20 @@ def test_reconstruct_unprojects_depth_through_the_cameras():
     from reconstruct import cameras, unproject
 
     angle = 0.3
-    q = torch.tensor([0.0, math.sin(angle / 2), 0.0, math.cos(angle / 2)], dtype=torch.float64)  # about y, real part last
-    pose = torch.cat([torch.tensor([0.1, -0.2, 0.5], dtype=torch.float64), q, torch.tensor([1.0, 1.2], dtype=torch.float64)])[None]
+    q = torch.tensor(
+        [0.0, math.sin(angle / 2), 0.0, math.cos(angle / 2)], dtype=torch.float64
+    )  # about y, real part last
+    pose = torch.cat(
+        [torch.tensor([0.1, -0.2, 0.5], dtype=torch.float64), q, torch.tensor([1.0, 1.2], dtype=torch.float64)]
+    )[None]
     extrinsic, K = cameras(pose, 8, 10)
     R, t = extrinsic[0, :, :3], extrinsic[0, :, 3]
     assert torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-12)
-    assert torch.allclose(R[[0, 2]][:, [0, 2]], torch.tensor([[math.cos(angle), math.sin(angle)], [-math.sin(angle), math.cos(angle)]],
-                                                            dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(
+        R[[0, 2]][:, [0, 2]],
+        torch.tensor([[math.cos(angle), math.sin(angle)], [-math.sin(angle), math.cos(angle)]], dtype=torch.float64),
+        atol=1e-12,
+    )
     depth = 1.0 + torch.rand(1, 8, 10, dtype=torch.float64)
     points = unproject(depth, extrinsic, K)[0]  # (8, 10, 3)
     cam = points.reshape(-1, 3) @ R.T + t  # camera frame
@@ -195,7 +289,9 @@ def _png(path, img, filters):
         b = x[y - 1].reshape(-1) if y else np.zeros_like(line)
         ul = np.concatenate([np.zeros(c, np.int32), b[:-c]])
         p = a + b - ul
-        paeth = np.where((abs(p - a) <= abs(p - b)) & (abs(p - a) <= abs(p - ul)), a, np.where(abs(p - b) <= abs(p - ul), b, ul))
+        paeth = np.where(
+            (abs(p - a) <= abs(p - b)) & (abs(p - a) <= abs(p - ul)), a, np.where(abs(p - b) <= abs(p - ul), b, ul)
+        )
         pred = [0 * line, a, b, (a + b) // 2, paeth][filters[y]]
         rows.append(bytes([filters[y]]) + ((line - pred) % 256).astype(np.uint8).tobytes())
 
@@ -203,7 +299,12 @@ def _png(path, img, filters):
         return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
 
     head = struct.pack(">IIBBBBB", w, h, 8, {1: 0, 3: 2, 4: 6}[c], 0, 0, 0)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", head) + chunk(b"IDAT", zlib.compress(b"".join(rows))) + chunk(b"IEND", b""))
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", head)
+        + chunk(b"IDAT", zlib.compress(b"".join(rows)))
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_the_numpy_png_reader_undoes_every_filter_whole_rows_or_diagonals_at_a_time(tmp_path):
@@ -279,16 +380,26 @@ def test_user_errors_are_one_line_before_any_work(tmp_path):
         (["--images", str(frames), "--flashvggt-checkpoint", str(bad)], "goes with --vggt-checkpoint"),
         (["--video", str(tmp_path / "missing.mp4")], ""),
     ]
-    procs = [(args, want, subprocess.Popen([sys.executable, script, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                           text=True)) for args, want in cases]
+    procs = [
+        (
+            args,
+            want,
+            subprocess.Popen(
+                [sys.executable, script, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            ),
+        )
+        for args, want in cases
+    ]
     for args, want, proc in procs:
         out, err = proc.communicate(timeout=600)
         assert proc.returncode == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, (args, err)
         assert want in err and "Traceback" not in err and "frames at" not in out, (args, err)
     finetune = os.path.join(ROOT, "examples", "finetune.py")
-    for args, want in ((["--preset", "release"], "is for VGGT-1B's 24 layers"),
-                       (["--vggt-checkpoint", str(bad)], "is not VGGT-1B's model.pt"),
-                       (["--images", str(tmp_path)], "no images")):
+    for args, want in (
+        (["--preset", "release"], "is for VGGT-1B's 24 layers"),
+        (["--vggt-checkpoint", str(bad)], "is not VGGT-1B's model.pt"),
+        (["--images", str(tmp_path)], "no images"),
+    ):
         run = subprocess.run([sys.executable, finetune, *args], capture_output=True, text=True, timeout=600)
         assert run.returncode == 2 and want in run.stderr and "Traceback" not in run.stderr, (args, run.stderr)
 
@@ -297,9 +408,25 @@ def test_cameras_json_records_what_produced_it(tmp_path):
     import json
 
     frames = png_frames(tmp_path / "frames", n=3)
-    run = subprocess.run([sys.executable, os.path.join(ROOT, "examples", "reconstruct.py"), "--images", str(frames), "--out",
-                          str(tmp_path / "scene"), "--width", "56", "--run", "stream", "--chunk-size", "2"],
-                         capture_output=True, text=True, timeout=600)
+    run = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "examples", "reconstruct.py"),
+            "--images",
+            str(frames),
+            "--out",
+            str(tmp_path / "scene"),
+            "--width",
+            "56",
+            "--run",
+            "stream",
+            "--chunk-size",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     made = json.loads((tmp_path / "scene" / "cameras.json").read_text())["produced_by"]
     assert made["preset"] == "paper" and made["run"] == "stream" and made["chunk_size"] == 2 and made["width"] == 56

@@ -12,7 +12,6 @@ import zlib
 import numpy as np
 import pytest
 import torch
-
 from reference_vggt import tiny_vggt
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -20,8 +19,30 @@ SCRIPT = os.path.join(ROOT, "examples", "finetune.py")
 DIST_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
 
 # small and quick: 56 px frames (4 x 4 patches), 2-4 frames, a fixed pool of 2 clips per rank
-FAST = ["--model", "tiny", "--image-size", "56", "--min-frames", "2", "--max-frames", "4", "--batch-size", "2",
-        "--clips", "2", "--lr", "1e-3", "--warmup", "3", "--eval-every", "0", "--log-every", "5", "--seed", "0"]
+FAST = [
+    "--model",
+    "tiny",
+    "--image-size",
+    "56",
+    "--min-frames",
+    "2",
+    "--max-frames",
+    "4",
+    "--batch-size",
+    "2",
+    "--clips",
+    "2",
+    "--lr",
+    "1e-3",
+    "--warmup",
+    "3",
+    "--eval-every",
+    "0",
+    "--log-every",
+    "5",
+    "--seed",
+    "0",
+]
 
 
 def load_finetune():
@@ -104,7 +125,12 @@ def _png(img: np.ndarray, filters) -> bytes:
         return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
 
     head = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", head) + chunk(b"IDAT", zlib.compress(b"".join(rows))) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", head)
+        + chunk(b"IDAT", zlib.compress(b"".join(rows)))
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_image_readers(tmp_path):
@@ -132,7 +158,9 @@ def test_trains_on_a_directory_of_frames(tmp_path, monkeypatch):
     ft = load_finetune()
     i = FAST.index("--clips")
     argv = FAST[:i] + FAST[i + 2 :]  # fresh windows every step
-    result = ft.main(argv + ["--images", str(tmp_path), "--max-frames", "8", "--steps", "3", "--out", str(tmp_path / "s.pt")])
+    result = ft.main(
+        argv + ["--images", str(tmp_path), "--max-frames", "8", "--steps", "3", "--out", str(tmp_path / "s.pt")]
+    )
     assert result["steps"] == 3 and all(row["frames"] <= 5 for row in result["curve"])  # capped at the 5 frames
     assert plain_model_loads(tmp_path / "s.pt") > 0
 
@@ -142,8 +170,21 @@ def test_torchrun_two_processes_gloo(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in DIST_ENV}
     env["OMP_NUM_THREADS"] = "1"
     # --standalone: torchrun binds its own rendezvous port (no free port picked here and raced for)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", SCRIPT,
-           *FAST, "--steps", "6", "--out", str(out), "--curve", str(tmp_path / "curve.csv")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        SCRIPT,
+        *FAST,
+        "--steps",
+        "6",
+        "--out",
+        str(out),
+        "--curve",
+        str(tmp_path / "curve.csv"),
+    ]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-4000:]
@@ -158,7 +199,9 @@ def test_causal_stage_trains_with_the_streaming_equivalent_mode(tmp_path, monkey
         monkeypatch.delenv(name, raising=False)
     ft = load_finetune()
     out = tmp_path / "causal.pt"
-    result = ft.main(FAST + ["--stage", "causal", "--chunk-size", "2", "--retain-every", "1", "--steps", "20", "--out", str(out)])
+    result = ft.main(
+        FAST + ["--stage", "causal", "--chunk-size", "2", "--retain-every", "1", "--steps", "20", "--out", str(out)]
+    )
     losses = [row["loss"] for row in result["curve"]]
     assert np.mean(losses[-5:]) < np.mean(losses[:5])
     assert plain_model_loads(out) > 0
@@ -167,9 +210,11 @@ def test_causal_stage_trains_with_the_streaming_equivalent_mode(tmp_path, monkey
 def test_a_warmup_longer_than_the_run_is_said_in_one_line(capsys):
     ft = load_finetune()
     assert ft.warmup_warning(30, 30, 3e-4) is None and ft.warmup_warning(300, 30, 3e-4) is None
-    assert ft.warmup_warning(10, 30, 3e-4) == ("warning: --warmup 30 is longer than --steps 10: the learning rate "
-                                               "only reaches 1.00e-04 of --lr 3.00e-04 and never decays; pass --warmup "
-                                               "10 or less")
+    assert ft.warmup_warning(10, 30, 3e-4) == (
+        "warning: --warmup 30 is longer than --steps 10: the learning rate "
+        "only reaches 1.00e-04 of --lr 3.00e-04 and never decays; pass --warmup "
+        "10 or less"
+    )
     ft.parse_args(["--steps", "10"])  # the default --warmup 30
     err = capsys.readouterr().err
     assert err.startswith("warning: --warmup 30 is longer than --steps 10") and len(err.strip().splitlines()) == 1

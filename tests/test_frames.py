@@ -48,6 +48,7 @@ def readers():
 def each_reader(monkeypatch):
     def use(pillow):
         monkeypatch.setattr(_images, "_pillow", lambda: pillow)
+
     return use
 
 
@@ -60,8 +61,11 @@ def test_grey_and_alpha_pngs_come_out_rgb_with_three_channels(tmp_path, each_rea
     (tmp_path / "la.png").write_bytes(png_bytes(grey_alpha, ctype=4))
     (tmp_path / "rgba.png").write_bytes(png_bytes(rgba, ctype=6))
     (tmp_path / "grey16.png").write_bytes(png_bytes(grey16, ctype=0, depth=16))
-    want = {"la.png": np.repeat(grey_alpha[..., :1], 3, axis=2), "rgba.png": rgba[..., :3],
-            "grey16.png": np.repeat((grey16 >> 8).astype(np.uint8), 3, axis=2)}
+    want = {
+        "la.png": np.repeat(grey_alpha[..., :1], 3, axis=2),
+        "rgba.png": rgba[..., :3],
+        "grey16.png": np.repeat((grey16 >> 8).astype(np.uint8), 3, axis=2),
+    }
     for pillow in readers():
         each_reader(pillow)
         for name, expected in want.items():
@@ -76,10 +80,16 @@ def broken_files(folder) -> dict:
     good = png_bytes(img, ctype=2)
     idat = good.index(b"IDAT")
     corrupt = bytearray(good)
-    corrupt[idat + 12:idat + 20] = b"\xff" * 8  # inside the zlib stream
+    corrupt[idat + 12 : idat + 20] = b"\xff" * 8  # inside the zlib stream
     palette = png_bytes(np.array([[[0], [1], [5]]], np.uint8), ctype=3, palette=bytes(range(6)))  # 2 colours, index 5
-    files = {"truncated.png": good[: len(good) // 2], "corrupt.png": bytes(corrupt), "palette.png": palette,
-             "header.png": good[:20], "short.ppm": b"P6\n4 4\n255\n" + bytes(10), "bad.npy": b"\x93NUMPY garbage"}
+    files = {
+        "truncated.png": good[: len(good) // 2],
+        "corrupt.png": bytes(corrupt),
+        "palette.png": palette,
+        "header.png": good[:20],
+        "short.ppm": b"P6\n4 4\n255\n" + bytes(10),
+        "bad.npy": b"\x93NUMPY garbage",
+    }
     for name, data in files.items():
         (folder / name).write_bytes(data)
     return files
@@ -132,10 +142,12 @@ def test_npy_frames_uint16_scaled_as_16_bit_floats_in_0_1_and_nothing_else(tmp_p
     assert np.array_equal(_images.read_image(str(tmp_path / "f.npy"))[0, :, 1], [0, 128, 255])
     np.save(tmp_path / "rgba.npy", np.arange(2 * 2 * 4, dtype=np.uint8).reshape(2, 2, 4))
     assert np.array_equal(_images.read_image(str(tmp_path / "rgba.npy")), np.arange(16).reshape(2, 2, 4)[..., :3])
-    bad = {"f255.npy": (np.full((2, 2), 200.0), "must lie in [0, 1], got values 200..200"),
-           "nan.npy": (np.array([[0.5, np.nan]]), "must lie in [0, 1]"),
-           "i64.npy": (np.zeros((2, 2), np.int64), "must be uint8, uint16 or float in [0, 1], got int64"),
-           "chw.npy": (np.zeros((3, 4, 5), np.uint8), "1 to 4 channels, got shape (3, 4, 5)")}
+    bad = {
+        "f255.npy": (np.full((2, 2), 200.0), "must lie in [0, 1], got values 200..200"),
+        "nan.npy": (np.array([[0.5, np.nan]]), "must lie in [0, 1]"),
+        "i64.npy": (np.zeros((2, 2), np.int64), "must be uint8, uint16 or float in [0, 1], got int64"),
+        "chw.npy": (np.zeros((3, 4, 5), np.uint8), "1 to 4 channels, got shape (3, 4, 5)"),
+    }
     for name, (array, message) in bad.items():
         np.save(tmp_path / name, array)
         with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("(", r"\(").replace(")", r"\)")):
@@ -232,9 +244,25 @@ def test_reconstruct_keeps_each_frame_under_its_own_name(tmp_path):
     frames.mkdir()
     for i in range(11):
         _images.write_png(str(frames / f"f{i}.png"), np.full((30, 40, 3), 20 * i, np.uint8))
-    run = subprocess.run([sys.executable, os.path.join(ROOT, "examples", "reconstruct.py"), "--images", str(frames),
-                          "--out", str(tmp_path / "out"), "--width", "28", "--run", "stream", "--chunk-size", "4"],
-                         capture_output=True, text=True, timeout=600)
+    run = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "examples", "reconstruct.py"),
+            "--images",
+            str(frames),
+            "--out",
+            str(tmp_path / "out"),
+            "--width",
+            "28",
+            "--run",
+            "stream",
+            "--chunk-size",
+            "4",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     record = json.loads((tmp_path / "out" / "cameras.json").read_text())
     assert [f["image"] for f in record["frames"]] == [f"f{i}.png" for i in range(11)]

@@ -11,11 +11,11 @@ import types
 
 import pytest
 import torch
+from compat import FAKE_CUDA, cpu_bf16_attention
+from conftest import assert_close, make_images, make_model, run
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout
 from patch_vggt import _Copies, _FrameRotation, _positions, infer_vggt, patch_vggt, stream_vggt
-from compat import FAKE_CUDA, cpu_bf16_attention
-from conftest import assert_close, make_images, make_model, run
 
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
 
@@ -54,7 +54,13 @@ def test_kept_chunk_predictions_of_a_long_budgeted_stream_hold_their_outputs_onl
     model = make_model()
     opts = dict(chunk_size=3, retain_every=1, ratio=2, memory_budget=40)
     kept, states = [], []
-    out = stream_vggt(model, make_images(1, 60), keep_outputs=False, on_chunk=lambda i, p: (kept.append(p), states.append(p.state)), **opts)
+    out = stream_vggt(
+        model,
+        make_images(1, 60),
+        keep_outputs=False,
+        on_chunk=lambda i, p: (kept.append(p), states.append(p.state)),
+        **opts,
+    )
     outputs = sum(v.untyped_storage().nbytes() for p in kept for v in p.values())
     state = sum(held(out.state).values())
     assert len(kept) == 20 and state > 0
@@ -94,8 +100,14 @@ def test_infer_equals_the_model_and_gives_on_chunk_its_own_copies(intermediates)
     model = patch_vggt(make_model(), keyframe_every=3)
     images = make_images(1, 7)
     seen = {}
-    out = infer_vggt(model, images, frames_per_chunk=3, intermediates=intermediates, output_device="cpu",
-                     on_chunk=lambda i, p: seen.__setitem__(i, p))
+    out = infer_vggt(
+        model,
+        images,
+        frames_per_chunk=3,
+        intermediates=intermediates,
+        output_device="cpu",
+        on_chunk=lambda i, p: seen.__setitem__(i, p),
+    )
     assert_close(out, run(model, images))
     depth = torch.cat([seen[i]["depth"] for i in sorted(seen)], dim=1)
     assert torch.equal(depth, out["depth"]) and depth.untyped_storage()._cdata != out["depth"].untyped_storage()._cdata
@@ -128,8 +140,10 @@ def test_the_resize_is_the_matmul_of_torchs_resize():
     layout = FrameLayout(3, 7, 5, 5)
     patches = torch.randn(2, 3, 35, 16, dtype=torch.float64)
     grid = patches.reshape(6, 7, 5, 16).permute(0, 3, 1, 2)
-    for resize, expected in (("bilinear", torch.nn.functional.interpolate(grid, size=(2, 1), mode="bilinear", align_corners=False)),
-                             ("area", torch.nn.functional.adaptive_avg_pool2d(grid, (2, 1)))):
+    for resize, expected in (
+        ("bilinear", torch.nn.functional.interpolate(grid, size=(2, 1), mode="bilinear", align_corners=False)),
+        ("area", torch.nn.functional.adaptive_avg_pool2d(grid, (2, 1))),
+    ):
         attn = DescriptorAttention(16, num_heads=2, ratio=3, resize=resize)
         nearest, weights = attn.resize_weights(layout, dtype=torch.float64)
         got = attn.descriptors(patches, layout, nearest, weights)
@@ -145,7 +159,9 @@ def test_keyframe_features_are_float32_for_a_bf16_model():
 
     for chunk in (None, 2):  # the loop's features, and key_values' per-chunk features
         dtypes.clear()
-        model = patch_vggt(make_model(dtype=torch.bfloat16), keyframe_every=2, keyframe_selector=selector, frames_per_chunk=chunk)
+        model = patch_vggt(
+            make_model(dtype=torch.bfloat16), keyframe_every=2, keyframe_selector=selector, frames_per_chunk=chunk
+        )
         with cpu_bf16_attention():
             run(model, make_images(1, 5, dtype=torch.bfloat16))
         assert dtypes and all(d == torch.float32 for d in dtypes), dtypes
@@ -173,5 +189,9 @@ def test_chunked_modes_on_emulated_cuda_read_nothing_on_the_host_and_call_the_ro
     assert rows["infer-cpu"]["async_transfers"] > 0  # the 'cpu' intermediates, both ways
     patched = rows["patched"]
     for variant, bound in (("drop-in", 5), ("infer-device", 8), ("infer-cpu", 8)):
-        assert rows[variant]["launches"] <= bound * patched["launches"], (variant, rows[variant]["launches"], patched["launches"])
+        assert rows[variant]["launches"] <= bound * patched["launches"], (
+            variant,
+            rows[variant]["launches"],
+            patched["launches"],
+        )
         assert rows[variant]["rope_calls"] <= 2 * patched["rope_calls"], variant

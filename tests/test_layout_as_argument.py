@@ -10,9 +10,9 @@ import pickle
 
 import pytest
 import torch
-
 from compat import DYNAMO_BUILDS_DATACLASSES
 from conftest import KEYS, grad_error, make_images, make_model, rel, run
+
 from flash_descriptor_attn import DescriptorAttention, FrameLayout
 from patch_vggt import DescriptorBlock, get_aggregator, is_patched, patch_vggt, stream_vggt, unpatch_vggt
 
@@ -52,7 +52,9 @@ def test_a_copy_is_a_patched_model_that_runs_its_own_weights(name, copier):
     expect = run(model, images)
     twin = copier(model)
     assert is_patched(twin) and all(isinstance(b.attn, DescriptorAttention) for b in twin.aggregator.global_blocks)
-    assert [b.attn.options for b in twin.aggregator.global_blocks] == [b.attn.options for b in model.aggregator.global_blocks]
+    assert [b.attn.options for b in twin.aggregator.global_blocks] == [
+        b.attn.options for b in model.aggregator.global_blocks
+    ]
     got = run(twin, images)
     for key in KEYS:
         assert torch.equal(got[key], expect[key]), key
@@ -60,7 +62,9 @@ def test_a_copy_is_a_patched_model_that_runs_its_own_weights(name, copier):
     perturbed(twin)
     reference = patch_vggt(perturbed(make_model()), **OPTIONS[name])
     changed = run(twin, images)
-    assert rel(changed["depth"], expect["depth"]) > 1e-4 and all(torch.equal(run(model, images)[k], expect[k]) for k in KEYS)
+    assert rel(changed["depth"], expect["depth"]) > 1e-4 and all(
+        torch.equal(run(model, images)[k], expect[k]) for k in KEYS
+    )
     for key in KEYS:
         assert torch.equal(changed[key], run(reference, images)[key]), key
     # a block called directly, with its layout: the copy's weights too
@@ -141,8 +145,11 @@ def test_full_backward_hooks_train_like_the_plain_backward(where, reentrant):
     for patched in (False, True):
         model = patch_vggt(make_model(), ratio=2, keyframe_every=2) if patched else make_model()
         model.aggregator.use_reentrant = reentrant
-        target = {"global block": model.aggregator.global_blocks[1], "attention": model.aggregator.global_blocks[1].attn,
-                  "aggregator": model.aggregator}[where]
+        target = {
+            "global block": model.aggregator.global_blocks[1],
+            "attention": model.aggregator.global_blocks[1].attn,
+            "aggregator": model.aggregator,
+        }[where]
         calls = fired.setdefault(patched, [])
         target.register_full_backward_hook(lambda m, grad_in, grad_out, calls=calls: calls.append(len(grad_out)))
         got = train_grads(model, images)
@@ -160,8 +167,11 @@ def test_a_stream_calls_the_hooks_on_the_models_attentions_and_blocks():
     plain = stream_vggt(model, images, chunk_size=2)
     calls = {"attention": 0, "block": 0}
     halve = model.aggregator.global_blocks[1].attn.register_forward_hook(
-        lambda m, args, out: calls.__setitem__("attention", calls["attention"] + 1) or out * 0.5)
-    count = model.aggregator.global_blocks[0].register_forward_hook(lambda m, args, out: calls.__setitem__("block", calls["block"] + 1))
+        lambda m, args, out: calls.__setitem__("attention", calls["attention"] + 1) or out * 0.5
+    )
+    count = model.aggregator.global_blocks[0].register_forward_hook(
+        lambda m, args, out: calls.__setitem__("block", calls["block"] + 1)
+    )
     hooked = stream_vggt(model, images, chunk_size=2)
     assert calls == {"attention": 3, "block": 3}  # once a chunk
     assert rel(hooked["depth"], plain["depth"]) > 1e-3  # the hook's change took effect
@@ -182,9 +192,15 @@ def graph_breaks(model, images) -> int:
         return torch._dynamo.explain(model)(images).graph_break_count
 
 
-@pytest.mark.skipif(not DYNAMO_BUILDS_DATACLASSES, reason="this torch's dynamo cannot build the layout (a dataclass) in a compiled region")
-@pytest.mark.parametrize("options", [dict(ratio=2, keyframe_every=2), dict(ratio=2, keyframe_every=2, frames_per_chunk=2)],
-                         ids=["patched", "frames_per_chunk"])
+@pytest.mark.skipif(
+    not DYNAMO_BUILDS_DATACLASSES,
+    reason="this torch's dynamo cannot build the layout (a dataclass) in a compiled region",
+)
+@pytest.mark.parametrize(
+    "options",
+    [dict(ratio=2, keyframe_every=2), dict(ratio=2, keyframe_every=2, frames_per_chunk=2)],
+    ids=["patched", "frames_per_chunk"],
+)
 def test_the_patch_adds_no_graph_break(options):
     images = make_images(1, 4)
     dense = graph_breaks(make_model(), images)
@@ -207,12 +223,15 @@ def test_keyframe_attention_compiles_whole_across_frame_counts():
 # -- what the loop needs is checked before anything changes ---------------------------------------------------
 
 
-@pytest.mark.parametrize("remove, match", [
-    ("_resnet_mean", "_resnet_mean"),
-    ("position_getter", "position_getter"),
-    ("ls1", "ls1"),
-    ("camera_token", "camera_token"),
-])
+@pytest.mark.parametrize(
+    "remove, match",
+    [
+        ("_resnet_mean", "_resnet_mean"),
+        ("position_getter", "position_getter"),
+        ("ls1", "ls1"),
+        ("camera_token", "camera_token"),
+    ],
+)
 def test_an_aggregator_the_loop_does_not_recognise_is_refused_and_left_alone(remove, match):
     model = make_model()
     agg = model.aggregator
@@ -292,4 +311,6 @@ def test_another_librarys_changes_are_refused_clearly_and_change_nothing():
 def test_a_layout_that_is_not_a_frame_layout_is_a_type_error():
     model = patch_vggt(make_model(), ratio=2)
     with pytest.raises(TypeError, match="layout must be a FrameLayout"):
-        model.aggregator.global_blocks[0](torch.randn(1, 34, 32), torch.zeros(1, 34, 2, dtype=torch.long), layout=(2, 3, 4, 5))
+        model.aggregator.global_blocks[0](
+            torch.randn(1, 34, 32), torch.zeros(1, 34, 2, dtype=torch.long), layout=(2, 3, 4, 5)
+        )

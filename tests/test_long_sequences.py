@@ -1,4 +1,5 @@
 """Long sequences in bounded memory: patch_vggt(frames_per_chunk=N) and infer_vggt."""
+
 from __future__ import annotations
 
 import copy
@@ -7,14 +8,22 @@ import threading
 
 import pytest
 import torch
+from compat import CHECKPOINT_ON_META, cpu_bf16_attention
+from conftest import KEYS, assert_close, grad_error, make_deep_model, make_images, run
+from reference_vggt import tiny_vggt
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from compat import CHECKPOINT_ON_META, cpu_bf16_attention
-from conftest import grad_error
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, KeyValues
-from patch_vggt import INTERMEDIATES, DescriptorBlock, get_aggregator, infer_vggt, is_patched, patch_vggt, stream_vggt, unpatch_vggt
-from reference_vggt import tiny_vggt
-from conftest import KEYS, assert_close, make_deep_model, make_images, run
+from patch_vggt import (
+    INTERMEDIATES,
+    DescriptorBlock,
+    get_aggregator,
+    infer_vggt,
+    is_patched,
+    patch_vggt,
+    stream_vggt,
+    unpatch_vggt,
+)
 
 # (patch_vggt options) for a 3-layer model: None = unpatched (dense)
 CONFIGS = {
@@ -46,6 +55,7 @@ class RowsSeen:
             x = args[0]
             rows = x.shape[0] if kind == "frame" else x.shape[1] // 25 * x.shape[0]  # P = 5 + 4*5 = 25
             self.most[kind] = max(self.most[kind], rows)
+
         return hook
 
 
@@ -76,7 +86,10 @@ def test_drop_in_is_a_preset_option_and_keeps_the_state_dict():
     assert all(isinstance(b.attn, DescriptorAttention) for b in model.aggregator.global_blocks)
     # the loop hands each block its chunks: no hook, no instance forward anywhere, frame blocks as they were
     assert not any(m._forward_pre_hooks or m._forward_hooks or "forward" in m.__dict__ for m in model.modules())
-    assert all(type(b) is type(model.aggregator.frame_blocks[0]) and not isinstance(b, DescriptorBlock) for b in model.aggregator.frame_blocks)
+    assert all(
+        type(b) is type(model.aggregator.frame_blocks[0]) and not isinstance(b, DescriptorBlock)
+        for b in model.aggregator.frame_blocks
+    )
     patch_vggt(model, preset="paper")  # reconfigured without chunks
     patch_vggt(model, frames_per_chunk=3)
     unpatch_vggt(model)
@@ -84,7 +97,9 @@ def test_drop_in_is_a_preset_option_and_keeps_the_state_dict():
     assert list(model.state_dict()) == keys
 
 
-@pytest.mark.parametrize("value, error", [(0, ValueError), (-2, ValueError), (True, TypeError), ("4", TypeError), (2.0, TypeError)])
+@pytest.mark.parametrize(
+    "value, error", [(0, ValueError), (-2, ValueError), (True, TypeError), ("4", TypeError), (2.0, TypeError)]
+)
 def test_drop_in_rejects_bad_chunk_sizes_and_changes_nothing(value, error):
     model = make_model()
     with pytest.raises(error, match="frames_per_chunk"):
@@ -162,7 +177,7 @@ def test_a_query_chunk_against_a_key_value_set_compiles_fullgraph(options):
 
     def step(x):
         kv = attn.key_values(x, None, layout, norm=norm, frames_per_chunk=2)
-        return attn(norm(x[:, 2 * 25:5 * 25]), layout=chunk, key_values=kv, frame_offset=2)
+        return attn(norm(x[:, 2 * 25 : 5 * 25]), layout=chunk, key_values=kv, frame_offset=2)
 
     with torch.no_grad():
         ref = step(x)
@@ -199,7 +214,9 @@ def test_a_chunked_model_copies_streams_and_unpatches_like_any_patched_model():
 # -- DescriptorAttention.key_values ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("options", [dict(), dict(resize="nearest", ratio=3), dict(chunk_size=2, retain_every=2), dict(mode="dense")])
+@pytest.mark.parametrize(
+    "options", [dict(), dict(resize="nearest", ratio=3), dict(chunk_size=2, retain_every=2), dict(mode="dense")]
+)
 def test_queries_in_chunks_against_one_key_value_set_equal_one_call(options):
     torch.manual_seed(0)
     attn = DescriptorAttention(32, num_heads=4, qk_norm=True, keyframe_every=3, **options).eval()
@@ -258,10 +275,17 @@ def test_infer_vggt_hands_each_chunk_over_and_writes_to_the_output_device():
     images = make_images(1, 10)
     ref = run(model, images)
     seen = []
-    got = infer_vggt(model, images[0], frames_per_chunk=4, output_device="meta",
-                     on_chunk=lambda index, p: seen.append((index, {k: v.clone() for k, v in p.items()})))
+    got = infer_vggt(
+        model,
+        images[0],
+        frames_per_chunk=4,
+        output_device="meta",
+        on_chunk=lambda index, p: seen.append((index, {k: v.clone() for k, v in p.items()})),
+    )
     assert [i for i, _ in seen] == [0, 1, 2]
-    assert all(v.device.type == "meta" for k, v in got.items() if k in KEYS) and got["depth"].shape == ref["depth"].shape
+    assert (
+        all(v.device.type == "meta" for k, v in got.items() if k in KEYS) and got["depth"].shape == ref["depth"].shape
+    )
     for (index, p), (start, stop) in zip(seen, [(0, 4), (4, 8), (8, 10)]):
         assert set(p) == {"depth", "depth_conf", "world_points", "world_points_conf"}
         assert p["depth"].device.type == "meta" and p["depth"].shape[1] == stop - start
@@ -293,7 +317,7 @@ class Storages(TorchDispatchMode):
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         out = func(*args, **(kwargs or {}))
-        for t in (out if isinstance(out, (tuple, list)) else [out]):
+        for t in out if isinstance(out, (tuple, list)) else [out]:
             if isinstance(t, torch.Tensor):
                 storage = t.untyped_storage()
                 self.kept.append(storage)  # alive until the end: no address is reused
@@ -319,7 +343,11 @@ def test_infer_vggt_runs_on_meta_and_under_autocast():
         model = tiny_vggt(depth=2).eval()
     patch_vggt(model, keyframe_every=2)
     out = infer_vggt(model, torch.empty(2, 5, 3, 56, 70, device="meta"), frames_per_chunk=2, intermediates="recompute")
-    assert out["depth"].device.type == "meta" and out["depth"].shape == (2, 5, 56, 70, 1) and out["pose_enc"].shape == (2, 5, 9)
+    assert (
+        out["depth"].device.type == "meta"
+        and out["depth"].shape == (2, 5, 56, 70, 1)
+        and out["pose_enc"].shape == (2, 5, 9)
+    )
     model = make_model(CONFIGS["paper-keyframes"])
     images = make_images(1, 7)
     with torch.autocast("cpu", dtype=torch.bfloat16), cpu_bf16_attention():
@@ -328,14 +356,17 @@ def test_infer_vggt_runs_on_meta_and_under_autocast():
     assert_close(got, ref, tol=2e-2)
 
 
-@pytest.mark.parametrize("kwargs, error, match", [
-    (dict(frames_per_chunk=0), ValueError, "frames_per_chunk"),
-    (dict(frames_per_chunk=2.5), TypeError, "frames_per_chunk"),
-    (dict(intermediates="gpu"), ValueError, "intermediates"),
-    (dict(on_chunk=3), TypeError, "on_chunk"),
-    (dict(output_device="nonsense"), ValueError, "output_device"),
-    (dict(query_points=torch.zeros(1, 2, 2)), ValueError, "query_points"),
-])
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(frames_per_chunk=0), ValueError, "frames_per_chunk"),
+        (dict(frames_per_chunk=2.5), TypeError, "frames_per_chunk"),
+        (dict(intermediates="gpu"), ValueError, "intermediates"),
+        (dict(on_chunk=3), TypeError, "on_chunk"),
+        (dict(output_device="nonsense"), ValueError, "output_device"),
+        (dict(query_points=torch.zeros(1, 2, 2)), ValueError, "query_points"),
+    ],
+)
 @pytest.mark.quick
 def test_infer_vggt_rejects_bad_arguments(kwargs, error, match):
     with pytest.raises(error, match=match):
@@ -388,7 +419,9 @@ def test_a_wrapper_of_a_chunked_forward_keeps_working_and_unpatching_undoes_the_
 def test_an_attention_pre_hook_that_changes_its_input_runs_that_block_whole():
     model = make_model(dict(keyframe_every=3))
     shift = torch.linspace(-1, 1, 32)
-    model.aggregator.global_blocks[1].attn.register_forward_pre_hook(lambda m, a, kw: ((a[0] + shift,) + a[1:], kw), with_kwargs=True)
+    model.aggregator.global_blocks[1].attn.register_forward_pre_hook(
+        lambda m, a, kw: ((a[0] + shift,) + a[1:], kw), with_kwargs=True
+    )
     images = make_images(1, 6)
     ref = run(model, images)
     patch_vggt(model, keyframe_every=3, frames_per_chunk=2)

@@ -149,8 +149,13 @@ def test_pair_conventions_share_the_rotation_errors_and_differ_in_translation_as
     rng = np.random.default_rng(5)
     for _ in range(3):
         E = trajectory(rng, S=7)
-        noisy = np.concatenate([np.stack([random_rotation(rng) for _ in range(7)]) @ E[:, :, :3],
-                                E[:, :, 3:] + rng.normal(scale=0.3, size=(7, 3, 1))], 2)
+        noisy = np.concatenate(
+            [
+                np.stack([random_rotation(rng) for _ in range(7)]) @ E[:, :, :3],
+                E[:, :, 3:] + rng.normal(scale=0.3, size=(7, 3, 1)),
+            ],
+            2,
+        )
         a = metrics.pair_metrics(noisy, E, thresholds=(5, 15, 30, 60, 90))
         b = metrics.pair_metrics(noisy, E, thresholds=(5, 15, 30, 60, 90), convention="vggt")
         assert all(a[f"rra@{t}"] == b[f"rra@{t}"] for t in (5, 15, 30, 60, 90))
@@ -211,8 +216,13 @@ def test_point_metrics_sample_at_most_max_points_and_search_in_chunks():
     assert sample["points"] == 500 and sample == metrics.point_metrics(pred, ref, align=False, max_points=500, seed=1)
     line = metrics.point_metrics(ref[:, :1], ref[:, :1].copy())  # one pixel high: no normals, no NC; distances still
     assert line["acc"] == 0.0 and math.isnan(line["nc"])
-    assert metrics.unproject(np.ones((2, 3, 4), dtype=np.float32), trajectory(rng, 2), np.stack([np.eye(3)] * 2)).dtype == np.float32
-    d, k = metrics.nearest_distances(np.array([[0.0, 0, 0], [5.0, 0, 0]]), np.array([[1.0, 0, 0], [4.0, 0, 0], [9.0, 0, 0]]), chunk=1)
+    assert (
+        metrics.unproject(np.ones((2, 3, 4), dtype=np.float32), trajectory(rng, 2), np.stack([np.eye(3)] * 2)).dtype
+        == np.float32
+    )
+    d, k = metrics.nearest_distances(
+        np.array([[0.0, 0, 0], [5.0, 0, 0]]), np.array([[1.0, 0, 0], [4.0, 0, 0], [9.0, 0, 0]]), chunk=1
+    )
     assert d.tolist() == [1.0, 1.0] and k.tolist() == [0, 1]
 
 

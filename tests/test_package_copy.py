@@ -35,7 +35,9 @@ print("ok", DescriptorAttention.__module__)
 def run_in(tmp_path, imports):
     code = SCRIPT.format(tests=TESTS, imports=imports)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900
+    )
     assert out.returncode == 0, out.stderr
     return out.stdout.split()[-1]
 
@@ -48,10 +50,16 @@ def test_copied_into_a_package_and_to_the_top_level(tmp_path):
         shutil.copy(os.path.join(ROOT, name), package / name)
         shutil.copy(os.path.join(ROOT, name), tmp_path / name)
     # inside the package, the relative import wins even though a top-level copy is importable too
-    module = run_in(tmp_path, "from mypkg.patch_vggt import patch_vggt, unpatch_vggt, stream_vggt\n"
-                              "from mypkg.flash_descriptor_attn import DescriptorAttention\n"
-                              "import mypkg.patch_vggt as pv; assert pv.DescriptorAttention is DescriptorAttention")
+    module = run_in(
+        tmp_path,
+        "from mypkg.patch_vggt import patch_vggt, unpatch_vggt, stream_vggt\n"
+        "from mypkg.flash_descriptor_attn import DescriptorAttention\n"
+        "import mypkg.patch_vggt as pv; assert pv.DescriptorAttention is DescriptorAttention",
+    )
     assert module == "mypkg.flash_descriptor_attn"
-    module = run_in(tmp_path, "from patch_vggt import patch_vggt, unpatch_vggt, stream_vggt\n"
-                              "from flash_descriptor_attn import DescriptorAttention")
+    module = run_in(
+        tmp_path,
+        "from patch_vggt import patch_vggt, unpatch_vggt, stream_vggt\n"
+        "from flash_descriptor_attn import DescriptorAttention",
+    )
     assert module == "flash_descriptor_attn"

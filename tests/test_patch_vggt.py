@@ -7,12 +7,12 @@ import copy
 import pytest
 import torch
 import torch.nn.functional as F
+from compat import CHECKPOINT_ON_META
+from conftest import KEYS, hook_count, make_images, make_model, rel, run  # noqa: F401  (shared helpers)
+from reference_vggt import Attention, tiny_vggt
 
 from flash_descriptor_attn import DescriptorAttention, num_keyframes, select_keyframes
-from patch_vggt import get_aggregator, is_patched, patch_vggt, unpatch_vggt
-from compat import CHECKPOINT_ON_META
-from reference_vggt import Attention, tiny_vggt
-from conftest import KEYS, hook_count, make_images, make_model, rel, run  # noqa: F401  (shared helpers)
+from patch_vggt import is_patched, patch_vggt, unpatch_vggt
 
 # -- outputs -------------------------------------------------------------------------------------
 
@@ -34,7 +34,9 @@ def test_shapes_match_dense(B, S, hw):
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])
-@pytest.mark.parametrize("flags", [dict(), dict(special_tokens=False, first_frame=False, keyframes=False), dict(keyframes=True)])
+@pytest.mark.parametrize(
+    "flags", [dict(), dict(special_tokens=False, first_frame=False, keyframes=False), dict(keyframes=True)]
+)
 @pytest.mark.quick
 def test_ratio_one_equals_unpatched(dtype, tol, flags):
     model = make_model(dtype=dtype)
@@ -86,7 +88,9 @@ def test_keyframes_from_encoder_tokens_shared_by_layers(encoder):
     model = patch_vggt(make_model(depth=3, patch_embed=encoder), ratio=4, keyframe_every=2)
     agg = model.aggregator
     got, tokens = [], []
-    agg.patch_embed.register_forward_hook(lambda m, a, out: tokens.append(out["x_norm_patchtokens"] if isinstance(out, dict) else out))
+    agg.patch_embed.register_forward_hook(
+        lambda m, a, out: tokens.append(out["x_norm_patchtokens"] if isinstance(out, dict) else out)
+    )
     for block in agg.global_blocks:
         block.attn.register_forward_pre_hook(lambda m, a, kw: got.append(kw["keyframes"]), with_kwargs=True)
     B, S = 2, 6
@@ -101,9 +105,9 @@ def test_batch_elements_are_independent():
     images = torch.cat([make_images(1, 5, seed=1), make_images(1, 5, seed=2)])
     both = run(model, images)
     for b in range(2):
-        alone = run(model, images[b:b + 1])
+        alone = run(model, images[b : b + 1])
         for key in KEYS:
-            assert rel(both[key][b:b + 1], alone[key]) <= 1e-5
+            assert rel(both[key][b : b + 1], alone[key]) <= 1e-5
 
 
 def test_four_dim_input_and_aggregator_target():
@@ -127,7 +131,9 @@ def test_state_dict_identical():
     after = model.state_dict()
     assert list(before) == list(after)
     for key in before:
-        assert after[key] is before[key] or (torch.equal(after[key], before[key]) and after[key].data_ptr() == before[key].data_ptr())
+        assert after[key] is before[key] or (
+            torch.equal(after[key], before[key]) and after[key].data_ptr() == before[key].data_ptr()
+        )
     for block in model.aggregator.global_blocks:
         assert isinstance(block.attn, DescriptorAttention)
     for block in model.aggregator.frame_blocks:
@@ -303,7 +309,12 @@ def test_bad_options_leave_model_unchanged():
     images = make_images(1, 3)
     expect = run(model, images)
     hooks = hook_count(model)
-    for bad, err in [(dict(ratio=0), ValueError), (dict(ratio=1.5), TypeError), (dict(keyframe_every=0), ValueError), (dict(colour="red"), TypeError)]:
+    for bad, err in [
+        (dict(ratio=0), ValueError),
+        (dict(ratio=1.5), TypeError),
+        (dict(keyframe_every=0), ValueError),
+        (dict(colour="red"), TypeError),
+    ]:
         with pytest.raises(err):
             patch_vggt(model, **bad)
         assert not is_patched(model) and hook_count(model) == hooks

@@ -14,10 +14,10 @@ import threading
 
 import pytest
 import torch
+from conftest import KEYS, hook_count, make_images, make_model, run
 
 from flash_descriptor_attn import DescriptorAttention
 from patch_vggt import is_patched, patch_vggt, stream_vggt, unpatch_vggt
-from conftest import KEYS, hook_count, make_images, make_model, run
 
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))]
 
@@ -167,8 +167,12 @@ def test_forward_inside_a_hook_is_independent(where):
     images, other = make_images(1, 5, seed=9), make_images(2, 3, 4, 4, seed=10)
     expect_outer, expect_inner = run(model, images), run(model, other)
     agg = model.aggregator
-    module = {"global_block": agg.global_blocks[0], "global_attention": agg.global_blocks[1].attn,
-              "patch_embed": agg.patch_embed, "frame_block": agg.frame_blocks[1]}[where]
+    module = {
+        "global_block": agg.global_blocks[0],
+        "global_attention": agg.global_blocks[1].attn,
+        "patch_embed": agg.patch_embed,
+        "frame_block": agg.frame_blocks[1],
+    }[where]
     inner, busy = [], []
 
     def hook(mod, args, output):
@@ -218,7 +222,9 @@ def test_stream_leaves_the_unpatched_model_alone_while_it_runs():
     seen = []
 
     def on_chunk(index, predictions):
-        seen.append((is_patched(model), hook_count(model), [b.attn for b in model.aggregator.global_blocks] == originals))
+        seen.append(
+            (is_patched(model), hook_count(model), [b.attn for b in model.aggregator.global_blocks] == originals)
+        )
 
     stream_vggt(model, make_images(1, 5), chunk_size=2, on_chunk=on_chunk)
     assert seen == [(False, hooks, True)] * 3

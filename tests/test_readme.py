@@ -15,7 +15,10 @@ from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, resolve
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
-DOCS = {name: open(os.path.join(ROOT, "docs", name), encoding="utf-8").read() for name in sorted(os.listdir(os.path.join(ROOT, "docs")))}
+DOCS = {
+    name: open(os.path.join(ROOT, "docs", name), encoding="utf-8").read()
+    for name in sorted(os.listdir(os.path.join(ROOT, "docs")))
+}
 API = DOCS["api.md"]
 SEMANTICS = DOCS["semantics.md"]
 
@@ -35,13 +38,25 @@ def rendered(fn, name=None) -> str:
             parts.append(p.name)
         else:
             default = p.default
-            text = getattr(default, "__module__", "") == "torch.nn.modules.normalization" and f"nn.{default.__name__}" or repr(default)
+            text = (
+                getattr(default, "__module__", "") == "torch.nn.modules.normalization"
+                and f"nn.{default.__name__}"
+                or repr(default)
+            )
             parts.append(f"{p.name}={text}".replace("'", '"'))
     return f"{name or fn.__name__}({', '.join(parts)})"
 
 
-@pytest.mark.parametrize("fn,name", [(patch_vggt, None), (stream_vggt, None), (load_checkpoint, None), (infer_vggt, None),
-                                     (DescriptorAttention.__init__, "DescriptorAttention")])
+@pytest.mark.parametrize(
+    "fn,name",
+    [
+        (patch_vggt, None),
+        (stream_vggt, None),
+        (load_checkpoint, None),
+        (infer_vggt, None),
+        (DescriptorAttention.__init__, "DescriptorAttention"),
+    ],
+)
 @pytest.mark.quick
 def test_signatures_in_the_readme_are_the_code(fn, name):
     signature = rendered(fn, name).replace("process_group=<object object>", "process_group=<not given>")
@@ -86,8 +101,13 @@ def test_the_versions_tested_are_what_ci_runs():
 def test_scripts_write_no_committed_file_unless_asked(tmp_path):
     bench = os.path.join(ROOT, "benchmarks")
     before = {f: os.path.getmtime(os.path.join(bench, f)) for f in os.listdir(bench)}
-    out = subprocess.run([sys.executable, os.path.join(bench, "flops.py"), "--tiny", "--frames", "2", "--no-memory"],
-                         capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    out = subprocess.run(
+        [sys.executable, os.path.join(bench, "flops.py"), "--tiny", "--frames", "2", "--no-memory"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=tmp_path,
+    )
     assert out.returncode == 0, out.stderr
     assert "wrote" not in out.stdout
     assert {f: os.path.getmtime(os.path.join(bench, f)) for f in os.listdir(bench)} == before
@@ -114,8 +134,13 @@ def _links(text: str) -> list[str]:
 
 @pytest.mark.quick
 def test_relative_links_resolve():
-    pages = {"README.md": README, **{os.path.join("docs", n): t for n, t in DOCS.items()},
-             os.path.join("benchmarks", "RESULTS.md"): open(os.path.join(ROOT, "benchmarks", "RESULTS.md"), encoding="utf-8").read()}
+    pages = {
+        "README.md": README,
+        **{os.path.join("docs", n): t for n, t in DOCS.items()},
+        os.path.join("benchmarks", "RESULTS.md"): open(
+            os.path.join(ROOT, "benchmarks", "RESULTS.md"), encoding="utf-8"
+        ).read(),
+    }
     for page, text in pages.items():
         for target in _links(text):
             path = os.path.normpath(os.path.join(ROOT, os.path.dirname(page), target))
@@ -128,11 +153,20 @@ def test_the_readme_code_blocks_that_need_no_weights_run(tmp_path):
     blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
     runnable = [b for b in blocks if "vggt." not in b and "hf_hub_download" not in b]
     assert len(runnable) >= 2 and len(blocks) > len(runnable)
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # verbatim, from the repository root: no path set up
+    env = {
+        k: v for k, v in os.environ.items() if k != "PYTHONPATH"
+    }  # verbatim, from the repository root: no path set up
     procs = []
     for block in runnable:  # side by side, each pasted into `python3 -` from the root
-        proc = subprocess.Popen([sys.executable, "-"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True, cwd=ROOT, env=env)
+        proc = subprocess.Popen(
+            [sys.executable, "-"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            env=env,
+        )
         procs.append((block, proc))
     for block, proc in procs:
         _, err = proc.communicate(block, timeout=600)
@@ -163,8 +197,9 @@ def test_the_readmes_reconstruct_command_keeps_the_frames_order_and_pads_mixed_s
     for mode in ("crop", "pad"):
         out = tmp_path / f"scene_{mode}"
         args = [str(frames) if a == "my_frames/" else str(out) if a == "/tmp/scene" else a for a in command[2:]]
-        run = subprocess.run([sys.executable, command[1], *args, "--mode", mode], capture_output=True, text=True,
-                             timeout=600, cwd=ROOT)
+        run = subprocess.run(
+            [sys.executable, command[1], *args, "--mode", mode], capture_output=True, text=True, timeout=600, cwd=ROOT
+        )
         assert run.returncode == 0, run.stderr[-2000:]
         assert "12 frames at 112x112" in run.stdout
         note = "frames of 3 sizes (80x40, 80x60, 60x80): each sized by --mode crop, then padded with white, centred"

@@ -1,13 +1,12 @@
 """Sanity tests for the tiny reference VGGT stand-in."""
+
 from __future__ import annotations
 
 import functools
 
+import conftest
 import pytest
 import torch
-
-import conftest
-
 from reference_vggt import (
     VGGT,
     Aggregator,
@@ -16,7 +15,6 @@ from reference_vggt import (
     RotaryPositionEmbedding2D,
     default_cached_layer_indices,
     slot_expand,
-    tiny_vggt,
 )
 
 KEYS = {*conftest.KEYS, "images"}
@@ -64,7 +62,15 @@ def test_structure_and_attributes():
     blk = agg.global_blocks[0]
     assert isinstance(blk, Block) and isinstance(blk.attn, Attention)
     assert [n for n, _ in blk.named_children()] == ["norm1", "attn", "ls1", "norm2", "mlp", "ls2"]
-    assert [n for n, _ in blk.attn.named_children()] == ["qkv", "q_norm", "k_norm", "attn_drop", "proj", "proj_drop", "rope"]
+    assert [n for n, _ in blk.attn.named_children()] == [
+        "qkv",
+        "q_norm",
+        "k_norm",
+        "attn_drop",
+        "proj",
+        "proj_drop",
+        "rope",
+    ]
     assert all(b.attn.rope is agg.rope for b in list(agg.frame_blocks) + list(agg.global_blocks))
     assert torch.allclose(blk.ls1.gamma, torch.full((32,), 0.01))
     # rope adds no state; normalisation buffers are non-persistent

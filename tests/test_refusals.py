@@ -8,12 +8,11 @@ import copy
 import numpy as np
 import pytest
 import torch
+from conftest import make_images, make_model, run
+from reference_vggt import Aggregator, Attention, Block
 
 from flash_descriptor_attn import num_keyframes
 from patch_vggt import get_aggregator, infer_vggt, is_patched, patch_vggt, stream_vggt
-from reference_vggt import Aggregator, Attention, Block
-from conftest import make_images, make_model, run
-
 
 # -- a subclass's forward ------------------------------------------------------------------------------
 
@@ -80,8 +79,11 @@ def test_what_the_loop_would_skip_is_refused_by_every_entry_point(change):
     else:
         agg.global_blocks[1].forward = agg.global_blocks[1].forward
     images = make_images(1, 4)
-    for call in (lambda: patch_vggt(model, ratio=1), lambda: infer_vggt(model, images, frames_per_chunk=2),
-                 lambda: stream_vggt(model, images, chunk_size=2)):
+    for call in (
+        lambda: patch_vggt(model, ratio=1),
+        lambda: infer_vggt(model, images, frames_per_chunk=2),
+        lambda: stream_vggt(model, images, chunk_size=2),
+    ):
         with pytest.raises(ValueError, match="overrides|set on the instance"):
             call()
     assert not is_patched(model)
@@ -131,12 +133,15 @@ def entry_points(model):
     }
 
 
-@pytest.mark.parametrize("bad, message", [
-    (lambda x: x[:, :, :1], "must be RGB: 3 channels .* got 1"),
-    (lambda x: torch.cat([x, x[:, :, :1]], dim=2), "must be RGB: 3 channels .* got 4"),
-    (lambda x: (255 * x).to(torch.uint8), r"floating point RGB in \[0, 1\], got torch.uint8"),
-    (lambda x: x[..., :40, :], "multiples of patch_size=14"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (lambda x: x[:, :, :1], "must be RGB: 3 channels .* got 1"),
+        (lambda x: torch.cat([x, x[:, :, :1]], dim=2), "must be RGB: 3 channels .* got 4"),
+        (lambda x: (255 * x).to(torch.uint8), r"floating point RGB in \[0, 1\], got torch.uint8"),
+        (lambda x: x[..., :40, :], "multiples of patch_size=14"),
+    ],
+)
 def test_bad_images_get_one_message_at_every_entry_point_before_any_work(bad, message):
     """Before: one channel ran through the patched model and streams, four gave a broadcasting error, uint8 ran in
     streams; now one check, one message (`each chunk` for an iterable's chunks)."""
@@ -158,13 +163,16 @@ def test_stream_chunks_of_mixed_dtype_or_device_are_refused_with_one_message(sec
 # -- small API edges ----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("args, error, message", [
-    ((10, 0), ValueError, "keyframe_every must be >= 1"),
-    ((0, 1, 0), ValueError, "min_keyframes must be >= 1"),
-    ((-1, 5), ValueError, "frames must be >= 0"),
-    ((10.0, 5), TypeError, "frames must be an int"),
-    ((10, True), TypeError, "keyframe_every must be an int"),
-])
+@pytest.mark.parametrize(
+    "args, error, message",
+    [
+        ((10, 0), ValueError, "keyframe_every must be >= 1"),
+        ((0, 1, 0), ValueError, "min_keyframes must be >= 1"),
+        ((-1, 5), ValueError, "frames must be >= 0"),
+        ((10.0, 5), TypeError, "frames must be an int"),
+        ((10, True), TypeError, "keyframe_every must be an int"),
+    ],
+)
 def test_num_keyframes_checks_its_arguments(args, error, message):
     """Before: num_keyframes(10, 0) raised ZeroDivisionError and num_keyframes(0, 1, 0) returned -1."""
     with pytest.raises(error, match=message):

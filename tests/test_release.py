@@ -8,12 +8,11 @@ import copy
 
 import pytest
 import torch
+from conftest import HEADS, KEYS, PSI, C, hook_count, make_attention, make_images, make_inputs, make_model, rel, run
+from release_reference import ReleaseGlobalAttention, reference_vggt
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, num_keyframes
 from patch_vggt import PRESETS, load_checkpoint, patch_vggt, resolve_options, stream_vggt, unpatch_vggt
-from release_reference import ReleaseGlobalAttention, reference_vggt
-from conftest import C, HEADS, PSI, make_attention, make_inputs
-from conftest import KEYS, hook_count, make_images, make_model, rel, run
 
 F64 = dict(rtol=1e-10, atol=1e-10)
 
@@ -105,8 +104,17 @@ def test_release_preset_equals_the_release_on_every_output():
     patch_vggt(model, preset="release", keyframe_every=2, keyframe_selector=picks)
     got = run(model, images)
     assert picks.calls == [((2, S, C), 3)]
-    ref = reference_vggt(unpatch_vggt(model), S, h, w, layers=range(9, 20), other="frame", ratio=3, resize="nearest",
-                         keyframes=picks.picks)
+    ref = reference_vggt(
+        unpatch_vggt(model),
+        S,
+        h,
+        w,
+        layers=range(9, 20),
+        other="frame",
+        ratio=3,
+        resize="nearest",
+        keyframes=picks.picks,
+    )
     assert_outputs_close(got, run(ref, images), 1e-10)
 
 
@@ -128,10 +136,14 @@ def test_layer_selection_matches_the_reference(other, resize):
     S, h, w, layers = 5, 5, 6, (1, 3)
     images = make_images(1, S, h, w, dtype=torch.float64)
     picks = Picks([[2, 4]])
-    patch_vggt(model, ratio=2, resize=resize, layers=layers, other_layers=other, keyframe_every=2, keyframe_selector=picks)
+    patch_vggt(
+        model, ratio=2, resize=resize, layers=layers, other_layers=other, keyframe_every=2, keyframe_selector=picks
+    )
     assert [b.attn.mode for b in model.aggregator.global_blocks] == [other, "descriptor", other, "descriptor"]
     got = run(model, images)
-    ref = reference_vggt(unpatch_vggt(model), S, h, w, layers=layers, other=other, ratio=2, resize=resize, keyframes=picks.picks)
+    ref = reference_vggt(
+        unpatch_vggt(model), S, h, w, layers=layers, other=other, ratio=2, resize=resize, keyframes=picks.picks
+    )
     assert_outputs_close(got, run(ref, images), 1e-10)
 
 
@@ -144,7 +156,9 @@ class FrameAttention(torch.nn.Module):
 
     def forward(self, x, pos=None):
         B, N, C = x.shape
-        return self.attn(x.reshape(B * self.S, N // self.S, C), pos=pos.reshape(B * self.S, N // self.S, 2)).reshape(B, N, C)
+        return self.attn(x.reshape(B * self.S, N // self.S, C), pos=pos.reshape(B * self.S, N // self.S, 2)).reshape(
+            B, N, C
+        )
 
 
 def test_ratio_one_with_frame_local_others_is_dense_plus_frame_attention():
@@ -181,10 +195,14 @@ def test_release_stream_equals_its_training_mode_and_the_reference():
     trained = run(model, images)
     unpatch_vggt(model)
     assert_outputs_close(streamed, trained, 1e-5)
-    ref = reference_vggt(model, S, h, w, layers=range(9, 20), other="frame", ratio=3, resize="nearest", chunk=3, retain=1)
+    ref = reference_vggt(
+        model, S, h, w, layers=range(9, 20), other="frame", ratio=3, resize="nearest", chunk=3, retain=1
+    )
     assert_outputs_close(streamed, run(ref, images), 1e-5)
     # memory only in the 11 descriptor layers: frame 0's patches + every frame's unit (no dropping)
-    assert streamed.cache_bytes == 11 * (h * w + S * (PSI + 2 * 2)) * (32 + 2 * 2) * 4  # tokens store: C floats + (y, x) int64
+    assert (
+        streamed.cache_bytes == 11 * (h * w + S * (PSI + 2 * 2)) * (32 + 2 * 2) * 4
+    )  # tokens store: C floats + (y, x) int64
 
 
 @pytest.mark.parametrize("other", ["frame", "dense"])
@@ -204,8 +222,14 @@ def test_keyframe_selector_is_used_and_checked():
     model = make_model(depth=2)
     images = make_images(2, 6)
     expect = run(model, images)
-    for bad, match in [([[1, 2]], r"\(B, k\)"), ([[0, 2], [1, 3]], r"\[1, S\)"), ([[2, 2], [1, 3]], "distinct"),
-                       ([[1, 6], [1, 3]], r"\[1, S\)"), ([[1.0, 2.0], [1.0, 3.0]], "long"), ([[1], [2]], r"\(2, 2\)")]:
+    for bad, match in [
+        ([[1, 2]], r"\(B, k\)"),
+        ([[0, 2], [1, 3]], r"\[1, S\)"),
+        ([[2, 2], [1, 3]], "distinct"),
+        ([[1, 6], [1, 3]], r"\[1, S\)"),
+        ([[1.0, 2.0], [1.0, 3.0]], "long"),
+        ([[1], [2]], r"\(2, 2\)"),
+    ]:
         patch_vggt(model, ratio=2, keyframe_every=3, keyframe_selector=lambda f, k, bad=bad: torch.tensor(bad))
         with pytest.raises(ValueError, match=match):
             run(model, images)
@@ -215,7 +239,9 @@ def test_keyframe_selector_is_used_and_checked():
     picks = Picks([[4, 2], [1, 5]])
     patch_vggt(model, ratio=2, keyframe_every=3, keyframe_selector=picks)
     seen = []
-    model.aggregator.global_blocks[0].attn.register_forward_pre_hook(lambda m, a, kw: seen.append(kw["keyframes"]), with_kwargs=True)
+    model.aggregator.global_blocks[0].attn.register_forward_pre_hook(
+        lambda m, a, kw: seen.append(kw["keyframes"]), with_kwargs=True
+    )
     run(model, images)
     assert picks.calls == [((2, 6, 32), 2)] and torch.equal(seen[0], picks.picks)
     with pytest.raises(TypeError, match="callable"):
@@ -276,7 +302,11 @@ def test_bad_presets_and_layers_leave_the_model_unchanged():
 
 def release_state_dict(model):
     """What flashvggt.pt holds: aggregator, camera head and depth head, no point or track head."""
-    return {k: v.clone() for k, v in model.state_dict().items() if k.split(".")[0] in ("aggregator", "camera_head", "depth_head")}
+    return {
+        k: v.clone()
+        for k, v in model.state_dict().items()
+        if k.split(".")[0] in ("aggregator", "camera_head", "depth_head")
+    }
 
 
 @pytest.mark.parametrize("wrap", ["model", "state_dict", None, "file"])
@@ -300,9 +330,11 @@ def test_load_checkpoint_raises_on_a_checkpoint_that_does_not_fit():
     target = make_model(seed=2)
     before = {k: v.clone() for k, v in target.state_dict().items()}
     state = release_state_dict(make_model(seed=1))
-    for bad, match in [({**state, "aggregator.extra.weight": torch.zeros(1)}, "unexpected"),
-                       ({**state, "camera_head.pose_branch.bias": torch.zeros(3)}, "shape"),
-                       ({"model": {"x": 1}}, "no state dict")]:
+    for bad, match in [
+        ({**state, "aggregator.extra.weight": torch.zeros(1)}, "unexpected"),
+        ({**state, "camera_head.pose_branch.bias": torch.zeros(3)}, "shape"),
+        ({"model": {"x": 1}}, "no state dict"),
+    ]:
         with pytest.raises(ValueError, match=match):
             load_checkpoint(target, {"model": bad} if "model" not in bad else bad)
         after = target.state_dict()
@@ -311,8 +343,15 @@ def test_load_checkpoint_raises_on_a_checkpoint_that_does_not_fit():
         load_checkpoint(target, 3)
 
 
-@pytest.mark.parametrize("case", ["shallower model", "one layer of a head", "one parameter of the aggregator",
-                                  "a top-level parameter of an aggregator"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "shallower model",
+        "one layer of a head",
+        "one parameter of the aggregator",
+        "a top-level parameter of an aggregator",
+    ],
+)
 def test_load_checkpoint_refuses_a_checkpoint_that_leaves_out_part_of_a_module(case):
     """Whole top-level modules may be absent (the release has no point head); part of one never is."""
     target = make_model(seed=2, depth=4)
@@ -334,11 +373,21 @@ def test_load_checkpoint_refuses_a_checkpoint_that_leaves_out_part_of_a_module(c
 
 # -- sync-free: meta device and fullgraph compile for every new option ------------------------------------
 
-NEW_OPTIONS = [dict(resize="nearest"), dict(resize="area"), dict(mode="frame"), dict(mode="dense"),
-               dict(min_keyframes=2, keyframe_every=2), dict(keyframe_selector=Picks([[1, 2], [2, 3]]), keyframe_every=2)]
+NEW_OPTIONS = [
+    dict(resize="nearest"),
+    dict(resize="area"),
+    dict(mode="frame"),
+    dict(mode="dense"),
+    dict(min_keyframes=2, keyframe_every=2),
+    dict(keyframe_selector=Picks([[1, 2], [2, 3]]), keyframe_every=2),
+]
 
 
-@pytest.mark.parametrize("options", NEW_OPTIONS, ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items() if k != "keyframe_selector") or "selector")
+@pytest.mark.parametrize(
+    "options",
+    NEW_OPTIONS,
+    ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items() if k != "keyframe_selector") or "selector",
+)
 def test_new_options_compile_fullgraph_and_run_on_meta(options):
     x, pos, layout = make_inputs(2, 5, 4, 6)
     da = DescriptorAttention.from_attention(make_attention(4, 6), ratio=2, **options)
@@ -348,15 +397,25 @@ def test_new_options_compile_fullgraph_and_run_on_meta(options):
     with torch.device("meta"):
         from reference_vggt import RotaryPositionEmbedding2D
 
-        meta = DescriptorAttention(C, HEADS, qk_norm=True, rope=RotaryPositionEmbedding2D(), ratio=2,
-                                   **{k: v for k, v in options.items() if k != "keyframe_selector"})
-        out = meta(torch.empty(2, 5 * (PSI + 24), C), torch.zeros(2, 5 * (PSI + 24), 2, dtype=torch.long), layout=layout)
+        meta = DescriptorAttention(
+            C,
+            HEADS,
+            qk_norm=True,
+            rope=RotaryPositionEmbedding2D(),
+            ratio=2,
+            **{k: v for k, v in options.items() if k != "keyframe_selector"},
+        )
+        out = meta(
+            torch.empty(2, 5 * (PSI + 24), C), torch.zeros(2, 5 * (PSI + 24), 2, dtype=torch.long), layout=layout
+        )
     assert out.is_meta and out.shape == (2, 5 * (PSI + 24), C)
 
 
 def test_release_preset_compiles_with_inductor():
     x, pos, layout = make_inputs(1, 6, 6, 6)
-    da = DescriptorAttention.from_attention(make_attention(6, 6), ratio=3, resize="nearest", keyframe_every=2, min_keyframes=2)
+    da = DescriptorAttention.from_attention(
+        make_attention(6, 6), ratio=3, resize="nearest", keyframe_every=2, min_keyframes=2
+    )
     compiled = torch.compile(da, fullgraph=True)
     with torch.no_grad():
         torch.testing.assert_close(compiled(x, pos, layout=layout), da(x, pos, layout=layout), rtol=1e-5, atol=1e-5)

@@ -16,6 +16,7 @@ import pytest
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 from conftest import KEYS
+
 WORLDS = (2, 3)
 
 
@@ -25,9 +26,19 @@ def reports(tmp_path_factory):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     procs = {}
     for world in WORLDS:
-        rendezvous = str(tmp_path_factory.mktemp(f"world{world}") / "rendezvous")  # file rendezvous: no port to race for
-        procs[world] = [subprocess.Popen([sys.executable, os.path.join(HERE, "seqpar_worker.py"), str(r), str(world), rendezvous],
-                                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for r in range(world)]
+        rendezvous = str(
+            tmp_path_factory.mktemp(f"world{world}") / "rendezvous"
+        )  # file rendezvous: no port to race for
+        procs[world] = [
+            subprocess.Popen(
+                [sys.executable, os.path.join(HERE, "seqpar_worker.py"), str(r), str(world), rendezvous],
+                env=env,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for r in range(world)
+        ]
     out = {}
     try:
         for world, ranks in procs.items():
@@ -52,8 +63,18 @@ def cases(reports, name):
             yield world, rank, result
 
 
-@pytest.mark.parametrize("name", ["forward_B1", "forward_B2", "forward_f64_flags", "forward_release_layers",
-                                  "forward_dense_layers", "forward_chunked", "forward_frames_per_chunk"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "forward_B1",
+        "forward_B2",
+        "forward_f64_flags",
+        "forward_release_layers",
+        "forward_dense_layers",
+        "forward_chunked",
+        "forward_frames_per_chunk",
+    ],
+)
 def test_outputs_equal_the_single_process_forward(reports, name):
     """Concatenating the ranks' outputs gives the single-process forward: each rank's own frames
     match (float32 <= 1e-5 relative, float64 <= 1e-10), for uneven slices, B in {1, 2}, keyframes
@@ -66,7 +87,9 @@ def test_outputs_equal_the_single_process_forward(reports, name):
             assert result[f"out_{key}"] <= tol, (world, rank, key, result)
 
 
-@pytest.mark.parametrize("name", ["train_checkpointing", "train_no_checkpointing", "train_chunked", "train_frames_per_chunk"])
+@pytest.mark.parametrize(
+    "name", ["train_checkpointing", "train_no_checkpointing", "train_chunked", "train_frames_per_chunk"]
+)
 def test_summed_gradients_equal_the_single_process_gradient(reports, name):
     for world, rank, result in cases(reports, name):
         assert result["grad"] <= 1e-10, (world, rank, result)
@@ -80,9 +103,19 @@ def test_a_group_of_size_one_equals_the_plain_patch(reports):
 def test_frame_local_layers_communicate_nothing(reports):
     for world, rank, result in cases(reports, "collectives"):
         # the aggregator's size exchange, and the camera head's (frame counts) and gather, are all that is left
-        assert result["frame_only"] == {"all_gather_into_tensor": 3, "reduce_scatter_tensor": 0, "all_reduce": 0, "broadcast": 0}
+        assert result["frame_only"] == {
+            "all_gather_into_tensor": 3,
+            "reduce_scatter_tensor": 0,
+            "all_reduce": 0,
+            "broadcast": 0,
+        }
         # two descriptor layers: units + their positions gathered, frame 0's patches + positions from its owner
-        assert result["descriptor"] == {"all_gather_into_tensor": 3 + 2 * 2, "reduce_scatter_tensor": 0, "all_reduce": 2 * 2, "broadcast": 0}
+        assert result["descriptor"] == {
+            "all_gather_into_tensor": 3 + 2 * 2,
+            "reduce_scatter_tensor": 0,
+            "all_reduce": 2 * 2,
+            "broadcast": 0,
+        }
 
 
 def test_distributed_data_parallel_is_looked_through(reports):
@@ -90,16 +123,19 @@ def test_distributed_data_parallel_is_looked_through(reports):
         assert result == {"patched": True, "same": True}
 
 
-@pytest.mark.parametrize("name,match", [
-    ("bad_no_frames", "needs at least one frame"),
-    ("bad_batch", "agree in batch size and resolution"),
-    ("bad_resolution", "agree in batch size and resolution"),
-    ("bad_not_a_tensor", "passed no"),
-    ("bad_query_points", "query_points"),
-    ("bad_group", "ProcessGroup"),
-    ("bad_selector_failing", "keyframe selection failed on rank(s) [1]"),
-    ("bad_selector_misshapen", "keyframe selection failed on rank(s) [0]"),
-])
+@pytest.mark.parametrize(
+    "name,match",
+    [
+        ("bad_no_frames", "needs at least one frame"),
+        ("bad_batch", "agree in batch size and resolution"),
+        ("bad_resolution", "agree in batch size and resolution"),
+        ("bad_not_a_tensor", "passed no"),
+        ("bad_query_points", "query_points"),
+        ("bad_group", "ProcessGroup"),
+        ("bad_selector_failing", "keyframe selection failed on rank(s) [1]"),
+        ("bad_selector_misshapen", "keyframe selection failed on rank(s) [0]"),
+    ],
+)
 def test_bad_input_raises_the_same_error_on_every_rank(reports, name, match):
     for world, ranks in reports.items():
         messages = [report[name] for report in ranks]
@@ -130,10 +166,12 @@ def test_fsdp2_fully_shard_around_a_patched_model(reports):
 def test_bad_group_type_outside_distributed():
     """In a fresh process, where torch.distributed is not initialised (the worker processes check
     the initialised case: bad_group above)."""
-    code = ("import torch, pytest\nfrom patch_vggt import patch_vggt\nfrom conftest import make_model\n"
-            "assert not torch.distributed.is_initialized()\n"
-            "with pytest.raises(ValueError, match='not initialised'):\n    patch_vggt(make_model(), process_group=object())\n"
-            "print('raised')\n")
+    code = (
+        "import torch, pytest\nfrom patch_vggt import patch_vggt\nfrom conftest import make_model\n"
+        "assert not torch.distributed.is_initialized()\n"
+        "with pytest.raises(ValueError, match='not initialised'):\n    patch_vggt(make_model(), process_group=object())\n"
+        "print('raised')\n"
+    )
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(HERE), HERE]))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
     assert out.returncode == 0 and "raised" in out.stdout, out.stderr[-2000:]

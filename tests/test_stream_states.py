@@ -8,10 +8,10 @@ import io
 
 import pytest
 import torch
-
-from patch_vggt import stream_vggt
 from compat import cpu_bf16_attention
 from conftest import KEYS, make_images, make_model, rel
+
+from patch_vggt import stream_vggt
 
 OPTS = dict(chunk_size=3, retain_every=2, ratio=2)  # 42x56 frames: units of 5 + 2 = 7 tokens, frame 0's 12 patches
 SPLIT = 10  # the state after three chunks and one pending frame
@@ -59,8 +59,9 @@ def fewer_frames_seen(state):
 
 @pytest.mark.parametrize("budget", [None, 30])  # 30: binding from the second chunk
 @pytest.mark.parametrize("store", ["tokens", "kv"])
-@pytest.mark.parametrize("damage", [cut, shift_all, shift_last, swap_two_kept, one_more_eviction, one_more_chunk,
-                                    fewer_frames_seen])
+@pytest.mark.parametrize(
+    "damage", [cut, shift_all, shift_last, swap_two_kept, one_more_eviction, one_more_chunk, fewer_frames_seen]
+)
 def test_a_damaged_state_is_refused_and_the_undamaged_one_resumes_exactly(damage, store, budget):
     """Before: tokens cut from one layer's memory, or its positions shifted or swapped, resumed up to 4e-4 off the whole
     stream (the positions of kept tokens are checked against the index each token keeps through evictions)."""
@@ -125,8 +126,11 @@ def test_a_state_resumes_only_under_the_autocast_it_ran_with_and_holds_data():
     with pytest.raises(ValueError, match="autocast='torch.bfloat16' in the state, None in this call"):
         stream_vggt(model, images[:, 3:], resume=state, **OPTS)
     plain = stream_vggt(model, images[:, :3], **OPTS).state
-    meta = dict(plain, pending=None, memory=[None if m is None else dict(m, tensors=[t.to("meta") for t in m["tensors"]])
-                                             for m in plain["memory"]])
+    meta = dict(
+        plain,
+        pending=None,
+        memory=[None if m is None else dict(m, tensors=[t.to("meta") for t in m["tensors"]]) for m in plain["memory"]],
+    )
     with pytest.raises(ValueError, match="meta tensors"):
         stream_vggt(model, images[:, 3:], resume=meta, **OPTS)
     for name in ("recent", "every_frame"):

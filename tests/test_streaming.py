@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import KEYS, hook_count, make_images, make_model, rel, run
 
-import patch_vggt as pv
 from flash_descriptor_attn import DescriptorAttention
 from patch_vggt import is_patched, patch_vggt, stream_vggt, unpatch_vggt
-from conftest import KEYS, hook_count, make_images, make_model, rel, run
 
 
 def full_forward(model, images, **opts):
@@ -79,7 +78,9 @@ def test_later_chunks_get_the_other_frames_slot():
     before = stream_vggt(model, images, chunk_size=2, retain_every=1)
     with torch.no_grad():
         agg = model.aggregator
-        agg.camera_token[:, 0] = agg.camera_token[:, 1] + 3 * torch.randn(agg.camera_token[:, 1].shape, generator=torch.Generator().manual_seed(0))
+        agg.camera_token[:, 0] = agg.camera_token[:, 1] + 3 * torch.randn(
+            agg.camera_token[:, 1].shape, generator=torch.Generator().manual_seed(0)
+        )
     full = full_forward(model, images, ratio=4, chunk_size=2, retain_every=1)
     got = stream_vggt(model, images, chunk_size=2, retain_every=1)
     for key in KEYS:
@@ -92,7 +93,7 @@ def test_iterable_of_chunks_equals_tensor():
     model = make_model()
     images = make_images(2, 7)
     expect = stream_vggt(model, images, chunk_size=3, retain_every=2)
-    frames = [images[:, i:i + 1] for i in range(7)]
+    frames = [images[:, i : i + 1] for i in range(7)]
     uneven = [images[:, :2], images[:, 2:6], images[:, 6:]]
     for source in (iter(frames), uneven, (c for c in images.split(3, dim=1))):
         got = stream_vggt(model, source, chunk_size=3, retain_every=2)
@@ -163,7 +164,9 @@ def test_state_dict_unchanged_and_model_restored():
     stream_vggt(model, make_images(1, 5), chunk_size=2)
     assert_same_state(model, snap)
     assert is_patched(model) and hook_count(model) == hooks
-    assert all(b.attn.ratio == 2 and b.attn.keyframes and b.attn.keyframe_every == 3 for b in model.aggregator.global_blocks)
+    assert all(
+        b.attn.ratio == 2 and b.attn.keyframes and b.attn.keyframe_every == 3 for b in model.aggregator.global_blocks
+    )
 
 
 def test_failure_mid_stream_leaves_model_as_it_was():
@@ -193,7 +196,13 @@ def test_bad_stream_input():
     model = make_model()
     images = make_images(1, 3)
     hooks = hook_count(model)
-    for kwargs in (dict(chunk_size=0), dict(retain_every=0), dict(query_points=torch.zeros(1, 4, 2)), dict(ratio=0), dict(store="disk")):
+    for kwargs in (
+        dict(chunk_size=0),
+        dict(retain_every=0),
+        dict(query_points=torch.zeros(1, 4, 2)),
+        dict(ratio=0),
+        dict(store="disk"),
+    ):
         with pytest.raises(ValueError):
             stream_vggt(model, images, **kwargs)
     with pytest.raises(ValueError, match="whole VGGT"):
@@ -227,7 +236,11 @@ def test_training_mode_uses_one_attention_call_per_chunk(monkeypatch):
 
     calls = []
     sdpa = F.scaled_dot_product_attention
-    monkeypatch.setattr(F, "scaled_dot_product_attention", lambda q, k, v, **kw: calls.append((q.shape[-2], k.shape[-2])) or sdpa(q, k, v, **kw))
+    monkeypatch.setattr(
+        F,
+        "scaled_dot_product_attention",
+        lambda q, k, v, **kw: calls.append((q.shape[-2], k.shape[-2])) or sdpa(q, k, v, **kw),
+    )
     model = patch_vggt(make_model(depth=1), ratio=4, chunk_size=3, retain_every=2)
     S, h, w, psi = 7, 3, 4, 5
     run(model, make_images(1, S, h, w))
@@ -279,7 +292,9 @@ def test_earlier_chunks_layer_outputs_are_freed():
 
     model = make_model(depth=2)
     refs, alive = [], []
-    model.aggregator.register_forward_hook(lambda m, a, out: refs.append([weakref.ref(t) for t in out[0] if t is not None]))
+    model.aggregator.register_forward_hook(
+        lambda m, a, out: refs.append([weakref.ref(t) for t in out[0] if t is not None])
+    )
 
     def check(index, predictions):
         gc.collect()
@@ -301,7 +316,7 @@ def test_stream_outputs_never_alias_what_on_chunk_gets(source):
     """An on_chunk that changes its predictions in place (a viewer clamping depth) leaves the result alone."""
     model = make_model()
     images = make_images(1, 6)
-    frames = images if source == "tensor" else [images[:, i:i + 2] for i in range(0, 6, 2)]
+    frames = images if source == "tensor" else [images[:, i : i + 2] for i in range(0, 6, 2)]
     clean = stream_vggt(model, frames, chunk_size=2)
     seen = []
 
@@ -324,7 +339,9 @@ def test_infer_outputs_never_alias_what_on_chunk_gets():
     images = make_images(1, 6)
     clean = infer_vggt(model, images, frames_per_chunk=2)
     seen = []
-    out = infer_vggt(model, images, frames_per_chunk=2, on_chunk=lambda i, p: (seen.append(p), p["depth"].clamp_(max=0.0)))
+    out = infer_vggt(
+        model, images, frames_per_chunk=2, on_chunk=lambda i, p: (seen.append(p), p["depth"].clamp_(max=0.0))
+    )
     for key in KEYS:
         assert torch.equal(out[key], clean[key]), key
     tensors = [out[k] for k in KEYS]

@@ -6,16 +6,15 @@ from __future__ import annotations
 
 import copy
 import functools
-import warnings
 
 import pytest
 import torch
+from conftest import KEYS, grad_error, make_images, make_model, rel, run
+from reference_vggt import Block
 from torch import nn
 
 from flash_descriptor_attn import DescriptorAttention, FrameLayout, select_keyframes
 from patch_vggt import get_aggregator, is_patched, load_checkpoint, patch_vggt, stream_vggt, unpatch_vggt
-from reference_vggt import Block
-from conftest import KEYS, grad_error, make_images, make_model, rel, run
 
 LAYOUT_ERROR = "needs layout"
 
@@ -60,7 +59,9 @@ def test_peft_lora_at_ratio_one_equals_the_dense_lora_model_with_gradients(order
     dense = with_lora(make_model())
     expect = run(dense, images)
     model = make_model()
-    model = patch_vggt(with_lora(model), ratio=1) if order == "lora then patch" else with_lora(patch_vggt(model, ratio=1))
+    model = (
+        patch_vggt(with_lora(model), ratio=1) if order == "lora then patch" else with_lora(patch_vggt(model, ratio=1))
+    )
     assert rel_all(run(model, images), expect) <= 1e-6
     # every global adapter gets a gradient, equal to the dense LoRA model's
     got, ref = train_grads(model, images), train_grads(dense, images)
@@ -99,10 +100,14 @@ class Projection(nn.Module):
         return torch.tanh(self.inner(x))
 
 
-@pytest.mark.parametrize("swap", [
-    lambda lin: ScaledLinear(lin.in_features, lin.out_features),
-    Projection,
-], ids=["linear-subclass", "other-module"])
+@pytest.mark.parametrize(
+    "swap",
+    [
+        lambda lin: ScaledLinear(lin.in_features, lin.out_features),
+        Projection,
+    ],
+    ids=["linear-subclass", "other-module"],
+)
 def test_any_qkv_module_takes_part_as_in_dense_attention(swap):
     images = make_images(2, 3)
     dense = make_model()
@@ -155,7 +160,9 @@ def test_backward_and_state_dict_hooks_on_the_original_attention_are_kept():
     original = model.aggregator.global_blocks[0].attn
     fired = []
     original.register_full_backward_hook(lambda m, gin, gout: fired.append("backward"))
-    original._register_state_dict_hook(lambda m, state, prefix, local: state.__setitem__(prefix + "extra", torch.zeros(1)))
+    original._register_state_dict_hook(
+        lambda m, state, prefix, local: state.__setitem__(prefix + "extra", torch.zeros(1))
+    )
     keys = set(model.state_dict())
     patch_vggt(model, ratio=2)
     assert set(model.state_dict()) == keys
@@ -176,11 +183,14 @@ def test_a_hook_replacing_pos_before_the_attention_is_used():
     images = make_images(1, 2)
     expect = run(model, images)
     attn = model.aggregator.global_blocks[0].attn
-    handle = attn.register_forward_pre_hook(lambda m, args, kwargs: (args, {**kwargs, "pos": kwargs["pos"].clone()}),
-                                            with_kwargs=True, prepend=True)
+    handle = attn.register_forward_pre_hook(
+        lambda m, args, kwargs: (args, {**kwargs, "pos": kwargs["pos"].clone()}), with_kwargs=True, prepend=True
+    )
     assert rel_all(run(model, images), expect) == 0
     handle.remove()
-    handle = attn.register_forward_pre_hook(lambda m, args, kwargs: (args, {**kwargs, "pos": torch.zeros_like(kwargs["pos"])}), with_kwargs=True)
+    handle = attn.register_forward_pre_hook(
+        lambda m, args, kwargs: (args, {**kwargs, "pos": torch.zeros_like(kwargs["pos"])}), with_kwargs=True
+    )
     assert rel_all(run(model, images), expect) > 1e-4  # no rotation at all: another output
     handle.remove()
 
@@ -226,11 +236,17 @@ def test_hooks_on_the_original_attention_fire_while_patched_and_stay_after():
 
 def wrap_blocks(model, reentrant=False):
     from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import (
-        CheckpointImpl, apply_activation_checkpointing, checkpoint_wrapper)
+        CheckpointImpl,
+        apply_activation_checkpointing,
+        checkpoint_wrapper,
+    )
 
     impl = CheckpointImpl.REENTRANT if reentrant else CheckpointImpl.NO_REENTRANT
-    apply_activation_checkpointing(model, checkpoint_wrapper_fn=functools.partial(checkpoint_wrapper, checkpoint_impl=impl),
-                                   check_fn=lambda m: isinstance(m, Block))
+    apply_activation_checkpointing(
+        model,
+        checkpoint_wrapper_fn=functools.partial(checkpoint_wrapper, checkpoint_impl=impl),
+        check_fn=lambda m: isinstance(m, Block),
+    )
     assert type(model.aggregator.global_blocks[0]).__name__ == "CheckpointWrapper"
     return model
 
@@ -332,7 +348,13 @@ def test_no_layout_after_an_interrupt_inside_a_forward(where, error):
     images = make_images(1, 3)
     expect = run(model, images)
     block = model.aggregator.global_blocks[1]
-    target = {"norm1": block.norm1, "attn": block.attn, "mlp": block.mlp, "patch_embed": model.aggregator.patch_embed, "block": block}[where]
+    target = {
+        "norm1": block.norm1,
+        "attn": block.attn,
+        "mlp": block.mlp,
+        "patch_embed": model.aggregator.patch_embed,
+        "block": block,
+    }[where]
 
     def interrupt(*args):
         raise error("stop")
@@ -408,7 +430,11 @@ def test_explicit_keyframes_get_the_selector_checks():
     attn = DescriptorAttention(32, 4, ratio=2)
     layout = FrameLayout(4, 3, 4, 5)
     x = torch.randn(1, 4 * layout.tokens_per_frame, 32)
-    for bad, match in ((torch.tensor([[0, 2]]), r"\[1, 4\)"), (torch.tensor([[2, 2]]), "distinct"), (torch.tensor([[1, 4]]), r"\[1, 4\)")):
+    for bad, match in (
+        (torch.tensor([[0, 2]]), r"\[1, 4\)"),
+        (torch.tensor([[2, 2]]), "distinct"),
+        (torch.tensor([[1, 4]]), r"\[1, 4\)"),
+    ):
         with pytest.raises(ValueError, match=match):
             attn(x, layout=layout, keyframes=bad)
     assert attn(x, layout=layout, keyframes=torch.tensor([[1, 3]])).shape == x.shape
@@ -443,9 +469,15 @@ def test_load_checkpoint_reads_averaged_models_and_plain_entries():
 def test_load_checkpoint_checks_every_tensor_before_writing_any(tmp_path):
     source, target = make_model(seed=5), make_model(seed=6)
     before = copy.deepcopy(target.state_dict())
-    for spoil in (lambda t: t.to(torch.complex64), lambda t: t.to(torch.int64), lambda t: torch.empty_like(t, device="meta")):
+    for spoil in (
+        lambda t: t.to(torch.complex64),
+        lambda t: t.to(torch.int64),
+        lambda t: torch.empty_like(t, device="meta"),
+    ):
         state = dict(source.state_dict())
-        last = sorted(k for k, v in state.items() if v.is_floating_point())[-1]  # near the end: earlier tensors would be written first
+        last = sorted(k for k, v in state.items() if v.is_floating_point())[
+            -1
+        ]  # near the end: earlier tensors would be written first
         state[last] = spoil(state[last])
         with pytest.raises(ValueError, match="cannot be copied"):
             load_checkpoint(target, state)
