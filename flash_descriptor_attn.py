@@ -10,6 +10,7 @@ qkv, proj called as modules (LoRA, quantised, FP8 take part). ratio=1 is dense a
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import operator
@@ -28,6 +29,7 @@ __all__ = [
     "DescriptorCache",
     "DescriptorOptions",
     "KeyValues",
+    "RopeMap",
     "select_keyframes",
     "choose_keyframes",
     "num_keyframes",
@@ -163,6 +165,61 @@ class KeyValues(NamedTuple):
     unit: int
     anchor: int | None = None
     grid: tuple | None = None
+
+
+# -- the rope as a linear map per position: one call of the rope a forward, not one a chunk -------------------
+class RopeMap(nn.Module):
+    """A rope applied to whole frames' tokens as one linear map per position (a bmm), for frames that all have the
+    same positions: `positions` (P, 2), one frame's. Row j of the map at position p is rope(e_j) at p, computed by one
+    call of the rope per dtype on a basis of every (position, channel). Exact for a rope that is linear in the tokens
+    (every rotary embedding is). The chunked modes make it once a forward and hand it to each block as an argument,
+    in place of a call of the rope per chunk (upstream's reads positions.max() on the host at every call).
+
+        rope_map = RopeMap(model.aggregator.rope, positions[0])
+        rotated = rope_map.rotate(q)  # q (B, heads, n*P, D): n whole frames
+    """
+
+    def __init__(self, rope: nn.Module, positions: Tensor):
+        super().__init__()
+        if not isinstance(positions, Tensor) or positions.dim() != 2 or positions.shape[-1] != 2:
+            raise ValueError(f"positions must be one frame's (P, 2) positions, got {_shape(positions)}")
+        self.rope, self.positions, self.maps = rope, positions, {}
+
+    @property
+    def tokens_per_frame(self) -> int:
+        return self.positions.shape[0]
+
+    def _map(self, dtype: torch.dtype, D: int, device) -> Tensor:
+        """(P, D, D) in `dtype`: the rope of every basis vector e_j at every position p."""
+        if (dtype, D) not in self.maps:
+            P = self.tokens_per_frame
+            basis = torch.eye(D, dtype=dtype, device=device).repeat(P, 1)[None, None]  # (1, 1, P*D, D)
+            positions = self.positions.repeat_interleave(D, dim=0)[None]  # (1, P*D, 2)
+            self.maps[dtype, D] = self.rope(basis, positions).reshape(P, D, D)
+        return self.maps[dtype, D]
+
+    def rotate(self, tokens: Tensor) -> Tensor:
+        """tokens (B, heads, n*P, D) of n whole frames, rotated as rope(tokens, positions of those frames)."""
+        P = self.tokens_per_frame
+        if tokens.dim() != 4 or tokens.shape[2] % P:
+            raise ValueError(f"RopeMap.rotate takes (B, heads, n*{P}, D) tokens of whole frames, got {_shape(tokens)}")
+        B, H, N, D = tokens.shape
+        rows = tokens.reshape(B * H * (N // P), P, D).transpose(0, 1)  # (P, B*H*n, D)
+        with _autocast_off(tokens.device):  # in the tokens' dtype, as the rope's own arithmetic
+            out = torch.bmm(rows, self._map(tokens.dtype, D, tokens.device))
+        return out.transpose(0, 1).reshape(B, H, N, D)
+
+    def forward(self, tokens: Tensor, positions: Tensor) -> Tensor:
+        """As a rope module: for callers that hand it whole frames whose positions are `positions` by construction
+        (the frame blocks of the chunked modes); `positions` only shape-checked."""
+        if positions.shape[-2] * positions.shape[0] != tokens.shape[0] * tokens.shape[2]:
+            raise ValueError(f"positions {_shape(positions)} do not match tokens {_shape(tokens)}")
+        return self.rotate(tokens)
+
+
+def _autocast_off(device: torch.device):
+    """CUDA autocast off (VGGT runs its heads so; the rope map rotates in the tokens' dtype)."""
+    return torch.autocast("cuda", enabled=False) if device.type == "cuda" else contextlib.nullcontext()
 
 
 # -- adopting a module in place: its class swapped for one that derives from a mixin and its own ------------
@@ -590,7 +647,8 @@ class DescriptorAttention(nn.Module):
         return self.project_key_values(kv, None if whole else frames_per_chunk * P) if project else kv
 
     def project_key_values(self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False) -> KeyValues:
-        """kv, k and v projected (qkv's last 2C, k_norm, rope) `piece` tokens at a time (None: all); tokens kept if keep_tokens."""
+        """kv, k and v projected (qkv's last 2C, k_norm, rope) `piece` tokens at a time (None: all), the rope once on
+        every key; tokens kept if keep_tokens."""
         tokens, tpos = kv.tokens, kv.pos
         if tokens is None:
             raise ValueError("KeyValues without tokens: it is projected already (k, v) or empty")
@@ -600,12 +658,11 @@ class DescriptorAttention(nn.Module):
         else:
             k = v = None
             for start in range(0, L, piece):
-                kc, vc = self.project_kv(
-                    tokens[:, start : start + piece], None if tpos is None else tpos[:, start : start + piece]
-                )
+                kc, vc = self._normed_kv(tokens[:, start : start + piece])
                 if k is None:
                     k, v = kc.new_empty((*kc.shape[:2], L, kc.shape[3])), vc.new_empty((*vc.shape[:2], L, vc.shape[3]))
                 k[:, :, start : start + piece], v[:, :, start : start + piece] = kc, vc
+            k = self._rotate(k, tpos, None)
         kept = (tokens, tpos) if keep_tokens else (None, None)
         return KeyValues(
             *kept, k, v, kv.frames, kv.unit, kv.anchor, kv.grid
@@ -649,19 +706,29 @@ class DescriptorAttention(nn.Module):
             return F.linear(x, qkv.weight[rows], None if qkv.bias is None else qkv.bias[rows])
         return qkv(x)[..., rows]
 
-    def project_q(self, x: Tensor, pos: Tensor | None) -> Tensor:
+    def _rotate(self, t: Tensor, pos: Tensor | None, rope_map: RopeMap | None) -> Tensor:
+        """The rope on t (B, heads, N, D) at pos: through rope_map (whole frames at one frame's positions) if given."""
+        if self.rope is None:
+            return t
+        return self.rope(t, pos) if rope_map is None else rope_map.rotate(t)
+
+    def project_q(self, x: Tensor, pos: Tensor | None, rope_map: RopeMap | None = None) -> Tensor:
         """Queries from the first C output channels of qkv, q_norm, rope: (B, N, C) -> (B, heads, N, D)."""
         B, N, C = x.shape
         q = self.q_norm(self._project(x, slice(0, C)).reshape(B, N, self.num_heads, self.head_dim).transpose(1, 2))
-        return q if self.rope is None else self.rope(q, pos)
+        return self._rotate(q, pos, rope_map)
 
-    def project_kv(self, tokens: Tensor, pos: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Keys/values from the last 2C output channels of qkv, k_norm, rope: (B, L, C) -> 2 x (B, heads, L, D)."""
+    def _normed_kv(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """Keys/values from the last 2C output channels of qkv, k_norm: (B, L, C) -> 2 x (B, heads, L, D)."""
         B, L, C = tokens.shape
         kv = self._project(tokens, slice(C, 3 * C)).reshape(B, L, 2, self.num_heads, self.head_dim)
         k, v = kv.permute(2, 0, 3, 1, 4).unbind(0)  # (B, heads, L, D)
-        k = self.k_norm(k)
-        return (k if self.rope is None else self.rope(k, pos)), v
+        return self.k_norm(k), v
+
+    def project_kv(self, tokens: Tensor, pos: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Keys/values from the last 2C output channels of qkv, k_norm, rope: (B, L, C) -> 2 x (B, heads, L, D)."""
+        k, v = self._normed_kv(tokens)
+        return self._rotate(k, pos, None), v
 
     def attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
         """Unmasked attention, (B, heads, N, D) x (B, heads, L, D) -> (B, heads, N, D)."""
@@ -700,22 +767,22 @@ class DescriptorAttention(nn.Module):
             values.append(vu[:, :, start:stop:p].flatten(2, 3))
         return outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
 
-    def full_attention(self, x: Tensor, pos: Tensor | None) -> Tensor:
+    def full_attention(self, x: Tensor, pos: Tensor | None, rope_map: RopeMap | None = None) -> Tensor:
         """Plain self-attention over x (B, N, C), computed as VGGT's Attention computes it."""
         B, N, C = x.shape
-        q, k, v = (
-            self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
-        )  # (B, heads, N, D)
+        qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # (B, heads, N, D)
         q, k = self.q_norm(q), self.k_norm(k)
-        if self.rope is not None:
-            q, k = self.rope(q, pos), self.rope(k, pos)
+        q, k = self._rotate(q, pos, rope_map), self._rotate(k, pos, rope_map)
         return self.output(self.attend(q, k, v))
 
-    def frame_attention(self, x: Tensor, pos: Tensor | None, layout: FrameLayout) -> Tensor:
+    def frame_attention(
+        self, x: Tensor, pos: Tensor | None, layout: FrameLayout, rope_map: RopeMap | None = None
+    ) -> Tensor:
         """Each frame's tokens attend to their own frame only: (B, S*P, C) viewed as (B*S, P, C)."""
         (B, N, C), S, P = x.shape, layout.frames, layout.tokens_per_frame
         fpos = None if pos is None else pos.reshape(B * S, P, 2)
-        return self.full_attention(x.reshape(B * S, P, C), fpos).reshape(B, N, C)
+        return self.full_attention(x.reshape(B * S, P, C), fpos, rope_map).reshape(B, N, C)
 
     # -- forward -----------------------------------------------------------------------------
     def forward(
@@ -729,20 +796,24 @@ class DescriptorAttention(nn.Module):
         shard: SequenceShard | None = None,
         key_values: KeyValues | None = None,
         frame_offset: int = 0,
+        rope_map: RopeMap | None = None,
     ) -> Tensor:
         """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer (y, x) or None; layout: the
         FrameLayout of x; keyframes: (B, k) frame indices, or None to choose them from x (per-frame mean of patch tokens);
         cache: a DescriptorCache (updated), x the next chunk of chunk-recursive inference; shard: x is this process's frames
-        of a sequence split across a group; key_values: the layer's whole set (`key_values`), x its frames from frame_offset."""
+        of a sequence split across a group; key_values: the layer's whole set (`key_values`), x its frames from frame_offset;
+        rope_map: a RopeMap of this attention's rope, when every frame's positions are its positions (the queries, and
+        in a frame-local or dense layer the keys, rotated through it)."""
         _check_inputs(self, x, pos, layout, keyframes, cache, shard, key_values, frame_offset)
+        _check_rope_map(self, rope_map, layout)
         if self.mode == "frame":  # local: no memory, no communication
-            return self.frame_attention(x, pos, layout)
+            return self.frame_attention(x, pos, layout, rope_map)
         if key_values is not None:
-            return self.output(self.attend_key_values(self.project_q(x, pos), key_values, frame_offset, layout))
-        if (
-            cache is not None
-        ):  # one chunk: keys/values [memory, frame 0's patches on the first chunk, the chunk's units]
-            q, (units, upos) = self.project_q(x, pos), self.frame_units(x, pos, layout)  # (B, s, U, C)
+            q = self.project_q(x, pos, rope_map)
+            return self.output(self.attend_key_values(q, key_values, frame_offset, layout))
+        if cache is not None:
+            # one chunk: keys/values [memory, frame 0's patches on the first chunk, the chunk's units]
+            q, (units, upos) = self.project_q(x, pos, rope_map), self.frame_units(x, pos, layout)  # (B, s, U, C)
             anchor = None
             if cache.frames == 0 and self.first_frame and self.effective_ratio > 1:
                 anchor = self.anchor_tokens(
@@ -751,13 +822,12 @@ class DescriptorAttention(nn.Module):
             return self.output(self.attend(q, *cache.step(self.project_kv, units, upos, anchor, x.dtype)))
         if self.chunk_size is not None:
             kv = self._key_values(x, pos, layout, shard=shard)
-            return self.output(
-                self.attend_key_values(self.project_q(x, pos), kv, 0 if shard is None else shard.offset, layout)
-            )
+            q = self.project_q(x, pos, rope_map)
+            return self.output(self.attend_key_values(q, kv, 0 if shard is None else shard.offset, layout))
         if self.mode == "dense" and shard is None:
-            return self.full_attention(x, pos)
+            return self.full_attention(x, pos, rope_map)
         kv = self._key_values(x, pos, layout, keyframes=keyframes, shard=shard)
-        return self.output(self.attend(self.project_q(x, pos), kv.k, kv.v))
+        return self.output(self.attend(self.project_q(x, pos, rope_map), kv.k, kv.v))
 
 
 # -- keyframes: deterministic, tie-tolerant k-means ---------------------------------------------------
@@ -1229,6 +1299,19 @@ def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
 
 
 # -- input validation ---------------------------------------------------------------------------------
+def _check_rope_map(attn, rope_map, layout: FrameLayout) -> None:
+    if rope_map is None:
+        return
+    if not isinstance(rope_map, RopeMap):
+        raise TypeError(f"rope_map must be None or a RopeMap, got {type(rope_map).__name__}")
+    if rope_map.rope is not attn.rope:
+        raise ValueError("rope_map must be made from this attention's rope (RopeMap(attn.rope, positions))")
+    if rope_map.tokens_per_frame != layout.tokens_per_frame:
+        raise ValueError(
+            f"rope_map holds {rope_map.tokens_per_frame} positions a frame, the layout {layout.tokens_per_frame} tokens"
+        )
+
+
 def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None, frame_offset=0) -> None:
     """DescriptorAttention.forward's (and key_values') inputs: a clear ValueError/TypeError for each."""
     if not isinstance(x, Tensor) or x.dim() != 3:

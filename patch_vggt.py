@@ -40,6 +40,7 @@ try:  # inside a package: the sibling module; at a project's top level: the top-
         DescriptorOptions,
         FrameLayout,
         KeyValues,
+        RopeMap,
         SequenceShard,
         _adopt,
         _adopted_from,
@@ -57,6 +58,7 @@ except ImportError:
         DescriptorOptions,
         FrameLayout,
         KeyValues,  # type: ignore
+        RopeMap,
         SequenceShard,
         _adopt,
         _adopted_from,
@@ -437,71 +439,45 @@ def _version(t: Tensor) -> int | None:
         return None
 
 
-class _FrameRotation(nn.Module):
-    """The model's rope for the chunked modes (queries and keys: one frame's positions repeated): `positions` (n, P, 2),
-    frame-tiled as _positions makes them. The rope is called once per dtype on a basis of every (position, channel); a call on a
-    frame-aligned view of `positions` applies that linear map per position (one bmm), others go to the rope. Made per forward."""
-
-    def __init__(self, rope: nn.Module, positions: Tensor):
-        super().__init__()
-        self.rope, self.positions, self.key, self.maps = rope, positions, _storage_key(positions), {}
-        self.version = _version(positions)  # a hook that changes the positions in place bumps it: the map is stale then
-
-    def _tiled(self, positions) -> bool:
-        P2 = 2 * self.positions.shape[1]
-        return (
-            not torch.compiler.is_compiling()
-            and isinstance(positions, Tensor)
-            and positions.dim() == 3
-            and self.key is not None
-            and _storage_key(positions) == self.key
-            and _version(positions) == self.version
-            and positions.stride()[1:] == (2, 1)
-            and positions.shape[1] % (P2 // 2) == 0
-            and positions.stride(0) % P2 == 0
-            and (positions.storage_offset() - self.positions.storage_offset()) % P2 == 0
-        )
-
-    def forward(self, tokens: Tensor, positions: Tensor) -> Tensor:
-        if not self._tiled(positions) or tokens.dim() != 4:
-            return self.rope(tokens, positions)
-        (B, H, N, D), P = tokens.shape, self.positions.shape[1]
-        if (tokens.dtype, D) not in self.maps:  # (P, D, D): row j of map[p] is the rope of e_j at position p
-            basis = torch.eye(D, dtype=tokens.dtype, device=tokens.device).repeat(P, 1)[None, None]
-            self.maps[tokens.dtype, D] = self.rope(basis, self.positions[0].repeat_interleave(D, dim=0)[None]).reshape(
-                P, D, D
-            )
-        rows = tokens.reshape(B * H * (N // P), P, D).transpose(0, 1)  # (P, B*H*n, D)
-        with _heads_autocast(tokens.device):  # (CUDA autocast off: in the tokens' dtype, as the rope's own arithmetic)
-            return torch.bmm(rows, self.maps[tokens.dtype, D]).transpose(0, 1).reshape(B, H, N, D)
-
-
-def _rotated(module: nn.Module, rotations: dict) -> nn.Module:
-    """A copy of a block (in copies of its wrappers) whose attention's rope is its _FrameRotation, all else shared; or the block."""
-    if "attn" not in module._modules:
-        name = _wrapped(module)
-        inner = None if name is None else _rotated(module._modules[name], rotations)
-        return module if inner is None or inner is module._modules[name] else _replaced(module, name, inner)
-    if id(rope := getattr(module._modules["attn"], "rope", None)) not in rotations:
-        return module
-    return _replaced(module, "attn", _replaced(module._modules["attn"], "rope", rotations[id(rope)]))
-
-
-def _rotations(agg: nn.Module, positions: Tensor | None, tiled: bool) -> dict:
-    """id(rope) -> its _FrameRotation for the frame and global blocks' ropes; none without positions, when frames'
-    positions differ (the rope is called per chunk then, exact for any positions), or for inference tensors (no version
-    counter to see an in-place change by) when a block has forward hooks."""
+def _rope_map(agg: nn.Module, positions: Tensor | None, tiled: bool) -> RopeMap | None:
+    """The chunked modes' rope: a RopeMap of the model's rope from frame 0's positions, made once a forward by the loop
+    and handed to the blocks, or None (the rope then runs per chunk, exact for any positions): without a rope, when
+    frames' positions differ, when a block's own rope is not the aggregator's, when a frame or global block (or its
+    attention) has forward pre-hooks (they could hand the block other positions), and for positions with no version
+    counter (inference tensors, or under torch.compile) when a block has any hooks (a forward hook could change them
+    in place unseen)."""
     if positions is None or not _alike_per_frame(positions, tiled):
-        return {}
-    blocks = [m for b in [*agg.frame_blocks, *agg.global_blocks] for m in (b, _block(b), _block(b).attn)]
-    if _version(positions) is None and any(m._forward_pre_hooks or m._forward_hooks for m in blocks):
-        return {}
-    ropes = {
-        id(r): r
-        for b in [*agg.frame_blocks, *agg.global_blocks]
-        if (r := getattr(_block(b).attn, "rope", None)) is not None
-    }
-    return {k: _FrameRotation(r, positions) for k, r in ropes.items()}
+        return None
+    blocks = [_block(b) for b in [*agg.frame_blocks, *agg.global_blocks]]
+    if any(getattr(b.attn, "rope", None) is not agg.rope for b in blocks):
+        return None
+    hooked = [m for b in [*agg.frame_blocks, *agg.global_blocks] for m in (b, _block(b), _block(b).attn)]
+    if any(m._forward_pre_hooks for m in hooked):
+        return None
+    unversioned = torch.compiler.is_compiling() or _version(positions) is None
+    if unversioned and any(m._forward_hooks for m in hooked):
+        return None
+    rope_map = RopeMap(agg.rope, positions[0])
+    rope_map.version = None if unversioned else _version(positions)
+    return rope_map
+
+
+def _current(rope_map: RopeMap | None, positions: Tensor | None) -> RopeMap | None:
+    """The rope map, or None once the positions it was made from have changed in place (a forward hook's edit)."""
+    if rope_map is None or rope_map.version is None or _version(positions) == rope_map.version:
+        return rope_map
+    return None
+
+
+def _with_rope(block: nn.Module, rope_map: RopeMap | None) -> nn.Module:
+    """A frame block (upstream's: it takes positions, not a rope) calling `rope_map` as its rope: a copy of the block
+    (in copies of its wrappers) with its attention's rope replaced, all else shared; the block itself without a map."""
+    if rope_map is None:
+        return block
+    if "attn" not in block._modules:
+        name = _wrapped(block)
+        return _replaced(block, name, _with_rope(block._modules[name], rope_map))
+    return _replaced(block, "attn", _replaced(block._modules["attn"], "rope", rope_map))
 
 
 def _features(patches: Tensor) -> Tensor:
@@ -528,18 +504,45 @@ def _run(agg: nn.Module, block: nn.Module, x: Tensor, pos: Tensor | None, argume
     return block(x, pos=pos, **arguments)
 
 
-def _rows(agg: nn.Module, block: nn.Module, x: Tensor, pos: Tensor | None, step: int | None) -> Tensor:
-    """A frame block on (B*S, P, C), `step` rows at a time (frames_per_chunk), into one output."""
+def _rows(agg: nn.Module, block: nn.Module, x: Tensor, pos: Tensor | None, step: int | None, rope_map) -> Tensor:
+    """A frame block on (B*S, P, C), `step` rows at a time (frames_per_chunk), into one output; its rope the map if
+    one is given."""
     R = x.shape[0]
     if step is None or R <= step:
         return _run(agg, block, x, pos, {})
-    out = None
+    block, out = _with_rope(block, rope_map), None
     for start in range(0, R, step):
         y = _run(agg, block, x[start : start + step], None if pos is None else pos[start : start + step], {})
         if out is None:
             out = y.new_empty((R, *y.shape[1:]))
         out[start : start + step] = y
     return out
+
+
+def _frames(t: Tensor, start: int, stop: int, n: int) -> Tensor:
+    """Frames start..stop of t (B, n*P, c): (B, (stop - start)*P, c), a view when B = 1."""
+    return t.reshape(t.shape[0], n, -1, t.shape[-1])[:, start:stop].reshape(t.shape[0], -1, t.shape[-1])
+
+
+def _global_chunks(
+    call, x: Tensor, pos: Tensor | None, layout: FrameLayout, step: int, key_values, offset: int, rope_map
+):
+    """The chunked global layer, which frames_per_chunk and infer_vggt both run: the frames of x (B, n*P, C), pos
+    (B, n*P, 2) or None, `step` at a time through `call` (a global block, or its computation), their queries against
+    the layer's key/value set built once before (None in a frame-local layer); x's first frame is frame `offset` of
+    the set's. Yields (start, stop, output (B, (stop - start)*P, C)) a chunk at a time."""
+    n = layout.frames
+    for start in range(0, n, step):
+        stop = min(start + step, n)
+        part = FrameLayout(stop - start, layout.height, layout.width, layout.patch_start_idx)
+        extra = {} if key_values is None else dict(key_values=key_values, frame_offset=offset + start)
+        chunk_pos = None if pos is None else _frames(pos, start, stop, n)
+        yield start, stop, call(_frames(x, start, stop, n), chunk_pos, layout=part, rope_map=rope_map, **extra)
+
+
+def _joined(frame: Tensor, global_: Tensor) -> Tensor:
+    """A layer's output as the heads read it: cat(frame block's, global block's) (B, n, P, 2C)."""
+    return torch.cat([frame, global_], dim=-1)
 
 
 def _layers(agg: nn.Module):
@@ -566,29 +569,24 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
             "stream_vggt needs a position getter that gives every frame the same positions (its chunks would "
             "take the positions of a chunk's frames, not of the stream's); run model(images) or infer_vggt"
         )
+    step = call.frames_per_chunk
+    rope_map = _rope_map(agg, pos, tiled) if step is not None and step < S else None  # the rope's work once
     x, gpos = tokens.reshape(B * S, P, C), None if pos is None else pos.reshape(B, S * P, 2)
-    arguments = dict(layout=layout, keyframes=keyframes, shard=shard, frames_per_chunk=call.frames_per_chunk)
-    frame_blocks, global_blocks = list(agg.frame_blocks), call.blocks
-    if (
-        call.frames_per_chunk is not None and call.frames_per_chunk < S and not torch.compiler.is_compiling()
-    ):  # rope work once
-        rotations = _rotations(agg, pos, tiled)
-        frame_blocks, global_blocks = (
-            [_rotated(b, rotations) for b in frame_blocks],
-            [_rotated(b, rotations) for b in global_blocks],
-        )
+    arguments = dict(layout=layout, keyframes=keyframes, shard=shard, frames_per_chunk=step)
     cached, outputs = _cached_layers(agg), []
     for blocks, completed in _layers(agg):
         kept = {"frame": [], "global": []}
         for kind, i in blocks:
+            rope_map = _current(rope_map, pos)
             if kind == "frame":
-                x = _rows(agg, frame_blocks[i], x.reshape(B * S, P, C), pos, call.frames_per_chunk)
+                x = _rows(agg, agg.frame_blocks[i], x.reshape(B * S, P, C), pos, step, rope_map)
             else:
                 cache = None if call.caches is None else call.caches[i]
-                x = _run(agg, global_blocks[i], x.reshape(B, S * P, C), gpos, {**arguments, "cache": cache})
+                extra = {"cache": cache, "rope_map": rope_map}
+                x = _run(agg, call.blocks[i], x.reshape(B, S * P, C), gpos, {**arguments, **extra})
             kept[kind].append(x.view(B, S, P, C))
         for j, layer in enumerate(completed):
-            outputs.append(torch.cat([kept["frame"][j], kept["global"][j]], dim=-1) if layer in cached else None)
+            outputs.append(_joined(kept["frame"][j], kept["global"][j]) if layer in cached else None)
     return outputs, agg.patch_start_idx
 
 
@@ -601,10 +599,11 @@ class DescriptorAggregator:
 
 
 class DescriptorBlock:
-    """A global block that hands the call's layout (keyframes, stream memory, sequence shard) to its attention, through its
-    own modules: x + ls1(attn(norm1(x), pos, **arguments)) + ls2(mlp(norm2(x))). frames_per_chunk: N frames at a time (the
-    layer's whole key/value set built first, from norm1 of every frame). Called without a layout it runs its own class's
-    forward, whose attention (descriptor attention) then raises for want of a layout."""
+    """A global block that hands the call's layout (keyframes, stream memory, sequence shard, rope map) to its attention,
+    through its own modules: x + ls1(attn(norm1(x), pos, **arguments)) + ls2(mlp(norm2(x))). frames_per_chunk: N frames
+    at a time (`_global_chunks`), against the layer's whole key/value set built first from norm1 of every frame.
+    Called without a layout it runs its own class's forward, whose attention (descriptor attention) then raises a
+    ValueError asking for one."""
 
     def forward(
         self,
@@ -625,48 +624,45 @@ class DescriptorBlock:
                 f"this patched global block's attn is a {type(attn).__name__}, set after patching: call "
                 "patch_vggt(model, ...) again to adopt it (or unpatch_vggt before swapping modules)"
             )
-        whole = frames_per_chunk is None or n <= frames_per_chunk or arguments.get("cache") is not None
-        if not whole and attn._forward_pre_hooks:
+        chunked = frames_per_chunk is not None and n > frames_per_chunk
+        chunked = chunked and arguments.get("cache") is None and "key_values" not in arguments
+        if chunked and attn._forward_pre_hooks:
             warnings.warn(
                 "frames_per_chunk: a global attention has forward pre-hooks of its own, which may change its input; "
-                "the key/value set is built from norm1(x) without them, so that block runs whole (no memory saved there)",
+                "the key/value set is built from norm1(x) without them, so that block runs whole (no memory saved "
+                "there)",
                 stacklevel=2,
             )
-            whole = True
-        if whole or "key_values" in arguments:
+            chunked = False
+        if not chunked:
             return self._residual(x, pos, layout=layout, **arguments)
-        B, P, shard = x.shape[0], layout.tokens_per_frame, arguments.get("shard")
-        kv = (
-            None
-            if attn.mode == "frame"
-            else attn.key_values(
-                x,
-                pos,
-                layout,
-                keyframes=arguments.get("keyframes"),
-                shard=shard,
-                norm=self.norm1,
-                frames_per_chunk=frames_per_chunk,
-            )
-        )
-        offset, out = (0 if shard is None else shard.offset), None
-
-        def frames(
-            t: Tensor, start: int, stop: int
-        ) -> Tensor:  # (B, n*P, c) -> (B, (stop-start)*P, c), a view when B = 1
-            return t.reshape(B, n, -1, t.shape[-1])[:, start:stop].reshape(B, -1, t.shape[-1])
-
-        for start in range(0, n, frames_per_chunk):
-            stop = min(start + frames_per_chunk, n)
-            part = FrameLayout(stop - start, layout.height, layout.width, layout.patch_start_idx)
-            extra = {} if kv is None else dict(key_values=kv, frame_offset=offset + start)
-            y = self._residual(
-                frames(x, start, stop), None if pos is None else frames(pos, start, stop), layout=part, **extra
-            )
+        shard, rope_map = arguments.get("shard"), arguments.get("rope_map")
+        kv = None
+        if attn.mode != "frame":
+            kv = self.key_values(x, pos, layout, arguments.get("keyframes"), shard, frames_per_chunk)
+        offset = 0 if shard is None else shard.offset
+        B, P, out = x.shape[0], layout.tokens_per_frame, None
+        for start, stop, y in _global_chunks(self._residual, x, pos, layout, frames_per_chunk, kv, offset, rope_map):
             if out is None:
                 out = y.new_empty((B, n * P, y.shape[-1]))
             out.view(B, n, P, -1)[:, start:stop] = y.view(B, stop - start, P, -1)
         return out
+
+    def key_values(
+        self, x: Tensor, pos, layout: FrameLayout, keyframes=None, shard=None, frames_per_chunk=None, project=True
+    ) -> KeyValues:
+        """The layer's whole key/value set from norm1 of the block's input x (B, n*P, C), `frames_per_chunk` frames at
+        a time (`DescriptorAttention.key_values`)."""
+        return self.attn.key_values(
+            x,
+            pos,
+            layout,
+            keyframes=keyframes,
+            shard=shard,
+            norm=self.norm1,
+            frames_per_chunk=frames_per_chunk,
+            project=project,
+        )
 
     def _residual(self, x: Tensor, pos: Tensor | None, **arguments) -> Tensor:
         x = x + self.ls1(self.attn(self.norm1(x), pos=pos, **arguments))
@@ -1381,6 +1377,7 @@ def stream_vggt(
     query_points: Tensor | None = None,
     store: str = "tokens",
     keep_outputs: bool = True,
+    host_allocator=None,
     **options,
 ) -> StreamOutput:
     """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global attention reading a per-layer
@@ -1401,6 +1398,9 @@ def stream_vggt(
         (and pose_enc_list) is the camera head over every frame. What on_chunk receives is its own (changing it changes
         nothing else). keep_outputs=False: per-frame outputs go to on_chunk only.
     store: "tokens" (pre-projection tokens, re-projected every chunk) or "kv" (keys/values).
+    host_allocator: host_allocator(shape, dtype) -> a CPU tensor of that shape and dtype, for the outputs kept in host
+        memory when the model is on CUDA and output_device is "cpu" (default: exact-size buffers page-locked until the
+        call returns); e.g. numpy memory-mapped files for outputs larger than memory.
     resume: the `.state` of an earlier result (or of a chunk's predictions): `images` continue that stream exactly (pass
         the same options); a pending short last chunk is run again.
     options: ratio, resize, layers, other_layers, special_tokens, first_frame (see patch_vggt)."""
@@ -1456,7 +1456,8 @@ def stream_vggt(
         images, None if resume is None else resume["pending"], chunk_size, _patch_size(agg)
     )
     views = [_view(block, mode, opts, name) for block, mode in zip(agg.global_blocks, modes)]
-    stream = _Stream(inner, agg, views, modes, settings, model_info, output_device, keep_outputs, total, skip)
+    copies = _Copies(agg.camera_token.device, host_allocator)
+    stream = _Stream(inner, agg, views, modes, settings, model_info, output_device, keep_outputs, total, skip, copies)
     try:
         with torch.no_grad():
             if (first := next(chunks, None)) is None:
@@ -1510,7 +1511,9 @@ def _stream_chunks(images, pending, chunk_size: int, patch_size: int):
 class _Stream:
     """One stream_vggt call: the loop over private copies of the global blocks, the layers' memories, cameras, outputs."""
 
-    def __init__(self, model, agg, blocks, modes, settings, model_info, output_device, keep_outputs, total, skip):
+    def __init__(
+        self, model, agg, blocks, modes, settings, model_info, output_device, keep_outputs, total, skip, copies
+    ):
         self.model, self.blocks, self.modes, self.settings, self.model_info = model, blocks, modes, settings, model_info
         self.view = _adopt(
             _shallow(agg), DescriptorAggregator
@@ -1524,7 +1527,7 @@ class _Stream:
         self.output_device, self.keep_outputs, self.total = output_device, keep_outputs, total
         self.skip = skip  # pending frames of a resumed stream, run again: reported by the stream that stopped
         self.outputs, self.done, self.saved = {}, 0, None  # done: new frames so far; saved: before a short last chunk
-        self.copies = _Copies(agg.camera_token.device)
+        self.copies = copies
 
     # -- the memory and the cameras, fresh or resumed --------------------------------------------------
     def begin(self, first: Tensor, resume) -> None:
@@ -1800,8 +1803,12 @@ class _Copies:
     cache) and releases in `finish`, which waits once for the copies to the host. Elsewhere plain copies (emulated CUDA: the
     CUDA path without streams)."""
 
-    def __init__(self, device: torch.device):
-        self.device, self.cuda = device, device.type == "cuda"
+    def __init__(self, device: torch.device, allocator=None):
+        if allocator is not None and not callable(allocator):
+            raise TypeError(
+                f"host_allocator must be None or a function (shape, dtype) -> tensor, got {type(allocator).__name__}"
+            )
+        self.device, self.cuda, self.allocator = device, device.type == "cuda", allocator
         self.side = torch.cuda.Stream(device) if self.cuda and torch.cuda.is_available() else None
         self.registered, self.pending = [], False  # page-locked host buffers; copies to the host issued, not waited for
 
@@ -1809,7 +1816,10 @@ class _Copies:
         return contextlib.nullcontext() if self.side is None else torch.cuda.stream(self.side)
 
     def host(self, shape: tuple, dtype: torch.dtype) -> Tensor:
-        """An exact-size host buffer (page-locked on CUDA until `finish`; meta for a meta model)."""
+        """A host buffer: the caller's allocator's, or exact-size (page-locked on CUDA until `finish`; meta for a meta
+        model)."""
+        if self.allocator is not None:
+            return self._allocated(tuple(shape), dtype)
         if self.device.type == "meta":
             return torch.empty(shape, dtype=dtype, device="meta")
         t = torch.empty(shape, dtype=dtype)
@@ -1819,6 +1829,16 @@ class _Copies:
             and int(torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.nbytes, 0)) == 0
         ):
             self.registered.append(t)
+        return t
+
+    def _allocated(self, shape: tuple, dtype: torch.dtype) -> Tensor:
+        t = self.allocator(shape, dtype)
+        host = "meta" if self.device.type == "meta" else "cpu"  # (a meta model's host buffers are meta too)
+        if not isinstance(t, Tensor) or tuple(t.shape) != shape or t.dtype != dtype or t.device.type != host:
+            got = f"{tuple(t.shape)} {t.dtype} on {t.device}" if isinstance(t, Tensor) else type(t).__name__
+            raise ValueError(
+                f"host_allocator{(shape, dtype)} must return a {host} tensor of that shape and dtype, got {got}"
+            )
         return t
 
     def upload(self, t: Tensor) -> Tensor:
@@ -1906,6 +1926,7 @@ def infer_vggt(
     output_device: torch.device | str | None = None,
     on_chunk=None,
     query_points: Tensor | None = None,
+    host_allocator=None,
 ) -> dict:
     """One full-context forward of a VGGT model in bounded memory, under torch.no_grad(): the predictions (every key) of
     `model(images)`. model: a VGGT, patched or not (dense global attention); neither changed nor reconfigured. images:
@@ -1915,7 +1936,10 @@ def infer_vggt(
     the images' device, and to `on_chunk(index, predictions)` as they exist), the camera head once over every frame.
     intermediates: where the heads' layer outputs live: "device", "cpu" (host memory, pinned on CUDA, moved chunk by chunk)
     or "recompute" (nowhere: pass 1 stores each global layer's key/value set before projection, pass 2 reruns each chunk
-    through every layer against them and runs the heads: twice the aggregator's compute)."""
+    through every layer against them and runs the heads: twice the aggregator's compute).
+    host_allocator: host_allocator(shape, dtype) -> a CPU tensor of that shape and dtype, for every buffer kept in host
+    memory (intermediates="cpu", and the outputs when the model is on CUDA and output_device is "cpu"); default:
+    exact-size buffers, page-locked on CUDA until the call returns."""
     if query_points is not None:
         raise ValueError("infer_vggt does not support the tracking head: query_points must be None")
     _check_int("frames_per_chunk", frames_per_chunk, 1)
@@ -1929,7 +1953,8 @@ def infer_vggt(
         raise ValueError(
             "infer_vggt runs in one process: this model is patched with a process_group (patch it without one)"
         )
-    run = _Inference(inner, agg, config, images, frames_per_chunk, intermediates, output_device, on_chunk)
+    args = (inner, agg, config, images, frames_per_chunk, intermediates, output_device, on_chunk, host_allocator)
+    run = _Inference(*args)
     try:
         with torch.no_grad():
             return run.run()
@@ -1940,7 +1965,7 @@ def infer_vggt(
 class _Inference:
     """One infer_vggt call: the loop layer-major over private copies of the global blocks, the residual stream in place."""
 
-    def __init__(self, model, agg, config, images, chunk, mode, output_device, on_chunk):
+    def __init__(self, model, agg, config, images, chunk, mode, output_device, on_chunk, host_allocator):
         self.model, self.agg, self.images, self.mode, self.on_chunk, self.chunk = (
             model,
             agg,
@@ -1949,17 +1974,13 @@ class _Inference:
             on_chunk,
             chunk,
         )
-        self.device, self.out_device = (
-            agg.camera_token.device,
-            output_device if output_device is not None else images.device,
-        )
-        self.copies = _Copies(self.device)
+        self.device = agg.camera_token.device
+        self.out_device = output_device if output_device is not None else images.device
+        self.copies = _Copies(self.device, host_allocator)
         (B, S, _, H, W), p = images.shape, _patch_size(agg)
         self.B, self.S, self.layout = B, S, FrameLayout(S, H // p, W // p, int(agg.patch_start_idx))
-        self.P, self.chunks = (
-            self.layout.tokens_per_frame,
-            [(start, min(start + chunk, S)) for start in range(0, S, chunk)],
-        )
+        self.P = self.layout.tokens_per_frame
+        self.chunks = [(start, min(start + chunk, S)) for start in range(0, S, chunk)]
         if config is not None:
             opts, modes, preset, self.wanted = config.options, config.modes, config.preset, config.call(agg).keyframes
         else:  # unpatched: dense global attention
@@ -1987,47 +2008,41 @@ class _Inference:
             step for steps, _ in _layers(agg) for step in steps
         ]  # (kind, block index) in the aggregator's order
         rows, tiled = _positions(agg, B * S, self.layout, self.device)  # (B*S, P, 2)
-        self.pos_rows, self.pos_all = rows, None if rows is None else rows.view(B, S * self.P, 2)
-        self.alike = rows is None or len(self.chunks) == 1 or _alike_per_frame(rows, tiled)
-        rotations = _rotations(agg, rows, True) if len(self.chunks) > 1 and self.alike else {}  # the rope's work once
-        self.frame_blocks = [_rotated(b, rotations) for b in agg.frame_blocks]
-        self.blocks = [_rotated(b, rotations) for b in self.blocks]
+        self.positions = rows
+        self.pos_all = None if rows is None else rows.view(B, S * self.P, 2)
+        self.rope_map = _rope_map(agg, rows, tiled) if len(self.chunks) > 1 else None  # the rope's work once
 
     # -- pieces ---------------------------------------------------------------------------------
     def upload(self, start: int, stop: int) -> Tensor:
         return self.copies.upload(self.images[:, start:stop])
 
-    def block(self, kind: str, i: int, x: Tensor, start: int, kv: KeyValues | None) -> Tensor:
-        """Block i of `kind` on the frames start.. of the sequence, x (B, n, P, C) -> (B, n, P, C')."""
-        B, n, P = x.shape[0], x.shape[1], self.P
-        pos = None
-        if self.pos_rows is not None and B > 1 and self.alike:  # alike: the first rows (a view the rope map knows)
-            pos = self.pos_rows[: B * n]
-        elif self.pos_rows is not None:  # the chunk's own frames' positions (a view when B = 1: a hook's edit stays)
-            pos = self.pos_rows.view(B, self.S, P, 2)[:, start : start + n].reshape(B * n, P, 2)
-        if kind == "frame":
-            return self.frame_blocks[i](x.reshape(B * n, P, x.shape[-1]), pos=pos).view(B, n, P, -1)
-        layout = FrameLayout(n, self.layout.height, self.layout.width, self.layout.patch_start_idx)
-        extra = {} if kv is None else dict(key_values=kv, frame_offset=start)
-        pos = None if pos is None else pos.reshape(B, n * P, 2)
-        return self.blocks[i](x.reshape(B, n * P, x.shape[-1]), pos, layout=layout, **extra).view(B, n, P, -1)
+    def layer(self, kind: str, i: int, x: Tensor, offset: int, kv: KeyValues | None):
+        """Block i of `kind` on x (B, n, P, C), the sequence's frames from `offset`, `chunk` frames at a time: yields
+        (start, stop, output (B, stop - start, P, C')), start and stop counted in x."""
+        (B, n, P, C), rope_map = x.shape, _current(self.rope_map, self.positions)
+        pos = None if self.pos_all is None else _frames(self.pos_all, offset, offset + n, self.S)  # (a view when B = 1)
+        if kind == "global":
+            layout = FrameLayout(n, self.layout.height, self.layout.width, self.layout.patch_start_idx)
+            flat = x.view(B, n * P, C)
+            for start, stop, y in _global_chunks(self.blocks[i], flat, pos, layout, self.chunk, kv, offset, rope_map):
+                yield start, stop, y.view(B, stop - start, P, -1)
+            return
+        block = _with_rope(self.agg.frame_blocks[i], rope_map)
+        for start in range(0, n, self.chunk):
+            stop = min(start + self.chunk, n)
+            rows = None if pos is None else _frames(pos, start, stop, n).reshape(-1, P, 2)
+            yield start, stop, block(x[:, start:stop].reshape(-1, P, C), pos=rows).view(B, stop - start, P, -1)
 
     def key_values(self, i: int, x: Tensor, keyframes) -> KeyValues | None:
         """Global layer i's key/value set over the whole residual stream x (B, S, P, C), before projection."""
-        if (block := _block(self.blocks[i])).attn.mode == "frame":
+        block = _block(self.blocks[i])
+        if block.attn.mode == "frame":
             return None
-        kv = block.attn.key_values(
-            x.view(x.shape[0], -1, x.shape[-1]),
-            self.pos_all,
-            self.layout,
-            keyframes=keyframes,
-            norm=block.norm1,
-            frames_per_chunk=self.chunk,
-            project=False,
-        )
-        return (
-            kv._replace(tokens=kv.tokens.clone()) if _storage_key(kv.tokens) == _storage_key(x) else kv
-        )  # never alias x
+        flat = x.view(x.shape[0], -1, x.shape[-1])
+        kv = block.key_values(flat, self.pos_all, self.layout, keyframes, None, self.chunk, project=False)
+        if _storage_key(kv.tokens) == _storage_key(x):  # never alias x, which the layer overwrites
+            kv = kv._replace(tokens=kv.tokens.clone())
+        return kv
 
     def project(self, i: int, kv: KeyValues | None) -> KeyValues | None:
         return None if kv is None else _block(self.blocks[i]).attn.project_key_values(kv, self.chunk * self.P)
@@ -2035,9 +2050,7 @@ class _Inference:
     # -- the run --------------------------------------------------------------------------------
     def run(self) -> dict:
         B, S, P, x, means = self.B, self.S, self.P, None, []
-        for (start, stop), images in zip(
-            self.chunks, self.copies.ahead(self.upload, self.chunks)
-        ):  # the encoder, per chunk
+        for (start, stop), images in zip(self.chunks, self.copies.ahead(self.upload, self.chunks)):  # the encoder
             tokens, patches = _embed(self.agg, images, start == 0)
             if x is None:
                 x = tokens.new_empty((B, S, P, tokens.shape[-1]))
@@ -2055,8 +2068,7 @@ class _Inference:
             if recompute and kind == "global":
                 stores[i] = kv
             kv, half = self.project(i, kv), 0 if kind == "frame" else 1
-            for start, stop in self.chunks:
-                y = self.block(kind, i, x[:, start:stop], start, kv)
+            for start, stop, y in self.layer(kind, i, x, 0, kv):
                 if y.dtype != x.dtype:
                     x = x.to(y.dtype)
                 x[:, start:stop] = y
@@ -2070,12 +2082,10 @@ class _Inference:
         del x
         outputs, host = {}, self.copies.cuda and torch.device(self.out_device).type == "cpu"
 
-        def load(
-            a: int, b: int
-        ) -> tuple:  # on the side stream: the images, and the layer outputs from the host ("cpu")
-            return self.upload(a, b), [
-                self.bring_back(kept[i], a, b) for i in self.keep
-            ] if self.mode == "cpu" else None
+        def load(a: int, b: int) -> tuple:
+            """On the side stream: the images, and the layer outputs from the host ("cpu")."""
+            layers = [self.bring_back(kept[i], a, b) for i in self.keep] if self.mode == "cpu" else None
+            return self.upload(a, b), layers
 
         loads = self.copies.ahead(load, self.chunks)  # (next(), not zip: a zip's reused tuple would keep a third chunk)
         for index, (start, stop) in enumerate(self.chunks):
@@ -2094,9 +2104,8 @@ class _Inference:
             for key, value in predictions.items():  # to the outputs (on the host: page-locked, without blocking)
                 if key not in outputs:
                     shape = (value.shape[0], S, *value.shape[2:])
-                    outputs[key] = (
-                        self.copies.host(shape, value.dtype) if host else value.new_empty(shape, device=self.out_device)
-                    )
+                    on_host = self.copies.host(shape, value.dtype) if host else None
+                    outputs[key] = on_host if host else value.new_empty(shape, device=self.out_device)
                 self.copies.download(value, outputs[key][:, start:stop])
             if self.on_chunk is not None:  # its own copies, on the output device
                 if host:
@@ -2105,9 +2114,8 @@ class _Inference:
                 else:
                     own = {k: v.to(self.out_device) for k, v in predictions.items()}
                 self.on_chunk(index, own)
-            images = kept_layers = tokens_list = tokens = predictions = value = own = (
-                None  # before the chunk after next loads
-            )
+            # before the chunk after next loads
+            images = kept_layers = tokens_list = tokens = predictions = value = own = None
         del stores, kept
         return {**_poses(self.model, cams, self.depth, self.copies, self.out_device), **outputs, "images": self.images}
 
@@ -2124,21 +2132,24 @@ class _Inference:
     def bring_back(self, halves: list, start: int, stop: int) -> Tensor:
         """The chunk's layer output cat(frame, global) (B, n, P, 2C) on the device."""
         if self.mode == "device":
-            return torch.cat([halves[0][:, start:stop], halves[1][:, start:stop]], dim=-1)
-        return torch.cat([self.copies.upload(h[start:stop]).transpose(0, 1) for h in halves], dim=-1)
+            return _joined(halves[0][:, start:stop], halves[1][:, start:stop])
+        frame, global_ = [self.copies.upload(h[start:stop]).transpose(0, 1) for h in halves]
+        return _joined(frame, global_)
 
     def rerun(self, images: Tensor, start: int, stores: list) -> tuple[list, Tensor]:
-        """`images` (frames from `start`) through every layer against the stored key/value sets: heads' inputs, camera tokens."""
+        """`images` (frames from `start`) through every layer against the stored key/value sets: heads' inputs, camera
+        tokens."""
         x, _ = _embed(self.agg, images, start == 0)
         tokens_list, halves, cam, last = [None] * self.depth, {}, None, self.depth - 1
         for kind, i in self.order:
-            x = self.block(kind, i, x, start, self.project(i, stores[i]) if kind == "global" else None)
+            kv = self.project(i, stores[i]) if kind == "global" else None
+            ((_, _, x),) = self.layer(kind, i, x, start, kv)  # (a chunk: one piece)
             if i not in self.keep and i != last:
                 continue
             pair = halves.setdefault(i, [None, None])
             pair[0 if kind == "frame" else 1] = x
             if pair[0] is not None and pair[1] is not None:
-                full = torch.cat(halves.pop(i), dim=-1)  # (B, n, P, 2C)
+                full = _joined(*halves.pop(i))  # (B, n, P, 2C)
                 if i in self.keep:
                     tokens_list[i] = full
                 if i == last:

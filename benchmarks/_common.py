@@ -186,19 +186,23 @@ def apply_variant(model, variant: str, options: dict | None = None, chunk: int =
     return model
 
 
-def run_variant(model, variant: str, images, chunk: int = 32, memory_budget: int | None = None):
-    """One forward of `variant` on a model that apply_variant prepared: what the call returns."""
+def run_variant(model, variant: str, images, chunk: int = 32, memory_budget: int | None = None, host_allocator=None):
+    """One forward of `variant` on a model that apply_variant prepared: what the call returns. host_allocator: passed
+    to infer_vggt and stream_vggt (the buffers they keep in host memory)."""
     from patch_vggt import infer_vggt, stream_vggt
 
     if variant.startswith("infer-"):
         intermediates = variant.split("-", 1)[1]
-        return infer_vggt(model, images, frames_per_chunk=chunk, intermediates=intermediates)
-    if variant == "release-stream":
-        return stream_vggt(model, images, **preset_options("release-stream", len(model.aggregator.global_blocks)))
-    if variant == "stream":
-        return stream_vggt(model, images)
-    if variant == "stream-budget":
-        return stream_vggt(model, images, memory_budget=memory_budget)
+        return infer_vggt(
+            model, images, frames_per_chunk=chunk, intermediates=intermediates, host_allocator=host_allocator
+        )
+    streams = {
+        "release-stream": preset_options("release-stream", len(model.aggregator.global_blocks)),
+        "stream": {},
+        "stream-budget": dict(memory_budget=memory_budget),
+    }
+    if variant in streams:
+        return stream_vggt(model, images, host_allocator=host_allocator, **streams[variant])
     return model(images)
 
 

@@ -18,6 +18,7 @@ call on a real device (benchmarks/gpu.py: the page-locked host memory of a CUDA 
 
 from __future__ import annotations
 
+import functools
 import gc
 import weakref
 
@@ -160,28 +161,22 @@ def peak_memory(module: torch.nn.Module, images: torch.Tensor, watch=()) -> dict
 
 def count_variant(model, images, variant: str, options: dict | None = None, chunk: int = 32) -> dict:
     """measure() of one call of `variant` (benchmarks/_common.py: the model patched in place for it, then unpatched),
-    with the model's parameters, buffers and the images resident. infer-cpu's host buffers are not device memory:
-    they are made outside the count, and their bytes are returned as "host" (0 for the other variants).
-
-    The library gives no public way to tell its host buffers from device memory on the meta device, where it makes
-    them as meta tensors; so for the call patch_vggt._Copies.host, where the library makes every host buffer, is
-    replaced by one that makes the buffer outside the count. A documented hook through which the library makes its
-    host buffers (a host_allocator(shape, dtype) argument of infer_vggt and stream_vggt, say) would let this count
-    use it instead."""
+    with the model's parameters, buffers and the images resident. The buffers infer_vggt and stream_vggt keep in host
+    memory are not device memory: they are made by this count's host_allocator, outside the count, and their bytes
+    are returned as "host" (0 where a variant keeps none)."""
     import patch_vggt
 
     _common.apply_variant(model, variant, options, chunk)
     resident = [*model.parameters(), *model.buffers(), images]
-    original = patch_vggt._Copies.host
     host = {"bytes": 0}
     live = {}
 
-    def host_buffer(copies, shape, dtype):
+    def host_buffer(shape, dtype):
         with _disable_current_modes():
-            if images.device.type == "meta":
+            if images.device.type == "meta":  # a meta model's host buffers are meta too
                 t = torch.empty(shape, dtype=dtype, device="meta")
             else:
-                t = original(copies, shape, dtype)
+                t = torch.empty(shape, dtype=dtype, pin_memory=images.device.type == "cuda")
         host["bytes"] += t.numel() * t.element_size()
         live["mode"].exclude(t)
         return t
@@ -189,11 +184,10 @@ def count_variant(model, images, variant: str, options: dict | None = None, chun
     def keep_mode(mode):
         live["mode"] = mode
 
-    patch_vggt._Copies.host = host_buffer
     try:
-        result = measure(lambda: _common.run_variant(model, variant, images, chunk), resident, on_mode=keep_mode)
+        call = functools.partial(_common.run_variant, model, variant, images, chunk, host_allocator=host_buffer)
+        result = measure(call, resident, on_mode=keep_mode)
     finally:
-        patch_vggt._Copies.host = original
         patch_vggt.unpatch_vggt(model)
     result["host"] = host["bytes"]
     return result

@@ -121,8 +121,8 @@ def test_chunked_modes_keep_the_rope_map_for_positions_alike_per_frame(monkeypat
     import patch_vggt as library
 
     made = []
-    original = library._FrameRotation.__init__
-    monkeypatch.setattr(library._FrameRotation, "__init__", lambda self, *a: (made.append(1), original(self, *a))[1])
+    original = library.RopeMap.__init__
+    monkeypatch.setattr(library.RopeMap, "__init__", lambda self, *a: (made.append(1), original(self, *a))[1])
     model = patch_vggt(make_model(), ratio=2, frames_per_chunk=3)
     agg = get_aggregator(model)
     grid = agg.position_getter

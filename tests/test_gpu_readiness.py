@@ -14,8 +14,8 @@ import torch
 from compat import FAKE_CUDA, cpu_bf16_attention
 from conftest import assert_close, make_images, make_model, run
 
-from flash_descriptor_attn import DescriptorAttention, FrameLayout
-from patch_vggt import _Copies, _FrameRotation, _positions, infer_vggt, patch_vggt, stream_vggt
+from flash_descriptor_attn import DescriptorAttention, FrameLayout, RopeMap
+from patch_vggt import _Copies, _positions, infer_vggt, patch_vggt, stream_vggt
 
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
 
@@ -116,23 +116,24 @@ def test_infer_equals_the_model_and_gives_on_chunk_its_own_copies(intermediates)
 # -- the rope's per-position map, the resize as a matmul, float32 features ------------------------------------
 
 
-def test_frame_rotation_is_the_models_rope_and_calls_it_once():
+def test_the_rope_map_is_the_models_rope_and_calls_it_once():
     model = make_model()
     agg = model.aggregator
     layout = FrameLayout(6, 3, 4, int(agg.patch_start_idx))
     pos, _ = _positions(agg, 6, layout, torch.device("cpu"))  # (6, P, 2), alike per frame
     calls = []
     agg.rope.register_forward_pre_hook(lambda *a: calls.append(1))
-    rotation = _FrameRotation(agg.rope, pos)
+    rope_map = RopeMap(agg.rope, pos[0])
     torch.manual_seed(0)
-    for rows in (pos[1:4], pos.view(1, -1, 2), pos.view(2, -1, 2)):  # frame-aligned views: the map
+    for rows in (pos[1:4], pos.view(1, -1, 2), pos.view(2, -1, 2)):  # whole frames: the map
         q = torch.randn(rows.shape[0], 4, rows.shape[1], 8, dtype=torch.float64)
-        torch.testing.assert_close(rotation(q, rows), agg.rope(q, rows), rtol=1e-12, atol=1e-12)
-    assert len(calls) == 1 + 3  # the basis once, then the three references
-    other = pos[:, 1:].reshape(1, -1, 2)  # not frame-aligned: the model's rope itself
-    q = torch.randn(1, 4, other.shape[1], 8)
-    before = len(calls)
-    assert torch.equal(rotation(q, other), agg.rope(q, other)) and len(calls) == before + 2
+        torch.testing.assert_close(rope_map(q, rows), agg.rope(q, rows), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(rope_map.rotate(q), agg.rope(q, rows), rtol=1e-12, atol=1e-12)
+    assert len(calls) == 1 + 2 * 3  # the basis once, then the references
+    with pytest.raises(ValueError, match="whole frames"):  # not whole frames: refused, never a wrong rotation
+        rope_map.rotate(torch.randn(1, 4, pos.shape[1] + 1, 8))
+    with pytest.raises(ValueError, match=r"\(P, 2\)"):
+        RopeMap(agg.rope, pos)
 
 
 def test_the_resize_is_the_matmul_of_torchs_resize():
