@@ -1,11 +1,12 @@
 """Compressed descriptor attention (FlashVGGT, sec. 3.2) as a drop-in for VGGT's global attention.
 
 VGGT's global attention is dense over every token of every frame: O((S*P)^2). Descriptor attention keeps every token as
-a query but attends to a compact key/value set, gathered before the key/value projection: per frame its special tokens and
-its patch grid resized r times smaller (descriptors), and frame 0's (the world frame's) and k-means keyframes' patch
+a query but attends to a compact key/value set, gathered before the key/value projection: per frame its special tokens
+and its patch grid resized r times smaller (descriptors), and frame 0's (the world frame's) and k-means keyframes' patch
 tokens at full resolution (`DescriptorAttention`). Streaming (sec. 3.3): `DescriptorCache`; sequence parallelism:
-`SequenceShard`. Exactly the parameters of VGGT's `Attention` (queries: qkv's first C channels, keys/values the last 2C);
-qkv, proj called as modules (LoRA, quantised, FP8 take part). ratio=1 is dense attention. Torch only: copy this file.
+`SequenceShard`. Exactly the parameters of VGGT's `Attention` (queries: qkv's first C channels, keys/values the
+last 2C); qkv, proj called as modules (LoRA, quantised, FP8 take part). ratio=1 is dense attention. Torch only: copy
+this file.
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ def _check_int(name: str, value, minimum: int) -> int:
 
 
 def _integer(value):
-    """A Python int for integer scalars of other libraries (numpy's); anything else (bools, tensors, SymInts) as it is."""
+    """A Python int for integer scalars of other libraries (numpy's); anything else (bools, tensors, SymInts) as it
+    is."""
     if isinstance(value, (bool, int, Tensor, torch.SymInt)) or not hasattr(value, "__index__"):
         return value
     return operator.index(value)
@@ -97,7 +99,8 @@ class FrameLayout:
 # -- the options: one definition, with the paper's values as defaults -----------------------------------
 @dataclass(frozen=True)
 class DescriptorOptions:
-    """DescriptorAttention's options (meanings there), the paper's values as defaults; checked when made (errors name them)."""
+    """DescriptorAttention's options (meanings there), the paper's values as defaults; checked when made (errors name
+    them)."""
 
     mode: str = "descriptor"
     ratio: int = 4
@@ -119,7 +122,8 @@ class DescriptorOptions:
         _check_int("min_keyframes", self.min_keyframes, 1)
         if self.keyframe_selector is not None and not callable(self.keyframe_selector):
             raise TypeError(
-                f"keyframe_selector must be None or a callable (frame_features, k) -> (B, k), got {self.keyframe_selector!r}"
+                "keyframe_selector must be None or a callable (frame_features, k) -> (B, k), got "
+                f"{self.keyframe_selector!r}"
             )
         if self.chunk_size is not None:
             _check_int("chunk_size", self.chunk_size, 1)
@@ -151,11 +155,12 @@ def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> i
 
 # -- a layer's key/value set, built once per forward and attended a chunk of queries at a time --------
 class KeyValues(NamedTuple):
-    """A global layer's key/value set for one forward (`DescriptorAttention.key_values`), attended by any frames' queries, a
-    chunk at a time. tokens, pos: before projection, (B, L, C), (B, L, 2) or None; k, v: projected, normed, rotated, (B,
-    heads, L, D) (None until `project_key_values`); frames, unit: S, U; grid: (height, width, patch_start_idx), which the
-    queries' layout must share; anchor: None for one-forward attention ([every unit, frame 0's and the keyframes' patches]),
-    with chunk_size the count of anchor tokens (frame 0's patches) before the S units (a NamedTuple: torch.compile builds it)."""
+    """A global layer's key/value set for one forward (`DescriptorAttention.key_values`), attended by any frames'
+    queries, a chunk at a time. tokens, pos: before projection, (B, L, C), (B, L, 2) or None; k, v: projected, normed,
+    rotated, (B, heads, L, D) (None until `project_key_values`); frames, unit: S, U; grid: (height, width,
+    patch_start_idx), which the queries' layout must share; anchor: None for one-forward attention ([every unit, frame
+    0's and the keyframes' patches]), with chunk_size the count of anchor tokens (frame 0's patches) before the S units
+    (a NamedTuple: torch.compile builds it)."""
 
     tokens: Tensor | None
     pos: Tensor | None
@@ -271,16 +276,21 @@ class DescriptorAttention(nn.Module):
 
     Constructor arguments (and submodule names: qkv, q_norm, k_norm, attn_drop, proj, proj_drop, rope) mirror VGGT's
     Attention, so state dicts are interchangeable. Keyword-only options:
-    mode: "descriptor" (default), "dense" (plain global attention), or "frame" (within each frame, this layer's weights).
+    mode: "descriptor" (default), "dense" (plain global attention), or "frame" (within each frame, this layer's
+        weights).
     ratio: r >= 1; each frame's h x w patch grid becomes (max(1, h//r), max(1, w//r)) descriptors; 1: dense attention.
     resize: "bilinear" (the paper; align_corners=False, in float32), "nearest" (the tokens F.interpolate(mode="nearest")
         selects: the official release), "area" (average pooling). Descriptors sit at the nearest tokens' positions.
-    keyframe_every, min_keyframes: `num_keyframes` k-means keyframes (min_keyframes 1: the paper; 2: the official release).
-    keyframe_selector: None (k-means) or callable(frame_features (B, S, C), k) -> (B, k) distinct frames in 1..S-1, checked.
-    special_tokens: keep each frame's camera + register tokens; first_frame, keyframes: frame 0's / keyframes' full patches.
-    chunk_size, retain_every: the streaming-equivalent training mode (None: off): a query frame sees what `DescriptorCache`
-        gives it: frame 0's patches, the units of frames 0, p, 2p, ... of each earlier chunk of c frames, all units of its
-        own chunk; no keyframes (c = p = 1: the paper's causal stage). Dense layers keep every earlier token (r = p = 1)."""
+    keyframe_every, min_keyframes: `num_keyframes` k-means keyframes (min_keyframes 1: the paper; 2: the official
+        release).
+    keyframe_selector: None (k-means) or callable(frame_features (B, S, C), k) -> (B, k) distinct frames in
+        1..S-1, checked.
+    special_tokens: keep each frame's camera + register tokens; first_frame, keyframes: frame 0's / keyframes'
+        full patches.
+    chunk_size, retain_every: the streaming-equivalent training mode (None: off): a query frame sees what
+        `DescriptorCache` gives it: frame 0's patches, the units of frames 0, p, 2p, ... of each earlier chunk of c
+        frames, all units of its own chunk; no keyframes (c = p = 1: the paper's causal stage). Dense layers keep
+        every earlier token (r = p = 1)."""
 
     OPTIONS = DescriptorOptions.names()
     DEFAULTS = DescriptorOptions().as_dict()  # the paper's
@@ -341,12 +351,14 @@ class DescriptorAttention(nn.Module):
 
     @classmethod
     def _parts_of(cls, attn: nn.Module) -> dict:
-        """What descriptor attention reads of a VGGT-style Attention, checked (TypeError otherwise): num_heads, proj, qkv
-        mapping C to 3C (in_features/out_features or a (3C, C) weight); head_dim, scale, fused_attn where it has them."""
+        """What descriptor attention reads of a VGGT-style Attention, checked (TypeError otherwise): num_heads, proj,
+        qkv mapping C to 3C (in_features/out_features or a (3C, C) weight); head_dim, scale, fused_attn where it has
+        them."""
         missing = [n for n in ("num_heads", "qkv", "proj") if not hasattr(attn, n)]
         if not isinstance(attn, nn.Module) or missing:
             raise TypeError(
-                f"expected a VGGT-style Attention module with num_heads, qkv, proj; got {type(attn).__name__} (missing {missing})"
+                f"expected a VGGT-style Attention module with num_heads, qkv, proj; got {type(attn).__name__} "
+                f"(missing {missing})"
             )
         if not isinstance(qkv := attn.qkv, nn.Module):
             raise TypeError(f"expected attn.qkv to be a module mapping C to 3C channels, got {type(qkv).__name__}")
@@ -406,9 +418,10 @@ class DescriptorAttention(nn.Module):
 
     @classmethod
     def adopt(cls, attn: nn.Module, **options) -> nn.Module:
-        """Make `attn` itself a descriptor attention in place (all checked first) and return it: its class becomes one deriving
-        from DescriptorAttention and its own (made once per class): submodules (also PEFT's later), parameters, state-dict
-        keys, hooks stay its own; `restore(attn)` undoes it. A DescriptorAttention is reconfigured (unset options: defaults)."""
+        """Make `attn` itself a descriptor attention in place (all checked first) and return it: its class becomes one
+        deriving from DescriptorAttention and its own (made once per class): submodules (also PEFT's later),
+        parameters, state-dict keys, hooks stay its own; `restore(attn)` undoes it. A DescriptorAttention is
+        reconfigured (unset options: defaults)."""
         if isinstance(attn, DescriptorAttention):
             return attn.configure(**{**cls.DEFAULTS, **cls.check_options(**options)})
         parts, opts = cls._parts_of(attn), cls.check_options(**options)
@@ -478,9 +491,10 @@ class DescriptorAttention(nn.Module):
     def descriptors(
         self, patches: Tensor, layout: FrameLayout, nearest: Tensor, weights: Tensor | None = None
     ) -> Tensor:
-        """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C) (also frames (B, S, P, C) -> units
-        with unit_map's matrix). nearest selects tokens; bilinear and area are the matmul with `weights` (resize_weights),
-        accumulated in float32 or wider without a wider copy of the tokens (bf16/fp16 tokens: weights rounded to theirs)."""
+        """The resize rule: patch tokens (B, S, h*w, C) -> descriptors (B, S, h'*w', C) (also frames (B, S, P, C) ->
+        units with unit_map's matrix). nearest selects tokens; bilinear and area are the matmul with `weights`
+        (resize_weights), accumulated in float32 or wider without a wider copy of the tokens (bf16/fp16 tokens: weights
+        rounded to theirs)."""
         if self.resize == "nearest":
             return patches.index_select(2, nearest)
         B, S, hw, C = patches.shape
@@ -492,8 +506,9 @@ class DescriptorAttention(nn.Module):
 
     # (3) frame units: special tokens + descriptors
     def unit_map(self, layout: FrameLayout, device=None, dtype=torch.float32) -> tuple[Tensor, Tensor | None]:
-        """(take, weights): the U frame tokens whose positions a unit's are (nearest: its tokens), and the (U, P) matrix making
-        a unit of its frame (identity rows for special tokens, resize_weights; None for nearest): one op makes every unit."""
+        """(take, weights): the U frame tokens whose positions a unit's are (nearest: its tokens), and the (U, P) matrix
+        making a unit of its frame (identity rows for special tokens, resize_weights; None for nearest): one op makes
+        every unit."""
         psi, P = layout.patch_start_idx, layout.tokens_per_frame
         nearest, weights = self.resize_weights(layout, device, dtype)
         take = torch.cat([torch.arange(psi if self.special_tokens else 0, device=device), nearest + psi])
@@ -506,8 +521,9 @@ class DescriptorAttention(nn.Module):
     def frame_units(
         self, x: Tensor, pos: Tensor | None, layout: FrameLayout, units: tuple | None = None
     ) -> tuple[Tensor, Tensor | None]:
-        """Each frame's key/value unit before projection, [special tokens, descriptors] (ratio 1: the whole frame): x (B, S*P, C),
-        pos (B, S*P, 2) or None -> (B, S, U, C), (B, S, U, 2) or None; U = psi + h'*w' (or h'*w'); units: unit_map's if known."""
+        """Each frame's key/value unit before projection, [special tokens, descriptors] (ratio 1: the whole frame): x
+        (B, S*P, C), pos (B, S*P, 2) or None -> (B, S, U, C), (B, S, U, 2) or None; U = psi + h'*w' (or h'*w'); units:
+        unit_map's if known."""
         (B, N, C), P = x.shape, layout.tokens_per_frame
         S = N // P  # layout.frames, or the frames of a chunk of the sequence
         frames, fpos = x.reshape(B, S, P, C), None if pos is None else pos.reshape(B, S, P, 2)
@@ -538,7 +554,8 @@ class DescriptorAttention(nn.Module):
         norm=None,
     ) -> tuple[Tensor, Tensor | None]:
         """Full-resolution patch tokens of the frames `frames` (B, a): (B, a*h*w, C), (B, a*h*w, 2), indexed per batch
-        item (a bad index fails). With a shard `frames` index the sequence, each sent by its rank; norm: applied first."""
+        item (a bad index fails). With a shard `frames` index the sequence, each sent by its rank; norm: applied
+        first."""
         B, _, C = x.shape
         n, psi, hw = layout.frames, layout.patch_start_idx, layout.height * layout.width
         a, index, mine = frames.shape[1], frames, None
@@ -572,10 +589,11 @@ class DescriptorAttention(nn.Module):
         frames_per_chunk: int | None = None,
         project: bool = True,
     ) -> KeyValues:
-        """This layer's whole key/value set (k, v None with project=False), built `frames_per_chunk` frames at a time, x (B,
-        n*P, C) the block's input (`norm`: its norm1, applied here) or the attention's; the rest as in `forward`. The set
-        `forward` attends to: every (rank's) frame's unit, frame 0's and the keyframes' patches (chosen from norm(x) if not
-        given), or with chunk_size frame 0's patches first; no x-sized buffer beyond a chunk (dense layers: whole frames)."""
+        """This layer's whole key/value set (k, v None with project=False), built `frames_per_chunk` frames at a time, x
+        (B, n*P, C) the block's input (`norm`: its norm1, applied here) or the attention's; the rest as in `forward`.
+        The set `forward` attends to: every (rank's) frame's unit, frame 0's and the keyframes' patches (chosen from
+        norm(x) if not given), or with chunk_size frame 0's patches first; no x-sized buffer beyond a chunk (dense
+        layers: whole frames)."""
         if self.mode == "frame":
             raise ValueError("a frame-local layer (mode='frame') has no global key/value set")
         _check_inputs(self, x, pos, layout, keyframes, None, shard)
@@ -675,8 +693,8 @@ class DescriptorAttention(nn.Module):
         return (layout.patch_start_idx if self.special_tokens else 0) + math.prod(self.descriptor_size(layout))
 
     def kv_length(self, layout: FrameLayout, total_frames: int | None = None) -> int:
-        """Key/value tokens a query sees for `layout` (or `total_frames` frames, split across processes): every unit plus
-        the anchors; with chunk_size what the last chunk's queries see; in a frame-local layer its own frame."""
+        """Key/value tokens a query sees for `layout` (or `total_frames` frames, split across processes): every unit
+        plus the anchors; with chunk_size what the last chunk's queries see; in a frame-local layer its own frame."""
         S = layout.frames if total_frames is None else total_frames
         hw, U = layout.height * layout.width, self.unit_length(layout)
         if self.mode == "frame":
@@ -798,12 +816,12 @@ class DescriptorAttention(nn.Module):
         frame_offset: int = 0,
         rope_map: RopeMap | None = None,
     ) -> Tensor:
-        """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer (y, x) or None; layout: the
-        FrameLayout of x; keyframes: (B, k) frame indices, or None to choose them from x (per-frame mean of patch tokens);
-        cache: a DescriptorCache (updated), x the next chunk of chunk-recursive inference; shard: x is this process's frames
-        of a sequence split across a group; key_values: the layer's whole set (`key_values`), x its frames from frame_offset;
-        rope_map: a RopeMap of this attention's rope, when every frame's positions are its positions (the queries, and
-        in a frame-local or dense layer the keys, rotated through it)."""
+        """x: (B, S*P, C) frame-major (token t of frame s at s*P + t); pos: (B, S*P, 2) integer (y, x) or None; layout:
+        the FrameLayout of x; keyframes: (B, k) frame indices, or None to choose them from x (per-frame mean of patch
+        tokens); cache: a DescriptorCache (updated), x the next chunk of chunk-recursive inference; shard: x is this
+        process's frames of a sequence split across a group; key_values: the layer's whole set (`key_values`), x its
+        frames from frame_offset; rope_map: a RopeMap of this attention's rope, when every frame's positions are its
+        positions (the queries, and in a frame-local or dense layer the keys, rotated through it)."""
         _check_inputs(self, x, pos, layout, keyframes, cache, shard, key_values, frame_offset)
         _check_rope_map(self, rope_map, layout)
         if self.mode == "frame":  # local: no memory, no communication
@@ -832,7 +850,8 @@ class DescriptorAttention(nn.Module):
 
 # -- keyframes: deterministic, tie-tolerant k-means ---------------------------------------------------
 def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
-    """The first index along `dim` within `tol` of the minimum (near ties: the lower index); _argmin(-d): tie-tolerant argmax."""
+    """The first index along `dim` within `tol` of the minimum (near ties: the lower index); _argmin(-d): tie-tolerant
+    argmax."""
     n = d.shape[dim]
     shape = [1] * d.dim()
     shape[dim] = n
@@ -841,11 +860,12 @@ def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
 
 
 def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) -> Tensor:
-    """k representative frames by k-means over per-frame features (B, S, C), e.g. the per-frame mean of the encoder's patch
-    tokens: (B, k) long, sorted, distinct frames in 1..S-1 (frame 0 is an anchor already). A cluster's representative: its
-    member nearest the centre (empty: the unchosen frame farthest from its own centre); NaN/Inf frames sit at the others'
-    mean. Not decided by rounding: features centred, unit RMS norm, float64 distances (MPS: float32), within TIE_TOLERANCE
-    tied (lower index wins). Deterministic (farthest-point start, `iters` Lloyd steps): no RNG, no host sync, no gradient."""
+    """k representative frames by k-means over per-frame features (B, S, C), e.g. the per-frame mean of the encoder's
+    patch tokens: (B, k) long, sorted, distinct frames in 1..S-1 (frame 0 is an anchor already). A cluster's
+    representative: its member nearest the centre (empty: the unchosen frame farthest from its own centre); NaN/Inf
+    frames sit at the others' mean. Not decided by rounding: features centred, unit RMS norm, float64 distances (MPS:
+    float32), within TIE_TOLERANCE tied (lower index wins). Deterministic (farthest-point start, `iters` Lloyd steps):
+    no RNG, no host sync, no gradient."""
     if not isinstance(frame_features, Tensor) or frame_features.dim() != 3:
         raise ValueError(f"frame_features must be a (B, S, C) tensor, got {_shape(frame_features)}")
     if not frame_features.is_floating_point():
@@ -917,8 +937,8 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
 def _check_keyframes(
     keyframes, batch: int, frames: int, *, name: str = "keyframes", anchors: bool = False, host: bool = False
 ) -> Tensor:
-    """Shape and dtype always; values (range; with anchors=True no frame 0, distinct), in eager mode, as a ValueError: of
-    CPU keyframes (no sync), and with host=True of device keyframes too, copied to the host (one sync: where they are
+    """Shape and dtype always; values (range; with anchors=True no frame 0, distinct), in eager mode, as a ValueError:
+    of CPU keyframes (no sync), and with host=True of device keyframes too, copied to the host (one sync: where they are
     chosen, once a forward, not in every layer). Unchecked device keyframes with a bad index fail in the gather."""
     if not isinstance(keyframes, Tensor) or keyframes.dim() != 2 or keyframes.shape[0] != batch:
         raise ValueError(f"{name} must be a (B, k) = ({batch}, k) long tensor, got {_shape(keyframes)}")
@@ -969,7 +989,8 @@ class DescriptorCache:
         if budget is not None:
             _check_int("budget", budget, 1)
         self.retain_every, self.store, self.budget = retain_every, store, budget
-        # frames seen so far; tokens at the front of the memory never evicted (frame 0's); chunks after which the budget bound
+        # frames seen so far; tokens at the front of the memory never evicted (frame 0's); chunks after which the
+        # budget bound
         self.frames, self.protected, self.evictions = 0, 0, 0
         self.tensors: list[Tensor] = []  # [k, v] (B, H, M, D) or [tokens (B, M, C), pos (B, M, 2)]
         # (B, M) long: each token's index among all the memory ever gained (its place had nothing been evicted), and
@@ -980,14 +1001,16 @@ class DescriptorCache:
 
     @staticmethod
     def protected_length(attn, layout: FrameLayout) -> int:
-        """The tokens of frame 0 that layer `attn`'s memory never evicts: its patches (if kept as anchor) and its unit."""
+        """The tokens of frame 0 that layer `attn`'s memory never evicts: its patches (if kept as anchor) and its
+        unit."""
         return (
             layout.height * layout.width if attn.first_frame and attn.effective_ratio > 1 else 0
         ) + attn.unit_length(layout)
 
     @staticmethod
     def smallest_budget(attn, layout: FrameLayout, chunk_size: int, retain_every: int) -> int:
-        """The least budget: `attn`'s memory after a first chunk of `chunk_size` frames (frame 0's tokens, frames p, 2p, ...'s)."""
+        """The least budget: `attn`'s memory after a first chunk of `chunk_size` frames (frame 0's tokens, frames p, 2p,
+        ...'s)."""
         later = len(range(0, chunk_size, retain_every)) - 1
         return DescriptorCache.protected_length(attn, layout) + later * attn.unit_length(layout)
 
@@ -1004,10 +1027,11 @@ class DescriptorCache:
     def step(
         self, project, units: Tensor, upos: Tensor | None, anchor: tuple | None, dtype: torch.dtype | None = None
     ) -> tuple[Tensor, Tensor]:
-        """One chunk, in order: its keys/values (B, heads, L, D) of [memory, `anchor` (frame 0's patches, first chunk only),
-        its units]; then retains the anchor and the units of frames 0, p, 2p, ..., counts frames, evicts to the budget.
-        project: the layer's (tokens (B, L, C), pos or None) -> (k, v); units (B, s, U, C), upos or None; anchor (tokens, pos);
-        dtype: the layer input's (default the units'), which a memory of tokens may hold besides the units' (autocast)."""
+        """One chunk, in order: its keys/values (B, heads, L, D) of [memory, `anchor` (frame 0's patches, first chunk
+        only), its units]; then retains the anchor and the units of frames 0, p, 2p, ..., counts frames, evicts to the
+        budget. project: the layer's (tokens (B, L, C), pos or None) -> (k, v); units (B, s, U, C), upos or None;
+        anchor (tokens, pos); dtype: the layer input's (default the units'), which a memory of tokens may hold
+        besides the units' (autocast)."""
         dtype = units.dtype if dtype is None else dtype
         (B, s, U, C), p = units.shape, self.retain_every
         new = [] if anchor is None else [anchor]
@@ -1070,10 +1094,10 @@ class DescriptorCache:
         self.gained += added
 
     def evict(self, keys: Tensor) -> None:
-        """Keep `budget` tokens: the protected ones and the least redundant others. keys (B, heads, M, D): the memory's keys
-        as attended. Redundancy: the cosine of a candidate's normalised key and the normalised mean of the candidates' ones,
-        averaged over heads (both stores drop alike; no attention weights); the lowest `budget - protected` stay (ties: the
-        earlier), in memory order."""
+        """Keep `budget` tokens: the protected ones and the least redundant others. keys (B, heads, M, D): the memory's
+        keys as attended. Redundancy: the cosine of a candidate's normalised key and the normalised mean of the
+        candidates' ones, averaged over heads (both stores drop alike; no attention weights); the lowest `budget -
+        protected` stay (ties: the earlier), in memory order."""
         if self.budget is None:
             raise ValueError("evict keeps `budget` tokens: this cache has budget=None")
         B, P = keys.shape[0], self.protected
@@ -1195,10 +1219,10 @@ class DescriptorCache:
             )
 
     def _in_memory_dtype(self, new: Tensor, dtype: torch.dtype | None) -> Tensor:
-        """Tokens joining a memory of tokens, in its dtype: under autocast the descriptors (a matmul) come in the autocast
-        dtype while the anchor (frame 0's patches) and so the memory stay in the layer input's `dtype`, as the one-forward
-        streaming-equivalent set is (torch.cat promotes). A memory of any other dtype raises (a state from a model or
-        autocast of another dtype)."""
+        """Tokens joining a memory of tokens, in its dtype: under autocast the descriptors (a matmul) come in the
+        autocast dtype while the anchor (frame 0's patches) and so the memory stay in the layer input's `dtype`, as the
+        one-forward streaming-equivalent set is (torch.cat promotes). A memory of any other dtype raises (a state from a
+        model or autocast of another dtype)."""
         if not self.tensors or self.tensors[0].dtype == new.dtype:
             return new
         held = self.tensors[0].dtype
@@ -1242,7 +1266,8 @@ def _all_gather(x: Tensor, shard: SequenceShard) -> Tensor:
 
 
 class _GatherFrames(torch.autograd.Function):
-    """All-gather along the frame axis; backward: reduce-scatter (each rank gets the sum over ranks of its frames' gradient)."""
+    """All-gather along the frame axis; backward: reduce-scatter (each rank gets the sum over ranks of its frames'
+    gradient)."""
 
     @staticmethod
     def forward(ctx, x: Tensor, shard: SequenceShard) -> Tensor:
@@ -1386,7 +1411,8 @@ def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None
             )
     elif frame_offset != 0:
         raise ValueError(
-            f"frame_offset places x in a sequence whose key_values are given: pass key_values=..., got frame_offset={frame_offset!r} alone"
+            "frame_offset places x in a sequence whose key_values are given: pass key_values=..., got "
+            f"frame_offset={frame_offset!r} alone"
         )
     if keyframes is not None:  # the checks a keyframe_selector's output gets
         _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total, anchors=True)

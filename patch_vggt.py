@@ -9,12 +9,18 @@
     out = infer_vggt(model, images, frames_per_chunk=32)           # one forward in bounded memory
 
 The patch runs the aggregator's loop itself, so the frame layout (S, h = H // patch_size, w = W // patch_size,
-patch_start_idx) and the call's keyframes (k-means over the per-frame mean of the encoder's patch tokens, once a forward)
-reach every global block as arguments: x + ls1(attn(norm1(x), pos, layout=..., keyframes=...)) + ls2(mlp(norm2(x))), in
-training through checkpoint(partial(block, layout=..., ...), x, pos); no state of a call is stored. Only the model passed
-is changed, in place: aggregator, global blocks and attentions keep identity, submodules, parameters, hooks, state-dict keys
-and take a class derived from their own (`unpatch_vggt` restores it). `stream_vggt` and `infer_vggt` run the same loop on
-private copies of the global blocks (sharing parameters, submodules and hooks).
+patch_start_idx) and the call's keyframes (k-means over the per-frame mean of the encoder's patch tokens, once a
+forward) reach every global block as arguments: x + ls1(attn(norm1(x), pos, layout=..., keyframes=...)) +
+ls2(mlp(norm2(x))), in training through checkpoint(partial(block, layout=..., ...), x, pos); no state of a call is
+stored. Only the model passed is changed, in place: aggregator, global blocks and attentions keep identity, submodules,
+parameters, hooks, state-dict keys and take a class derived from their own (`unpatch_vggt` restores it). `stream_vggt`
+and `infer_vggt` run the same loop on private copies of the global blocks (sharing parameters, submodules and hooks).
+
+The file in its order. The core, complete without the rest: presets, finding the model, the loop (`_aggregate`), the
+modules the patch adopts (`DescriptorBlock`), patch / unpatch, sequence parallelism, `load_checkpoint`. Then, each
+reached only through its public function and built on the core: the heads as VGGT.forward runs them (shared by the
+two below), chunk-recursive streaming (`stream_vggt`), bounded-memory inference (`infer_vggt`), and the copies
+between host and device they both use.
 """
 
 from __future__ import annotations
@@ -87,6 +93,7 @@ __all__ = [
 ]
 
 
+# == the core ===============================================================================================
 # -- presets ---------------------------------------------------------------------------------------
 _RELEASE_LAYERS = tuple(range(9, 20))  # global blocks 9..19 (0-based) of VGGT's 24
 _MODEL_DEFAULTS = dict(
@@ -110,9 +117,11 @@ _RELEASE = replace(_PAPER, ratio=3, resize="nearest", min_keyframes=2)
 
 PRESETS = {
     "paper": _preset(_PAPER),  # the paper (and the first official commit): every global layer, bilinear, r = 4
-    # flashvggt.pt: r = 3, nearest, blocks 9..19, the other 13 frame-local, no keyframes below 400 frames (S // 200 clusters)
+    # flashvggt.pt: r = 3, nearest, blocks 9..19, the other 13 frame-local, no keyframes below 400 frames
+    # (S // 200 clusters)
     "release": _preset(_RELEASE, layers=_RELEASE_LAYERS, other_layers="frame"),
-    # flashvggt_stream.pt: the same, with a memory in blocks 9..19 that keeps every frame; chunks of 10 (its demo); no keyframes
+    # flashvggt_stream.pt: the same, with a memory in blocks 9..19 that keeps every frame; chunks of 10 (its demo);
+    # no keyframes
     "release-stream": _preset(
         replace(_RELEASE, keyframes=False, chunk_size=STREAM_CHUNK_SIZE, retain_every=1),
         layers=_RELEASE_LAYERS,
@@ -146,7 +155,8 @@ def _check_layers(layers, depth: int):
 
 
 def resolve_options(preset: str | None, options: dict, depth: int) -> tuple[dict, list[str]]:
-    """A preset's options overridden by explicit ones, checked for `depth` global blocks: (options, each global block's mode)."""
+    """A preset's options overridden by explicit ones, checked for `depth` global blocks: (options, each global block's
+    mode)."""
     name = "paper" if preset is None else preset
     if not isinstance(name, str) or name not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
@@ -184,7 +194,8 @@ _STATE = (
 
 
 def _inside(module: nn.Module, *names: str, through: tuple = _WRAPPED) -> nn.Module:
-    """The module in wrappers (Checkpoint/OffloadWrapper, FSDP1, (D)DP, any `.module`) with one of `names` in its `_modules`."""
+    """The module in wrappers (Checkpoint/OffloadWrapper, FSDP1, (D)DP, any `.module`) with one of `names` in its
+    `_modules`."""
     while not any(n in module._modules for n in names) and (name := _wrapped(module, through)) is not None:
         module = module._modules[name]
     return module
@@ -196,7 +207,8 @@ def _wrapped(module: nn.Module, through: tuple = _WRAPPED) -> str | None:
 
 
 def _unwrap(model: nn.Module, compiled: str = "reject") -> nn.Module:
-    """The VGGT (or Aggregator) inside its wrappers; a torch.compile'd module: refused (compiled="reject") or its `._orig_mod`."""
+    """The VGGT (or Aggregator) inside its wrappers; a torch.compile'd module: refused (compiled="reject") or its
+    `._orig_mod`."""
     if not isinstance(model, nn.Module):
         raise TypeError(f"expected a VGGT model or its Aggregator (an nn.Module), got {type(model).__name__}")
     inner = model
@@ -212,7 +224,8 @@ def _unwrap(model: nn.Module, compiled: str = "reject") -> nn.Module:
 
 
 def get_aggregator(model: nn.Module) -> nn.Module:
-    """`model.aggregator`, or `model` if it has `global_blocks`, through wrappers (DDP, checkpoint wrappers) and torch.compile."""
+    """`model.aggregator`, or `model` if it has `global_blocks`, through wrappers (DDP, checkpoint wrappers) and
+    torch.compile."""
     inner = _unwrap(model, "look through")
     if isinstance(agg := inner._modules.get("aggregator"), nn.Module):
         return _inside(agg, "global_blocks")
@@ -254,7 +267,8 @@ def _targets(agg: nn.Module) -> list[nn.Module]:
     for i, block in enumerate(inner):
         if not isinstance(block._modules.get("attn"), nn.Module):
             raise ValueError(
-                f"expected aggregator.global_blocks[{i}] to have an .attn module, got {type(block).__name__} without one"
+                f"expected aggregator.global_blocks[{i}] to have an .attn module, got {type(block).__name__} without "
+                "one"
             )
     return inner
 
@@ -269,7 +283,8 @@ _AGGREGATOR_METHODS = (
 
 
 def _check_structure(agg: nn.Module) -> None:
-    """What the loop reads of the aggregator (upstream VGGT's names): a ValueError naming what is missing, before any change."""
+    """What the loop reads of the aggregator (upstream VGGT's names): a ValueError naming what is missing, before any
+    change."""
     if not isinstance(getattr(agg, "patch_embed", None), nn.Module):
         raise ValueError("expected the aggregator to have a patch_embed module (the encoder)")
     if isinstance(psi := getattr(agg, "patch_start_idx", None), bool) or not isinstance(psi, int):
@@ -312,7 +327,8 @@ def _check_structure(agg: nn.Module) -> None:
     for i, block in enumerate(_targets(agg)):
         if missing := [n for n in _BLOCK_PARTS if not isinstance(block._modules.get(n), nn.Module)]:
             raise ValueError(
-                f"expected VGGT's Block (x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))): global_blocks[{i}] has no {missing}"
+                f"expected VGGT's Block (x + ls1(attn(norm1(x))) + ls2(mlp(norm2(x)))): global_blocks[{i}] has no "
+                f"{missing}"
             )
         if getattr(block, "sample_drop_ratio", 0.0):
             raise ValueError(
@@ -361,8 +377,8 @@ class _Call(NamedTuple):
 
 def _check_images(images, patch_size: int, name: str = "images", batched: bool = True, frames: int = 1) -> None:
     """The one check of images at every entry point, before any work: a (B, S, 3, H, W) tensor ((S, 3, H, W) too unless
-    `batched`), RGB, floating point (in [0, 1], as VGGT normalises them), B >= 1, S >= `frames`, H and W multiples of the
-    patch size."""
+    `batched`), RGB, floating point (in [0, 1], as VGGT normalises them), B >= 1, S >= `frames`, H and W multiples of
+    the patch size."""
     want = "(B, S, 3, H, W)" if batched else "(S, 3, H, W) or (B, S, 3, H, W)"
     if not isinstance(images, Tensor):
         raise TypeError(f"{name} must be a {want} tensor, got {type(images).__name__}")
@@ -380,7 +396,8 @@ def _check_images(images, patch_size: int, name: str = "images", batched: bool =
         )
     if B == 0 or S < frames:
         raise ValueError(
-            f"{name} must hold at least one sequence{' and one frame' if frames else ''}, got shape {tuple(images.shape)}"
+            f"{name} must hold at least one sequence{' and one frame' if frames else ''}, got shape "
+            f"{tuple(images.shape)}"
         )
     if H % patch_size or W % patch_size:
         raise ValueError(f"image height and width must be multiples of patch_size={patch_size}, got H={H}, W={W}")
@@ -411,8 +428,8 @@ def _embed(agg: nn.Module, images: Tensor, first: bool) -> tuple[Tensor, Tensor]
 
 
 def _positions(agg: nn.Module, n: int, layout: FrameLayout, device) -> tuple[Tensor | None, bool]:
-    """(n, P, 2) integer positions: (0, 0) for the special tokens, (row + 1, col + 1) for patches; None without rope. And
-    whether every frame's are frame 0's by construction (the getter's grid expanded over frames: stride 0)."""
+    """(n, P, 2) integer positions: (0, 0) for the special tokens, (row + 1, col + 1) for patches; None without rope.
+    And whether every frame's are frame 0's by construction (the getter's grid expanded over frames: stride 0)."""
     if getattr(agg, "rope", None) is None:
         return None, True
     grid = agg.position_getter(n, layout.height, layout.width, device=device)  # (n, h*w, 2)
@@ -432,7 +449,8 @@ def _alike_per_frame(positions: Tensor, tiled: bool) -> bool:
 
 
 def _version(t: Tensor) -> int | None:
-    """t's version counter (in-place changes bump it; views share it), or None for inference tensors, which have none."""
+    """t's version counter (in-place changes bump it; views share it), or None for inference tensors, which have
+    none."""
     try:
         return t._version
     except RuntimeError:
@@ -481,12 +499,14 @@ def _with_rope(block: nn.Module, rope_map: RopeMap | None) -> nn.Module:
 
 
 def _features(patches: Tensor) -> Tensor:
-    """Keyframe features (B, n, C): the per-frame mean of patch tokens (B, n, h*w, C), in float32 or wider (no wider copy)."""
+    """Keyframe features (B, n, C): the per-frame mean of patch tokens (B, n, h*w, C), in float32 or wider (no wider
+    copy)."""
     return patches.detach().mean(dim=2, dtype=torch.promote_types(patches.dtype, torch.float32))
 
 
 def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
-    """(B, k) keyframes for every global layer from features (B, n, C); wanted: (keyframe_every, min_keyframes, selector)."""
+    """(B, k) keyframes for every global layer from features (B, n, C); wanted: (keyframe_every, min_keyframes,
+    selector)."""
     if wanted is None:
         return None
     every, least, selector = wanted
@@ -599,7 +619,8 @@ class DescriptorAggregator:
 
 
 class DescriptorBlock:
-    """A global block that hands the call's layout (keyframes, stream memory, sequence shard, rope map) to its attention,
+    """A global block that hands the call's layout (keyframes, stream memory, sequence shard, rope map) to its
+    attention,
     through its own modules: x + ls1(attn(norm1(x), pos, **arguments)) + ls2(mlp(norm2(x))). frames_per_chunk: N frames
     at a time (`_global_chunks`), against the layer's whole key/value set built first from norm1 of every frame.
     Called without a layout it runs its own class's forward, whose attention (descriptor attention) then raises a
@@ -670,7 +691,8 @@ class DescriptorBlock:
 
 
 class _Patch:
-    """A patched model's configuration (options, each global block's mode, preset name, process group); nothing of a call."""
+    """A patched model's configuration (options, each global block's mode, preset name, process group); nothing of a
+    call."""
 
     def __init__(self, options: dict, modes: list[str], preset: str, group=None):
         self.options, self.modes, self.preset, self.group = options, modes, preset, group
@@ -695,7 +717,8 @@ class _Patch:
 
 
 def _shallow(module: nn.Module) -> nn.Module:
-    """A copy with its own attribute dict holding the module's (not copy.copy: FSDP2's class runs __init__ in __new__)."""
+    """A copy with its own attribute dict holding the module's (not copy.copy: FSDP2's class runs __init__ in
+    __new__)."""
     copied = object.__new__(type(module))
     copied.__dict__.update(module.__dict__)
     return copied
@@ -709,7 +732,8 @@ def _replaced(module: nn.Module, name: str, child: nn.Module) -> nn.Module:
 
 
 def _view(module: nn.Module, mode: str, options: dict, preset: str) -> nn.Module:
-    """A private copy of a global block (in copies of its wrappers) whose attention runs with these options, all else shared."""
+    """A private copy of a global block (in copies of its wrappers) whose attention runs with these options, all else
+    shared."""
     if "attn" not in module._modules:
         name = _wrapped(module)
         return _replaced(module, name, _view(module._modules[name], mode, options, preset))
@@ -726,15 +750,15 @@ _NO_GROUP = (
 
 def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO_GROUP, **options) -> nn.Module:
     """Use descriptor attention in the global blocks of `model` (a VGGT or its Aggregator; also through DataParallel /
-    DistributedDataParallel and torch's checkpoint wrappers). Returns `model`, changed in place; patching a patched model
-    reconfigures it (as if patched fresh with these arguments). Everything is validated before anything changes.
+    DistributedDataParallel and torch's checkpoint wrappers). Returns `model`, changed in place; patching a patched
+    model reconfigures it (as if patched fresh with these arguments). Everything is validated before anything changes.
 
     preset: "paper" (default), "release" (the official flashvggt.pt) or "release-stream" (the official
         flashvggt_stream.pt, as the streaming-equivalent training mode); see PRESETS. Explicit options override it.
     options: DescriptorAttention's (ratio, resize, keyframe_every, min_keyframes, keyframe_selector, special_tokens,
         first_frame, keyframes, chunk_size, retain_every), layers (None = every global block, or those with descriptor
-        attention), other_layers ("dense" or "frame": within each frame), frames_per_chunk (None, or N: every block runs N
-        frames (frame blocks: N rows) at a time).
+        attention), other_layers ("dense" or "frame": within each frame), frames_per_chunk (None, or N: every block
+        runs N frames (frame blocks: N rows) at a time).
     process_group: a torch.distributed group over which one sequence is split: each rank's forward takes its contiguous
         slice of the frames (ranks in frame order, any sizes >= 1) and returns its own frames' outputs, equal to the
         single-process forward's."""
@@ -764,8 +788,9 @@ def patch_vggt(model: nn.Module, *, preset: str | None = None, process_group=_NO
 
 
 def unpatch_vggt(model: nn.Module) -> nn.Module:
-    """Give the aggregator, the global blocks and their attentions back their classes (the same objects: submodules swapped in
-    while patched, e.g. PEFT's, and hooks stay); a no-op if unpatched. Through wrappers and torch.compile (it recompiles)."""
+    """Give the aggregator, the global blocks and their attentions back their classes (the same objects: submodules
+    swapped in while patched, e.g. PEFT's, and hooks stay); a no-op if unpatched. Through wrappers and torch.compile (it
+    recompiles)."""
     inner = _unwrap(model, "look through")
     agg = get_aggregator(inner)
     if agg.__dict__.get(_STATE) is None:
@@ -786,7 +811,8 @@ def unpatch_vggt(model: nn.Module) -> nn.Module:
 
 
 def _check_own_classes(agg: nn.Module, blocks: list, patched: bool) -> None:
-    """Raise, before any change, what another library changed that the loop (the class's forward) or unpatching needs."""
+    """Raise, before any change, what another library changed that the loop (the class's forward) or unpatching
+    needs."""
     for name, module in [("the aggregator", agg)] + [(f"global_blocks[{i}]", b) for i, b in enumerate(blocks)]:
         if "forward" in module.__dict__:
             raise ValueError(
@@ -806,7 +832,8 @@ def _check_own_classes(agg: nn.Module, blocks: list, patched: bool) -> None:
 
 # -- sequence parallelism: the slices' sizes exchanged, keyframes agreed, the camera head over every frame ---------
 def _exchange(group, images) -> SequenceShard:
-    """Every rank's (B, S, H, W), exchanged first: inconsistent slices raise one error on every rank, no hung collective."""
+    """Every rank's (B, S, H, W), exchanged first: inconsistent slices raise one error on every rank, no hung
+    collective."""
     world, rank, ok = dist.get_world_size(group), dist.get_rank(group), isinstance(images, Tensor) and images.dim() == 5
     device = (
         images.device
@@ -838,8 +865,9 @@ def _shard_of(group, frames: int, device) -> SequenceShard:
 
 
 def _agreed_keyframes(means: Tensor, k: int, selector, shard: SequenceShard) -> Tensor:
-    """Keyframes for a sequence split across a group: every rank selects on the same gathered features, rank 0's choice is
-    broadcast. A keyframe_selector's failure on any rank (voted on) raises one ValueError on every rank, not a hung collective."""
+    """Keyframes for a sequence split across a group: every rank selects on the same gathered features, rank 0's choice
+    is broadcast. A keyframe_selector's failure on any rank (voted on) raises one ValueError on every rank, not a hung
+    collective."""
     group, error = shard.group, None
     if selector is None:
         picks = choose_keyframes(means, k)
@@ -873,7 +901,8 @@ def _check_group(group):
         )
     if not dist.is_available() or not dist.is_initialized():
         raise ValueError(
-            "process_group was given but torch.distributed is not initialised (call torch.distributed.init_process_group first)"
+            "process_group was given but torch.distributed is not initialised (call "
+            "torch.distributed.init_process_group first)"
         )
     if not isinstance(group, dist.ProcessGroup):
         raise TypeError(
@@ -884,7 +913,8 @@ def _check_group(group):
 
 
 class SplitCameraHead:
-    """Under a process group the camera head runs on every rank's camera tokens (all-gathered) and returns this rank's poses."""
+    """Under a process group the camera head runs on every rank's camera tokens (all-gathered) and returns this rank's
+    poses."""
 
     def forward(self, aggregated_tokens_list, *args, **kwargs):
         if (config := self.__dict__.get(_STATE)) is None or config.group is None:
@@ -910,12 +940,13 @@ _PREFIXES = ("module.", "_orig_mod.", "model.")  # DDP / DataParallel, torch.com
 def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) -> list[str]:
     """Load a checkpoint (a path or a state dict) into `model`, as the official FlashVGGT loader does.
 
-    Unwraps {"state_dict": ...} / {"model": ...} to any depth, strips a prefix that every key carries and the model lacks
-    ("module." from DDP, "_orig_mod." from torch.compile, "model."; warned about), then loads with strict=False. Checked
-    before anything is written (a ValueError, the model as it was): keys the model lacks, shapes, dtype kinds, tensors that
-    cannot be copied (meta, sparse, quantised), part of a module left out (another depth or width?). Returns the whole
-    top-level modules absent, which keep their weights (official checkpoints: the point head, the track head). Files are
-    read with weights_only=True (tensors only; False unpickles objects: trusted files only); bad or empty ones: ValueError."""
+    Unwraps {"state_dict": ...} / {"model": ...} to any depth, strips a prefix that every key carries and the model
+    lacks ("module." from DDP, "_orig_mod." from torch.compile, "model."; warned about), then loads with
+    strict=False. Checked before anything is written (a ValueError, the model as it was): keys the model lacks,
+    shapes, dtype kinds, tensors that cannot be copied (meta, sparse, quantised), part of a module left out (another
+    depth or width?). Returns the whole top-level modules absent, which keep their weights (official checkpoints: the
+    point head, the track head). Files are read with weights_only=True (tensors only; False unpickles objects: trusted
+    files only); bad or empty ones: ValueError."""
     inner = _unwrap(model, "look through")
     if not isinstance(weights_only, bool):
         raise TypeError(f"weights_only must be a bool, got {type(weights_only).__name__}")
@@ -929,7 +960,8 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
         nested := [k for k in ("state_dict", "model") if isinstance(state.get(k), Mapping)]
     ):
         state = state[nested[0]]  # {"model": {"state_dict": ...}, "epoch": ...} and the like
-    # a state dict: string keys and tensors among the values (plain entries beside them, e.g. a "version", are left out below)
+    # a state dict: string keys and tensors among the values (plain entries beside them, e.g. a "version", are left
+    # out below)
     if not (
         isinstance(state, Mapping)
         and all(isinstance(k, str) for k in state)
@@ -951,7 +983,8 @@ def load_checkpoint(model: nn.Module, checkpoint, *, weights_only: bool = True) 
     if extra:  # plain entries beside the tensors, and torch.optim.swa_utils.AveragedModel's counter
         warnings.warn(f"load_checkpoint: left out entries that are no parameters of the model: {extra}", stacklevel=2)
         state = {k: v for k, v in state.items() if k not in extra}
-    prefix = ""  # prefixes every key shares, stripped as often as they repeat (e.g. "module._orig_mod.") while no key matches
+    # prefixes every key shares, stripped as often as they repeat (e.g. "module._orig_mod.") while no key matches
+    prefix = ""
     while not set(state) & set(expected) and (
         strip := next((p for p in _PREFIXES if all(k.startswith(p) for k in state)), None)
     ):
@@ -1032,6 +1065,75 @@ def _uncopyable(value: Tensor, target: Tensor) -> str | None:
     )
 
 
+# == built on the core, each reached through its public function ===========================================
+# -- the heads, as VGGT.forward runs them (stream_vggt, infer_vggt) ------------------------------------------
+_DENSE_HEADS = (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf")))
+
+
+def _heads_autocast(device: torch.device):
+    """VGGT.forward runs its heads with CUDA autocast off: so do stream_vggt and infer_vggt."""
+    return torch.autocast("cuda", enabled=False) if device.type == "cuda" else contextlib.nullcontext()
+
+
+def _dense_heads(model: nn.Module, tokens_list: list, images: Tensor, psi: int) -> dict:
+    """The per-frame heads (depth, points) on these frames' layer outputs."""
+    out = {}
+    with _heads_autocast(images.device):
+        for name, keys in _DENSE_HEADS:
+            if (head := getattr(model, name, None)) is not None:
+                out[keys[0]], out[keys[1]] = head(
+                    tokens_list, images=images, patch_start_idx=psi
+                )  # (prediction, confidence)
+    return out
+
+
+def _camera(model: nn.Module, cams: Tensor, depth: int) -> list | None:
+    """The camera head over camera tokens (B, n, 1, 2C), the last of `depth` layers: pose encodings (last: pose_enc), or
+    None."""
+    if (head := getattr(model, "camera_head", None)) is None:
+        return None
+    with _heads_autocast(cams.device):
+        out = head([None] * (depth - 1) + [cams])
+    return list(out) if isinstance(out, (list, tuple)) else [out]
+
+
+def _poses(model: nn.Module, cams: Tensor, depth: int, copies: _Copies, device) -> dict:
+    """pose_enc and pose_enc_list over every frame's camera tokens (B, S, 1, 2C), to `device` through `copies` ({}: no
+    head)."""
+    poses = _camera(model, cams, depth)
+    return (
+        {}
+        if poses is None
+        else {"pose_enc": copies.to(poses[-1], device), "pose_enc_list": [copies.to(p, device) for p in poses]}
+    )
+
+
+def _check_device(name: str, device):
+    if device is None:
+        return None
+    try:
+        device = torch.device(device)
+        torch.empty(0, device=device)  # a device this machine has
+    except (RuntimeError, TypeError, AssertionError) as err:
+        raise ValueError(
+            f"{name} must be a torch.device (or device string) this machine has, got {device!r}: "
+            f"{str(err).splitlines()[0] if str(err) else type(err).__name__}"
+        ) from err
+    return device
+
+
+def _whole_model(caller: str, model: nn.Module, on_chunk, output_device) -> tuple:
+    """stream_vggt's and infer_vggt's common checks: (the VGGT inside its wrappers, its aggregator, output_device)."""
+    if on_chunk is not None and not callable(on_chunk):
+        raise TypeError(f"on_chunk must be None or a callable (index, predictions), got {type(on_chunk).__name__}")
+    output_device = _check_device("output_device", output_device)
+    inner = _unwrap(model, "look through")
+    if (agg := get_aggregator(inner)) is inner:
+        raise ValueError(f"{caller} needs the whole VGGT model (its heads), got its Aggregator")
+    _check_forward_not_overridden("the model", inner)  # (its heads are run as VGGT.forward runs them)
+    return inner, agg, output_device
+
+
 # -- chunk-recursive streaming ---------------------------------------------------------------------
 class StreamOutput(dict):
     """VGGT-style predictions with, as attributes: `cache_bytes`, the memory's size (all global layers) after the chunk
@@ -1094,8 +1196,9 @@ def _as_chunks(images, chunk_size: int, patch_size: int):
 
 
 class _Cameras:
-    """The last layer's camera tokens (B, n, 1, 2C) a stream keeps: every frame's when `keep_all` (for the final pose_enc),
-    and frame 0's and the later frames' (the `window` most recent once one applies), which a chunk's online camera head sees."""
+    """The last layer's camera tokens (B, n, 1, 2C) a stream keeps: every frame's when `keep_all` (for the final
+    pose_enc), and frame 0's and the later frames' (the `window` most recent once one applies), which a chunk's online
+    camera head sees."""
 
     def __init__(self, window: int | None, keep_all: bool, keep_outputs: bool):
         self.window, self.keep_all, self.keep_outputs, self.bound = window, keep_all, keep_outputs, False
@@ -1113,7 +1216,8 @@ class _Cameras:
         return recent if self.window is None else recent[:, recent.shape[1] - min(recent.shape[1], self.window) :]
 
     def bind(self, window: int) -> None:
-        """The budget has bound: the window applies from now; without keep_outputs only frame 0's and the window's are kept."""
+        """The budget has bound: the window applies from now; without keep_outputs only frame 0's and the window's are
+        kept."""
         self.window, self.bound = window, True
         if self.recent is not None:
             self.recent = self._trim(self.recent)
@@ -1169,22 +1273,9 @@ class _Cameras:
         expected = frames - 1 if self.window is None else min(frames - 1, self.window)
         if self.recent.shape[1] != expected:
             raise ValueError(
-                f"resume: the state's camera tokens after frame 0 hold {self.recent.shape[1]} frames, expected {expected}"
+                f"resume: the state's camera tokens after frame 0 hold {self.recent.shape[1]} frames, expected "
+                f"{expected}"
             )
-
-
-def _check_device(name: str, device):
-    if device is None:
-        return None
-    try:
-        device = torch.device(device)
-        torch.empty(0, device=device)  # a device this machine has
-    except (RuntimeError, TypeError, AssertionError) as err:
-        raise ValueError(
-            f"{name} must be a torch.device (or device string) this machine has, got {device!r}: "
-            f"{str(err).splitlines()[0] if str(err) else type(err).__name__}"
-        ) from err
-    return device
 
 
 def _tensors(value) -> list:
@@ -1233,7 +1324,8 @@ def _check_stream_state(state, settings: dict, model: dict, meta: bool = False) 
         raise ValueError("resume: the state holds meta tensors (no data): it is not a stream's state")
     if not isinstance(state["memory"], (list, tuple)) or len(state["memory"]) != model["global_layers"]:
         raise ValueError(
-            f"resume: the state's memory must be a list of {model['global_layers']} layers, got {_shape(state['memory'])}"
+            f"resume: the state's memory must be a list of {model['global_layers']} layers, got "
+            f"{_shape(state['memory'])}"
         )
 
 
@@ -1251,13 +1343,15 @@ def _restore_caches(
     positions: Tensor | None,
 ) -> list:
     """The per-layer memories of a resume= state, checked against what the state's own record determines for the layers
-    they are for: options, shapes, the tokens frame 0 keeps, each memory's length and evictions from its frames, chunk size
-    and budget, and (store="tokens") its positions: a damaged state raises ValueError. positions: one frame's (P, 2)."""
+    they are for: options, shapes, the tokens frame 0 keeps, each memory's length and evictions from its frames, chunk
+    size and budget, and (store="tokens") its positions: a damaged state raises ValueError. positions: one frame's (P,
+    2)."""
     caches = []
     for i, (block, mode, memory) in enumerate(zip(targets, modes, state["memory"])):
         if (memory is None) != (mode == "frame"):
             raise ValueError(
-                f"resume: global layer {i} is {mode!r} but the state {'has' if memory is not None else 'has no'} memory for it"
+                f"resume: global layer {i} is {mode!r} but the state {'has' if memory is not None else 'has no'} "
+                "memory for it"
             )
         if memory is None:
             caches.append(None)
@@ -1279,7 +1373,8 @@ def _restore_caches(
         if t is not None and (cache.protected != protected or got != per_token):
             raise ValueError(
                 f"resume: layer {i}'s memory {tuple(t.shape)} with {cache.protected} protected tokens is not that of "
-                f"this layer for these frames: (batch, {'heads, head_dim' if store == 'kv' else 'width'}) = {per_token}, "
+                f"this layer for these frames: (batch, {'heads, head_dim' if store == 'kv' else 'width'}) = "
+                f"{per_token}, "
                 f"{protected} tokens of frame 0"
             )
         _check_memory_record(i, cache, attn, layout, chunk_size, positions)
@@ -1341,25 +1436,14 @@ def _after(pending: Tensor, chunks):
                     frames.dtype,
                 ):
                     raise ValueError(
-                        f"resume: the state's stream had frames (B, 3, H, W) = {(pending.shape[0], *pending.shape[2:])} "
+                        "resume: the state's stream had frames (B, 3, H, W) = "
+                        f"{(pending.shape[0], *pending.shape[2:])} "
                         f"{pending.dtype}, these images have {(frames.shape[0], *frames.shape[2:])} {frames.dtype}"
                     )
                 pending = pending.to(chunk.device)
             yield pending
             pending = None
         yield chunk
-
-
-def _whole_model(caller: str, model: nn.Module, on_chunk, output_device) -> tuple:
-    """stream_vggt's and infer_vggt's common checks: (the VGGT inside its wrappers, its aggregator, output_device)."""
-    if on_chunk is not None and not callable(on_chunk):
-        raise TypeError(f"on_chunk must be None or a callable (index, predictions), got {type(on_chunk).__name__}")
-    output_device = _check_device("output_device", output_device)
-    inner = _unwrap(model, "look through")
-    if (agg := get_aggregator(inner)) is inner:
-        raise ValueError(f"{caller} needs the whole VGGT model (its heads), got its Aggregator")
-    _check_forward_not_overridden("the model", inner)  # (its heads are run as VGGT.forward runs them)
-    return inner, agg, output_device
 
 
 def stream_vggt(
@@ -1380,9 +1464,9 @@ def stream_vggt(
     host_allocator=None,
     **options,
 ) -> StreamOutput:
-    """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global attention reading a per-layer
-    memory of earlier chunks' descriptors. Returns a StreamOutput over `images` (`start`: the stream's index of their first
-    frame) with pose_enc over every frame of the stream, cache_bytes, memory_tokens and state.
+    """Chunk-recursive inference (FlashVGGT sec. 3.3): frames in chunks, each chunk's global attention reading a
+    per-layer memory of earlier chunks' descriptors. Returns a StreamOutput over `images` (`start`: the stream's index
+    of their first frame) with pose_enc over every frame of the stream, cache_bytes, memory_tokens and state.
 
     model: a VGGT, patched or not; neither changed nor reconfigured (the stream runs the loop on private copies of its
         global blocks, which share every parameter, submodule and hook).
@@ -1478,7 +1562,8 @@ def stream_vggt(
 
 
 def _autocast(device: torch.device) -> str | None:
-    """The autocast dtype in force for `device` ("torch.bfloat16"), or None: a stream resumes under the autocast it ran with."""
+    """The autocast dtype in force for `device` ("torch.bfloat16"), or None: a stream resumes under the autocast it ran
+    with."""
     if device.type not in ("cpu", "cuda"):
         return None
     if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
@@ -1491,7 +1576,8 @@ def _autocast(device: torch.device) -> str | None:
 
 
 def _stream_chunks(images, pending, chunk_size: int, patch_size: int):
-    """A stream's chunks (a resumed one's pending frames first), its new frames' count if known (a tensor), pending count."""
+    """A stream's chunks (a resumed one's pending frames first), its new frames' count if known (a tensor), pending
+    count."""
     total = None
     if isinstance(images, Tensor):
         _check_images(images, patch_size, batched=False)
@@ -1509,7 +1595,8 @@ def _stream_chunks(images, pending, chunk_size: int, patch_size: int):
 
 
 class _Stream:
-    """One stream_vggt call: the loop over private copies of the global blocks, the layers' memories, cameras, outputs."""
+    """One stream_vggt call: the loop over private copies of the global blocks, the layers' memories, cameras,
+    outputs."""
 
     def __init__(
         self, model, agg, blocks, modes, settings, model_info, output_device, keep_outputs, total, skip, copies
@@ -1609,12 +1696,14 @@ class _Stream:
         return any(c is not None and c.evictions > 0 for c in self.caches)
 
     def window(self) -> int | None:
-        """The online pose window: the one given; by default every earlier frame until the budget binds, POSE_WINDOW after."""
+        """The online pose window: the one given; by default every earlier frame until the budget binds, POSE_WINDOW
+        after."""
         return self.pose_window if self.pose_window is not None else (POSE_WINDOW if self.bound() else None)
 
     # -- one chunk --------------------------------------------------------------------------------
     def step(self, chunk: Tensor) -> StreamOutput:
-        """The chunk through the loop (reading and extending the memories), its heads and online poses: its predictions."""
+        """The chunk through the loop (reading and extending the memories), its heads and online poses: its
+        predictions."""
         s = chunk.shape[1]
         if s < self.chunk_size:  # the last chunk: a resumed stream runs it again with the frames that follow
             self.saved = self.snapshot(chunk.clone())
@@ -1644,7 +1733,8 @@ class _Stream:
         return predictions
 
     def keep(self, predictions: StreamOutput, s: int, device) -> None:
-        """The chunk's per-frame outputs, copied (never aliasing on_chunk's) into the result on the output device, unblocking."""
+        """The chunk's per-frame outputs, copied (never aliasing on_chunk's) into the result on the output device,
+        unblocking."""
         drop, device = (
             min(self.skip, s),
             self.output_device or device,
@@ -1683,7 +1773,8 @@ class _Stream:
 
     def state(self) -> dict:
         """The state of the stream stopped after the chunk just run (before it, if it is pending), as a plain dict (what
-        `stream_vggt(..., resume=)` continues from), from what the stream holds now: nothing is kept per chunk to make it."""
+        `stream_vggt(..., resume=)` continues from), from what the stream holds now: nothing is kept per chunk to make
+        it."""
         memory, mark, pending, frames, chunks = self.saved if self.saved is not None else self.snapshot(None)
         frames += 0 if pending is None else pending.shape[1]
         return {
@@ -1700,11 +1791,13 @@ class _Stream:
         }
 
     def own_state(self) -> dict:
-        """`state`, with copies of the tensors the stream goes on with (its memories, camera tokens): the caller's own."""
+        """`state`, with copies of the tensors the stream goes on with (its memories, camera tokens): the caller's
+        own."""
         return _copied(self.state())
 
     def snapshot(self, pending: Tensor | None) -> tuple:
-        """(each layer's memory state, the cameras' mark, pending frames, frames seen, chunks run): where a state resumes."""
+        """(each layer's memory state, the cameras' mark, pending frames, frames seen, chunks run): where a state
+        resumes."""
         return (
             [None if c is None else c.state() for c in self.caches],
             self.cameras.mark(),
@@ -1755,164 +1848,6 @@ def _copied(value):
     return value
 
 
-# -- the heads, as VGGT.forward runs them -------------------------------------------------------------------
-_DENSE_HEADS = (("depth_head", ("depth", "depth_conf")), ("point_head", ("world_points", "world_points_conf")))
-
-
-def _heads_autocast(device: torch.device):
-    """VGGT.forward runs its heads with CUDA autocast off: so do stream_vggt and infer_vggt."""
-    return torch.autocast("cuda", enabled=False) if device.type == "cuda" else contextlib.nullcontext()
-
-
-def _dense_heads(model: nn.Module, tokens_list: list, images: Tensor, psi: int) -> dict:
-    """The per-frame heads (depth, points) on these frames' layer outputs."""
-    out = {}
-    with _heads_autocast(images.device):
-        for name, keys in _DENSE_HEADS:
-            if (head := getattr(model, name, None)) is not None:
-                out[keys[0]], out[keys[1]] = head(
-                    tokens_list, images=images, patch_start_idx=psi
-                )  # (prediction, confidence)
-    return out
-
-
-def _camera(model: nn.Module, cams: Tensor, depth: int) -> list | None:
-    """The camera head over camera tokens (B, n, 1, 2C), the last of `depth` layers: pose encodings (last: pose_enc), or None."""
-    if (head := getattr(model, "camera_head", None)) is None:
-        return None
-    with _heads_autocast(cams.device):
-        out = head([None] * (depth - 1) + [cams])
-    return list(out) if isinstance(out, (list, tuple)) else [out]
-
-
-def _poses(model: nn.Module, cams: Tensor, depth: int, copies: _Copies, device) -> dict:
-    """pose_enc and pose_enc_list over every frame's camera tokens (B, S, 1, 2C), to `device` through `copies` ({}: no head)."""
-    poses = _camera(model, cams, depth)
-    return (
-        {}
-        if poses is None
-        else {"pose_enc": copies.to(poses[-1], device), "pose_enc_list": [copies.to(p, device) for p in poses]}
-    )
-
-
-# -- copies between host and device ---------------------------------------------------------------------------
-class _Copies:
-    """One call's copies between the host and `device`. On CUDA they do not block and run on a side stream, ordered by
-    events, so that they overlap compute: uploads from page-locked memory, issued a chunk ahead (`ahead`); downloads into
-    host buffers the library page-locks at their exact size (`host`, cudaHostRegister: no power-of-two rounding, no pinned
-    cache) and releases in `finish`, which waits once for the copies to the host. Elsewhere plain copies (emulated CUDA: the
-    CUDA path without streams)."""
-
-    def __init__(self, device: torch.device, allocator=None):
-        if allocator is not None and not callable(allocator):
-            raise TypeError(
-                f"host_allocator must be None or a function (shape, dtype) -> tensor, got {type(allocator).__name__}"
-            )
-        self.device, self.cuda, self.allocator = device, device.type == "cuda", allocator
-        self.side = torch.cuda.Stream(device) if self.cuda and torch.cuda.is_available() else None
-        self.registered, self.pending = [], False  # page-locked host buffers; copies to the host issued, not waited for
-
-    def _stream(self):
-        return contextlib.nullcontext() if self.side is None else torch.cuda.stream(self.side)
-
-    def host(self, shape: tuple, dtype: torch.dtype) -> Tensor:
-        """A host buffer: the caller's allocator's, or exact-size (page-locked on CUDA until `finish`; meta for a meta
-        model)."""
-        if self.allocator is not None:
-            return self._allocated(tuple(shape), dtype)
-        if self.device.type == "meta":
-            return torch.empty(shape, dtype=dtype, device="meta")
-        t = torch.empty(shape, dtype=dtype)
-        if (
-            self.side is not None
-            and t.numel()
-            and int(torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.nbytes, 0)) == 0
-        ):
-            self.registered.append(t)
-        return t
-
-    def _allocated(self, shape: tuple, dtype: torch.dtype) -> Tensor:
-        t = self.allocator(shape, dtype)
-        host = "meta" if self.device.type == "meta" else "cpu"  # (a meta model's host buffers are meta too)
-        if not isinstance(t, Tensor) or tuple(t.shape) != shape or t.dtype != dtype or t.device.type != host:
-            got = f"{tuple(t.shape)} {t.dtype} on {t.device}" if isinstance(t, Tensor) else type(t).__name__
-            raise ValueError(
-                f"host_allocator{(shape, dtype)} must return a {host} tensor of that shape and dtype, got {got}"
-            )
-        return t
-
-    def upload(self, t: Tensor) -> Tensor:
-        """t on the device; from the host on CUDA through page-locked memory, without blocking."""
-        if not self.cuda or t.device.type != "cpu":
-            return t.to(self.device)
-        if self.side is not None and not t.is_pinned():
-            t = torch.empty(t.shape, dtype=t.dtype, pin_memory=True).copy_(t)
-        return t.to(self.device, non_blocking=True)
-
-    def ahead(self, load, bounds):
-        """load(start, stop) of each chunk on the side stream, the next issued before this one is yielded (waited for alone)."""
-        pending = None
-        for bound in [*bounds, None]:
-            issued = None
-            if bound is not None:
-                with self._stream():
-                    issued = (load(*bound), None if self.side is None else torch.cuda.Event())
-                    if issued[1] is not None:
-                        issued[1].record(self.side)
-            if pending is not None:
-                yield self._ready(*pending)  # (no reference kept here: two chunks' loads live at most)
-            pending = issued
-
-    def _ready(self, out, event):
-        if event is not None:
-            current = torch.cuda.current_stream(self.device)
-            current.wait_event(event)
-            for u in [
-                u
-                for t in (out if isinstance(out, (list, tuple)) else [out])
-                for u in (t if isinstance(t, list) else [t])
-            ]:
-                if isinstance(u, Tensor) and u.is_cuda:
-                    u.record_stream(current)  # made on the side stream, used on this one
-        return out
-
-    def download(self, value: Tensor, out: Tensor) -> None:
-        """out (host) <- value (device): on CUDA after the compute so far, without blocking (valid after `wait`)."""
-        if not (self.cuda and value.device.type == "cuda" and out.device.type == "cpu"):
-            out.copy_(value)
-            return
-        if self.side is not None:
-            self.side.wait_stream(torch.cuda.current_stream(self.device))
-            value.record_stream(self.side)
-        with self._stream():
-            out.copy_(value, non_blocking=True)
-        self.pending = True
-
-    def to(self, value: Tensor, device) -> Tensor:
-        """value on `device`: to the host through page-locked memory, without blocking (valid after `wait`)."""
-        if not (self.cuda and value.device.type == "cuda" and torch.device(device).type == "cpu"):
-            return value.to(device)
-        out = torch.empty(value.shape, dtype=value.dtype, pin_memory=self.side is not None)
-        self.download(value, out)
-        return out
-
-    def wait(self) -> None:
-        """The host waits for the copies to the host issued so far: one event (none issued: no wait)."""
-        if self.pending and self.side is not None:
-            event = torch.cuda.Event()
-            event.record(self.side)
-            event.synchronize()
-        self.pending = False
-
-    def finish(self) -> None:
-        """Wait for the copies, then give the page-locked host buffers back as ordinary memory."""
-        self.pending = self.pending or bool(self.registered)
-        self.wait()
-        for t in self.registered:
-            torch.cuda.cudart().cudaHostUnregister(t.data_ptr())
-        self.registered = []
-
-
 # -- bounded-memory inference: the same loop, layer-major, frames in chunks ---------------------------------
 INTERMEDIATES = ("device", "cpu", "recompute")
 
@@ -1932,11 +1867,12 @@ def infer_vggt(
     `model(images)`. model: a VGGT, patched or not (dense global attention); neither changed nor reconfigured. images:
     (S, 3, H, W) or (B, S, 3, H, W), on any device (each chunk is moved to the model's). The loop is layer-major: per
     layer, the frames `frames_per_chunk` at a time against the layer's whole key/value set, the residual stream
-    (B, S, P, C) updated in place; the encoder and the depth and point heads per chunk (outputs to `output_device`, default
-    the images' device, and to `on_chunk(index, predictions)` as they exist), the camera head once over every frame.
-    intermediates: where the heads' layer outputs live: "device", "cpu" (host memory, pinned on CUDA, moved chunk by chunk)
-    or "recompute" (nowhere: pass 1 stores each global layer's key/value set before projection, pass 2 reruns each chunk
-    through every layer against them and runs the heads: twice the aggregator's compute).
+    (B, S, P, C) updated in place; the encoder and the depth and point heads per chunk (outputs to `output_device`,
+    default the images' device, and to `on_chunk(index, predictions)` as they exist), the camera head once over every
+    frame.
+    intermediates: where the heads' layer outputs live: "device", "cpu" (host memory, pinned on CUDA, moved chunk by
+    chunk) or "recompute" (nowhere: pass 1 stores each global layer's key/value set before projection, pass 2 reruns
+    each chunk through every layer against them and runs the heads: twice the aggregator's compute).
     host_allocator: host_allocator(shape, dtype) -> a CPU tensor of that shape and dtype, for every buffer kept in host
     memory (intermediates="cpu", and the outputs when the model is on CUDA and output_device is "cpu"); default:
     exact-size buffers, page-locked on CUDA until the call returns."""
@@ -1963,7 +1899,8 @@ def infer_vggt(
 
 
 class _Inference:
-    """One infer_vggt call: the loop layer-major over private copies of the global blocks, the residual stream in place."""
+    """One infer_vggt call: the loop layer-major over private copies of the global blocks, the residual stream in
+    place."""
 
     def __init__(self, model, agg, config, images, chunk, mode, output_device, on_chunk, host_allocator):
         self.model, self.agg, self.images, self.mode, self.on_chunk, self.chunk = (
@@ -2116,7 +2053,7 @@ class _Inference:
                 self.on_chunk(index, own)
             # before the chunk after next loads
             images = kept_layers = tokens_list = tokens = predictions = value = own = None
-        del stores, kept
+        stores.clear(), kept.clear()  # (before the camera head: every layer's outputs freed)
         return {**_poses(self.model, cams, self.depth, self.copies, self.out_device), **outputs, "images": self.images}
 
     def keep_half(self, kept: dict, layer: int, half: int, start: int, stop: int, y: Tensor) -> None:
@@ -2162,3 +2099,122 @@ def _storage_key(t: Tensor):
         return t.untyped_storage()._cdata  # the StorageImpl's address: shared by views (unique on meta too)
     except Exception:  # noqa: BLE001  (tensor subclasses and fake tensors without a plain storage)
         return None
+
+
+# -- copies between host and device ---------------------------------------------------------------------------
+class _Copies:
+    """One call's copies between the host and `device`. On CUDA they do not block and run on a side stream, ordered by
+    events, so that they overlap compute: uploads from page-locked memory, issued a chunk ahead (`ahead`); downloads
+    into host buffers the library page-locks at their exact size (`host`, cudaHostRegister: no power-of-two rounding, no
+    pinned cache) and releases in `finish`, which waits once for the copies to the host. Elsewhere plain copies
+    (emulated CUDA: the CUDA path without streams)."""
+
+    def __init__(self, device: torch.device, allocator=None):
+        if allocator is not None and not callable(allocator):
+            raise TypeError(
+                f"host_allocator must be None or a function (shape, dtype) -> tensor, got {type(allocator).__name__}"
+            )
+        self.device, self.cuda, self.allocator = device, device.type == "cuda", allocator
+        self.side = torch.cuda.Stream(device) if self.cuda and torch.cuda.is_available() else None
+        self.registered, self.pending = [], False  # page-locked host buffers; copies to the host issued, not waited for
+
+    def _stream(self):
+        return contextlib.nullcontext() if self.side is None else torch.cuda.stream(self.side)
+
+    def host(self, shape: tuple, dtype: torch.dtype) -> Tensor:
+        """A host buffer: the caller's allocator's, or exact-size (page-locked on CUDA until `finish`; meta for a meta
+        model)."""
+        if self.allocator is not None:
+            return self._allocated(tuple(shape), dtype)
+        if self.device.type == "meta":
+            return torch.empty(shape, dtype=dtype, device="meta")
+        t = torch.empty(shape, dtype=dtype)
+        if (
+            self.side is not None
+            and t.numel()
+            and int(torch.cuda.cudart().cudaHostRegister(t.data_ptr(), t.nbytes, 0)) == 0
+        ):
+            self.registered.append(t)
+        return t
+
+    def _allocated(self, shape: tuple, dtype: torch.dtype) -> Tensor:
+        t = self.allocator(shape, dtype)
+        host = "meta" if self.device.type == "meta" else "cpu"  # (a meta model's host buffers are meta too)
+        if not isinstance(t, Tensor) or tuple(t.shape) != shape or t.dtype != dtype or t.device.type != host:
+            got = f"{tuple(t.shape)} {t.dtype} on {t.device}" if isinstance(t, Tensor) else type(t).__name__
+            raise ValueError(
+                f"host_allocator{(shape, dtype)} must return a {host} tensor of that shape and dtype, got {got}"
+            )
+        return t
+
+    def upload(self, t: Tensor) -> Tensor:
+        """t on the device; from the host on CUDA through page-locked memory, without blocking."""
+        if not self.cuda or t.device.type != "cpu":
+            return t.to(self.device)
+        if self.side is not None and not t.is_pinned():
+            t = torch.empty(t.shape, dtype=t.dtype, pin_memory=True).copy_(t)
+        return t.to(self.device, non_blocking=True)
+
+    def ahead(self, load, bounds):
+        """load(start, stop) of each chunk on the side stream, the next issued before this one is yielded (waited for
+        alone)."""
+        pending = None
+        for bound in [*bounds, None]:
+            issued = None
+            if bound is not None:
+                with self._stream():
+                    issued = (load(*bound), None if self.side is None else torch.cuda.Event())
+                    if issued[1] is not None:
+                        issued[1].record(self.side)
+            if pending is not None:
+                yield self._ready(*pending)  # (no reference kept here: two chunks' loads live at most)
+            pending = issued
+
+    def _ready(self, out, event):
+        if event is not None:
+            current = torch.cuda.current_stream(self.device)
+            current.wait_event(event)
+            for u in [
+                u
+                for t in (out if isinstance(out, (list, tuple)) else [out])
+                for u in (t if isinstance(t, list) else [t])
+            ]:
+                if isinstance(u, Tensor) and u.is_cuda:
+                    u.record_stream(current)  # made on the side stream, used on this one
+        return out
+
+    def download(self, value: Tensor, out: Tensor) -> None:
+        """out (host) <- value (device): on CUDA after the compute so far, without blocking (valid after `wait`)."""
+        if not (self.cuda and value.device.type == "cuda" and out.device.type == "cpu"):
+            out.copy_(value)
+            return
+        if self.side is not None:
+            self.side.wait_stream(torch.cuda.current_stream(self.device))
+            value.record_stream(self.side)
+        with self._stream():
+            out.copy_(value, non_blocking=True)
+        self.pending = True
+
+    def to(self, value: Tensor, device) -> Tensor:
+        """value on `device`: to the host through page-locked memory, without blocking (valid after `wait`)."""
+        if not (self.cuda and value.device.type == "cuda" and torch.device(device).type == "cpu"):
+            return value.to(device)
+        out = torch.empty(value.shape, dtype=value.dtype, pin_memory=self.side is not None)
+        self.download(value, out)
+        return out
+
+    def wait(self) -> None:
+        """The host waits for the copies to the host issued so far: one event (none issued: no wait)."""
+        if self.pending and self.side is not None:
+            event = torch.cuda.Event()
+            event.record(self.side)
+            event.synchronize()
+        self.pending = False
+
+    def finish(self) -> None:
+        """Wait for the copies, then give the page-locked host buffers back as ordinary memory."""
+        self.pending = self.pending or bool(self.registered)
+        self.wait()
+        for t in self.registered:
+            torch.cuda.cudart().cudaHostUnregister(t.data_ptr())
+        self.registered = []
