@@ -247,7 +247,7 @@ def interleaved(fns: dict, repeats: int, min_time: float, warmup: int = 1, max_r
     gc.collect()
     first = {}
     for name, fn in fns.items():
-        for i in range(warmup):
+        for _ in range(warmup):
             t = time.perf_counter()
             fn()
             first[name] = time.perf_counter() - t

@@ -160,7 +160,8 @@ def trajectory(rng: np.random.Generator, scene: dict, frames: int) -> tuple[np.n
 
 
 def _intersect(scene: dict, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Ray parameters t (N,), face ids (N,) and normals (N, 3) of the first hit of rays origin + t * dirs (inside the room)."""
+    """Ray parameters t (N,), face ids (N,) and normals (N, 3) of the first hit of rays
+    origin + t * dirs (inside the room)."""
     half = scene["half"]
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / dirs
@@ -358,7 +359,8 @@ def train_dense(model, scenes: list[dict], steps: int, seed: int, log) -> list[f
 
 
 def fine_tune(teacher, options: dict, scenes: list[dict], steps: int, seed: int, lora: bool):
-    """examples/finetune.py's recipe on the training scenes' frames: a patched copy learns the dense teacher's outputs."""
+    """examples/finetune.py's recipe on the training scenes' frames: a patched copy learns the
+    dense teacher's outputs."""
     student = patch_vggt(copy.deepcopy(teacher), **options)
     if lora:
         from peft import LoraConfig, inject_adapter_in_model
@@ -455,7 +457,8 @@ def main(argv=None) -> int:
         return out
 
     log(
-        f"rendering {args.train_scenes} training and {args.test_scenes} held-out scenes of {args.frames} frames at {W}x{H}"
+        f"rendering {args.train_scenes} training and {args.test_scenes} held-out scenes "
+        f"of {args.frames} frames at {W}x{H}"
     )
     train = sequences(0, args.train_scenes)
     test = sequences(10**6, args.test_scenes)

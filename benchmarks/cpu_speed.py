@@ -300,20 +300,21 @@ def table(rows: list[dict]) -> str:
             "(a') the release's layers, ms (median): its descriptor layer (r = 3, nearest) ours vs in the release's "
             "order (project every token, then subsample k/v), and a frame-local layer:",
             "",
-            "| S | L | dense | release layer, ours | release layer, release's order | ours faster by | frame-local layer |",
+            "| S | L | dense | release layer, ours | release layer, release's order | ours faster by "
+            "| frame-local layer |",
             "|---|---|---|---|---|---|---|",
         ]
         out += [
-            f"| {r['frames']} | {r['release_kv_len']} | {r['dense_ms']:.1f} | {r['release_ms']:.1f} | {r['release_order_ms']:.1f} | "
-            f"{r['release_vs_release_order']:.2f}x | {r['frame_ms']:.1f} |"
+            f"| {r['frames']} | {r['release_kv_len']} | {r['dense_ms']:.1f} | {r['release_ms']:.1f} | "
+            f"{r['release_order_ms']:.1f} | {r['release_vs_release_order']:.2f}x | {r['frame_ms']:.1f} |"
             for r in layer
         ]
         out += [
             "",
             "(c) DescriptorAttention vs the irreducible work (bare = q/kv/out projections + SDPA on N x L), ms:",
             "",
-            "| S | descriptor | bare | bare+qk-norm+RoPE | kv_tokens | overhead vs bare | qk-norm+RoPE | kv_tokens | rest "
-            "| overhead, min-based |",
+            "| S | descriptor | bare | bare+qk-norm+RoPE | kv_tokens | overhead vs bare | qk-norm+RoPE "
+            "| kv_tokens | rest | overhead, min-based |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         out += [
@@ -341,12 +342,13 @@ def table(rows: list[dict]) -> str:
                 "",
                 "(b') whole aggregator, the release preset (depth 24), ms (median):",
                 "",
-                "| S | dense | paper preset | release preset | paper speed-up | release speed-up | release FLOP ratio |",
+                "| S | dense | paper preset | release preset | paper speed-up | release speed-up "
+                "| release FLOP ratio |",
                 "|---|---|---|---|---|---|---|",
             ]
             out += [
-                f"| {r['frames']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | {r['release_ms']:.1f} | {r['speedup']:.2f}x | "
-                f"{r['release_speedup']:.2f}x | {r['release_flop_ratio']:.2f}x |"
+                f"| {r['frames']} | {r['dense_ms']:.1f} | {r['patched_ms']:.1f} | {r['release_ms']:.1f} | "
+                f"{r['speedup']:.2f}x | {r['release_speedup']:.2f}x | {r['release_flop_ratio']:.2f}x |"
                 for r in agg
                 if "release_ms" in r
             ]
@@ -415,7 +417,8 @@ def main(argv=None) -> int:
                 flush=True,
             )
     print(
-        f"\nthreads={torch.get_num_threads()}, load average at end {loadavg()}, total {time.perf_counter() - t0:.0f} s\n"
+        f"\nthreads={torch.get_num_threads()}, load average at end {loadavg()}, "
+        f"total {time.perf_counter() - t0:.0f} s\n"
     )
     for r in rows:  # the configuration, in every CSV row
         r.update(

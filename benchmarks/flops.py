@@ -317,8 +317,9 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
         ]
         for r in rows:
             lines.append(
-                f"| {r['frames']} | {r['dense_flops'] / U:.2f} | {r['patched_flops'] / U:.2f} | {r['release_flops'] / U:.2f} | "
-                f"{r['ratio_dense_release']:.1f}x | {r['release_flops'] / r['patched_flops']:.2f} | {r['release_kv_len']} | "
+                f"| {r['frames']} | {r['dense_flops'] / U:.2f} | {r['patched_flops'] / U:.2f} | "
+                f"{r['release_flops'] / U:.2f} | {r['ratio_dense_release']:.1f}x | "
+                f"{r['release_flops'] / r['patched_flops']:.2f} | {r['release_kv_len']} | "
                 f"{r['release_global_attn_descriptor'] / U:.3f} | {r['release_global_attn_frame'] / U:.3f} | "
                 f"{r['patched_global_attn_descriptor'] / U:.3f} |"
             )
@@ -337,7 +338,8 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
                 r[f"{name}_flops"] - r[f"{name}_heads"] - r[f"{name}_aggregator_other"] - r[f"{name}_other"]
             ) / ana - 1
             lines.append(
-                f"| {r['frames']} | {name} | {vals} | {r[f'{name}_flops'] / U:.4f} | {ana / U:.4f} | {100 * diff:+.3f} % |"
+                f"| {r['frames']} | {name} | {vals} | {r[f'{name}_flops'] / U:.4f} | {ana / U:.4f} | "
+                f"{100 * diff:+.3f} % |"
             )
 
     if paper:
@@ -362,8 +364,8 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
             "",
         ]
         lines += [
-            "| S | model | counted | linear + heads | encoder attn | frame attn | global attn | paper-style global attn "
-            "| paper-style per-frame term | paper |",
+            "| S | model | counted | linear + heads | encoder attn | frame attn | global attn "
+            "| paper-style global attn | paper-style per-frame term | paper |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in rows:
@@ -385,8 +387,8 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
     if "dense_peak_bytes" in rows[0]:
         lines += ["", f"Estimated peak memory, bf16 (weights + live tensors on meta, fused attention), {mu}:", ""]
         head = (
-            "| S | weights + input | dense: aggregator | dense: whole model | patched: aggregator | patched: whole model "
-            "| global attn working set, dense | ... patched |"
+            "| S | weights + input | dense: aggregator | dense: whole model | patched: aggregator "
+            "| patched: whole model | global attn working set, dense | ... patched |"
         )
         sep = "|---|---|---|---|---|---|---|---|"
         if paper:
@@ -396,8 +398,9 @@ def tables(rows: list[dict], *, paper: bool = True, cfg: dict | None = None) -> 
         for r in rows:
             line = (
                 f"| {r['frames']} | {r['dense_weights_bytes'] / M:.2f} | {r['dense_aggregator_peak_bytes'] / M:.2f} | "
-                f"{r['dense_peak_bytes'] / M:.2f} | {r['patched_aggregator_peak_bytes'] / M:.2f} | {r['patched_peak_bytes'] / M:.2f} | "
-                f"{r['dense_global_attn_working_set_bytes'] / M:.2f} | {r['patched_global_attn_working_set_bytes'] / M:.2f} |"
+                f"{r['dense_peak_bytes'] / M:.2f} | {r['patched_aggregator_peak_bytes'] / M:.2f} | "
+                f"{r['patched_peak_bytes'] / M:.2f} | {r['dense_global_attn_working_set_bytes'] / M:.2f} | "
+                f"{r['patched_global_attn_working_set_bytes'] / M:.2f} |"
             )
             if paper:
                 line += f" {_f(r['paper_mem_vggt_gb'])} | {_f(r['paper_mem_flash_gb'])} |"

@@ -175,7 +175,8 @@ def parse_args(argv=None):
         nargs="+",
         choices=VARIANTS,
         default=["patched", "release", "release-stream", *CHUNKED, "dense"],
-        help="measured in this order at each S (default: all, dense last, so a long dense run cannot starve the others)",
+        help="measured in this order at each S "
+        "(default: all, dense last, so a long dense run cannot starve the others)",
     )
     ap.add_argument("--chunk", type=int, default=32, help="frames_per_chunk of drop-in and infer-* (default 32)")
     ap.add_argument(
@@ -232,7 +233,8 @@ def parse_args(argv=None):
         or args.warmup_frames < 1
     ):
         ap.error(
-            "need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1, --chunk >= 1, --warmup-frames >= 1"
+            "need --warmup >= 0, --repeats >= 1, --ratio >= 1, --keyframe-every >= 1, --chunk >= 1, "
+            "--warmup-frames >= 1"
         )
     if args.budget < 0 or args.per_measurement <= 0:
         ap.error("need --budget >= 0 and --per-measurement > 0")
@@ -337,7 +339,8 @@ def main(argv=None) -> int:
         return 1
     weights = sum(p.numel() * p.element_size() for p in model.parameters())
     log(
-        f"{base['model']} on {base['device_name']}: {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
+        f"{base['model']} on {base['device_name']}: "
+        f"{sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
         f"{args.precision}, built in {time.perf_counter() - t_start:.1f} s"
     )
     timer = Timer(device)
@@ -472,7 +475,7 @@ def main(argv=None) -> int:
                 host = 0
                 for i in range(warmup):
                     if counted and i == 0:
-                        host = host_tensor_bytes(lambda: forward(images))
+                        host = host_tensor_bytes(lambda images=images: forward(images))
                     else:
                         forward(images)
                 rec["warmup"] = warmup
@@ -480,11 +483,11 @@ def main(argv=None) -> int:
                     torch.cuda.synchronize()
                     torch.cuda.reset_peak_memory_stats(device)
                     reset_pinned_pool()
-                times = [timer(lambda: forward(images))]
+                times = [timer(lambda images=images: forward(images))]
                 fit = args.per_measurement / times[0]
                 left = args.budget - (time.perf_counter() - t_bench)
                 n = max(1, min(args.repeats, math.floor(fit), math.floor(left / times[0]) if left > 0 else 1))
-                times += [timer(lambda: forward(images)) for _ in range(n - 1)]
+                times += [timer(lambda images=images: forward(images)) for _ in range(n - 1)]
                 rec.update(
                     status="ok",
                     time_ms=statistics.median(times) * 1e3,

@@ -107,9 +107,9 @@ def frames_that_fit(rows, variant: str, budget_gib: float) -> int | None:
     ]
     if len(pts) < 2:
         return None
-    for (s0, m0), (s1, m1) in zip(pts, pts[1:]):
-        if m1 > budget_gib:
-            break
+    # the first segment that ends over the budget, else the last one (extrapolated)
+    end = next((i for i in range(1, len(pts)) if pts[i][1] > budget_gib), len(pts) - 1)
+    (s0, m0), (s1, m1) = pts[end - 1], pts[end]
     if m1 <= m0:
         return None
     n = int(s0 + (budget_gib - m0) * (s1 - s0) / (m1 - m0))
@@ -213,8 +213,8 @@ def main(argv=None) -> int:
             f"machine: {_common.describe_machine()}"
         )
         print(
-            "| frames | patched (whole) s | drop-in s | infer-device s | infer-cpu s | infer-recompute s | drop-in / whole | "
-            "recompute / whole | rounds |"
+            "| frames | patched (whole) s | drop-in s | infer-device s | infer-cpu s | infer-recompute s | "
+            "drop-in / whole | recompute / whole | rounds |"
         )
         print("|---|---|---|---|---|---|---|---|---|")
         for S in args.frames:
@@ -222,13 +222,13 @@ def main(argv=None) -> int:
             m = {k: v["median"] for k, v in t.items()}
             print(
                 f"| {S} | {m['patched']:.3f} | {m['drop-in']:.3f} | {m['infer-device']:.3f} | {m['infer-cpu']:.3f} | "
-                f"{m['infer-recompute']:.3f} | {m['drop-in'] / m['patched']:.3f} | {m['infer-recompute'] / m['patched']:.3f} | "
-                f"{t['patched']['repeats']} |"
+                f"{m['infer-recompute']:.3f} | {m['drop-in'] / m['patched']:.3f} | "
+                f"{m['infer-recompute'] / m['patched']:.3f} | {t['patched']['repeats']} |"
             )
         return 0
     print(
-        f"# peak memory (bf16, {args.device} count), {'tiny' if args.tiny else 'VGGT-1B-sized'} model, preset {args.preset}, "
-        f"chunks of {args.chunk}; machine: {_common.describe_machine()}"
+        f"# peak memory (bf16, {args.device} count), {'tiny' if args.tiny else 'VGGT-1B-sized'} model, "
+        f"preset {args.preset}, chunks of {args.chunk}; machine: {_common.describe_machine()}"
     )
     if args.from_csv:
         # a variant not counted at some size (dense at 10,000 frames) has no keys in that row

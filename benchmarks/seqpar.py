@@ -71,10 +71,11 @@ def bytes_per_forward(
 
     Per forward: the slice sizes (5 int64 per rank), the per-frame features for k-means when
     keyframes are due (C numbers a frame, float32 or wider) and the picks (broadcast), the camera
-    head's frame counts (1 int64 per rank) and camera tokens (2C a frame). Per descriptor layer: every frame's unit (special tokens + h'w'
-    descriptors, C numbers a token) and its positions (2 int64), and the anchors' patches (frame 0,
-    keyframes: h*w tokens each, with positions) from their owners, by all-reduce. Per dense
-    layer: every token (C numbers, 2 positions). Frame-local layers: nothing.
+    head's frame counts (1 int64 per rank) and camera tokens (2C a frame). Per descriptor layer:
+    every frame's unit (special tokens + h'w' descriptors, C numbers a token) and its positions
+    (2 int64), and the anchors' patches (frame 0, keyframes: h*w tokens each, with positions) from
+    their owners, by all-reduce. Per dense layer: every token (C numbers, 2 positions).
+    Frame-local layers: nothing.
     dense_baseline: instead, every global layer all-gathers every token's keys and values (2C).
     rank: the keyframe picks are broadcast from rank 0, which receives them from nobody."""
     n, m, hw, P = ranks, math.ceil(S / ranks), h * w, PSI + h * w
@@ -291,7 +292,8 @@ def bytes_tables(frames, ranks) -> str:
         "(2) computed: bytes one rank receives per forward, VGGT-1B size (392x518, 24 global layers, C=1024, bf16), "
         "B = 1; dense baseline = all-gather of every token's keys and values in every global layer",
         "",
-        "| frames | ranks | paper preset (r=4, every layer) | release preset | dense SP baseline | baseline / paper | baseline / release |",
+        "| frames | ranks | paper preset (r=4, every layer) | release preset | dense SP baseline "
+        "| baseline / paper | baseline / release |",
         "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     release_modes = ["frame"] * 9 + ["descriptor"] * 11 + ["frame"] * 4
@@ -374,8 +376,8 @@ def main(argv=None) -> int:
         print("|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
         for r in rows:
             print(
-                f"| {r['S']} | {r['batch']} | {r['grid']}x{r['grid']} | {r['preset']} | {r['ratio']} | {r['world']} | {r['rank']} | "
-                f"{r['counted']:.0f} | {r['formula']} | {r['calls']} |"
+                f"| {r['S']} | {r['batch']} | {r['grid']}x{r['grid']} | {r['preset']} | {r['ratio']} | "
+                f"{r['world']} | {r['rank']} | {r['counted']:.0f} | {r['formula']} | {r['calls']} |"
             )
         bad = [r for r in rows if abs(r["counted"] - r["formula"]) > 0.5]
         print(f"\ncounted == closed form in {len(rows) - len(bad)} of {len(rows)} cases")
@@ -392,7 +394,8 @@ def main(argv=None) -> int:
             f"median of {args.repeats} forwards:\n"
         )
         print(
-            "| frames | 1 process | 2 processes | speed-up | peak activations, 1 process | ... each rank of 2 | peak RSS, 1 process | ... each rank of 2 |"
+            "| frames | 1 process | 2 processes | speed-up | peak activations, 1 process | ... each rank of 2 "
+            "| peak RSS, 1 process | ... each rank of 2 |"
         )
         print("|---:|---:|---:|---:|---:|---:|---:|---:|")
         for S in args.time_frames:
@@ -402,8 +405,8 @@ def main(argv=None) -> int:
             rises = " / ".join(f"{r['activations_mib']:.0f}" for r in two)
             peaks = " / ".join(f"{r['peak_rss_mib']:.0f}" for r in two)
             print(
-                f"| {S} | {one['seconds']:.2f} s | {t2:.2f} s | {one['seconds'] / t2:.2f}x | {one['activations_mib']:.0f} MiB | "
-                f"{rises} MiB | {one['peak_rss_mib']:.0f} MiB | {peaks} MiB |",
+                f"| {S} | {one['seconds']:.2f} s | {t2:.2f} s | {one['seconds'] / t2:.2f}x | "
+                f"{one['activations_mib']:.0f} MiB | {rises} MiB | {one['peak_rss_mib']:.0f} MiB | {peaks} MiB |",
                 flush=True,
             )
     return 0

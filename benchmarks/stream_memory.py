@@ -5,11 +5,11 @@ streams synthetic frames through the reference model (C=128, 4 layers, 224x224: 
 `stream_vggt(chunk_size=10, retain_every=5, ratio=4)` and records the descriptor memory's size in
 bytes, the process's peak RSS and the wall time. The per-frame outputs go to an `on_chunk`
 consumer and are not kept (`keep_outputs=False`), as in an online application, so that peak RSS
-shows the model, its activations and the cache rather than N frames of depth and point maps. The StreamVGGT-style cache (every token of every
-frame, r = 1, p = 1) is given by its formula, L * N * P * 2C * 4 bytes, and checked against a
-measured stream with r = 1, p = 1 at N = --check-frames. It also times the two cache stores
-("kv": projected keys/values; "tokens": pre-projection tokens, re-projected every chunk) side by
-side in one process.
+shows the model, its activations and the cache rather than N frames of depth and point maps. The
+StreamVGGT-style cache (every token of every frame, r = 1, p = 1) is given by its formula,
+L * N * P * 2C * 4 bytes, and checked against a measured stream with r = 1, p = 1 at
+N = --check-frames. It also times the two cache stores ("kv": projected keys/values; "tokens":
+pre-projection tokens, re-projected every chunk) side by side in one process.
 
     python benchmarks/stream_memory.py                 # the README's table, about 3 minutes on 2 cores
     python benchmarks/stream_memory.py --out benchmarks  # ... and rewrite stream_memory.csv / .png there
@@ -251,8 +251,8 @@ def endless(args) -> None:
         rows = _common.read_csv(args.endless_from_csv)
     else:
         print(
-            f"reference VGGT {ENDLESS}, {E_SIZE}x{E_SIZE}, chunk_size={E_CHUNK}, retain_every={E_RETAIN}, ratio={E_RATIO},"
-            f" {args.endless} frames, {torch.get_num_threads()} threads, {_common.cpu_model()}"
+            f"reference VGGT {ENDLESS}, {E_SIZE}x{E_SIZE}, chunk_size={E_CHUNK}, retain_every={E_RETAIN},"
+            f" ratio={E_RATIO}, {args.endless} frames, {torch.get_num_threads()} threads, {_common.cpu_model()}"
         )
         rows = []
         for budget in (None, args.budget):
@@ -261,7 +261,8 @@ def endless(args) -> None:
                 subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
             )
             print(
-                f"budget={budget}: peak RSS {out['peak_rss_mib']:.0f} MiB (before streaming {out['rss_before_mib']:.0f} MiB)"
+                f"budget={budget}: peak RSS {out['peak_rss_mib']:.0f} MiB "
+                f"(before streaming {out['rss_before_mib']:.0f} MiB)"
             )
             rows += [
                 dict(
@@ -370,7 +371,8 @@ def main() -> None:
             print("matplotlib is not installed (pip install matplotlib): no plot", file=sys.stderr)
 
     print(
-        "\n| frames | cache, kv store | cache, tokens store | StreamVGGT-style cache (r=1, p=1) | kv / StreamVGGT | peak RSS kv / tokens | time kv / tokens |"
+        "\n| frames | cache, kv store | cache, tokens store | StreamVGGT-style cache (r=1, p=1) | kv / StreamVGGT "
+        "| peak RSS kv / tokens | time kv / tokens |"
     )
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     mib = lambda b: f"{b / 2**20:.2f} MiB"  # noqa: E731
@@ -379,7 +381,8 @@ def main() -> None:
         tok = next(r for r in rows if r["frames"] == n and r["store"] == "tokens" and r["ratio"] == RATIO)
         print(
             f"| {n} | {mib(kv['cache_bytes'])} | {mib(tok['cache_bytes'])} | {mib(kv['streamvggt_bytes'])} |"
-            f" 1/{kv['streamvggt_bytes'] / kv['cache_bytes']:.0f} | {kv['peak_rss_mib']:.0f} / {tok['peak_rss_mib']:.0f} MiB |"
+            f" 1/{kv['streamvggt_bytes'] / kv['cache_bytes']:.0f} |"
+            f" {kv['peak_rss_mib']:.0f} / {tok['peak_rss_mib']:.0f} MiB |"
             f" {kv['seconds']:.1f} / {tok['seconds']:.1f} s |"
         )
     ns = [n for n in args.frames]

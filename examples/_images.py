@@ -81,9 +81,10 @@ def _decode_png(data: bytes, path: str) -> np.ndarray:
 
 
 def _unfilter(raw: np.ndarray, filters: np.ndarray, path: str) -> np.ndarray:
-    """PNG's per-row filters undone: raw (h, w, bpp) bytes, filters (h,) -> (h, w, bpp) uint8. None, Sub and Up rows go whole
-    rows at a time; with any Average or Paeth row (each byte needs the one to its left), the image goes by anti-diagonals:
-    a pixel needs only its left, upper and upper-left neighbours, so each diagonal is one vectorised step (h + w of them)."""
+    """PNG's per-row filters undone: raw (h, w, bpp) bytes, filters (h,) -> (h, w, bpp) uint8. None, Sub and Up rows
+    go whole rows at a time; with any Average or Paeth row (each byte needs the one to its left), the image goes by
+    anti-diagonals: a pixel needs only its left, upper and upper-left neighbours, so each diagonal is one vectorised
+    step (h + w of them)."""
     if filters.size and int(filters.max()) > 4:
         raise ValueError(f"{path}: bad PNG filter type {int(filters.max())}")
     h, w, bpp = raw.shape
@@ -276,7 +277,8 @@ def read_frames(
 
 
 def video_reader() -> str | None:
-    """The installed package that reads videos: "av" (PyAV), "cv2" (OpenCV) or "torchvision" (with read_video), or None."""
+    """The installed package that reads videos: "av" (PyAV), "cv2" (OpenCV) or "torchvision" (with read_video),
+    or None."""
     import importlib.util
 
     for name in ("av", "cv2"):

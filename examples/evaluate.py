@@ -64,13 +64,13 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.join(ROOT, "examples"
 import _images  # noqa: E402  (examples/_images.py)
 from _progress import Progress  # noqa: E402  (examples/_progress.py)
 from metrics import PAIR_CONVENTIONS, depth_metrics, pair_metrics, point_metrics, pose_metrics, unproject  # noqa: E402
-from reconstruct import (
+from reconstruct import (  # noqa: E402  (examples/reconstruct.py)
     PATCH,
     UserError,
     add_sizing_arguments,
     cameras,
     check_before_work,
-    dense_model,  # noqa: E402
+    dense_model,
     pick_device,
     preprocess,
     reading_progress,
@@ -230,8 +230,8 @@ def run_variant(model, images: torch.Tensor, name: str, args, device: torch.devi
 
 
 def measure(run, device: torch.device) -> tuple[dict, float, int | None]:
-    """run()'s result, its wall-clock seconds and its peak memory: on CUDA the peak allocated; elsewhere the peak resident
-    memory above the level before the run, sampled every 2 ms by a thread (None without /proc/self/statm)."""
+    """run()'s result, its wall-clock seconds and its peak memory: on CUDA the peak allocated; elsewhere the peak
+    resident memory above the level before the run, sampled every 2 ms by a thread (None without /proc/self/statm)."""
     if device.type != "cuda":  # hand the memory earlier runs freed back to the system, so this run's peak shows in RSS
         gc.collect()
         try:
@@ -350,8 +350,8 @@ def write_svg(path: str, series: dict) -> None:
     colours = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
     Wd, Ph, L, R, T, gap = 770, 220, 70, 150, 30, 60
     out = [
-        f'<svg xmlns="http://www.w3.org/2000/svg" width="{Wd}" height="{T + 2 * Ph + gap + 40}" font-family="sans-serif" '
-        'font-size="11"><rect width="100%" height="100%" fill="white"/>'
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{Wd}" height="{T + 2 * Ph + gap + 40}" '
+        'font-family="sans-serif" font-size="11"><rect width="100%" height="100%" fill="white"/>'
     ]
     for p, title in enumerate(
         ("APE per frame (camera position error after Sim(3) alignment)", "depth Abs Rel per frame")
@@ -359,8 +359,9 @@ def write_svg(path: str, series: dict) -> None:
         top = T + p * (Ph + gap)
         finite = [v for s in series.values() for v in s[p] if v is not None and math.isfinite(v)]
         ymax, n = max(finite, default=0.0) or 1.0, max(len(s[p]) for s in series.values())
-        x = lambda i: L + (Wd - L - R) * i / max(1, n - 1)  # noqa: E731
-        y = lambda v: top + Ph * (1 - v / ymax)  # noqa: E731
+        # a frame index and a value to page coordinates in this panel (its n, top and ymax bound now)
+        x = lambda i, n=n: L + (Wd - L - R) * i / max(1, n - 1)  # noqa: E731
+        y = lambda v, top=top, ymax=ymax: top + Ph * (1 - v / ymax)  # noqa: E731
         out.append(
             f'<text x="{L}" y="{top - 10}" font-size="13">{title}</text>'
             f'<rect x="{L}" y="{top}" width="{Wd - L - R}" height="{Ph}" fill="none" stroke="#888"/>'
@@ -547,7 +548,8 @@ def main(argv=None) -> int:
     print(table(rows, memory_kind))
     if reference_run is not None:
         print(
-            f"(reference dense: {compact(reference_run['time_s'])} s, {memory_kind} {size(reference_run['memory_bytes'])})"
+            f"(reference dense: {compact(reference_run['time_s'])} s, "
+            f"{memory_kind} {size(reference_run['memory_bytes'])})"
         )
     os.makedirs(args.out, exist_ok=True)
     record = dict(

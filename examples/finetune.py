@@ -165,7 +165,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--chunk-size",
         type=int,
         default=None,
-        help="frames per chunk (--stage causal; default the preset's, else 1: with --retain-every 1 the paper's causal stage)",
+        help="frames per chunk (--stage causal; default the preset's, else 1: "
+        "with --retain-every 1 the paper's causal stage)",
     )
     p.add_argument(
         "--retain-every",
@@ -250,7 +251,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if depth is not None and PRESETS[args.preset]["layers"] and max(PRESETS[args.preset]["layers"]) >= depth:
         p.error(
             f"--preset {args.preset} is for VGGT-1B's 24 layers (its layers {min(PRESETS[args.preset]['layers'])}.."
-            f"{max(PRESETS[args.preset]['layers'])}); --model {args.model} has {depth}: pass --vggt-checkpoint model.pt, or --preset paper"
+            f"{max(PRESETS[args.preset]['layers'])}); --model {args.model} has {depth}: "
+            "pass --vggt-checkpoint model.pt, or --preset paper"
         )
     warning = warmup_warning(args.steps, args.warmup, args.lr)
     if warning and os.environ.get("RANK", "0") == "0":
@@ -294,7 +296,7 @@ def build_model(args: argparse.Namespace, load: bool = True) -> nn.Module:
         except ImportError as e:
             raise SystemExit(
                 f"error: --vggt-checkpoint needs upstream VGGT importable (`from vggt.models.vggt import VGGT`): {e}"
-            )
+            ) from None
         model = UpstreamVGGT()
         if load:
             model.load_state_dict(torch.load(args.vggt_checkpoint, map_location="cpu", weights_only=True), strict=True)
@@ -343,7 +345,7 @@ def make_student(model: nn.Module, args: argparse.Namespace) -> nn.Module:
         raise SystemExit(
             "error: --stage causal needs a patch_vggt with the streaming-equivalent mode "
             f"(patch_vggt(model, ratio=r, chunk_size=..., retain_every=...)); this patch_vggt rejected it: {e}"
-        )
+        ) from None
 
 
 # -- data ----------------------------------------------------------------------------------------
@@ -539,7 +541,8 @@ def main(argv: list[str] | None = None) -> dict:
         "upstream VGGT" if args.vggt_checkpoint else f"reference VGGT '{args.model}' (init_values={args.init_values})"
     )
     log(
-        f"{name}: {n_train:,} of {n_all:,} parameters train (the aggregator); stage={args.stage} preset={args.preset} ratio={get_aggregator(student).global_blocks[-1].attn.ratio}"
+        f"{name}: {n_train:,} of {n_all:,} parameters train (the aggregator); stage={args.stage} preset={args.preset}"
+        f" ratio={get_aggregator(student).global_blocks[-1].attn.ratio}"
         f" world_size={world} device={device} amp={'bf16' if device.type == 'cuda' else 'none'}"
     )
 
@@ -617,7 +620,8 @@ def main(argv: list[str] | None = None) -> dict:
         dist.all_gather(gathered, check)
         spread = max(float((g - gathered[0]).abs().max()) for g in gathered)
         log(
-            f"DDP: trained parameters {'identical' if spread == 0 else f'differ by {spread:.3g}'} on all {world} ranks (checksum)"
+            f"DDP: trained parameters {'identical' if spread == 0 else f'differ by {spread:.3g}'} "
+            f"on all {world} ranks (checksum)"
         )
         result["rank_spread"] = spread
     if is_main:

@@ -92,7 +92,8 @@ def _array(x, name: str, shape_tail: tuple | None = None) -> np.ndarray:
         or any(t is not None and a != t for a, t in zip(x.shape[-len(shape_tail) :], shape_tail))
     ):
         raise ValueError(
-            f"{name} must have shape (..., {', '.join('*' if t is None else str(t) for t in shape_tail)}), got {x.shape}"
+            f"{name} must have shape (..., {', '.join('*' if t is None else str(t) for t in shape_tail)}), "
+            f"got {x.shape}"
         )
     return x
 
@@ -183,7 +184,8 @@ def pose_metrics(pred, ref) -> dict:
         sim3=dict(s=s, R=Q.tolist(), t=u.tolist()),
     )
     if len(cp) >= 2:
-        # relative motion A_i^-1 A_{i+1} (camera-to-world A = [W | c]): rotation W_i^T W_{i+1}, translation W_i^T (c_{i+1} - c_i)
+        # relative motion A_i^-1 A_{i+1} (camera-to-world A = [W | c]):
+        # rotation W_i^T W_{i+1}, translation W_i^T (c_{i+1} - c_i)
         dWp = np.einsum("sji,sjk->sik", Wp[:-1], Wp[1:])
         dWr = np.einsum("sji,sjk->sik", Wr[:-1], Wr[1:])
         dtp = np.einsum("sji,sj->si", Wp[:-1], aligned[1:] - aligned[:-1])
@@ -315,7 +317,8 @@ def point_normals(points, index: np.ndarray, valid: np.ndarray | None = None) ->
 
 
 def _abs_cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """|cos| of the angle between rows of a and b: |a.b| / sqrt((a.a)(b.b)) (exactly 1 for a == b); 0 where either is 0."""
+    """|cos| of the angle between rows of a and b: |a.b| / sqrt((a.a)(b.b)) (exactly 1 for a == b);
+    0 where either is 0."""
     den = np.sqrt((a * a).sum(-1) * (b * b).sum(-1))
     return np.where(den > 0, np.abs((a * b).sum(-1)) / np.where(den > 0, den, 1.0), 0.0)
 

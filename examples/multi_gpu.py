@@ -128,7 +128,8 @@ def main(argv=None) -> int:
     seconds = time.perf_counter() - t
     memory = f", peak {torch.cuda.max_memory_allocated() / 2**30:.2f} GiB" if cuda else ""
     print(
-        f"[rank {rank}] frames {first}..{first + counts[rank] - 1} of {images.shape[1]}: forward {seconds:.2f} s{memory}",
+        f"[rank {rank}] frames {first}..{first + counts[rank] - 1} of {images.shape[1]}: "
+        f"forward {seconds:.2f} s{memory}",
         flush=True,
     )
 

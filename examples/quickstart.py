@@ -1,4 +1,4 @@
-"""Quickstart: dense VGGT vs descriptor attention on the same frames.
+r"""Quickstart: dense VGGT vs descriptor attention on the same frames.
 
 Default (no arguments): builds the small reference VGGT from tests/ (random weights) and synthetic
 frames, runs the dense model and the patched one, and prints the output difference at r=1 (~0) and
@@ -13,7 +13,8 @@ With upstream VGGT installed (`import vggt` works) and its weights on disk, it p
 model and runs it on your images instead:
 
     python examples/quickstart.py --vggt-checkpoint model.pt --images path/to/frames/
-    python examples/quickstart.py --vggt-checkpoint model.pt --images frames/ --preset release --flashvggt-checkpoint flashvggt.pt
+    python examples/quickstart.py --vggt-checkpoint model.pt --images frames/ --preset release \
+        --flashvggt-checkpoint flashvggt.pt
 """
 
 from __future__ import annotations
@@ -104,7 +105,8 @@ def main() -> None:
         model = VGGT(img_size=args.size, embed_dim=128, depth=args.depth, num_heads=4, init_values=1.0).eval()
         images = synthetic_frames(args.frames, args.size)  # (1, S, 3, H, W)
         print(
-            f"reference VGGT (C=128, {args.depth} layers, random weights); {args.frames} synthetic frames at {args.size}x{args.size}"
+            f"reference VGGT (C=128, {args.depth} layers, random weights); "
+            f"{args.frames} synthetic frames at {args.size}x{args.size}"
         )
         if PRESETS[args.preset]["layers"] is not None and args.depth != 24:  # the release's 9..19 are of 24 layers
             options["layers"] = tuple(
@@ -170,7 +172,9 @@ def load_upstream(checkpoint: str, folder: str):
         from vggt.models.vggt import VGGT
         from vggt.utils.load_fn import load_and_preprocess_images
     except ImportError as e:  # pragma: no cover - needs upstream installed
-        raise SystemExit(f"--vggt-checkpoint needs upstream VGGT importable (pip install it from its repository): {e}")
+        raise SystemExit(
+            f"--vggt-checkpoint needs upstream VGGT importable (pip install it from its repository): {e}"
+        ) from None
     model = VGGT()
     model.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=True), strict=True)
     paths = sorted(os.path.join(folder, f) for f in os.listdir(folder) if f.lower().endswith((".png", ".jpg", ".jpeg")))

@@ -135,16 +135,17 @@ def source_sizes(args) -> list[tuple[int, int]] | None:
 
 
 def check_checkpoint(path: str, flag: str) -> dict:
-    """The checkpoint's keys and shapes (torch.load(weights_only=True), memory-mapped where torch can): a UserError if it
-    cannot be read."""
+    """The checkpoint's keys and shapes (torch.load(weights_only=True), memory-mapped where torch can): a UserError
+    if it cannot be read."""
     if not os.path.isfile(path):
         raise UserError(f"{flag} {path!r} is not a file")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except Exception as err:  # noqa: BLE001  (not a torch checkpoint, or not plain data)
         raise UserError(
-            f"{flag} {path!r} cannot be read as a checkpoint: {str(err).splitlines()[0] if str(err) else type(err).__name__}"
-        )
+            f"{flag} {path!r} cannot be read as a checkpoint: "
+            f"{str(err).splitlines()[0] if str(err) else type(err).__name__}"
+        ) from None
     state = state.get("model", state) if isinstance(state, dict) else state
     if not isinstance(state, dict):
         raise UserError(f"{flag} {path!r} holds a {type(state).__name__}, not a state dict")

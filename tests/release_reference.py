@@ -4,10 +4,10 @@ Written from ../shared/vggt-interface.md ("The official FlashVGGT code and check
 the library: nothing here calls flash_descriptor_attn or patch_vggt. It computes what the release
 computes, the way the release computes it: q/k/v projected for *all* tokens, k_norm and RoPE at
 full resolution, and only then each frame's key and value grids subsampled with
-F.interpolate(mode="nearest") in a float32 round trip (float64 kept as float64 here); anchors (frame 0's patches, then the
-keyframes' patches) placed *before* the per-frame units. The paper's resize modes (bilinear,
-area) are computed before the projection, as the paper describes. Explicit loops over batch
-items and frames, explicit softmax: slow and plain, for tests only.
+F.interpolate(mode="nearest") in a float32 round trip (float64 kept as float64 here); anchors
+(frame 0's patches, then the keyframes' patches) placed *before* the per-frame units. The paper's
+resize modes (bilinear, area) are computed before the projection, as the paper describes.
+Explicit loops over batch items and frames, explicit softmax: slow and plain, for tests only.
 
 `reference_vggt(model, layout, ...)` returns a copy of a reference VGGT whose global attentions
 are replaced by `ReleaseGlobalAttention` modules configured for one input shape.

@@ -1,4 +1,5 @@
-"""Every entry point under autocast (how VGGT runs on a GPU), and the chunked modes with positions that differ per frame."""
+"""Every entry point under autocast (how VGGT runs on a GPU), and the chunked modes with positions
+that differ per frame."""
 
 from __future__ import annotations
 
@@ -52,7 +53,7 @@ def test_every_entry_point_runs_under_autocast_and_equals_its_own_reference_with
     reference = under(dtype, lambda: equivalent(images))
     rounding = worst(reference, run(equivalent, images))
     for store in ("tokens", "kv"):
-        streamed = under(dtype, lambda: stream_vggt(model, images, store=store, **STREAM))
+        streamed = under(dtype, lambda store=store: stream_vggt(model, images, store=store, **STREAM))
         assert worst(streamed, reference) <= 2 * rounding, store
         with torch.no_grad(), autocast(dtype), cpu_bf16_attention():  # resumed: one chunk and a pending frame, the rest
             first = stream_vggt(model, images[:, :4], store=store, **STREAM)

@@ -297,7 +297,9 @@ def test_gpu_counts_the_host_tensors_of_infer_cpu_on_emulated_cuda():
         for variant in ("patched", "infer-device", "infer-cpu"):
             _common.apply_variant(model, variant, chunk=2)
             with torch.no_grad():
-                host[variant] = gpu.host_tensor_bytes(lambda: _common.run_variant(model, variant, images, 2))
+                host[variant] = gpu.host_tensor_bytes(
+                    lambda variant=variant: _common.run_variant(model, variant, images, 2)
+                )
     agg = model.aggregator
     tokens = 6 * (int(agg.patch_start_idx) + 8 * 8)  # 6 frames of an 8 x 8 grid
     layer = tokens * 2 * _common.TINY["embed_dim"] * 4  # frame and global halves, float32

@@ -426,7 +426,7 @@ def test_a_tampered_state_raises_a_clear_error_before_any_work(store):
         "another batch": lambda m: dict(m, tensors=[t.expand(2, *t.shape[1:]) for t in m["tensors"]]),
     }
     calls = []
-    for name, fn in cases.items():
+    for fn in cases.values():
         if fn(dict(state["memory"][0])) is None:
             continue
         with pytest.raises(ValueError, match="resume|memory"):

@@ -1,4 +1,5 @@
-"""examples/evaluate.py: variants against dense VGGT or a ground truth, on tiny frames (the random-weight reference model)."""
+"""examples/evaluate.py: variants against dense VGGT or a ground truth, on tiny frames (the
+random-weight reference model)."""
 
 from __future__ import annotations
 
@@ -272,7 +273,7 @@ def test_16_bit_pngs_read_with_and_without_pillow(tmp_path, monkeypatch):
         Image.fromarray(values).save(tmp_path / "b.png")
         paths.append(tmp_path / "b.png")
     for pillow in ([Image] if Image is not None else []) + [None]:
-        monkeypatch.setattr(_images, "_pillow", lambda: pillow)
+        monkeypatch.setattr(_images, "_pillow", lambda pillow=pillow: pillow)
         for path in paths:
             got = evaluate.read_png16(str(path))
             assert got.shape == (9, 13) and np.array_equal(got, values), (pillow, path)

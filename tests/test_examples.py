@@ -226,15 +226,12 @@ def test_reconstruct_streams_under_a_memory_budget(tmp_path):
     assert runs[55].returncode == 0, err[-3000:]
     assert "chunk 2: frames up to 5 of 5" in out and (tmp_path / "55" / "points.ply").exists()
     out, err = runs[54].communicate(timeout=600)  # refused before any frame is decoded: one error line
-    assert (
-        runs[54].returncode == 2
-        and err.strip()
-        == (
-            "error: --memory-budget 54 is below one chunk's memory at 112x84 (55 tokens: frame 0's anchor and the units a chunk "
-            "of 2 frames retains); pass --memory-budget 55 or more"
-        )
-        and out == ""
+    refusal = (
+        "error: --memory-budget 54 is below one chunk's memory at 112x84 "
+        "(55 tokens: frame 0's anchor and the units a chunk of 2 frames retains); "
+        "pass --memory-budget 55 or more"
     )
+    assert runs[54].returncode == 2 and err.strip() == refusal and out == ""
 
 
 @pytest.mark.quick
@@ -332,7 +329,7 @@ def test_read_image_gives_a_writable_rgb_array_with_or_without_pillow(tmp_path, 
     _png(tmp_path / "a.png", img, [4] * 9)
     readers = [None] + ([_images._pillow()] if _images._pillow() is not None else [])
     for pillow in readers:
-        monkeypatch.setattr(_images, "_pillow", lambda: pillow)
+        monkeypatch.setattr(_images, "_pillow", lambda pillow=pillow: pillow)
         got = _images.read_image(str(tmp_path / "a.png"))
         assert got.flags.writeable and got.dtype == np.uint8 and np.array_equal(got, img)
     monkeypatch.setattr(_images, "_pillow", lambda: None)

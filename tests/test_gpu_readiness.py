@@ -68,7 +68,7 @@ def test_kept_chunk_predictions_of_a_long_budgeted_stream_hold_their_outputs_onl
     assert sum(held(kept).values()) == outputs
     assert states[5]["frames"] == 18  # taken inside on_chunk, a state is the user's to keep
     with pytest.raises(ValueError, match="only while on_chunk runs"):
-        kept[0].state
+        _ = kept[0].state
     assert out.state["frames"] == 60
 
 
@@ -89,7 +89,7 @@ def test_copies_issue_the_next_chunk_before_handing_out_this_one():
     copies, calls = _Copies(torch.device("cpu")), []
     chunks = [(0, 2), (2, 4), (4, 5)]
     got = []
-    for bound, value in zip(chunks, copies.ahead(lambda a, b: (calls.append((a, b)), torch.arange(a, b))[1], chunks)):
+    for _bound, value in zip(chunks, copies.ahead(lambda a, b: (calls.append((a, b)), torch.arange(a, b))[1], chunks)):
         got.append(value.tolist())
         assert calls[: len(got) + 1] == chunks[: len(got) + 1]  # the next chunk's load issued already
     assert got == [[0, 1], [2, 3], [4]] and calls == chunks

@@ -286,7 +286,7 @@ def test_infer_vggt_hands_each_chunk_over_and_writes_to_the_output_device():
     assert (
         all(v.device.type == "meta" for k, v in got.items() if k in KEYS) and got["depth"].shape == ref["depth"].shape
     )
-    for (index, p), (start, stop) in zip(seen, [(0, 4), (4, 8), (8, 10)]):
+    for (_index, p), (start, stop) in zip(seen, [(0, 4), (4, 8), (8, 10)]):
         assert set(p) == {"depth", "depth_conf", "world_points", "world_points_conf"}
         assert p["depth"].device.type == "meta" and p["depth"].shape[1] == stop - start
 

@@ -38,7 +38,7 @@ def trajectory(rng, S=10) -> np.ndarray:
 
 def moved(E, s, Q, u):
     """The same cameras in a world moved by x -> s Q x + u (the cameras' frames scaled with it)."""
-    R, t = E[:, :, :3], E[:, :, 3]
+    R = E[:, :, :3]
     c = metrics.camera_centres(E)
     R2 = R @ Q.T
     c2 = s * c @ Q.T + u
@@ -96,7 +96,8 @@ def test_rotation_angles_are_the_angles_given():
         assert metrics.rotation_angle(R, np.eye(3)) == pytest.approx(deg, rel=1e-9)
     rng = np.random.default_rng(2)
     E = trajectory(rng)
-    # every camera turned by 10 degrees about its own optical axis: ARE 10 (the alignment cannot undo it: it moves no centre)
+    # every camera turned by 10 degrees about its own optical axis: ARE 10
+    # (the alignment cannot undo it: it moves no centre)
     T = rotation([0, 0, 1], 10.0)
     E2 = np.concatenate([T @ E[:, :, :3], (T @ E[:, :, 3:])], 2)
     pose = metrics.pose_metrics(E2, E)

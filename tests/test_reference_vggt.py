@@ -76,7 +76,7 @@ def test_structure_and_attributes():
     # rope adds no state; normalisation buffers are non-persistent
     assert not any("rope" in k or "resnet" in k for k in m.state_dict())
     with torch.no_grad():
-        out = m(_images(1, 2))
+        m(_images(1, 2))
     uncached = [i for i in range(6) if i not in agg.cached_layer_indices]
     agg_list, _ = agg(_images(1, 2))
     assert all(agg_list[i] is None for i in uncached)

@@ -147,7 +147,7 @@ def test_bad_images_get_one_message_at_every_entry_point_before_any_work(bad, me
     streams; now one check, one message (`each chunk` for an iterable's chunks)."""
     model = make_model()
     images = bad(make_images(1, 4))
-    for name, call in entry_points(model).items():
+    for call in entry_points(model).values():
         with pytest.raises(ValueError, match=message):
             call(images)
 

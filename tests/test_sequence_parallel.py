@@ -13,9 +13,9 @@ import subprocess
 import sys
 
 import pytest
+from conftest import KEYS
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-from conftest import KEYS
 
 WORLDS = (2, 3)
 
@@ -26,9 +26,8 @@ def reports(tmp_path_factory):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     procs = {}
     for world in WORLDS:
-        rendezvous = str(
-            tmp_path_factory.mktemp(f"world{world}") / "rendezvous"
-        )  # file rendezvous: no port to race for
+        # file rendezvous: no port to race for
+        rendezvous = str(tmp_path_factory.mktemp(f"world{world}") / "rendezvous")
         procs[world] = [
             subprocess.Popen(
                 [sys.executable, os.path.join(HERE, "seqpar_worker.py"), str(r), str(world), rendezvous],
@@ -96,12 +95,12 @@ def test_summed_gradients_equal_the_single_process_gradient(reports, name):
 
 
 def test_a_group_of_size_one_equals_the_plain_patch(reports):
-    for world, rank, result in cases(reports, "size_one"):
+    for _world, _rank, result in cases(reports, "size_one"):
         assert all(result[f"out_{k}"] == 0.0 for k in KEYS), result
 
 
 def test_frame_local_layers_communicate_nothing(reports):
-    for world, rank, result in cases(reports, "collectives"):
+    for _world, _rank, result in cases(reports, "collectives"):
         # the aggregator's size exchange, and the camera head's (frame counts) and gather, are all that is left
         assert result["frame_only"] == {
             "all_gather_into_tensor": 3,
@@ -119,7 +118,7 @@ def test_frame_local_layers_communicate_nothing(reports):
 
 
 def test_distributed_data_parallel_is_looked_through(reports):
-    for world, rank, result in cases(reports, "ddp"):
+    for _world, _rank, result in cases(reports, "ddp"):
         assert result == {"patched": True, "same": True}
 
 
@@ -137,7 +136,7 @@ def test_distributed_data_parallel_is_looked_through(reports):
     ],
 )
 def test_bad_input_raises_the_same_error_on_every_rank(reports, name, match):
-    for world, ranks in reports.items():
+    for ranks in reports.values():
         messages = [report[name] for report in ranks]
         assert all(m.startswith(("ValueError", "TypeError")) and match in m for m in messages), messages
         assert len(set(messages)) == 1, messages  # the same words on every rank
@@ -145,7 +144,7 @@ def test_bad_input_raises_the_same_error_on_every_rank(reports, name, match):
 
 
 def test_a_copy_runs_single_process_and_says_so(reports):
-    for world, rank, result in cases(reports, "copy"):
+    for _world, _rank, result in cases(reports, "copy"):
         assert result["warned"] and result["patched"], result
         assert all(result[f"out_{k}"] == 0.0 for k in KEYS), result
 
@@ -156,7 +155,7 @@ def test_fsdp2_fully_shard_around_a_patched_model(reports):
     results = list(cases(reports, "fsdp2"))
     if "skipped" in results[0][2]:
         pytest.skip(results[0][2]["skipped"])
-    for world, rank, result in results:
+    for _world, _rank, result in results:
         assert result["grad"] <= 1e-10, result
         assert all(result[f"out_{k}"] <= 1e-12 for k in KEYS), result
         assert result["stream_same"] and result["infer_same"], result  # stream_vggt / infer_vggt on sharded blocks
@@ -169,7 +168,8 @@ def test_bad_group_type_outside_distributed():
     code = (
         "import torch, pytest\nfrom patch_vggt import patch_vggt\nfrom conftest import make_model\n"
         "assert not torch.distributed.is_initialized()\n"
-        "with pytest.raises(ValueError, match='not initialised'):\n    patch_vggt(make_model(), process_group=object())\n"
+        "with pytest.raises(ValueError, match='not initialised'):\n"
+        "    patch_vggt(make_model(), process_group=object())\n"
         "print('raised')\n"
     )
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(HERE), HERE]))

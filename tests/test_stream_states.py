@@ -119,7 +119,8 @@ def test_a_result_saves_as_its_outputs_and_loads_with_weights_only():
 
 
 def test_a_state_resumes_only_under_the_autocast_it_ran_with_and_holds_data():
-    """Before: a tokens memory made under bf16 autocast resumed in float32 silently (a kv memory raised a dtype error)."""
+    """Before: a tokens memory made under bf16 autocast resumed in float32 silently (a kv memory
+    raised a dtype error)."""
     model, images = make_model(), make_images(1, 6)
     with torch.autocast("cpu", dtype=torch.bfloat16), cpu_bf16_attention():
         state = stream_vggt(model, images[:, :3], **OPTS).state
