@@ -72,6 +72,8 @@ def scripts(tmp_path_factory):
             "1",
             "--precision",
             PRECISION,
+            "--warmup-frames",  # a short warm-up (test_gpu_check_runs_a_warm_up_... checks what it runs)
+            "5",
         ],
         "flops": [sys.executable, os.path.join(BENCH, "flops.py"), "--tiny", "--frames", "8", "--csv", csv_path],
     }
@@ -191,6 +193,8 @@ def test_gpu_reports_out_of_memory_and_skips_that_variant_at_larger_frames():
             "4",
             "--warmup",
             "0",
+            "--warmup-frames",
+            "5",
             "--repeats",
             "1",
             "--fail-at",
@@ -327,7 +331,9 @@ def test_memory_script_meta_count_equals_the_real_count_and_chunks_lower_the_pea
 
 
 def test_gpu_skips_measurements_beyond_the_time_budget():
-    rc, records = _run_gpu_main(["--device", "cpu", "--tiny", "--threads", "1", "--budget", "0"])
+    rc, records = _run_gpu_main(
+        ["--device", "cpu", "--tiny", "--threads", "1", "--budget", "0", "--warmup-frames", "5"]
+    )
     assert rc == 0
     assert len(records) == 16 and all(r["status"] == "skipped" and "budget" in r["reason"] for r in records)
 

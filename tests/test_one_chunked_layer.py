@@ -101,12 +101,11 @@ def test_a_compiled_chunked_model_breaks_its_graph_no_more_than_the_unchunked_on
 
     images = make_images(1, 6)
     model = with_host_sized_rope(make_model())
-    dense = graph_breaks(model, images)
     patch_vggt(model, ratio=2, keyframe_every=2)
-    patched = graph_breaks(model, images)
+    patched = graph_breaks(model, images)  # (no more than dense's: test_the_patch_adds_no_graph_break)
     patch_vggt(model, ratio=2, keyframe_every=2, frames_per_chunk=2)
     chunked = graph_breaks(model, images)
-    assert chunked <= min(dense, patched), (dense, patched, chunked)
+    assert 0 < chunked <= patched, (patched, chunked)  # (0: the rope's host read would not be seen)
 
 
 def test_the_rope_map_is_an_argument_checked_by_the_attention():
