@@ -188,7 +188,8 @@ class RopeMap(nn.Module):
         super().__init__()
         if not isinstance(positions, Tensor) or positions.dim() != 2 or positions.shape[-1] != 2:
             raise ValueError(f"positions must be one frame's (P, 2) positions, got {_shape(positions)}")
-        self.rope, self.positions, self.maps = rope, positions, {}
+        self.rope, self.maps = rope, {}
+        self.positions = positions.clone()  # its own: an in-place edit of the caller's cannot change the map
 
     @property
     def tokens_per_frame(self) -> int:
@@ -196,12 +197,27 @@ class RopeMap(nn.Module):
 
     def _map(self, dtype: torch.dtype, D: int, device) -> Tensor:
         """(P, D, D) in `dtype`: the rope of every basis vector e_j at every position p."""
-        if (dtype, D) not in self.maps:
+        # (a map made in inference mode cannot enter autograd; torch.compile traces no inference-mode query)
+        inference = not torch.compiler.is_compiling() and torch.is_inference_mode_enabled()
+        key = (dtype, D, device, inference)
+        if key not in self.maps:
             P = self.tokens_per_frame
             basis = torch.eye(D, dtype=dtype, device=device).repeat(P, 1)[None, None]  # (1, 1, P*D, D)
-            positions = self.positions.repeat_interleave(D, dim=0)[None]  # (1, P*D, 2)
-            self.maps[dtype, D] = self.rope(basis, positions).reshape(P, D, D)
-        return self.maps[dtype, D]
+            positions = self.positions.to(device).repeat_interleave(D, dim=0)[None]  # (1, P*D, 2)
+            self.maps[key] = self.rope(basis, positions).reshape(P, D, D)  # (autocast off: see rotate)
+        return self.maps[key]
+
+    def check(self, positions: Tensor) -> None:
+        """That positions (..., n*P, 2) are this map's, frame after frame: compared for CPU tensors outside
+        torch.compile (no sync), as keyframes are; on other devices the caller's promise (a ValueError otherwise)."""
+        P = self.tokens_per_frame
+        if positions.dim() < 2 or positions.shape[-1] != 2 or positions.shape[-2] % P:
+            raise ValueError(f"positions {_shape(positions)} are not whole frames of {P} positions")
+        if positions.device.type != "cpu" or self.positions.device.type != "cpu" or torch.compiler.is_compiling():
+            return
+        frames = positions.reshape(-1, P, 2)
+        if not bool((frames == self.positions.to(frames.dtype)).all()):
+            raise ValueError("rope_map: these positions are not the map's positions in every frame")
 
     def rotate(self, tokens: Tensor) -> Tensor:
         """tokens (B, heads, n*P, D) of n whole frames, rotated as rope(tokens, positions of those frames)."""
@@ -216,15 +232,18 @@ class RopeMap(nn.Module):
 
     def forward(self, tokens: Tensor, positions: Tensor) -> Tensor:
         """As a rope module: for callers that hand it whole frames whose positions are `positions` by construction
-        (the frame blocks of the chunked modes); `positions` only shape-checked."""
+        (the frame blocks of the chunked modes); `positions` checked as `check` does."""
         if positions.shape[-2] * positions.shape[0] != tokens.shape[0] * tokens.shape[2]:
             raise ValueError(f"positions {_shape(positions)} do not match tokens {_shape(tokens)}")
+        self.check(positions)
         return self.rotate(tokens)
 
 
 def _autocast_off(device: torch.device):
-    """CUDA autocast off (VGGT runs its heads so; the rope map rotates in the tokens' dtype)."""
-    return torch.autocast("cuda", enabled=False) if device.type == "cuda" else contextlib.nullcontext()
+    """Autocast off on the device (the rope map rotates in the tokens' dtype, as the rope's own arithmetic)."""
+    if device.type in ("cpu", "cuda"):
+        return torch.autocast(device.type, enabled=False)
+    return contextlib.nullcontext()
 
 
 # -- adopting a module in place: its class swapped for one that derives from a mixin and its own ------------
@@ -823,7 +842,7 @@ class DescriptorAttention(nn.Module):
         frames from frame_offset; rope_map: a RopeMap of this attention's rope, when every frame's positions are its
         positions (the queries, and in a frame-local or dense layer the keys, rotated through it)."""
         _check_inputs(self, x, pos, layout, keyframes, cache, shard, key_values, frame_offset)
-        _check_rope_map(self, rope_map, layout)
+        _check_rope_map(self, rope_map, layout, pos)
         if self.mode == "frame":  # local: no memory, no communication
             return self.frame_attention(x, pos, layout, rope_map)
         if key_values is not None:
@@ -1324,7 +1343,7 @@ def _from_owner(t: Tensor, mine: Tensor, shard: SequenceShard) -> Tensor:
 
 
 # -- input validation ---------------------------------------------------------------------------------
-def _check_rope_map(attn, rope_map, layout: FrameLayout) -> None:
+def _check_rope_map(attn, rope_map, layout: FrameLayout, pos) -> None:
     if rope_map is None:
         return
     if not isinstance(rope_map, RopeMap):
@@ -1335,6 +1354,8 @@ def _check_rope_map(attn, rope_map, layout: FrameLayout) -> None:
         raise ValueError(
             f"rope_map holds {rope_map.tokens_per_frame} positions a frame, the layout {layout.tokens_per_frame} tokens"
         )
+    if pos is not None:
+        rope_map.check(pos)
 
 
 def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None, frame_offset=0) -> None:

@@ -460,14 +460,16 @@ def _version(t: Tensor) -> int | None:
 def _rope_map(agg: nn.Module, positions: Tensor | None, tiled: bool) -> RopeMap | None:
     """The chunked modes' rope: a RopeMap of the model's rope from frame 0's positions, made once a forward by the loop
     and handed to the blocks, or None (the rope then runs per chunk, exact for any positions): without a rope, when
-    frames' positions differ, when a block's own rope is not the aggregator's, when a frame or global block (or its
-    attention) has forward pre-hooks (they could hand the block other positions), and for positions with no version
-    counter (inference tensors, or under torch.compile) when a block has any hooks (a forward hook could change them
-    in place unseen)."""
+    frames' positions differ, when a block's own rope is not the aggregator's, when the rope has hooks (the map calls
+    it once, on a basis), when a frame or global block (or its attention) has forward pre-hooks (they could hand the
+    block other positions), and for positions with no version counter (inference tensors, or under torch.compile)
+    when a block has any hooks (a forward hook could change them in place unseen)."""
     if positions is None or not _alike_per_frame(positions, tiled):
         return None
     blocks = [_block(b) for b in [*agg.frame_blocks, *agg.global_blocks]]
     if any(getattr(b.attn, "rope", None) is not agg.rope for b in blocks):
+        return None
+    if agg.rope._forward_pre_hooks or agg.rope._forward_hooks:
         return None
     hooked = [m for b in [*agg.frame_blocks, *agg.global_blocks] for m in (b, _block(b), _block(b).attn)]
     if any(m._forward_pre_hooks for m in hooked):
@@ -540,7 +542,7 @@ def _rows(agg: nn.Module, block: nn.Module, x: Tensor, pos: Tensor | None, step:
 
 
 def _frames(t: Tensor, start: int, stop: int, n: int) -> Tensor:
-    """Frames start..stop of t (B, n*P, c): (B, (stop - start)*P, c), a view when B = 1."""
+    """Frames start..stop of t (B, n*P, c): (B, (stop - start)*P, c), a view of t."""
     return t.reshape(t.shape[0], n, -1, t.shape[-1])[:, start:stop].reshape(t.shape[0], -1, t.shape[-1])
 
 
@@ -1931,13 +1933,12 @@ class _Inference:
                     "input, the predictions differ from model(images)",
                     stacklevel=3,
                 )
-        if mode == "recompute" and any(
-            _block(b)._forward_pre_hooks or _block(b).attn._forward_pre_hooks for b in agg.frame_blocks
-        ):
+        hooked = [m for b in [*agg.frame_blocks, *agg.global_blocks] for m in (b, _block(b), _block(b).attn)]
+        if mode == "recompute" and any(m._forward_pre_hooks or m._forward_hooks for m in hooked):
             warnings.warn(
-                "infer_vggt(intermediates='recompute'): a frame block or its attention has forward pre-hooks: "
-                "they run twice (the aggregator runs twice); if they change their input in place, the predictions "
-                "differ from model(images)",
+                "infer_vggt(intermediates='recompute'): a frame or global block or its attention has forward hooks: "
+                "they run twice (the aggregator runs twice); if they change their inputs in place (the positions, "
+                "say), the predictions differ from model(images)",
                 stacklevel=3,
             )
         self.depth, self.keep = len(self.blocks), sorted(_cached_layers(agg))
@@ -1967,8 +1968,12 @@ class _Inference:
         block = _with_rope(self.agg.frame_blocks[i], rope_map)
         for start in range(0, n, self.chunk):
             stop = min(start + self.chunk, n)
-            rows = None if pos is None else _frames(pos, start, stop, n).reshape(-1, P, 2)
-            yield start, stop, block(x[:, start:stop].reshape(-1, P, C), pos=rows).view(B, stop - start, P, -1)
+            chunk_pos = None if pos is None else _frames(pos, start, stop, n)
+            rows = None if pos is None else chunk_pos.reshape(-1, P, 2)  # (a copy when B > 1 and not every frame)
+            y = block(x[:, start:stop].reshape(-1, P, C), pos=rows)
+            if rows is not None and rows.data_ptr() != chunk_pos.data_ptr():
+                chunk_pos.copy_(rows.view(chunk_pos.shape))  # what a hook changed in place, as model(images) keeps it
+            yield start, stop, y.view(B, stop - start, P, -1)
 
     def key_values(self, i: int, x: Tensor, keyframes) -> KeyValues | None:
         """Global layer i's key/value set over the whole residual stream x (B, S, P, C), before projection."""
@@ -2117,6 +2122,7 @@ class _Copies:
         self.device, self.cuda, self.allocator = device, device.type == "cuda", allocator
         self.side = torch.cuda.Stream(device) if self.cuda and torch.cuda.is_available() else None
         self.registered, self.pending = [], False  # page-locked host buffers; copies to the host issued, not waited for
+        self.spans = []  # the caller's host buffers' memory: (first byte, byte after the last)
 
     def _stream(self):
         return contextlib.nullcontext() if self.side is None else torch.cuda.stream(self.side)
@@ -2138,6 +2144,8 @@ class _Copies:
         return t
 
     def _allocated(self, shape: tuple, dtype: torch.dtype) -> Tensor:
+        """The caller's buffer, checked: a contiguous host tensor of `shape` and `dtype`, sharing no memory with the
+        call's other buffers (each is written on its own)."""
         t = self.allocator(shape, dtype)
         host = "meta" if self.device.type == "meta" else "cpu"  # (a meta model's host buffers are meta too)
         if not isinstance(t, Tensor) or tuple(t.shape) != shape or t.dtype != dtype or t.device.type != host:
@@ -2145,6 +2153,18 @@ class _Copies:
             raise ValueError(
                 f"host_allocator{(shape, dtype)} must return a {host} tensor of that shape and dtype, got {got}"
             )
+        if not t.is_contiguous():
+            raise ValueError(
+                f"host_allocator{(shape, dtype)} must return a contiguous tensor, got strides {t.stride()}"
+            )
+        if host == "cpu" and t.numel():
+            span = (t.data_ptr(), t.data_ptr() + t.numel() * t.element_size())
+            if any(a < span[1] and span[0] < b for a, b in self.spans):
+                raise ValueError(
+                    f"host_allocator{(shape, dtype)} returned memory that an earlier buffer of this call holds: "
+                    "each buffer must be its own"
+                )
+            self.spans.append(span)
         return t
 
     def upload(self, t: Tensor) -> Tensor:

@@ -206,6 +206,26 @@ def run_variant(model, variant: str, images, chunk: int = 32, memory_budget: int
     return model(images)
 
 
+class RopeCalls:
+    """Counts the calls of a model's rotary embeddings (upstream's reads int(positions.max()) on the host at each: a
+    sync on a GPU) through a global module pre-hook, so that the modules themselves carry no hook (a hook on the rope
+    turns the chunked modes' rope map off). `count` is the calls so far; `remove()` ends the counting."""
+
+    def __init__(self, model):
+        import torch
+
+        self.ropes = {id(m) for m in model.modules() if type(m).__name__ == "RotaryPositionEmbedding2D"}
+        self.count = 0
+        self.handle = torch.nn.modules.module.register_module_forward_pre_hook(self._seen)
+
+    def _seen(self, module, args):
+        if id(module) in self.ropes:
+            self.count += 1
+
+    def remove(self):
+        self.handle.remove()
+
+
 # -- CSV files ---------------------------------------------------------------------------------------------------
 
 

@@ -347,178 +347,187 @@ def main(argv=None) -> int:
     use_amp = args.precision == "autocast"
 
     current = {"variant": "dense"}
-    ropes = [0]
-    for m in model.modules():
-        if type(m).__name__ == "RotaryPositionEmbedding2D":
-            m.register_forward_pre_hook(lambda *a: ropes.__setitem__(0, ropes[0] + 1))
-
-    def forward(images):
-        amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp)
-        with torch.no_grad(), amp, attention_kernels(cuda, args.check):
-            out = _common.run_variant(model, current["variant"], images, args.chunk)
-        del out
-
-    def set_variant(variant):
-        _common.apply_variant(model, variant, paper_options(args), args.chunk)
-        current["variant"] = variant
-
-    # one forward per variant that runs chunking and k-means: CUDA context, cuBLAS handles, lazily loaded kernels;
-    # with --check under sync debugging (then each variant's RoPE calls: upstream's RoPE syncs at each)
-    checks = {}
+    ropes = _common.RopeCalls(model)  # (a global hook: removed when main returns)
     try:
-        small = torch.rand(1, args.warmup_frames, 3, H, W, device=device, dtype=dtype)
-        for variant in args.variants:
-            set_variant(variant)
-            ropes[0] = 0
-            if args.check:
-                try:
-                    with sync_errors(cuda):
-                        forward(small)
-                    checks[variant] = dict(sync_check="ok", rope_calls=ropes[0], check_frames=args.warmup_frames)
-                except Exception as err:  # noqa: BLE001  (a sync, or a refused kernel: the record says which)
-                    checks[variant] = dict(sync_check=first_line(err), rope_calls=None, check_frames=args.warmup_frames)
-                    log(f"check {variant}: {first_line(err)}")
-            forward(small)
-        if args.check:  # a bad user-given keyframe index: a ValueError from the host check, not a device assert
-            unpatch_vggt(model)
-            patch_vggt(
-                model,
-                ratio=args.ratio,
-                keyframe_every=1,
-                keyframe_selector=lambda f, k: torch.full(
-                    (f.shape[0], k), f.shape[1], dtype=torch.long, device=f.device
-                ),
-            )
-            try:
-                forward(small)
-                checks["bad keyframe"] = "not refused"
-            except ValueError as err:
-                checks["bad keyframe"] = "ok" if "keyframe_selector output must lie in" in str(err) else first_line(err)
-            log(f"check bad keyframe: {checks['bad keyframe']}")
-            emit(dict(base, status="check", variant="bad keyframe", keyframe_check=checks.pop("bad keyframe")))
-        del small
-    except Exception as err:  # noqa: BLE001
-        emit(dict(base, status="oom" if is_oom(err) else "error", error=f"initial warm-up: {first_line(err)}"))
-        return 1
-    t_bench = time.perf_counter()
-    last: dict[str, tuple[int, float]] = {}  # variant -> (frames, seconds per forward)
-    failed: dict[str, int] = {}  # variant -> frames at which it ran out of memory
-    errors = 0
 
-    for S in args.frames:
-        for variant in args.variants:
-            set_variant(variant)
-            rec = dict(
-                base,
-                variant=variant,
-                frames=S,
-                tokens=S * (model.aggregator.patch_start_idx + g[0] * g[1]),
-                kv_len=None,
-                time_ms=None,
-                time_ms_all=[],
-                repeats=0,
-                warmup=0,
-                weights_bytes=weights,
-                max_memory_allocated_bytes=None,
-                max_memory_reserved_bytes=None,
-                pinned_host_peak_bytes=None,
-                sdpa_pinned=bool(cuda and args.check),
-                **checks.get(variant, {}),
-            )
-            layout = FrameLayout(S, g[0], g[1], model.aggregator.patch_start_idx)
-            rec["kv_len"] = kv_length(model, variant, layout, args)
-            rec["preset"] = {"dense": None, "release": "release", "release-stream": "release-stream"}.get(
-                variant, "paper"
-            )
-            rec["frames_per_chunk"] = args.chunk if variant in CHUNKED else None
-            rec["ratio"] = None if variant == "dense" else 3 if variant.startswith("release") else args.ratio
-            if args.meta_estimate and args.precision != "autocast":
+        def forward(images):
+            amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp)
+            with torch.no_grad(), amp, attention_kernels(cuda, args.check):
+                out = _common.run_variant(model, current["variant"], images, args.chunk)
+            del out
+
+        def set_variant(variant):
+            _common.apply_variant(model, variant, paper_options(args), args.chunk)
+            current["variant"] = variant
+
+        # one forward per variant that runs chunking and k-means: CUDA context, cuBLAS handles, lazily loaded kernels;
+        # with --check under sync debugging (then each variant's RoPE calls: upstream's RoPE syncs at each)
+        checks = {}
+        try:
+            small = torch.rand(1, args.warmup_frames, 3, H, W, device=device, dtype=dtype)
+            for variant in args.variants:
+                set_variant(variant)
+                ropes.count = 0
+                if args.check:
+                    try:
+                        with sync_errors(cuda):
+                            forward(small)
+                        checks[variant] = dict(sync_check="ok", rope_calls=ropes.count, check_frames=args.warmup_frames)
+                    except Exception as err:  # noqa: BLE001  (a sync, or a refused kernel: the record says which)
+                        checks[variant] = dict(
+                            sync_check=first_line(err), rope_calls=None, check_frames=args.warmup_frames
+                        )
+                        log(f"check {variant}: {first_line(err)}")
+                forward(small)
+            if args.check:  # a bad user-given keyframe index: a ValueError from the host check, not a device assert
+                unpatch_vggt(model)
+                patch_vggt(
+                    model,
+                    ratio=args.ratio,
+                    keyframe_every=1,
+                    keyframe_selector=lambda f, k: torch.full(
+                        (f.shape[0], k), f.shape[1], dtype=torch.long, device=f.device
+                    ),
+                )
                 try:
-                    rec["est_peak_bytes"] = meta_estimate(cfg, variant, S, H, W, args)
-                except Exception as err:  # noqa: BLE001  (the estimate must not cost the measurement)
-                    rec["est_error"] = first_line(err, 300)
-            elapsed = time.perf_counter() - t_bench
-            est = None
-            if variant in last:
-                s0, t0 = last[variant]
-                est = t0 * (S / s0) ** 2
-            rec["est_forward_s"] = est
-            warmup = args.warmup if est is None or est <= args.long else 0
-            counted = cuda and variant in HOST_BUFFERS  # its first warm-up forward counts its host tensors
-            if counted:
-                warmup = max(warmup, 1)
-            if variant in failed:
-                emit(dict(rec, status="skipped", reason=f"failed (out of memory or error) at {failed[variant]} frames"))
-                continue
-            if elapsed >= args.budget:
-                emit(dict(rec, status="skipped", reason=f"time budget of {args.budget:.0f} s spent"))
-                continue
-            if est is not None and elapsed + est * (warmup + 1) > args.budget:
-                emit(
-                    dict(
-                        rec,
-                        status="skipped",
-                        reason=f"estimated {est * (warmup + 1):.0f} s would exceed the time budget "
-                        f"({args.budget - elapsed:.0f} s left)",
+                    forward(small)
+                    checks["bad keyframe"] = "not refused"
+                except ValueError as err:
+                    checks["bad keyframe"] = (
+                        "ok" if "keyframe_selector output must lie in" in str(err) else first_line(err)
                     )
+                log(f"check bad keyframe: {checks['bad keyframe']}")
+                emit(dict(base, status="check", variant="bad keyframe", keyframe_check=checks.pop("bad keyframe")))
+            del small
+        except Exception as err:  # noqa: BLE001
+            emit(dict(base, status="oom" if is_oom(err) else "error", error=f"initial warm-up: {first_line(err)}"))
+            return 1
+        t_bench = time.perf_counter()
+        last: dict[str, tuple[int, float]] = {}  # variant -> (frames, seconds per forward)
+        failed: dict[str, int] = {}  # variant -> frames at which it ran out of memory
+        errors = 0
+
+        for S in args.frames:
+            for variant in args.variants:
+                set_variant(variant)
+                rec = dict(
+                    base,
+                    variant=variant,
+                    frames=S,
+                    tokens=S * (model.aggregator.patch_start_idx + g[0] * g[1]),
+                    kv_len=None,
+                    time_ms=None,
+                    time_ms_all=[],
+                    repeats=0,
+                    warmup=0,
+                    weights_bytes=weights,
+                    max_memory_allocated_bytes=None,
+                    max_memory_reserved_bytes=None,
+                    pinned_host_peak_bytes=None,
+                    sdpa_pinned=bool(cuda and args.check),
+                    **checks.get(variant, {}),
                 )
-                continue
-            log(f"{variant} S={S}: estimated {'?' if est is None else f'{est:.1f}'} s a forward, warm-up {warmup}")
-            images = None
-            try:
-                torch.manual_seed(args.seed + S)
-                images = torch.rand(1, S, 3, H, W, device=device, dtype=dtype)
-                if args.fail == (variant, S):
-                    raise (getattr(torch, "OutOfMemoryError", None) or torch.cuda.OutOfMemoryError)(
-                        "simulated out of memory (--fail-at)"
+                layout = FrameLayout(S, g[0], g[1], model.aggregator.patch_start_idx)
+                rec["kv_len"] = kv_length(model, variant, layout, args)
+                rec["preset"] = {"dense": None, "release": "release", "release-stream": "release-stream"}.get(
+                    variant, "paper"
+                )
+                rec["frames_per_chunk"] = args.chunk if variant in CHUNKED else None
+                rec["ratio"] = None if variant == "dense" else 3 if variant.startswith("release") else args.ratio
+                if args.meta_estimate and args.precision != "autocast":
+                    try:
+                        rec["est_peak_bytes"] = meta_estimate(cfg, variant, S, H, W, args)
+                    except Exception as err:  # noqa: BLE001  (the estimate must not cost the measurement)
+                        rec["est_error"] = first_line(err, 300)
+                elapsed = time.perf_counter() - t_bench
+                est = None
+                if variant in last:
+                    s0, t0 = last[variant]
+                    est = t0 * (S / s0) ** 2
+                rec["est_forward_s"] = est
+                warmup = args.warmup if est is None or est <= args.long else 0
+                counted = cuda and variant in HOST_BUFFERS  # its first warm-up forward counts its host tensors
+                if counted:
+                    warmup = max(warmup, 1)
+                if variant in failed:
+                    emit(
+                        dict(
+                            rec, status="skipped", reason=f"failed (out of memory or error) at {failed[variant]} frames"
+                        )
                     )
-                host = 0
-                for i in range(warmup):
-                    if counted and i == 0:
-                        host = host_tensor_bytes(lambda images=images: forward(images))
-                    else:
-                        forward(images)
-                rec["warmup"] = warmup
-                if cuda:
-                    torch.cuda.synchronize()
-                    torch.cuda.reset_peak_memory_stats(device)
-                    reset_pinned_pool()
-                times = [timer(lambda images=images: forward(images))]
-                fit = args.per_measurement / times[0]
-                left = args.budget - (time.perf_counter() - t_bench)
-                n = max(1, min(args.repeats, math.floor(fit), math.floor(left / times[0]) if left > 0 else 1))
-                times += [timer(lambda images=images: forward(images)) for _ in range(n - 1)]
-                rec.update(
-                    status="ok",
-                    time_ms=statistics.median(times) * 1e3,
-                    time_ms_all=[t * 1e3 for t in times],
-                    repeats=len(times),
-                )
-                if cuda:
-                    rec["max_memory_allocated_bytes"] = torch.cuda.max_memory_allocated(device)
-                    rec["max_memory_reserved_bytes"] = torch.cuda.max_memory_reserved(device)
-                    rec["pinned_host_peak_bytes"] = host + pinned_pool_peak()
-                last[variant] = (S, statistics.median(times))
-            except Exception as err:  # noqa: BLE001  (report it and go on with the next measurement)
-                failed[variant] = S
-                rec.update(status="oom" if is_oom(err) else "error", error=first_line(err))
-                errors += rec["status"] == "error"
-                if cuda:
-                    rec["max_memory_allocated_bytes"] = torch.cuda.max_memory_allocated(device)
-            finally:
+                    continue
+                if elapsed >= args.budget:
+                    emit(dict(rec, status="skipped", reason=f"time budget of {args.budget:.0f} s spent"))
+                    continue
+                if est is not None and elapsed + est * (warmup + 1) > args.budget:
+                    emit(
+                        dict(
+                            rec,
+                            status="skipped",
+                            reason=f"estimated {est * (warmup + 1):.0f} s would exceed the time budget "
+                            f"({args.budget - elapsed:.0f} s left)",
+                        )
+                    )
+                    continue
+                log(f"{variant} S={S}: estimated {'?' if est is None else f'{est:.1f}'} s a forward, warm-up {warmup}")
                 images = None
-                gc.collect()
-                if cuda:
-                    torch.cuda.empty_cache()
-            emit(rec)
-    unpatch_vggt(model)
-    log(f"done in {time.perf_counter() - t_start:.0f} s")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(RECORDS, f, indent=1)
-    failed_checks = [v for v, c in checks.items() if c["sync_check"] != "ok"]
-    failed_checks += [r for r in RECORDS if r.get("keyframe_check", "ok") != "ok"]
-    return 1 if errors or failed_checks else 0
+                try:
+                    torch.manual_seed(args.seed + S)
+                    images = torch.rand(1, S, 3, H, W, device=device, dtype=dtype)
+                    if args.fail == (variant, S):
+                        raise (getattr(torch, "OutOfMemoryError", None) or torch.cuda.OutOfMemoryError)(
+                            "simulated out of memory (--fail-at)"
+                        )
+                    host = 0
+                    for i in range(warmup):
+                        if counted and i == 0:
+                            host = host_tensor_bytes(lambda images=images: forward(images))
+                        else:
+                            forward(images)
+                    rec["warmup"] = warmup
+                    if cuda:
+                        torch.cuda.synchronize()
+                        torch.cuda.reset_peak_memory_stats(device)
+                        reset_pinned_pool()
+                    times = [timer(lambda images=images: forward(images))]
+                    fit = args.per_measurement / times[0]
+                    left = args.budget - (time.perf_counter() - t_bench)
+                    n = max(1, min(args.repeats, math.floor(fit), math.floor(left / times[0]) if left > 0 else 1))
+                    times += [timer(lambda images=images: forward(images)) for _ in range(n - 1)]
+                    rec.update(
+                        status="ok",
+                        time_ms=statistics.median(times) * 1e3,
+                        time_ms_all=[t * 1e3 for t in times],
+                        repeats=len(times),
+                    )
+                    if cuda:
+                        rec["max_memory_allocated_bytes"] = torch.cuda.max_memory_allocated(device)
+                        rec["max_memory_reserved_bytes"] = torch.cuda.max_memory_reserved(device)
+                        rec["pinned_host_peak_bytes"] = host + pinned_pool_peak()
+                    last[variant] = (S, statistics.median(times))
+                except Exception as err:  # noqa: BLE001  (report it and go on with the next measurement)
+                    failed[variant] = S
+                    rec.update(status="oom" if is_oom(err) else "error", error=first_line(err))
+                    errors += rec["status"] == "error"
+                    if cuda:
+                        rec["max_memory_allocated_bytes"] = torch.cuda.max_memory_allocated(device)
+                finally:
+                    images = None
+                    gc.collect()
+                    if cuda:
+                        torch.cuda.empty_cache()
+                emit(rec)
+        unpatch_vggt(model)
+        log(f"done in {time.perf_counter() - t_start:.0f} s")
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(RECORDS, f, indent=1)
+        failed_checks = [v for v, c in checks.items() if c["sync_check"] != "ok"]
+        failed_checks += [r for r in RECORDS if r.get("keyframe_check", "ok") != "ok"]
+        return 1 if errors or failed_checks else 0
+
+    finally:
+        ropes.remove()
 
 
 if __name__ == "__main__":

@@ -110,40 +110,37 @@ def count_all(
             torch.set_default_dtype(default)
         images = torch.empty(1, frames, 3, H, W, device="cuda", dtype=dtype)
         budget = _floor(model, H, W)  # stream-budget: the smallest budget, binding from the second chunk
-        ropes = [0]
-        hooks = [
-            m.register_forward_pre_hook(lambda *a: ropes.__setitem__(0, ropes[0] + 1))
-            for m in model.modules()
-            if type(m).__name__ == "RotaryPositionEmbedding2D"
-        ]
-        for variant in variants:
-            counter, ropes[0], reads, start = Launches(), 0, "none", time.perf_counter()
-            try:
-                with torch.no_grad(), OneKernelAttention(counter), counter:
-                    _common.apply_variant(model, variant, chunk=chunk)  # the paper's options unless release
-                    _common.run_variant(model, variant, images, chunk, memory_budget=budget)
-            except Exception as err:  # noqa: BLE001  (a host read under fake tensors: report it)
-                reads = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:300]
-            finally:
-                unpatch_vggt(model)
-            rows.append(
-                dict(
-                    variant=variant,
-                    frames=frames,
-                    chunk=chunk if variant in _common.CHUNKED else None,
-                    memory_budget=budget if variant == "stream-budget" else None,
-                    launches=counter.launches,
-                    rope_calls=ropes[0],
-                    blocking_transfers=counter.blocking,
-                    async_transfers=counter.asynchronous,
-                    host_reads=reads,
-                    seconds=round(time.perf_counter() - start, 1),
+        ropes = _common.RopeCalls(model)  # (a global hook: removed below, whatever happens)
+        try:
+            for variant in variants:
+                counter, reads, start = Launches(), "none", time.perf_counter()
+                ropes.count = 0
+                try:
+                    with torch.no_grad(), OneKernelAttention(counter), counter:
+                        _common.apply_variant(model, variant, chunk=chunk)  # the paper's options unless release
+                        _common.run_variant(model, variant, images, chunk, memory_budget=budget)
+                except Exception as err:  # noqa: BLE001  (a host read under fake tensors: report it)
+                    reads = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:300]
+                finally:
+                    unpatch_vggt(model)
+                rows.append(
+                    dict(
+                        variant=variant,
+                        frames=frames,
+                        chunk=chunk if variant in _common.CHUNKED else None,
+                        memory_budget=budget if variant == "stream-budget" else None,
+                        launches=counter.launches,
+                        rope_calls=ropes.count,
+                        blocking_transfers=counter.blocking,
+                        async_transfers=counter.asynchronous,
+                        host_reads=reads,
+                        seconds=round(time.perf_counter() - start, 1),
+                    )
                 )
-            )
-            if log is not None:
-                log(rows[-1])
-        for h in hooks:
-            h.remove()
+                if log is not None:
+                    log(rows[-1])
+        finally:
+            ropes.remove()
     return rows
 
 

@@ -183,3 +183,91 @@ def test_a_wrong_host_allocator_is_refused(allocator, error, match):
     if error is TypeError:
         with pytest.raises(error, match=match):
             stream_vggt(model, images, chunk_size=2, host_allocator=allocator)
+
+
+# -- what a review of the above found ---------------------------------------------------------------------------
+
+
+def test_a_hook_on_the_rope_turns_the_map_off():
+    """The map calls the rope once, on a basis: a hook on the rope (here one that is not linear) would see that call
+    and not the tokens'. Before: 0.26 off."""
+    images = make_images(2, 5)
+    outputs = []
+    for chunk in (None, 3):
+        model = patch_vggt(make_model(), ratio=2, frames_per_chunk=chunk)
+        get_aggregator(model).rope.register_forward_hook(lambda module, args, out: out.tanh())
+        outputs.append(run(model, images))
+    assert_close(outputs[1], outputs[0])
+
+
+def test_a_rope_map_of_other_positions_is_refused_on_the_cpu():
+    torch.manual_seed(0)
+    rope = RotaryPositionEmbedding2D(frequency=100.0)
+    attn = DescriptorAttention(16, num_heads=2, rope=rope, ratio=2).eval()
+    layout = FrameLayout(3, 2, 3, 1)
+    grid = torch.stack(torch.meshgrid(torch.arange(2), torch.arange(3), indexing="ij"), -1).reshape(6, 2) + 1
+    frame = torch.cat([torch.zeros(1, 2, dtype=torch.long), grid])  # (P, 2)
+    pos = frame.repeat(3, 1)[None]
+    x = torch.randn(1, 3 * frame.shape[0], 16)
+    with torch.no_grad(), pytest.raises(ValueError, match="not the map's positions"):
+        attn(x, pos, layout=layout, rope_map=RopeMap(rope, frame.flip(0)))
+    other = pos.clone()
+    other[0, 7:14] = other[0, 7:14].flip(0)  # the second frame's positions in another order
+    with torch.no_grad(), pytest.raises(ValueError, match="not the map's positions"):
+        attn(x, other, layout=layout, rope_map=RopeMap(rope, frame))
+    rope_map = RopeMap(rope, frame)
+    q = torch.randn(1, 2, 2 * frame.shape[0], 8)
+    with pytest.raises(ValueError, match="not the map's positions"):
+        rope_map(q, other[:, 7:21])
+
+
+def test_the_rope_map_keeps_the_tokens_dtype_and_inference_apart():
+    rope = RotaryPositionEmbedding2D(frequency=100.0)
+    frame = torch.tensor([[0, 0], [1, 1], [1, 2], [2, 1], [2, 2]])
+    rope_map = RopeMap(rope, frame)
+    q = torch.randn(1, 2, 10, 8)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        rotated = rope_map.rotate(q)
+    assert rotated.dtype == torch.float32
+    torch.testing.assert_close(rotated, rope(q, frame.repeat(2, 1)[None]))
+    with torch.inference_mode():
+        rope_map.rotate(q)
+    q.requires_grad_(True)
+    rope_map.rotate(q).sum().backward()  # (not the inference-mode map)
+    assert q.grad is not None
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        ("same", "an earlier buffer of this call holds"),
+        ("expanded", "contiguous"),
+    ],
+)
+def test_host_buffers_must_be_contiguous_and_their_own(make, match):
+    pool = {}
+
+    def allocator(shape, dtype):
+        if make == "expanded":
+            return torch.empty(shape[-1:], dtype=dtype).expand(shape)
+        return pool.setdefault((shape, dtype), torch.empty(shape, dtype=dtype))  # one buffer per shape: shared
+
+    with pytest.raises(ValueError, match=match):
+        infer_vggt(make_model(), make_images(1, 5), frames_per_chunk=2, intermediates="cpu", host_allocator=allocator)
+
+
+def test_infer_vggt_keeps_a_hooks_in_place_edit_of_the_positions_for_every_batch_item():
+    """A frame block's forward hook adding 1 to its positions in place: model(images) keeps the edit for every later
+    block. Before: with B = 2 each chunk's positions were a copy, and the edit was lost (0.24 off)."""
+    model = make_model()
+
+    def shift(module, args, kwargs, out):
+        kwargs["pos"].add_(1)
+
+    get_aggregator(model).frame_blocks[0].register_forward_hook(shift, with_kwargs=True)
+    images = make_images(2, 5)
+    ref = run(model, images)
+    for mode in ("device", "cpu"):
+        assert_close(infer_vggt(model, images, frames_per_chunk=2, intermediates=mode), ref)
+    with pytest.warns(UserWarning, match="run twice"):
+        infer_vggt(model, images, frames_per_chunk=2, intermediates="recompute")
