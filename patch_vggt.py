@@ -1969,10 +1969,10 @@ class _Inference:
         for start in range(0, n, self.chunk):
             stop = min(start + self.chunk, n)
             chunk_pos = None if pos is None else _frames(pos, start, stop, n)
-            rows = None if pos is None else chunk_pos.reshape(-1, P, 2)  # (a copy when B > 1 and not every frame)
+            rows = None if pos is None else chunk_pos.reshape(-1, P, 2)
             y = block(x[:, start:stop].reshape(-1, P, C), pos=rows)
-            if rows is not None and rows.data_ptr() != chunk_pos.data_ptr():
-                chunk_pos.copy_(rows.view(chunk_pos.shape))  # what a hook changed in place, as model(images) keeps it
+            if rows is not None and B > 1 and stop - start < n:  # rows is a copy: what a hook changed in place
+                chunk_pos.copy_(rows.view(chunk_pos.shape))  # goes back, as model(images) keeps it
             yield start, stop, y.view(B, stop - start, P, -1)
 
     def key_values(self, i: int, x: Tensor, keyframes) -> KeyValues | None:
