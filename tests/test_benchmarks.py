@@ -435,33 +435,44 @@ def _accuracy_module():
     return module
 
 
-def test_accuracy_scenes_have_exact_ground_truth_in_vggts_normalisation():
-    """The rendered depth unprojects through the cameras to the rendered points; the targets start at the identity with
-    a mean point distance of 1, and their pose encoding gives back their extrinsics."""
+def test_accuracy_scenes_carry_depth_only_across_views():
+    """A random-dot plane's first frame is the same image at every depth and slant (its texture is painted in that
+    camera's pixels); a later frame is the first shifted by the disparity f * baseline / d; the depth maps unproject to
+    points on the plane."""
     import numpy as np
 
     A = _accuracy_module()
-    import metrics  # examples/metrics.py (accuracy.py put examples/ on the path)
-    from reconstruct import cameras
+    near = A.render_sequence(0, 5, 3, plane=(1.12, [0.0, 0.0, 1.0]))  # disparity 112 * 0.08 / 1.12 = 8 px per frame
+    far = A.render_sequence(0, 5, 3, plane=(2.9, [0.3, -0.2, np.sqrt(1 - 0.13)]))
+    drawn = A.render_sequence(0, 5, 3)
+    assert near["images"].shape == (3, 3, A.H, A.W) and 0 <= near["images"].min() and near["images"].max() <= 1
+    assert np.array_equal(near["images"][0], far["images"][0]) and np.array_equal(near["images"][0], drawn["images"][0])
+    assert not np.allclose(near["images"][1], far["images"][1], atol=0.05)  # the other views differ
+    assert np.abs(near["images"][1][:, :, : A.W - 8] - near["images"][0][:, :, 8:]).max() < 1e-6
+    assert np.abs(near["images"][2][:, :, : A.W - 16] - near["images"][0][:, :, 16:]).max() < 1e-6
+    for seq in (near, far, drawn):
+        v, u = np.meshgrid(np.arange(A.H), np.arange(A.W), indexing="ij")
+        rays = np.stack([(u - A.W / 2) / A.FOCAL, (v - A.H / 2) / A.FOCAL, np.ones(u.shape)], -1)
+        points = seq["centres"][:, None, None] + seq["depth"][..., None] * rays
+        assert np.abs(points @ seq["normal"] - seq["offset"]).max() < 1e-9
+        assert A.DEPTHS[0] * 0.5 < seq["depth"].min() and seq["depth"].max() < A.DEPTHS[1] * 2
 
-    seq = A.render_sequence(0, 0, 4)
-    assert seq["images"].shape == (4, 3, A.H, A.W) and 0 <= seq["images"].min() and seq["images"].max() <= 1
-    K = np.broadcast_to(seq["intrinsics"], (4, 3, 3))
-    assert (
-        np.abs(metrics.unproject(seq["depth"], seq["extrinsics"], K) - seq["points"]).max()
-        < 1e-9 * np.abs(seq["points"]).max()
-    )
-    assert seq["depth"].min() > 0 and np.isfinite(seq["depth"]).all()
-    s = {k: torch.from_numpy(np.asarray(v)).double() for k, v in seq.items()}
-    t = A.targets(s, torch.tensor([1, 2, 3]))
-    assert torch.allclose(t["extrinsics"][0], torch.eye(4, dtype=torch.float64)[:3], atol=1e-12)
-    pts = metrics.unproject(t["depth"], t["extrinsics"], K[:3])
-    assert abs(np.linalg.norm(pts, axis=-1).mean() - 1.0) < 1e-9
-    E, Kp = cameras(t["pose_enc"].double(), A.H, A.W)
-    assert torch.allclose(E, t["extrinsics"], atol=1e-6) and torch.allclose(
-        Kp, s["intrinsics"].expand(3, 3, 3), rtol=1e-6
-    )
-    assert (t["pose_enc"][:, 6] >= 0).all()  # w >= 0
+
+def test_accuracy_recovered_fraction():
+    A = _accuracy_module()
+    rows = [
+        dict(variant="dense", mode="trained", abs_rel=0.05),
+        dict(variant="v", mode="zero-shot", abs_rel=0.25),
+        dict(variant="v", mode="ft-aggregator", abs_rel=0.10),
+        dict(variant="v", mode="ft-lora", abs_rel=0.30),
+        dict(variant="same", mode="zero-shot", abs_rel=0.05),
+        dict(variant="same", mode="ft-aggregator", abs_rel=0.06),
+    ]
+    out = {r["variant"]: r for r in A.recovered(rows)}
+    assert out["v"]["gap"] == pytest.approx(0.20)
+    assert out["v"]["ft-aggregator recovered"] == pytest.approx(0.75)
+    assert out["v"]["ft-lora recovered"] == pytest.approx(-0.25)  # a fine-tune that made it worse says so
+    assert out["same"]["ft-aggregator recovered"] is None  # no gap: nothing to recover
 
 
 def test_accuracy_script_trains_evaluates_and_writes_its_table(tmp_path):
@@ -473,14 +484,14 @@ def test_accuracy_script_trains_evaluates_and_writes_its_table(tmp_path):
             "3",
             "--test-scenes",
             "1",
-            "--frames",
-            "3",
             "--steps",
             "2",
             "--finetune-steps",
+            "2",
+            "--curve-every",
             "1",
             "--variants",
-            "paper,release",
+            "no global attention,paper r=4,release-stream",
             "--no-lora",
             "--threads",
             "1",
@@ -501,13 +512,20 @@ def test_accuracy_script_trains_evaluates_and_writes_its_table(tmp_path):
         ("untrained", "initial"),
         ("dense", "trained"),
         ("no global attention", "zero-shot"),
-        ("paper", "zero-shot"),
-        ("paper", "ft-aggregator"),
-        ("release", "zero-shot"),
-        ("release", "ft-aggregator"),
+        ("no global attention", "ft-aggregator"),
+        ("paper r=4", "zero-shot"),
+        ("paper r=4", "ft-aggregator"),
+        ("release-stream", "zero-shot"),
+        ("release-stream", "ft-aggregator"),
     ]
-    assert all(math.isfinite(float(r[k])) for r in rows for k in ("ape", "are", "auc@30", "abs_rel", "chamfer", "nc"))
+    assert all(math.isfinite(float(r[k])) for r in rows for k in ("abs_rel", "tau_1_25", "abs_rel_median_scaled"))
+    with open(tmp_path / "out" / "accuracy_curves.csv") as f:
+        curves = list(csv.DictReader(f))
+    assert [int(c["step"]) for c in curves if c["variant"] == "paper r=4"] == [0, 1, 2]
+    first = next(c for c in curves if c["variant"] == "paper r=4")  # step 0 is the zero-shot model
+    assert float(first["abs_rel"]) == pytest.approx(float(rows[4]["abs_rel"]), rel=1e-9)
     record = json.loads((tmp_path / "out" / "accuracy.json").read_text())
-    assert record["seed"] == 0 and record["train_seconds"] > 0 and len(record["rows"]) == 7
+    assert record["seed"] == 0 and record["train_seconds"] > 0 and len(record["rows"]) == 8
+    assert [r["variant"] for r in record["recovered"]] == ["no global attention", "paper r=4", "release-stream"]
     saved = sorted(os.listdir(tmp_path / "work"))  # the trained weights and their record, reused by a second run
     assert len(saved) == 2 and saved[0].startswith("accuracy_dense_") and saved[1] == saved[0] + ".json"
