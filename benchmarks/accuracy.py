@@ -17,35 +17,36 @@ only across views: it renders them with exact ground truth (numpy), trains the r
     python benchmarks/accuracy.py --quick --out /tmp/acc   # a minute: a smoke run (sizes below)
 
 Scenes: random-dot planes. Each sequence is one plane at depth d, uniform in [1, 3] metres, along
-the first camera's optical axis; the plane is tilted by up to TILT degrees about a random axis. Its
-texture is painted in the first camera's image space (random colour cells of CELL pixels there) and
-projected onto the plane, so that every frame, on its own, is the same kind of noise at every depth
-and slant: no scale, shading, perspective or texture-gradient cue. The camera translates sideways by
-a fixed BASELINE (0.08 m) per frame, without rotating (focal 112 px at 112 x 84 pixels: a disparity
-of 3 to 9 pixels per frame step), so depth follows only from how the texture moves between views.
+the first camera's optical axis, tilted by up to TILT degrees about a random axis (0: fronto-parallel,
+what the committed model learns). Its texture is painted in the first camera's image space (value
+noise: random colours on a grid of CELL = 14 pixels there, one patch, bilinear between) and projected
+onto the plane, so that every frame, on its own, is the same kind of noise at every depth and slant:
+no scale, shading, perspective or texture-gradient cue. The camera translates sideways by a fixed
+BASELINE (0.16 m) per frame, without rotating (focal 112 px at 112 x 84 pixels: a disparity of 6 to
+18 pixels per frame step), so depth follows only from how the texture moves between views.
 Rendered with 2 x 2 supersampling; depth (along the optical axis) at the pixel centres. Targets are
 metric (no normalisation: the baseline fixes the scale), and the error this benchmark is built on is
 metric depth Abs Rel, mean |d - d*| / d* with no median scaling (a single frame cannot do better
 than the constant prediction, about 0.28); VGGT's median-scaled Abs Rel (examples/metrics.py) is
 reported beside it and measures the slant alone.
 
-Model and training. tiny_vggt(img_size=112, embed_dim=64, depth=6, num_heads=4, init_values=0.1,
-conv patch embedding, depth head only): 6 frame + 6 global blocks, 14-pixel patches (an 8 x 6 patch
+Model and training. tiny_vggt(img_size=112, embed_dim=64, depth=4, num_heads=4, init_values=0.1,
+conv patch embedding, depth head only): 4 frame + 4 global blocks, 14-pixel patches (an 8 x 6 patch
 grid). Loss: L1 on log depth + VGGT's aleatoric confidence term on the detached error (conf * |err|
 - 0.1 log conf), so the depth confidence the fine-tune weights by means something. AdamW lr 1e-3,
 warm-up + cosine, clipping 1.0, batches of 4 sequences of FRAMES frames. Everything is seeded
 (--seed): the script regenerates the same weights (saved to --work with their training record,
 reused when the configuration matches).
 
-Variants (patch_vggt options on the 6 global blocks; at 4 frames the paper's keyframe rule, one per
+Variants (patch_vggt options on the 4 global blocks; at 3 frames the paper's keyframe rule, one per
 200 frames, gives none, so the paper rows have no keyframes):
   paper r=2 / r=4 / r=8: the paper preset at three ratios (r = 8 leaves one descriptor per frame);
   paper r=4 nearest / area: other resizes at r = 4 (area is average pooling);
-  full: the paper preset with keyframes on (a k-means keyframe per 2 frames: 2 of 4), the paper's
-      full model of its auxiliary-token ablation; full w/o first frame / w/o special tokens: one
+  full: the paper preset with keyframes on (a k-means keyframe per 2 frames), the paper's
+      full model of its auxiliary-token ablation (1 of 3 frames); full w/o first frame / w/o special tokens: one
       anchor removed; full w/o keyframes is the paper r=4 row;
-  release: r = 3, nearest, descriptor attention in global blocks 2-4 and frame attention in the
-      others (the release's blocks 9-19 of 24 scaled to 6, as benchmarks/_common.preset_options does);
+  release: r = 3, nearest, descriptor attention in global block 2 and frame attention in the
+      others (the release's blocks 9-19 of 24 scaled to 4: block 2, as benchmarks/_common.preset_options does);
   release-stream: the streaming-equivalent training mode (chunks of 2 frames attend to their own
       and the earlier chunks' descriptors; the release's other options).
 """
@@ -77,13 +78,13 @@ from patch_vggt import get_aggregator, patch_vggt  # noqa: E402
 
 H, W = 84, 112
 FOCAL = 112.0  # pixels; the principal point is the image centre
-BASELINE = 0.08  # metres the camera moves sideways per frame
-CELL = 4.0  # the texture's cell size in the first camera's pixels
-TILT = 25.0  # the plane's largest tilt from fronto-parallel, degrees
-FRAMES = 4  # frames per sequence
+BASELINE = 0.16  # metres the camera moves sideways per frame
+CELL = 14.0  # the texture's cell size (value noise: colours at the corners, bilinear between) in frame 0's pixels
+TILT = 0.0  # the plane's largest tilt from fronto-parallel, degrees
+FRAMES = 3  # frames per sequence
 DEPTHS = (1.0, 3.0)  # the plane's depth on the first camera's optical axis, uniform in this range
 LR = 1e-3  # peak learning rate of the dense training
-DEPTH = 6  # frame + global blocks
+DEPTH = 4  # frame + global blocks
 MODEL = dict(
     img_size=W, embed_dim=64, depth=DEPTH, num_heads=4, init_values=0.1, enable_camera=False, enable_point=False
 )
@@ -138,7 +139,16 @@ def render_sequence(seed: int, index: int, frames: int = FRAMES, tilt: float = T
     images, depth = [], []
     for c in centres:
         _, pu, pv = cast(c, us, vs)
-        colour = texture[np.floor(pv / CELL).astype(np.int64) % 96, np.floor(pu / CELL).astype(np.int64) % 96]
+        gu, gv = pu / CELL, pv / CELL
+        i, j = np.floor(gu).astype(np.int64), np.floor(gv).astype(np.int64)
+        fu, fv = (gu - i)[..., None], (gv - j)[..., None]
+
+        def at(a, b):
+            return texture[b % 96, a % 96]
+
+        colour = (at(i, j) * (1 - fu) + at(i + 1, j) * fu) * (1 - fv) + (
+            at(i, j + 1) * (1 - fu) + at(i + 1, j + 1) * fu
+        ) * fv
         images.append(colour.reshape(H, 2, W, 2, 3).mean((1, 3)))
         depth.append(cast(c, u0, v0)[0])
     return dict(
@@ -324,7 +334,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train-scenes", type=int, default=400)
     ap.add_argument("--test-scenes", type=int, default=32)
-    ap.add_argument("--steps", type=int, default=3000, help="dense training steps (default 3000)")
+    ap.add_argument("--steps", type=int, default=5000, help="dense training steps (default 5000)")
     ap.add_argument("--finetune-steps", type=int, default=120, help="fine-tuning steps per variant and mode")
     ap.add_argument("--curve-every", type=int, default=20, help="held-out error every N fine-tuning steps")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma list of: " + ", ".join(VARIANTS))

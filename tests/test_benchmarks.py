@@ -442,7 +442,7 @@ def test_accuracy_scenes_carry_depth_only_across_views():
     import numpy as np
 
     A = _accuracy_module()
-    near = A.render_sequence(0, 5, 3, plane=(1.12, [0.0, 0.0, 1.0]))  # disparity 112 * 0.08 / 1.12 = 8 px per frame
+    near = A.render_sequence(0, 5, 3, plane=(2.24, [0.0, 0.0, 1.0]))  # disparity 112 * 0.16 / 2.24 = 8 px per frame
     far = A.render_sequence(0, 5, 3, plane=(2.9, [0.3, -0.2, np.sqrt(1 - 0.13)]))
     drawn = A.render_sequence(0, 5, 3)
     assert near["images"].shape == (3, 3, A.H, A.W) and 0 <= near["images"].min() and near["images"].max() <= 1
