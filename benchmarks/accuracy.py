@@ -13,7 +13,7 @@ only across views: it renders them with exact ground truth (numpy), trains the r
     on the qkv of every aggregator attention, the adapters alone train; skipped without peft), with
     the held-out error every --curve-every steps (the learning curve).
 
-    python benchmarks/accuracy.py --out benchmarks         # ~60 min on 2 cores: the committed figures
+    python benchmarks/accuracy.py --out benchmarks         # 40 min on 2 cores (24 of them training): the figures
     python benchmarks/accuracy.py --quick --out /tmp/acc   # a minute: a smoke run (sizes below)
 
 Scenes: random-dot planes. Each sequence is one plane at depth d, uniform in [1, 3] metres, along
@@ -49,6 +49,10 @@ Variants (patch_vggt options on the 4 global blocks; at 3 frames the paper's key
       others (the release's blocks 9-19 of 24 scaled to 4: block 2, as benchmarks/_common.preset_options does);
   release-stream: the streaming-equivalent training mode (chunks of 2 frames attend to their own
       and the earlier chunks' descriptors; the release's other options).
+
+What it found (benchmarks/RESULTS.md, section 8): dense 0.028 metric Abs Rel against 0.260 for the
+control; the paper preset at r = 4 0.167 zero-shot, 0.15 after 120 fine-tuning steps; with a
+full-resolution keyframe 0.036 zero-shot, dense's error after fine-tuning.
 """
 
 from __future__ import annotations
@@ -221,7 +225,9 @@ def train_dense(model, scenes: list[dict], steps: int, seed: int, log) -> list[f
 
 def fine_tune(teacher, options: dict, scenes: list[dict], test: list[dict], steps: int, seed: int, lora: bool, every):
     """examples/finetune.py's recipe on the training scenes: a patched copy learns the dense teacher's outputs.
-    Returns the student and its learning curve (held-out metric Abs Rel every `every` steps, step 0 included)."""
+    Returns the student and its learning curve (held-out metric Abs Rel every `every` steps, step 0 included). Seeded
+    by `seed` alone (the LoRA initialisation and the batches), so that a run of some variants repeats their rows."""
+    torch.manual_seed(seed)
     student = patch_vggt(copy.deepcopy(teacher), **options)
     if lora:
         from peft import LoraConfig, inject_adapter_in_model
@@ -260,7 +266,8 @@ def fine_tune(teacher, options: dict, scenes: list[dict], test: list[dict], step
 
 def recovered(rows: list[dict], key: str = "abs_rel") -> list[dict]:
     """For every variant with a zero-shot row: its gap to dense and the fraction of it each fine-tune recovers,
-    (zero-shot - fine-tuned) / (zero-shot - dense); None where the gap is below 1e-3 of dense's error."""
+    (zero-shot - fine-tuned) / (zero-shot - dense); None where the gap is below a tenth of dense's error (nothing to
+    recover: the fraction would be noise over noise)."""
     dense = next(r[key] for r in rows if r["variant"] == "dense")
     out = []
     for zero in (r for r in rows if r["mode"] == "zero-shot"):
@@ -268,7 +275,7 @@ def recovered(rows: list[dict], key: str = "abs_rel") -> list[dict]:
         row = dict(variant=zero["variant"], dense=dense, zero_shot=zero[key], gap=gap)
         for ft in (r for r in rows if r["variant"] == zero["variant"] and r["mode"].startswith("ft-")):
             row[ft["mode"]] = ft[key]
-            row[f"{ft['mode']} recovered"] = (zero[key] - ft[key]) / gap if abs(gap) > 1e-3 * dense else None
+            row[f"{ft['mode']} recovered"] = (zero[key] - ft[key]) / gap if gap > 0.1 * dense else None
         out.append(row)
     return out
 
@@ -308,13 +315,15 @@ def plot(rows: list[dict], curves: list[dict], path: str) -> bool:
     twin = ax.twinx()
     twin.plot([1] + ratios, [1.0] + [flop_ratio(r) for r in ratios], color="k", ls="--", marker="x")
     twin.set_ylabel("FLOP reduction vs dense (VGGT-1B, 1000 frames)", fontsize=8)
-    for name in sorted({c["variant"] for c in curves}):
+    colours = plt.get_cmap("tab20").colors
+    for k, name in enumerate(dict.fromkeys(c["variant"] for c in curves)):  # a colour per variant, a style per mode
         for mode, ls in (("ft-aggregator", "-"), ("ft-lora", "--")):
             pts = [c for c in curves if c["variant"] == name and c["mode"] == mode]
             if pts:
-                ax_c.plot([p["step"] for p in pts], [p["abs_rel"] for p in pts], ls=ls, label=f"{name} {mode[3:]}")
+                label = name if mode == "ft-aggregator" else None
+                ax_c.plot([p["step"] for p in pts], [p["abs_rel"] for p in pts], ls=ls, color=colours[k], label=label)
     ax_c.axhline(dense, color="k", ls=":", label="dense")
-    ax_c.set_xlabel("fine-tuning step")
+    ax_c.set_xlabel("fine-tuning step (solid: whole aggregator, dashed: LoRA)")
     ax_c.set_ylabel("held-out depth Abs Rel (metric)")
     ax_c.legend(fontsize=6, ncol=2)
     fig.tight_layout()
@@ -422,11 +431,14 @@ def main(argv=None) -> int:
             f"median-scaled Abs Rel {m['abs_rel_median_scaled']:.4f}"
         )
 
+    def seed(name: str) -> int:  # a variant's fine-tuning seed: the same whichever variants run with it
+        return args.seed + 1 + list(VARIANTS).index(name)
+
     log("held-out evaluation (mean over scenes)")
     torch.manual_seed(args.seed)
     record("untrained", "initial", tiny_vggt(**MODEL).eval())  # what the training bought: the same model before it
     record("dense", "trained", dense)
-    for i, name in enumerate(names):
+    for name in names:
         record(name, "zero-shot", patch_vggt(copy.deepcopy(dense), **VARIANTS[name]).eval())
         for mode in ("aggregator", "lora") if lora else ("aggregator",):
             student, curve = fine_tune(
@@ -435,7 +447,7 @@ def main(argv=None) -> int:
                 train,
                 test,
                 args.finetune_steps,
-                args.seed + 1 + i,
+                seed(name),
                 mode == "lora",
                 args.curve_every,
             )

@@ -467,12 +467,15 @@ def test_accuracy_recovered_fraction():
         dict(variant="v", mode="ft-lora", abs_rel=0.30),
         dict(variant="same", mode="zero-shot", abs_rel=0.05),
         dict(variant="same", mode="ft-aggregator", abs_rel=0.06),
+        dict(variant="better", mode="zero-shot", abs_rel=0.04),
+        dict(variant="better", mode="ft-aggregator", abs_rel=0.03),
     ]
     out = {r["variant"]: r for r in A.recovered(rows)}
     assert out["v"]["gap"] == pytest.approx(0.20)
     assert out["v"]["ft-aggregator recovered"] == pytest.approx(0.75)
     assert out["v"]["ft-lora recovered"] == pytest.approx(-0.25)  # a fine-tune that made it worse says so
     assert out["same"]["ft-aggregator recovered"] is None  # no gap: nothing to recover
+    assert out["better"]["gap"] == pytest.approx(-0.01) and out["better"]["ft-aggregator recovered"] is None
 
 
 def test_accuracy_script_trains_evaluates_and_writes_its_table(tmp_path):
