@@ -478,6 +478,25 @@ def test_accuracy_recovered_fraction():
     assert out["better"]["gap"] == pytest.approx(-0.01) and out["better"]["ft-aggregator recovered"] is None
 
 
+def test_accuracy_fine_tune_depends_on_its_seed_alone():
+    """A variant's fine-tune repeats whatever ran before it (the LoRA initialisation and the batches come from its
+    seed), so that a run of some variants gives the rows of the full run."""
+    pytest.importorskip("peft")
+    A = _accuracy_module()
+    scenes = []
+    for i in range(2):
+        seq = A.render_sequence(0, i)
+        scenes.append(dict(images=torch.from_numpy(seq["images"]), depth=torch.from_numpy(seq["depth"])))
+    torch.manual_seed(0)
+    teacher = A.tiny_vggt(**A.MODEL).eval().requires_grad_(False)
+    runs = []
+    for noise in (1, 5):
+        torch.rand(noise)  # the global generator elsewhere
+        _, curve = A.fine_tune(teacher, A.VARIANTS["paper r=4"], scenes, scenes[:1], 2, 7, lora=True, every=1)
+        runs.append([c["abs_rel"] for c in curve])
+    assert runs[0] == runs[1] and runs[0][0] != runs[0][-1]
+
+
 def test_accuracy_script_trains_evaluates_and_writes_its_table(tmp_path):
     run = subprocess.run(
         [
