@@ -14,7 +14,7 @@ only across views: it renders them with exact ground truth (numpy), trains the r
     the held-out error every --curve-every steps (the learning curve).
 
     python benchmarks/accuracy.py --out benchmarks         # 40 min on 2 cores (24 of them training): the figures
-    python benchmarks/accuracy.py --quick --out /tmp/acc   # a minute: a smoke run (sizes below)
+    python benchmarks/accuracy.py --quick --out /tmp/acc   # 2 minutes: a smoke run (sizes below)
 
 Scenes: random-dot planes. Each sequence is one plane at depth d, uniform in [1, 3] metres, along
 the first camera's optical axis, tilted by up to TILT degrees about a random axis (0: fronto-parallel,
