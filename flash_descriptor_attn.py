@@ -34,6 +34,7 @@ __all__ = [
     "select_keyframes",
     "choose_keyframes",
     "num_keyframes",
+    "keyframe_slots",
     "gather_frames",
     "KMEANS_ITERS",
     "TIE_TOLERANCE",
@@ -80,16 +81,25 @@ def _shape(t) -> object:
 @dataclass(frozen=True)
 class FrameLayout:
     """How a sequence (B, S*P, C) splits into frames: frames S (with a shard, this process's), the patch grid height x
-    width, and patch_start_idx special tokens (camera + registers, 5 in VGGT) before each frame's h*w patch tokens."""
+    width, and patch_start_idx special tokens (camera + registers, 5 in VGGT) before each frame's h*w patch tokens.
+    max_frames: for one graph that serves any S up to it (torch.export): the keyframes then fill
+    num_keyframes(max_frames) slots, those beyond num_keyframes(S) masked (`keyframe_slots`); None: S's own count."""
 
     frames: int
     height: int
     width: int
     patch_start_idx: int
+    max_frames: int | None = None
 
     def __post_init__(self):
-        for name, minimum in (("frames", 1), ("height", 1), ("width", 1), ("patch_start_idx", 0)):
+        for name, minimum in (("height", 1), ("width", 1), ("patch_start_idx", 0)):
             _check_int(f"FrameLayout.{name}", getattr(self, name), minimum)
+        if not isinstance(self.frames, torch.SymInt):  # (torch.export's frame count stays symbolic)
+            _check_int("FrameLayout.frames", self.frames, 1)
+        if self.max_frames is not None:
+            _check_int("FrameLayout.max_frames", self.max_frames, 1)
+            if isinstance(self.frames, int) and self.frames > self.max_frames:
+                raise ValueError(f"FrameLayout.frames must be <= max_frames={self.max_frames}, got {self.frames}")
 
     @property
     def tokens_per_frame(self) -> int:  # P
@@ -153,14 +163,25 @@ def num_keyframes(frames: int, keyframe_every: int, min_keyframes: int = 1) -> i
     return 0 if k < min_keyframes else min(k, frames - 1)
 
 
+def keyframe_slots(frames, max_frames: int, keyframe_every: int, min_keyframes: int = 1, device=None) -> Tensor:
+    """(K,) bool, K = num_keyframes(max_frames, ...): which of a graph's K keyframe slots hold a keyframe at `frames`
+    frames, the first num_keyframes(frames, ...), computed with no branch on `frames` (a symbolic size under
+    torch.export: one graph on both sides of a keyframe boundary)."""
+    K = num_keyframes(max_frames, keyframe_every, min_keyframes)
+    j = torch.arange(K, device=device)
+    enough = torch.full_like(j, min_keyframes * keyframe_every) <= frames  # frames // keyframe_every >= min_keyframes
+    return ((j + 1) * keyframe_every <= frames) & (j + 2 <= frames) & enough  # j < frames // every, j < frames - 1
+
+
 # -- a layer's key/value set, built once per forward and attended a chunk of queries at a time --------
 class KeyValues(NamedTuple):
     """A global layer's key/value set for one forward (`DescriptorAttention.key_values`), attended by any frames'
     queries, a chunk at a time. tokens, pos: before projection, (B, L, C), (B, L, 2) or None; k, v: projected, normed,
     rotated, (B, heads, L, D) (None until `project_key_values`); frames, unit: S, U; grid: (height, width,
     patch_start_idx), which the queries' layout must share; anchor: None for one-forward attention ([every unit, frame
-    0's and the keyframes' patches]), with chunk_size the count of anchor tokens (frame 0's patches) before the S units
-    (a NamedTuple: torch.compile builds it)."""
+    0's and the keyframes' patches]), with chunk_size the count of anchor tokens (frame 0's patches) before the S units;
+    mask: (L,) bool, the keys that count (None: all), False for empty keyframe slots (`FrameLayout.max_frames`) (a
+    NamedTuple: torch.compile builds it)."""
 
     tokens: Tensor | None
     pos: Tensor | None
@@ -170,6 +191,7 @@ class KeyValues(NamedTuple):
     unit: int
     anchor: int | None = None
     grid: tuple | None = None
+    mask: Tensor | None = None
 
 
 # -- the rope as a linear map per position: one call of the rope a forward, not one a chunk -------------------
@@ -219,15 +241,18 @@ class RopeMap(nn.Module):
         if not bool((frames == self.positions.to(frames.dtype)).all()):
             raise ValueError("rope_map: these positions are not the map's positions in every frame")
 
-    def rotate(self, tokens: Tensor) -> Tensor:
-        """tokens (B, heads, n*P, D) of n whole frames, rotated as rope(tokens, positions of those frames)."""
-        P = self.tokens_per_frame
+    def rotate(self, tokens: Tensor, rows: Tensor | None = None) -> Tensor:
+        """tokens (B, heads, n*P, D) of n whole frames, rotated as rope(tokens, positions of those frames); with rows
+        (R,) long, indices into a frame's P positions: tokens (B, heads, n*R, D), n groups of R tokens at those
+        positions (a key/value set's units, anchors' patches)."""
+        P = self.tokens_per_frame if rows is None else rows.shape[0]
         if tokens.dim() != 4 or tokens.shape[2] % P:
-            raise ValueError(f"RopeMap.rotate takes (B, heads, n*{P}, D) tokens of whole frames, got {_shape(tokens)}")
+            raise ValueError(f"RopeMap.rotate takes (B, heads, n*{P}, D) tokens of whole groups, got {_shape(tokens)}")
         B, H, N, D = tokens.shape
-        rows = tokens.reshape(B * H * (N // P), P, D).transpose(0, 1)  # (P, B*H*n, D)
+        groups = tokens.reshape(B * H * (N // P), P, D).transpose(0, 1)  # (P, B*H*n, D)
+        maps = self._map(tokens.dtype, D, tokens.device)
         with _autocast_off(tokens.device):  # in the tokens' dtype, as the rope's own arithmetic
-            out = torch.bmm(rows, self._map(tokens.dtype, D, tokens.device))
+            out = torch.bmm(groups, maps if rows is None else maps.index_select(0, rows))
         return out.transpose(0, 1).reshape(B, H, N, D)
 
     def forward(self, tokens: Tensor, positions: Tensor) -> Tensor:
@@ -634,14 +659,28 @@ class DescriptorAttention(nn.Module):
         )
 
     def _key_values(
-        self, x, pos, layout, *, keyframes=None, shard=None, norm=None, frames_per_chunk=None, project=True
+        self,
+        x,
+        pos,
+        layout,
+        *,
+        keyframes=None,
+        shard=None,
+        norm=None,
+        frames_per_chunk=None,
+        project=True,
+        rope_map=None,
     ) -> KeyValues:
-        """key_values without the checks of its inputs (forward has made them)."""
+        """key_values without the checks of its inputs (forward has made them); rope_map: the keys rotate through it."""
         (B, _, C), n, P, psi = x.shape, layout.frames, layout.tokens_per_frame, layout.patch_start_idx
         whole = frames_per_chunk is None  # (no loop over a frame count that torch.compile keeps symbolic)
         bounds = [(0, n)] if whole else [(a, min(a + frames_per_chunk, n)) for a in range(0, n, frames_per_chunk)]
         total, streaming = n if shard is None else shard.total, self.chunk_size is not None
-        k_count = num_keyframes(total, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
+        most = total if layout.max_frames is None else layout.max_frames  # keyframe slots: a graph's for any S
+        k_count = num_keyframes(most, self.keyframe_every, self.min_keyframes) if self.keyframes else 0
+        active = None
+        if layout.max_frames is not None and k_count and not streaming and self.effective_ratio > 1:
+            active = keyframe_slots(total, most, self.keyframe_every, self.min_keyframes, x.device)
         choose = not streaming and self.effective_ratio > 1 and keyframes is None and k_count > 0
         frames = x.reshape(B, n, P, C)
         units_map = (
@@ -671,26 +710,39 @@ class DescriptorAttention(nn.Module):
         tokens, tpos = units.reshape(B, total * U, C), None if upos is None else upos.reshape(B, total * U, 2)
         if choose:  # (never when streaming: no keyframes)
             means = torch.cat(means, dim=1) if len(means) > 1 else means[0]
-            keyframes = choose_keyframes(gather_frames(means, shard), k_count, self.keyframe_selector)
+            keyframes = choose_keyframes(gather_frames(means, shard), k_count, self.keyframe_selector, active)
+        if active is not None:  # empty slots take frame 0, masked below
+            keyframes = torch.where(active, keyframes, torch.zeros_like(keyframes))
         anchors, count = self._anchor_list(B, x.device, None if streaming else keyframes), 0
         if anchors is not None:
             a_tok, a_pos = self.anchor_tokens(x, pos, layout, anchors, shard, norm=norm)
             count = a_tok.shape[1]
             first, second = ((a_tok, tokens), (a_pos, tpos)) if streaming else ((tokens, a_tok), (tpos, a_pos))
             tokens, tpos = torch.cat(first, dim=1), None if pos is None else torch.cat(second, dim=1)
-        kv = KeyValues(
-            tokens, tpos, None, None, total, U, count if streaming else None, (layout.height, layout.width, psi)
+        mask = None
+        if active is not None:  # every unit and frame 0's patches count; a keyframe slot's patches if it holds one
+            hw = layout.height * layout.width
+            kept = torch.ones(total * U + count - active.shape[0] * hw, dtype=torch.bool, device=x.device)
+            mask = torch.cat([kept, active.repeat_interleave(hw)])
+        grid = (layout.height, layout.width, psi)
+        kv = KeyValues(tokens, tpos, None, None, total, U, count if streaming else None, grid, mask)
+        return (
+            self.project_key_values(kv, None if whole else frames_per_chunk * P, rope_map=rope_map) if project else kv
         )
-        return self.project_key_values(kv, None if whole else frames_per_chunk * P) if project else kv
 
-    def project_key_values(self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False) -> KeyValues:
+    def project_key_values(
+        self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False, rope_map: RopeMap | None = None
+    ) -> KeyValues:
         """kv, k and v projected (qkv's last 2C, k_norm, rope) `piece` tokens at a time (None: all), the rope once on
-        every key; tokens kept if keep_tokens."""
+        every key (through rope_map if given); tokens kept if keep_tokens."""
         tokens, tpos = kv.tokens, kv.pos
         if tokens is None:
             raise ValueError("KeyValues without tokens: it is projected already (k, v) or empty")
         L = tokens.shape[1]
-        if piece is None or piece >= L:
+        if rope_map is not None:
+            k, v = self._normed_kv(tokens)
+            k = self._rotate_keys(k, kv, rope_map)
+        elif piece is None or piece >= L:
             k, v = self.project_kv(tokens, tpos)
         else:
             k = v = None
@@ -702,8 +754,23 @@ class DescriptorAttention(nn.Module):
             k = self._rotate(k, tpos, None)
         kept = (tokens, tpos) if keep_tokens else (None, None)
         return KeyValues(
-            *kept, k, v, kv.frames, kv.unit, kv.anchor, kv.grid
+            *kept, k, v, kv.frames, kv.unit, kv.anchor, kv.grid, kv.mask
         )  # (not _replace: torch 2.3.1 cannot compile it)
+
+    def _rotate_keys(self, k: Tensor, kv: KeyValues, rope_map: RopeMap) -> Tensor:
+        """The rope on a one-forward key set's keys (B, heads, L, D) through rope_map: each unit's at its tokens'
+        positions in the frame, then the anchors' at the patches'."""
+        if self.rope is None:
+            return k
+        if kv.anchor is not None:
+            raise ValueError("a rope map rotates one-forward key/value sets only (chunk_size=None)")
+        h, w, psi = kv.grid
+        units = kv.frames * kv.unit
+        rows = None if self.effective_ratio == 1 else self.unit_map(FrameLayout(1, h, w, psi), k.device)[0]
+        parts = [rope_map.rotate(k[:, :, :units], rows)]
+        if k.shape[2] > units:  # the anchors: full-resolution patches
+            parts.append(rope_map.rotate(k[:, :, units:], torch.arange(psi, psi + h * w, device=k.device)))
+        return torch.cat(parts, dim=2)
 
     def unit_length(self, layout: FrameLayout) -> int:
         """Tokens in one frame's key/value unit: psi + h'*w' (h'*w' without special tokens; P at ratio 1)."""
@@ -767,11 +834,16 @@ class DescriptorAttention(nn.Module):
         k, v = self._normed_kv(tokens)
         return self._rotate(k, pos, None), v
 
-    def attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
-        """Unmasked attention, (B, heads, N, D) x (B, heads, L, D) -> (B, heads, N, D)."""
+    def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Attention, (B, heads, N, D) x (B, heads, L, D) -> (B, heads, N, D); mask: (L,) bool, the keys that count
+        (None: all)."""
+        mask = None if mask is None else mask.view(1, 1, 1, -1)
         if self.fused_attn:
-            return F.scaled_dot_product_attention(q, k, v, dropout_p=self.attn_drop.p if self.training else 0.0)
+            p = self.attn_drop.p if self.training else 0.0
+            return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
         attn = (q * self.scale) @ k.transpose(-2, -1)  # (B, heads, N, L)
+        if mask is not None:
+            attn = attn.masked_fill(~mask, -math.inf)
         return self.attn_drop(attn.softmax(dim=-1)) @ v
 
     def output(self, out: Tensor) -> Tensor:
@@ -785,7 +857,7 @@ class DescriptorAttention(nn.Module):
         if kv.k is None:
             raise ValueError("KeyValues must be projected (project_key_values) before queries attend to them")
         if kv.anchor is None:
-            return self.attend(q, kv.k, kv.v)
+            return self.attend(q, kv.k, kv.v, kv.mask)
         n, P, S, U, a = layout.frames, layout.tokens_per_frame, kv.frames, kv.unit, kv.anchor
         c, p = self.chunk_size, (1 if self.mode == "dense" else self.retain_every)
         ku, vu = kv.k[:, :, a:].unflatten(2, (S, U)), kv.v[:, :, a:].unflatten(2, (S, U))  # (B, H, S, U, D)
@@ -863,8 +935,8 @@ class DescriptorAttention(nn.Module):
             return self.output(self.attend_key_values(q, kv, 0 if shard is None else shard.offset, layout))
         if self.mode == "dense" and shard is None:
             return self.full_attention(x, pos, rope_map)
-        kv = self._key_values(x, pos, layout, keyframes=keyframes, shard=shard)
-        return self.output(self.attend(self.project_q(x, pos, rope_map), kv.k, kv.v))
+        kv = self._key_values(x, pos, layout, keyframes=keyframes, shard=shard, rope_map=rope_map)
+        return self.output(self.attend(self.project_q(x, pos, rope_map), kv.k, kv.v, kv.mask))
 
 
 # -- keyframes: deterministic, tie-tolerant k-means ---------------------------------------------------
@@ -878,21 +950,25 @@ def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
     return torch.where(d <= d.amin(dim, keepdim=True) + tol, index, torch.full_like(index, n)).amin(dim)
 
 
-def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) -> Tensor:
+def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS, active: Tensor | None = None) -> Tensor:
     """k representative frames by k-means over per-frame features (B, S, C), e.g. the per-frame mean of the encoder's
     patch tokens: (B, k) long, sorted, distinct frames in 1..S-1 (frame 0 is an anchor already). A cluster's
     representative: its member nearest the centre (empty: the unchosen frame farthest from its own centre); NaN/Inf
     frames sit at the others' mean. Not decided by rounding: features centred, unit RMS norm, float64 distances (MPS:
     float32), within TIE_TOLERANCE tied (lower index wins). Deterministic (farthest-point start, `iters` Lloyd steps):
-    no RNG, no host sync, no gradient."""
+    no RNG, no host sync, no gradient. active: (k,) bool, True on a prefix (`keyframe_slots`): k slots of which the
+    active ones are k-means with that many clusters, as without `active`; the others hold S, after them (one graph for
+    any count)."""
     if not isinstance(frame_features, Tensor) or frame_features.dim() != 3:
         raise ValueError(f"frame_features must be a (B, S, C) tensor, got {_shape(frame_features)}")
     if not frame_features.is_floating_point():
         raise TypeError(f"frame_features must be floating point, got {frame_features.dtype}")
     B, S, _ = frame_features.shape
     _check_int("k", k, 0)
-    if k > S - 1:
+    if active is None and k > S - 1:
         raise ValueError(f"k must be <= S - 1 = {S - 1} (frame 0 is never a keyframe), got k={k}")
+    if active is not None and (not isinstance(active, Tensor) or active.dtype != torch.bool or active.shape != (k,)):
+        raise ValueError(f"active must be a ({k},) bool tensor, got {_shape(active)}")
     _check_int("iters", iters, 0)
     device = frame_features.device
     if k == 0:
@@ -906,12 +982,16 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
     mean = x.sum(dim=1, keepdim=True) / finite.sum(dim=1, keepdim=True).clamp_min(1)
     x = torch.where(finite, x - mean, torch.zeros_like(x))
     spread = (x * x).sum(-1).mean(dim=1)  # (B,) mean squared norm
-    x = x / spread.sqrt().clamp_min(torch.finfo(work).tiny)[:, None, None]  # unit mean squared norm: scale-free
+    scale = torch.where(spread > 0, spread.sqrt(), torch.ones_like(spread))  # (all alike: x is 0 already)
+    x = x / scale[:, None, None]  # unit mean squared norm: scale-free
     x2 = (x * x).sum(-1)  # (B, M)
     M, tol = x.shape[1], TIE_TOLERANCE
 
     def dist(c: Tensor) -> Tensor:  # (B, k', C) -> (B, M, k') Euclidean distances
-        return (x2[:, :, None] - 2 * x @ c.transpose(1, 2) + (c * c).sum(-1)[:, None, :]).clamp_min(0).sqrt()
+        return (x2[:, :, None] - 2 * torch.bmm(x, c.transpose(1, 2)) + (c * c).sum(-1)[:, None, :]).clamp_min(0).sqrt()
+
+    def live(d: Tensor) -> Tensor:  # (B, M, k): distances to inactive centres infinite
+        return d if active is None else torch.where(active, d, torch.full_like(d, math.inf))
 
     def pick(index: Tensor) -> Tensor:  # (B,) -> (B, 1, C)
         return x.gather(1, index[:, None, None].expand(-1, 1, x.shape[2]))
@@ -924,13 +1004,13 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
         centres, nearest = torch.cat([centres, c], dim=1), torch.minimum(nearest, dist(c)[:, :, 0])
 
     for _ in range(iters):  # Lloyd; an empty cluster keeps its centre
-        onehot = (_argmin(dist(centres), 2, tol)[..., None] == torch.arange(k, device=device)).to(x.dtype)  # (B, M, k)
+        onehot = (_argmin(live(dist(centres)), 2, tol)[..., None] == torch.arange(k, device=device)).to(x.dtype)
         counts = onehot.sum(dim=1)  # (B, k)
         centres = torch.where(
-            counts[..., None] > 0, (onehot.transpose(1, 2) @ x) / counts.clamp_min(1)[..., None], centres
+            counts[..., None] > 0, torch.bmm(onehot.transpose(1, 2), x) / counts.clamp_min(1)[..., None], centres
         )
 
-    d = dist(centres)  # (B, M, k)
+    d = live(dist(centres))  # (B, M, k)
     assign = _argmin(d, 2, tol)  # (B, M)
     member = assign[:, :, None] == torch.arange(k, device=device)  # (B, M, k)
     nonempty = member.any(dim=1)  # (B, k)
@@ -947,10 +1027,11 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS) 
         filler = _argmin(
             torch.where(chosen, torch.full_like(own, math.inf), -own), 1, tol
         )  # (B,) the farthest unchosen
-        empty = ~nonempty[:, j]
-        columns.append(torch.where(empty, filler, rep[:, j]))
+        empty = ~nonempty[:, j] if active is None else ~nonempty[:, j] & active[j]
+        column = torch.where(empty, filler, rep[:, j])
+        columns.append(column if active is None else torch.where(active[j], column, torch.full_like(column, M)))
         chosen = chosen | ((filler[:, None] == frames) & empty[:, None])
-    return torch.stack(columns, dim=1).sort(dim=1).values + 1  # back to frame indices 1..S-1
+    return torch.stack(columns, dim=1).sort(dim=1).values + 1  # back to frame indices 1..S-1 (inactive: S)
 
 
 def _check_keyframes(
@@ -975,14 +1056,20 @@ def _check_keyframes(
     return keyframes.long()
 
 
-def choose_keyframes(frame_features: Tensor, k: int, selector=None) -> Tensor | None:
+def choose_keyframes(frame_features: Tensor, k: int, selector=None, active: Tensor | None = None) -> Tensor | None:
     """(B, k) keyframes for per-frame features (B, S, C) of the whole sequence, or None when k = 0. selector: None
-    (k-means) or callable(frame_features, k) -> (B, k) long, checked (shape, dtype; range, distinct where no sync)."""
+    (k-means) or callable(frame_features, k) -> (B, k) long, checked (shape, dtype; range, distinct where no sync).
+    active: k slots, some empty (`select_keyframes`; k-means only)."""
     B, S, _ = frame_features.shape
     if k == 0:
         return None
     if selector is None:
-        return select_keyframes(frame_features, k)
+        return select_keyframes(frame_features, k, active=active)
+    if active is not None:
+        raise ValueError(
+            "a keyframe_selector serves a known frame count: a graph for any frame count (FrameLayout.max_frames) "
+            "chooses keyframes with k-means (keyframe_selector=None)"
+        )
     with torch.no_grad():
         picks = selector(frame_features.detach(), k)
     picks = _check_keyframes(picks, B, S, name="keyframe_selector output", anchors=True, host=True)
@@ -1348,7 +1435,8 @@ def _check_rope_map(attn, rope_map, layout: FrameLayout, pos) -> None:
         return
     if not isinstance(rope_map, RopeMap):
         raise TypeError(f"rope_map must be None or a RopeMap, got {type(rope_map).__name__}")
-    if rope_map.rope is not attn.rope:
+    exporting = getattr(torch.compiler, "is_exporting", bool)()  # (torch.export's tracer proxies modules: no identity)
+    if rope_map.rope is not attn.rope and not exporting:
         raise ValueError("rope_map must be made from this attention's rope (RopeMap(attn.rope, positions))")
     if rope_map.tokens_per_frame != layout.tokens_per_frame:
         raise ValueError(
@@ -1435,5 +1523,12 @@ def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None
             "frame_offset places x in a sequence whose key_values are given: pass key_values=..., got "
             f"frame_offset={frame_offset!r} alone"
         )
-    if keyframes is not None:  # the checks a keyframe_selector's output gets
+    if keyframes is not None and layout.max_frames is not None:  # slots, some empty: their shape
+        slots = num_keyframes(layout.max_frames, attn.keyframe_every, attn.min_keyframes)
+        if not isinstance(keyframes, Tensor) or tuple(keyframes.shape) != (B, slots):
+            raise ValueError(
+                f"keyframes must be ({B}, {slots}) slots for max_frames={layout.max_frames} (num_keyframes of it), "
+                f"got {_shape(keyframes)}"
+            )
+    elif keyframes is not None:  # the checks a keyframe_selector's output gets
         _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total, anchors=True)

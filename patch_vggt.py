@@ -28,6 +28,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import functools
+import inspect
 import itertools
 import os
 import warnings
@@ -55,6 +56,7 @@ try:  # inside a package: the sibling module; at a project's top level: the top-
         _shape,
         choose_keyframes,
         gather_frames,
+        keyframe_slots,
         num_keyframes,
     )
 except ImportError:
@@ -73,6 +75,7 @@ except ImportError:
         _shape,
         choose_keyframes,
         gather_frames,
+        keyframe_slots,
         num_keyframes,
     )
 
@@ -83,6 +86,8 @@ __all__ = [
     "stream_vggt",
     "infer_vggt",
     "INTERMEDIATES",
+    "export_vggt",
+    "OUTPUTS",
     "load_checkpoint",
     "resolve_options",
     "StreamOutput",
@@ -373,6 +378,9 @@ class _Call(NamedTuple):
     caches: list | None = None  # a stream's per-layer memories
     first: bool = True  # the call's frame 0 is the sequence's (slot 0 of the camera/register tokens)
     group: object = None
+    rope_map: RopeMap | None = None  # every rope of the call through this map (an exported graph's), made beforehand
+    frame_blocks: list | None = None  # with rope_map: the frame blocks calling it (_with_rope), in place of the model's
+    max_frames: int | None = None  # one graph for any frame count up to this (FrameLayout.max_frames)
 
 
 def _check_images(images, patch_size: int, name: str = "images", batched: bool = True, frames: int = 1) -> None:
@@ -403,12 +411,14 @@ def _check_images(images, patch_size: int, name: str = "images", batched: bool =
         raise ValueError(f"image height and width must be multiples of patch_size={patch_size}, got H={H}, W={W}")
 
 
-def _layout(agg: nn.Module, images, group) -> tuple[FrameLayout, SequenceShard | None]:
+def _layout(agg: nn.Module, images, group, max_frames=None) -> tuple[FrameLayout, SequenceShard | None]:
+    if group is not None and _exporting():
+        raise ValueError(_NO_EXPORT["sequence parallelism"])
     shard = _exchange(group, images) if group is not None else None  # first: a bad slice raises on every rank
     p = _patch_size(agg)
     _check_images(images, p)
     B, S, _, H, W = images.shape
-    return FrameLayout(S, H // p, W // p, int(agg.patch_start_idx)), shard
+    return FrameLayout(S, H // p, W // p, int(agg.patch_start_idx), max_frames), shard
 
 
 def _embed(agg: nn.Module, images: Tensor, first: bool) -> tuple[Tensor, Tensor]:
@@ -506,12 +516,16 @@ def _features(patches: Tensor) -> Tensor:
     return patches.detach().mean(dim=2, dtype=torch.promote_types(patches.dtype, torch.float32))
 
 
-def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard | None) -> Tensor | None:
+def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard | None, most=None) -> Tensor | None:
     """(B, k) keyframes for every global layer from features (B, n, C); wanted: (keyframe_every, min_keyframes,
-    selector)."""
+    selector); most: max_frames, for (B, K) slots (those beyond the count for n frames empty)."""
     if wanted is None:
         return None
     every, least, selector = wanted
+    if most is not None:
+        k = num_keyframes(most, every, least)
+        active = keyframe_slots(means.shape[1], most, every, least, means.device) if k else None
+        return choose_keyframes(means, k, selector, active)
     if (k := num_keyframes(means.shape[1] if shard is None else shard.total, every, least)) == 0:
         return None
     means = gather_frames(means, shard)
@@ -580,19 +594,21 @@ def _cached_layers(agg: nn.Module) -> set:
 
 def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
     """The aggregator's forward: (per layer cat(frame_out, global_out) (B, S, P, 2C) or None, patch_start_idx)."""
-    layout, shard = _layout(agg, images, call.group)
+    layout, shard = _layout(agg, images, call.group, call.max_frames)
     B, S, P = images.shape[0], layout.frames, layout.tokens_per_frame
     tokens, patches = _embed(agg, images, call.first and (shard is None or shard.offset == 0))
-    keyframes = _keyframes(call.keyframes, None if call.keyframes is None else _features(patches), shard)
-    del patches
+    means = None if call.keyframes is None else _features(patches)
+    keyframes = _keyframes(call.keyframes, means, shard, call.max_frames)
+    del patches, means
     (pos, tiled), C = _positions(agg, B * S, layout, images.device), tokens.shape[-1]
     if call.caches is not None and pos is not None and not _alike_per_frame(pos, tiled):
         raise ValueError(
             "stream_vggt needs a position getter that gives every frame the same positions (its chunks would "
             "take the positions of a chunk's frames, not of the stream's); run model(images) or infer_vggt"
         )
-    step = call.frames_per_chunk
-    rope_map = _rope_map(agg, pos, tiled) if step is not None and step < S else None  # the rope's work once
+    step, rope_map, frame_blocks = call.frames_per_chunk, call.rope_map, call.frame_blocks or agg.frame_blocks
+    if rope_map is None and step is not None and step < S:
+        rope_map = _rope_map(agg, pos, tiled)  # the rope's work once
     x, gpos = tokens.reshape(B * S, P, C), None if pos is None else pos.reshape(B, S * P, 2)
     arguments = dict(layout=layout, keyframes=keyframes, shard=shard, frames_per_chunk=step)
     cached, outputs = _cached_layers(agg), []
@@ -601,7 +617,7 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
         for kind, i in blocks:
             rope_map = _current(rope_map, pos)
             if kind == "frame":
-                x = _rows(agg, agg.frame_blocks[i], x.reshape(B * S, P, C), pos, step, rope_map)
+                x = _rows(agg, frame_blocks[i], x.reshape(B * S, P, C), pos, step, rope_map)
             else:
                 cache = None if call.caches is None else call.caches[i]
                 extra = {"cache": cache, "rope_map": rope_map}
@@ -1136,6 +1152,136 @@ def _whole_model(caller: str, model: nn.Module, on_chunk, output_device) -> tupl
     return inner, agg, output_device
 
 
+# -- one exported graph for any frame count (torch.export, then ONNX) ----------------------------------------
+OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")  # an exported graph's, in order
+_NO_EXPORT = {
+    "stream_vggt": "stream_vggt does not export: its descriptor memory is state carried from call to call; export "
+    "the one-forward model with export_vggt and run streams in PyTorch",
+    "infer_vggt": "infer_vggt does not export: it loops over the frames in chunks and copies between host and "
+    "device; export_vggt exports the one-forward model (every frame at once)",
+    "sequence parallelism": "a model patched with a process_group does not export: sequence parallelism exchanges "
+    "sizes and frames between processes; patch it without one for export_vggt",
+}
+
+
+def _exporting() -> bool:
+    """Whether torch.export is tracing this call (torch 2.3.1 has no way to say: False)."""
+    is_exporting = getattr(torch.compiler, "is_exporting", None)
+    return bool(is_exporting is not None and is_exporting())
+
+
+def _takes(module: nn.Module, name: str) -> bool:
+    try:
+        return name in inspect.signature(module.forward).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+class _ExportedVGGT(nn.Module):
+    """A patched VGGT's forward as export_vggt traces it: images (B, S, 3, H, W) -> OUTPUTS, for any S up to
+    max_frames: the loop with keyframe slots (FrameLayout.max_frames) and every rope through the per-position map made
+    here (upstream's rope reads positions.max() on the host), the heads on every frame at once."""
+
+    def __init__(self, model: nn.Module, images: Tensor, max_frames: int):
+        super().__init__()
+        inner = _unwrap(model)
+        if (agg := get_aggregator(inner)) is inner:
+            raise ValueError("export_vggt needs the whole VGGT model (its heads), got its Aggregator")
+        if (config := agg.__dict__.get(_STATE)) is None:
+            raise ValueError(
+                "export_vggt exports a patched model: patch_vggt(model, ...) first (mode='dense' for VGGT's dense "
+                "global attention)"
+            )
+        if config.group is not None:
+            raise ValueError(_NO_EXPORT["sequence parallelism"])
+        if config.options["chunk_size"] is not None:
+            raise ValueError(
+                f"chunk_size={config.options['chunk_size']} (streaming-equivalent attention) loops over the frames "
+                "chunk by chunk and does not export: patch with chunk_size=None (the paper or release preset)"
+            )
+        if config.options["keyframe_selector"] is not None:
+            raise ValueError(
+                "a keyframe_selector does not export (it is Python called on each call's frame count): patch with "
+                "keyframe_selector=None (k-means) for export_vggt"
+            )
+        _check_structure(agg)
+        _check_forward_not_overridden("the model", inner)
+        B, S, _, H, W = images.shape
+        p = _patch_size(agg)
+        layout = FrameLayout(2, H // p, W // p, int(agg.patch_start_idx))
+        rope_map = None
+        if getattr(agg, "rope", None) is not None:
+            pos, tiled = _positions(agg, 2, layout, images.device)
+            if (rope_map := _rope_map(agg, pos, tiled)) is None:
+                raise ValueError(
+                    "export_vggt rotates every token through a per-position map of the aggregator's rope, which "
+                    "needs every frame at the same positions, every block on the aggregator's rope and no hooks on "
+                    "the rope or on a block's forward input: one of these does not hold"
+                )
+            rope_map.version = None
+            with torch.inference_mode(False), torch.no_grad():  # the map made now: no rope call in the graph
+                for dtype in {t.dtype for t in inner.parameters() if t.is_floating_point()}:
+                    rope_map._map(dtype, _block(agg.global_blocks[0]).attn.head_dim, images.device)
+        self.model = inner
+        # (copies of the frame blocks calling the map, registered here: torch.export traces the modules it knows)
+        self.frame_blocks = (
+            None if rope_map is None else nn.ModuleList(_with_rope(b, rope_map) for b in agg.frame_blocks)
+        )
+        self.call = config.call(agg)._replace(
+            frames_per_chunk=None, rope_map=rope_map, max_frames=max_frames, frame_blocks=self.frame_blocks
+        )
+        heads = [name for name, _ in _DENSE_HEADS if getattr(inner, name, None) is not None]
+        self.whole = {name: _takes(getattr(inner, name), "frames_chunk_size") for name in heads}
+
+    def forward(self, images: Tensor) -> dict:
+        model = self.model
+        tokens_list, psi = _aggregate(get_aggregator(model), images, self.call)
+        out = {}
+        with _heads_autocast(images.device):
+            if getattr(model, "camera_head", None) is not None:
+                out["pose_enc"] = model.camera_head(tokens_list)[-1]
+            for name, keys in _DENSE_HEADS:
+                if name in self.whole:  # every frame at once (upstream's heads loop over chunks of 8 by default)
+                    whole = dict(frames_chunk_size=None) if self.whole[name] else {}
+                    out[keys[0]], out[keys[1]] = getattr(model, name)(tokens_list, images, psi, **whole)
+        return out
+
+
+def export_vggt(model: nn.Module, images: Tensor, *, max_frames: int, min_frames: int = 2, strict: bool = False):
+    """torch.export of a patched VGGT for any frame count from min_frames to max_frames: one ExportedProgram taking
+    images (B, S, 3, H, W) in [0, 1] and returning a dict of OUTPUTS (pose_enc, depth, depth_conf, world_points,
+    world_points_conf), as model(images) would. images: an example; B, H and W are the graph's, S dynamic. The graph
+    has num_keyframes(max_frames) keyframe slots, k-means filling the first num_keyframes(S) and the rest masked, so
+    that it runs on both sides of a keyframe boundary; no rope is called in it (a per-position map of the aggregator's
+    rope, made here, rotates every token); the heads run on every frame at once. torch.onnx.export(program, ...,
+    dynamo=True) writes it as one ONNX file. Not exported: stream_vggt (state), infer_vggt (chunks, host copies),
+    sequence parallelism, a keyframe_selector (refused with a ValueError). The model is not changed."""
+    _check_int("max_frames", max_frames, 2)
+    _check_int("min_frames", min_frames, 2)
+    if min_frames > max_frames:
+        raise ValueError(f"min_frames must be <= max_frames, got {min_frames} > {max_frames}")
+    from torch.fx.experimental import _config as shapes  # (torch.onnx.export sets the same option)
+
+    if not hasattr(torch.compiler, "is_exporting") or not hasattr(shapes, "backed_size_oblivious"):
+        raise RuntimeError(
+            f"export_vggt needs a torch.export that says it is exporting and reasons about sizes as torch.onnx does "
+            f"(torch.compiler.is_exporting, backed_size_oblivious; tested with torch 2.16), this is torch "
+            f"{torch.__version__}"
+        )
+    _check_images(images, _patch_size(get_aggregator(_unwrap(model))))
+    if not min_frames <= images.shape[1] <= max_frames:
+        raise ValueError(
+            f"images must hold min_frames..max_frames = {min_frames}..{max_frames} frames, got shape "
+            f"{tuple(images.shape)}"
+        )
+    module = _ExportedVGGT(model, images, max_frames)
+    frames = torch.export.Dim("frames", min=min_frames, max=max_frames)
+    # sizes reasoned about as torch.onnx.export does (a frame count of 2 leaves one k-means candidate: no separate
+    # graph for a dimension of size 1)
+    with torch.no_grad(), shapes.patch(backed_size_oblivious=True):
+        return torch.export.export(module, (images,), dynamic_shapes={"images": {1: frames}}, strict=strict)
+
+
 # -- chunk-recursive streaming ---------------------------------------------------------------------
 class StreamOutput(dict):
     """VGGT-style predictions with, as attributes: `cache_bytes`, the memory's size (all global layers) after the chunk
@@ -1490,6 +1636,8 @@ def stream_vggt(
     resume: the `.state` of an earlier result (or of a chunk's predictions): `images` continue that stream exactly (pass
         the same options); a pending short last chunk is run again.
     options: ratio, resize, layers, other_layers, special_tokens, first_frame (see patch_vggt)."""
+    if _exporting():
+        raise ValueError(_NO_EXPORT["stream_vggt"])
     if query_points is not None:
         raise ValueError("stream_vggt does not support the tracking head: query_points must be None")
     if store not in DescriptorCache.STORES:
@@ -1878,6 +2026,8 @@ def infer_vggt(
     host_allocator: host_allocator(shape, dtype) -> a CPU tensor of that shape and dtype, for every buffer kept in host
     memory (intermediates="cpu", and the outputs when the model is on CUDA and output_device is "cpu"); default:
     exact-size buffers, page-locked on CUDA until the call returns."""
+    if _exporting():
+        raise ValueError(_NO_EXPORT["infer_vggt"])
     if query_points is not None:
         raise ValueError("infer_vggt does not support the tracking head: query_points must be None")
     _check_int("frames_per_chunk", frames_per_chunk, 1)

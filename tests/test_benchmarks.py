@@ -226,7 +226,9 @@ def test_gpu_check_runs_a_warm_up_with_chunks_and_keyframes_and_writes_one_json(
     chosen = []
     original = flash_descriptor_attn.select_keyframes
     monkeypatch.setattr(
-        flash_descriptor_attn, "select_keyframes", lambda f, k, *a: (chosen.append(f.shape[1]), original(f, k, *a))[1]
+        flash_descriptor_attn,
+        "select_keyframes",
+        lambda f, k, *a, **kw: (chosen.append(f.shape[1]), original(f, k, *a, **kw))[1],
     )
     out = tmp_path / "gpu.json"
     rc, records = _run_gpu_main(
