@@ -247,7 +247,8 @@ class RopeMap(nn.Module):
         positions (a key/value set's units, anchors' patches)."""
         P = self.tokens_per_frame if rows is None else rows.shape[0]
         if tokens.dim() != 4 or tokens.shape[2] % P:
-            raise ValueError(f"RopeMap.rotate takes (B, heads, n*{P}, D) tokens of whole groups, got {_shape(tokens)}")
+            whole = "whole frames" if rows is None else "whole groups of the rows' positions"
+            raise ValueError(f"RopeMap.rotate takes (B, heads, n*{P}, D) tokens of {whole}, got {_shape(tokens)}")
         B, H, N, D = tokens.shape
         groups = tokens.reshape(B * H * (N // P), P, D).transpose(0, 1)  # (P, B*H*n, D)
         maps = self._map(tokens.dtype, D, tokens.device)

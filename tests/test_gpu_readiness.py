@@ -130,6 +130,11 @@ def test_the_rope_map_is_the_models_rope_and_calls_it_once():
         torch.testing.assert_close(rope_map(q, rows), agg.rope(q, rows), rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(rope_map.rotate(q), agg.rope(q, rows), rtol=1e-12, atol=1e-12)
     assert len(calls) == 1 + 2 * 3  # the basis once, then the references
+    rows = torch.tensor([0, 7, 3, 16])  # groups of tokens at these of a frame's positions (a key set's units)
+    q = torch.randn(2, 4, 3 * len(rows), 8, dtype=torch.float64)
+    at = pos[0][rows].repeat(3, 1)[None].expand(2, -1, -1)
+    torch.testing.assert_close(rope_map.rotate(q, rows), agg.rope(q, at), rtol=1e-12, atol=1e-12)
+    calls.clear()
     with pytest.raises(ValueError, match="whole frames"):  # not whole frames: refused, never a wrong rotation
         rope_map.rotate(torch.randn(1, 4, pos.shape[1] + 1, 8))
     with pytest.raises(ValueError, match=r"\(P, 2\)"):
