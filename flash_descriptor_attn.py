@@ -951,7 +951,9 @@ def _argmin(d: Tensor, dim: int, tol: float) -> Tensor:
     return torch.where(d <= d.amin(dim, keepdim=True) + tol, index, torch.full_like(index, n)).amin(dim)
 
 
-def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS, active: Tensor | None = None) -> Tensor:
+def select_keyframes(
+    frame_features: Tensor, k: int, iters: int = KMEANS_ITERS, active: Tensor | None = None, work=None
+) -> Tensor:
     """k representative frames by k-means over per-frame features (B, S, C), e.g. the per-frame mean of the encoder's
     patch tokens: (B, k) long, sorted, distinct frames in 1..S-1 (frame 0 is an anchor already). A cluster's
     representative: its member nearest the centre (empty: the unchosen frame farthest from its own centre); NaN/Inf
@@ -959,7 +961,8 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS, 
     float32), within TIE_TOLERANCE tied (lower index wins). Deterministic (farthest-point start, `iters` Lloyd steps):
     no RNG, no host sync, no gradient. active: (k,) bool, True on a prefix (`keyframe_slots`): k slots of which the
     active ones are k-means with that many clusters, as without `active`; the others hold S, after them (one graph for
-    any count)."""
+    any count). work: the dtype of its arithmetic, None for float64 (float32 on MPS), torch.float32 for a graph that
+    runs where float64 does not (TensorRT)."""
     if not isinstance(frame_features, Tensor) or frame_features.dim() != 3:
         raise ValueError(f"frame_features must be a (B, S, C) tensor, got {_shape(frame_features)}")
     if not frame_features.is_floating_point():
@@ -974,7 +977,10 @@ def select_keyframes(frame_features: Tensor, k: int, iters: int = KMEANS_ITERS, 
     device = frame_features.device
     if k == 0:
         return torch.zeros(B, 0, dtype=torch.long, device=device)
-    work = torch.float32 if device.type == "mps" else torch.float64
+    if work is None:
+        work = torch.float32 if device.type == "mps" else torch.float64
+    elif work not in (torch.float32, torch.float64):
+        raise ValueError(f"work must be None, torch.float32 or torch.float64, got {work!r}")
     x = frame_features.detach()[:, 1:].to(work)  # (B, M, C) candidates: frames 1..S-1
     finite = torch.isfinite(x).all(
         -1, keepdim=True
@@ -1057,15 +1063,18 @@ def _check_keyframes(
     return keyframes.long()
 
 
-def choose_keyframes(frame_features: Tensor, k: int, selector=None, active: Tensor | None = None) -> Tensor | None:
+def choose_keyframes(
+    frame_features: Tensor, k: int, selector=None, active: Tensor | None = None, work=None
+) -> Tensor | None:
     """(B, k) keyframes for per-frame features (B, S, C) of the whole sequence, or None when k = 0. selector: None
     (k-means) or callable(frame_features, k) -> (B, k) long, checked (shape, dtype; range, distinct where no sync).
-    active: k slots, some empty (`select_keyframes`; k-means only)."""
+    active, work: k slots, some empty, and the k-means' dtype (`select_keyframes`; k-means only)."""
     B, S, _ = frame_features.shape
     if k == 0:
         return None
     if selector is None:
-        return select_keyframes(frame_features, k, active=active)
+        return select_keyframes(frame_features, k, active=active, work=work)
+
     if active is not None:
         raise ValueError(
             "a keyframe_selector serves a known frame count: a graph for any frame count (FrameLayout.max_frames) "

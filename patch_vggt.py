@@ -1,12 +1,13 @@
 """Patch an existing VGGT model so that its global blocks use descriptor attention.
 
-    from patch_vggt import patch_vggt, unpatch_vggt, stream_vggt, infer_vggt, load_checkpoint
+    from patch_vggt import patch_vggt, unpatch_vggt, stream_vggt, infer_vggt, export_vggt, load_checkpoint
     model = patch_vggt(VGGT.from_pretrained("facebook/VGGT-1B"))   # the paper: r=4, bilinear, every layer
     model = patch_vggt(model, preset="release")                    # the official flashvggt.pt semantics
     predictions = model(images)                                    # same outputs, keys, parameters
     model = unpatch_vggt(model)                                    # back to dense, bit for bit
     out = stream_vggt(model, images, chunk_size=10, retain_every=5)  # chunk-recursive streaming
     out = infer_vggt(model, images, frames_per_chunk=32)           # one forward in bounded memory
+    program = export_vggt(model, images, max_frames=64)            # torch.export, any frame count (then ONNX)
 
 The patch runs the aggregator's loop itself, so the frame layout (S, h = H // patch_size, w = W // patch_size,
 patch_start_idx) and the call's keyframes (k-means over the per-frame mean of the encoder's patch tokens, once a
@@ -19,8 +20,9 @@ and `infer_vggt` run the same loop on private copies of the global blocks (shari
 The file in its order. The core, complete without the rest: presets, finding the model, the loop (`_aggregate`), the
 modules the patch adopts (`DescriptorBlock`), patch / unpatch, sequence parallelism, `load_checkpoint`. Then, each
 reached only through its public function and built on the core: the heads as VGGT.forward runs them (shared by the
-two below), chunk-recursive streaming (`stream_vggt`), bounded-memory inference (`infer_vggt`), and the copies
-between host and device they both use.
+three below), one exported graph (`export_vggt`), chunk-recursive streaming (`stream_vggt`), bounded-memory inference
+(`infer_vggt`), and the copies between host and device the last two use.
+
 """
 
 from __future__ import annotations
@@ -380,6 +382,7 @@ class _Call(NamedTuple):
     group: object = None
     rope_map: RopeMap | None = None  # every rope of the call through this map (an exported graph's), made beforehand
     frame_blocks: list | None = None  # with rope_map: the frame blocks calling it (_with_rope), in place of the model's
+    kmeans_dtype: torch.dtype | None = None  # the keyframe k-means' arithmetic (None: float64)
     max_frames: int | None = None  # one graph for any frame count up to this (FrameLayout.max_frames)
 
 
@@ -516,16 +519,17 @@ def _features(patches: Tensor) -> Tensor:
     return patches.detach().mean(dim=2, dtype=torch.promote_types(patches.dtype, torch.float32))
 
 
-def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard | None, most=None) -> Tensor | None:
-    """(B, k) keyframes for every global layer from features (B, n, C); wanted: (keyframe_every, min_keyframes,
-    selector); most: max_frames, for (B, K) slots (those beyond the count for n frames empty)."""
+def _keyframes(wanted: tuple | None, means: Tensor | None, shard: SequenceShard | None, most=None, work=None):
+    """(B, k) keyframes for every global layer from features (B, n, C), or None; wanted: (keyframe_every,
+    min_keyframes, selector); most: max_frames, for (B, K) slots (those beyond the count for n frames empty); work: the
+    k-means' dtype."""
     if wanted is None:
         return None
     every, least, selector = wanted
     if most is not None:
         k = num_keyframes(most, every, least)
         active = keyframe_slots(means.shape[1], most, every, least, means.device) if k else None
-        return choose_keyframes(means, k, selector, active)
+        return choose_keyframes(means, k, selector, active, work)
     if (k := num_keyframes(means.shape[1] if shard is None else shard.total, every, least)) == 0:
         return None
     means = gather_frames(means, shard)
@@ -598,7 +602,7 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
     B, S, P = images.shape[0], layout.frames, layout.tokens_per_frame
     tokens, patches = _embed(agg, images, call.first and (shard is None or shard.offset == 0))
     means = None if call.keyframes is None else _features(patches)
-    keyframes = _keyframes(call.keyframes, means, shard, call.max_frames)
+    keyframes = _keyframes(call.keyframes, means, shard, call.max_frames, call.kmeans_dtype)
     del patches, means
     (pos, tiled), C = _positions(agg, B * S, layout, images.device), tokens.shape[-1]
     if call.caches is not None and pos is not None and not _alike_per_frame(pos, tiled):
@@ -1182,7 +1186,7 @@ class _ExportedVGGT(nn.Module):
     max_frames: the loop with keyframe slots (FrameLayout.max_frames) and every rope through the per-position map made
     here (upstream's rope reads positions.max() on the host), the heads on every frame at once."""
 
-    def __init__(self, model: nn.Module, images: Tensor, max_frames: int):
+    def __init__(self, model: nn.Module, images: Tensor, max_frames: int, kmeans_dtype=None):
         super().__init__()
         inner = _unwrap(model)
         if (agg := get_aggregator(inner)) is inner:
@@ -1228,7 +1232,11 @@ class _ExportedVGGT(nn.Module):
             None if rope_map is None else nn.ModuleList(_with_rope(b, rope_map) for b in agg.frame_blocks)
         )
         self.call = config.call(agg)._replace(
-            frames_per_chunk=None, rope_map=rope_map, max_frames=max_frames, frame_blocks=self.frame_blocks
+            frames_per_chunk=None,
+            rope_map=rope_map,
+            max_frames=max_frames,
+            frame_blocks=self.frame_blocks,
+            kmeans_dtype=kmeans_dtype,
         )
         heads = [name for name, _ in _DENSE_HEADS if getattr(inner, name, None) is not None]
         self.whole = {name: _takes(getattr(inner, name), "frames_chunk_size") for name in heads}
@@ -1243,11 +1251,15 @@ class _ExportedVGGT(nn.Module):
             for name, keys in _DENSE_HEADS:
                 if name in self.whole:  # every frame at once (upstream's heads loop over chunks of 8 by default)
                     whole = dict(frames_chunk_size=None) if self.whole[name] else {}
-                    out[keys[0]], out[keys[1]] = getattr(model, name)(tokens_list, images, psi, **whole)
+                    head = getattr(model, name)
+                    out[keys[0]], out[keys[1]] = head(tokens_list, images=images, patch_start_idx=psi, **whole)
+
         return out
 
 
-def export_vggt(model: nn.Module, images: Tensor, *, max_frames: int, min_frames: int = 2, strict: bool = False):
+def export_vggt(
+    model: nn.Module, images: Tensor, *, max_frames: int, min_frames: int = 2, kmeans_dtype: torch.dtype = torch.float64
+):
     """torch.export of a patched VGGT for any frame count from min_frames to max_frames: one ExportedProgram taking
     images (B, S, 3, H, W) in [0, 1] and returning a dict of OUTPUTS (pose_enc, depth, depth_conf, world_points,
     world_points_conf), as model(images) would. images: an example; B, H and W are the graph's, S dynamic. The graph
@@ -1255,7 +1267,9 @@ def export_vggt(model: nn.Module, images: Tensor, *, max_frames: int, min_frames
     that it runs on both sides of a keyframe boundary; no rope is called in it (a per-position map of the aggregator's
     rope, made here, rotates every token); the heads run on every frame at once. torch.onnx.export(program, ...,
     dynamo=True) writes it as one ONNX file. Not exported: stream_vggt (state), infer_vggt (chunks, host copies),
-    sequence parallelism, a keyframe_selector (refused with a ValueError). The model is not changed."""
+    sequence parallelism, a keyframe_selector (refused with a ValueError). kmeans_dtype: the keyframe k-means'
+    arithmetic, float64 as in eager (exact; onnxruntime runs it) or float32, for runtimes without float64 (TensorRT);
+    the graph has no other float64. The model is not changed."""
     _check_int("max_frames", max_frames, 2)
     _check_int("min_frames", min_frames, 2)
     if min_frames > max_frames:
@@ -1274,12 +1288,14 @@ def export_vggt(model: nn.Module, images: Tensor, *, max_frames: int, min_frames
             f"images must hold min_frames..max_frames = {min_frames}..{max_frames} frames, got shape "
             f"{tuple(images.shape)}"
         )
-    module = _ExportedVGGT(model, images, max_frames)
+    if kmeans_dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"kmeans_dtype must be torch.float64 or torch.float32, got {kmeans_dtype!r}")
+    module = _ExportedVGGT(model, images, max_frames, kmeans_dtype)
     frames = torch.export.Dim("frames", min=min_frames, max=max_frames)
     # sizes reasoned about as torch.onnx.export does (a frame count of 2 leaves one k-means candidate: no separate
     # graph for a dimension of size 1)
     with torch.no_grad(), shapes.patch(backed_size_oblivious=True):
-        return torch.export.export(module, (images,), dynamic_shapes={"images": {1: frames}}, strict=strict)
+        return torch.export.export(module, (images,), dynamic_shapes={"images": {1: frames}}, strict=False)
 
 
 # -- chunk-recursive streaming ---------------------------------------------------------------------

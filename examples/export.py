@@ -65,6 +65,12 @@ def parse_args(argv=None):
     ap.add_argument("--layers", type=int, default=4, help="layers of the reference VGGT (default 4)")
     ap.add_argument("--check", type=int, nargs="*", help="frame counts to run in onnxruntime (default: see above)")
     ap.add_argument("--tolerance", type=float, default=1e-4, help="largest relative difference allowed (1e-4)")
+    ap.add_argument(
+        "--kmeans-dtype",
+        choices=("float64", "float32"),
+        default="float64",
+        help="the keyframe k-means' arithmetic: float64 as in PyTorch (default), float32 for TensorRT (no float64)",
+    )
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of each, interleaved (default 3)")
     ap.add_argument("--vggt-checkpoint", help="upstream VGGT-1B's model.pt (needs `import vggt`)")
     ap.add_argument("--flashvggt-checkpoint", help="an official FlashVGGT checkpoint to load into it")
@@ -152,7 +158,8 @@ def main(argv=None) -> int:
     example = torch.rand(1, low, 3, args.height, args.width, generator=g)
 
     start = time.perf_counter()
-    program = export_vggt(model, example, max_frames=high, min_frames=low)
+    kmeans = getattr(torch, args.kmeans_dtype)
+    program = export_vggt(model, example, max_frames=high, min_frames=low, kmeans_dtype=kmeans)
     exported = time.perf_counter() - start
     (frames,) = program.range_constraints.values()
     print(f"torch.export: {exported:.1f} s; the frame count ranges over [{frames.lower}, {frames.upper}]")
@@ -164,6 +171,10 @@ def main(argv=None) -> int:
     dims = [d.dim_param or d.dim_value for d in graph.graph.input[0].type.tensor_type.shape.dim]
     opset = next(o.version for o in graph.opset_import if o.domain in ("", "ai.onnx"))
     ops = collections.Counter(n.op_type for n in graph.graph.node if n.op_type in COUNTED_OPS)
+    doubles = sum(
+        n.op_type == "Cast" and any(a.name == "to" and a.i == onnx.TensorProto.DOUBLE for a in n.attribute)
+        for n in graph.graph.node
+    )
     size = os.path.getsize(args.out) + sum(
         os.path.getsize(os.path.join(os.path.dirname(os.path.abspath(args.out)), t.external_data[0].value))
         for t in graph.graph.initializer
@@ -171,7 +182,8 @@ def main(argv=None) -> int:
     )
     print(
         f"ONNX: {args.out}, {size / 2**20:.1f} MiB, opset {opset}, written in {written:.1f} s, checker passed; one "
-        f"graph, input images {dims}; ops {', '.join(f'{op} {n}' for op, n in sorted(ops.items()))}"
+        f"graph, input images {dims}; ops {', '.join(f'{op} {n}' for op, n in sorted(ops.items()))}; casts to float64 "
+        f"{doubles}{' (the k-means: --kmeans-dtype float32 for TensorRT)' if doubles else ''}"
     )
 
     session = onnxruntime.InferenceSession(args.out, providers=["CPUExecutionProvider"])

@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import subprocess
 import sys
 
 import pytest
+import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+needs_export_and_onnx = pytest.mark.skipif(
+    not hasattr(torch.compiler, "is_exporting")
+    or not all(importlib.util.find_spec(m) for m in ("onnx", "onnxruntime", "onnxscript")),
+    reason="examples/export.py needs the newest torch's export and onnx, onnxruntime, onnxscript",
+)
 
 
 def test_quickstart_default_path():
@@ -428,3 +435,16 @@ def test_cameras_json_records_what_produced_it(tmp_path):
     made = json.loads((tmp_path / "scene" / "cameras.json").read_text())["produced_by"]
     assert made["preset"] == "paper" and made["run"] == "stream" and made["chunk_size"] == 2 and made["width"] == 56
     assert made["memory_budget"] is None and made["frames_per_chunk"] is None and made["source"] == str(frames)
+
+
+@needs_export_and_onnx
+def test_the_export_command(tmp_path):
+    out = tmp_path / "model.onnx"
+    cmd = [sys.executable, os.path.join(ROOT, "examples", "export.py"), "--frames", "2..8", "--keyframe-every", "3"]
+    cmd += ["--layers", "2", "--width", "56", "--height", "42", "--repeats", "1", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert out.is_file() and "checker passed; one graph" in done.stdout
+    keyframes = [int(k) for k in re.findall(r"S =\s+\d+ \(k = (\d+)\)", done.stdout)]
+    assert len(keyframes) >= 3 and 0 in keyframes and max(keyframes) > 0  # both sides of a keyframe boundary
+    assert "onnxruntime" in done.stdout and "largest difference" in done.stdout

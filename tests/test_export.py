@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import re
 import subprocess
 import sys
 
@@ -162,19 +161,24 @@ def test_an_old_torch_is_told_what_export_needs():
 
 @needs_export
 @needs_onnx
-def test_one_onnx_file_runs_in_onnxruntime_at_every_frame_count(tmp_path):
+@pytest.mark.parametrize("kmeans", [torch.float64, torch.float32])
+def test_one_onnx_file_runs_in_onnxruntime_at_every_frame_count(tmp_path, kmeans):
+    """Checked by onnx's checker, run at every count from one file within 1e-4 of PyTorch; with the k-means in float32
+    (for TensorRT) the file casts nothing to float64."""
     import numpy as np
     import onnx
     import onnxruntime
 
     model = patched("paper")
-    program = export_vggt(model, make_images(1, 4), max_frames=9)
+    program = export_vggt(model, make_images(1, 4), max_frames=9, kmeans_dtype=kmeans)
     path = str(tmp_path / "model.onnx")
     torch.onnx.export(program, (make_images(1, 4),), path, dynamo=True, input_names=["images"], output_names=OUTPUTS)
     graph = onnx.load(path)
     onnx.checker.check_model(graph, full_check=True)
     (images,) = graph.graph.input
     assert images.type.tensor_type.shape.dim[1].dim_param  # the frame count symbolic: one file
+    doubles = [n for n in graph.graph.node if n.op_type == "Cast" and n.attribute[0].i == onnx.TensorProto.DOUBLE]
+    assert bool(doubles) == (kmeans == torch.float64)
     session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
     for S in COUNTS:
         images = make_images(1, S, seed=S)
@@ -182,20 +186,6 @@ def test_one_onnx_file_runs_in_onnxruntime_at_every_frame_count(tmp_path):
         for key, value in zip(OUTPUTS, session.run(None, {"images": images.numpy()})):
             scale = float(ref[key].abs().max())
             assert float(np.abs(value - ref[key].numpy()).max()) <= 1e-4 * scale, (S, key)
-
-
-@needs_export
-@needs_onnx
-def test_the_export_command(tmp_path):
-    out = tmp_path / "model.onnx"
-    cmd = [sys.executable, os.path.join(ROOT, "examples", "export.py"), "--frames", "2..8", "--keyframe-every", "3"]
-    cmd += ["--layers", "2", "--width", "56", "--height", "42", "--repeats", "1", "--out", str(out)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    assert out.is_file() and "checker passed; one graph" in done.stdout
-    keyframes = [int(k) for k in re.findall(r"S =\s+\d+ \(k = (\d+)\)", done.stdout)]
-    assert len(keyframes) >= 3 and 0 in keyframes and max(keyframes) > 0  # both sides of a keyframe boundary
-    assert "onnxruntime" in done.stdout and "largest difference" in done.stdout
 
 
 def _small_upstream_vggt():

@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from flash_descriptor_attn import DescriptorAttention
-from patch_vggt import PRESETS, infer_vggt, load_checkpoint, patch_vggt, resolve_options, stream_vggt
+from patch_vggt import PRESETS, export_vggt, infer_vggt, load_checkpoint, patch_vggt, resolve_options, stream_vggt
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
@@ -54,6 +54,7 @@ def rendered(fn, name=None) -> str:
         (stream_vggt, None),
         (load_checkpoint, None),
         (infer_vggt, None),
+        (export_vggt, None),
         (DescriptorAttention.__init__, "DescriptorAttention"),
     ],
 )
