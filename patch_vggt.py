@@ -1193,7 +1193,7 @@ class _ExportedVGGT(nn.Module):
             raise ValueError("export_vggt needs the whole VGGT model (its heads), got its Aggregator")
         if (config := agg.__dict__.get(_STATE)) is None:
             raise ValueError(
-                "export_vggt exports a patched model: patch_vggt(model, ...) first (mode='dense' for VGGT's dense "
+                "export_vggt exports a patched model: patch_vggt(model, ...) first (ratio=1 for VGGT's dense "
                 "global attention)"
             )
         if config.group is not None:

@@ -220,3 +220,13 @@ def test_upstream_vggt_exports_unedited(name):
     for S in COUNTS:
         images = torch.rand(1, S, 3, 56, 56, generator=torch.Generator().manual_seed(S))
         assert_close(program.module()(images), run(model, images), tol=1e-5)
+
+
+@needs_export
+def test_dense_vggt_exports_as_ratio_1():
+    """VGGT's own dense global attention in one graph: patched at r = 1, as the unpatched model within 1e-5."""
+    model = make_model(depth=2)
+    dense = {S: run(model, make_images(1, S, seed=S)) for S in (2, 5, 9)}
+    program = export_vggt(patch_vggt(model, ratio=1), make_images(1, 4), max_frames=9)
+    for S, expected in dense.items():
+        assert_close(program.module()(make_images(1, S, seed=S)), expected, tol=1e-5)
