@@ -735,7 +735,7 @@ class DescriptorAttention(nn.Module):
         self, kv: KeyValues, piece: int | None = None, keep_tokens: bool = False, rope_map: RopeMap | None = None
     ) -> KeyValues:
         """kv, k and v projected (qkv's last 2C, k_norm, rope) `piece` tokens at a time (None: all), the rope once on
-        every key (through rope_map if given); tokens kept if keep_tokens."""
+        every key (through rope_map if given: then every token at once); tokens kept if keep_tokens."""
         tokens, tpos = kv.tokens, kv.pos
         if tokens is None:
             raise ValueError("KeyValues without tokens: it is projected already (k, v) or empty")
@@ -1074,7 +1074,6 @@ def choose_keyframes(
         return None
     if selector is None:
         return select_keyframes(frame_features, k, active=active, work=work)
-
     if active is not None:
         raise ValueError(
             "a keyframe_selector serves a known frame count: a graph for any frame count (FrameLayout.max_frames) "
@@ -1540,5 +1539,7 @@ def _check_inputs(attn, x, pos, layout, keyframes, cache, shard, key_values=None
                 f"keyframes must be ({B}, {slots}) slots for max_frames={layout.max_frames} (num_keyframes of it), "
                 f"got {_shape(keyframes)}"
             )
+        if keyframes.dtype not in (torch.long, torch.int32):
+            raise ValueError(f"keyframes must be an integer (long) tensor, got {keyframes.dtype}")
     elif keyframes is not None:  # the checks a keyframe_selector's output gets
         _check_keyframes(keyframes, B, layout.frames if shard is None else shard.total, anchors=True)

@@ -610,7 +610,8 @@ def _aggregate(agg: nn.Module, images: Tensor, call: _Call) -> tuple[list, int]:
             "stream_vggt needs a position getter that gives every frame the same positions (its chunks would "
             "take the positions of a chunk's frames, not of the stream's); run model(images) or infer_vggt"
         )
-    step, rope_map, frame_blocks = call.frames_per_chunk, call.rope_map, call.frame_blocks or agg.frame_blocks
+    step, rope_map = call.frames_per_chunk, call.rope_map
+    frame_blocks = agg.frame_blocks if call.frame_blocks is None else call.frame_blocks
     if rope_map is None and step is not None and step < S:
         rope_map = _rope_map(agg, pos, tiled)  # the rope's work once
     x, gpos = tokens.reshape(B * S, P, C), None if pos is None else pos.reshape(B, S * P, 2)
@@ -1210,8 +1211,7 @@ class _ExportedVGGT(nn.Module):
             )
         _check_structure(agg)
         _check_forward_not_overridden("the model", inner)
-        B, S, _, H, W = images.shape
-        p = _patch_size(agg)
+        (H, W), p = images.shape[-2:], _patch_size(agg)
         layout = FrameLayout(2, H // p, W // p, int(agg.patch_start_idx))
         rope_map = None
         if getattr(agg, "rope", None) is not None:
