@@ -958,7 +958,9 @@ def select_keyframes(
     patch tokens: (B, k) long, sorted, distinct frames in 1..S-1 (frame 0 is an anchor already). A cluster's
     representative: its member nearest the centre (empty: the unchosen frame farthest from its own centre); NaN/Inf
     frames sit at the others' mean. Not decided by rounding: features centred, unit RMS norm, float64 distances (MPS:
-    float32), within TIE_TOLERANCE tied (lower index wins). Deterministic (farthest-point start, `iters` Lloyd steps):
+    float32, from the differences), within TIE_TOLERANCE tied (lower index wins). Deterministic (farthest-point start,
+    `iters` Lloyd steps):
+
     no RNG, no host sync, no gradient. active: (k,) bool, True on a prefix (`keyframe_slots`): k slots of which the
     active ones are k-means with that many clusters, as without `active`; the others hold S, after them (one graph for
     any count). work: the dtype of its arithmetic, None for float64 (float32 on MPS), torch.float32 for a graph that
@@ -995,6 +997,8 @@ def select_keyframes(
     M, tol = x.shape[1], TIE_TOLERANCE
 
     def dist(c: Tensor) -> Tensor:  # (B, k', C) -> (B, M, k') Euclidean distances
+        if work == torch.float32:  # from the differences: the expansion's cancellation would break ties (B*M*k'*C)
+            return (x[:, :, None] - c[:, None]).square().sum(-1).sqrt()
         return (x2[:, :, None] - 2 * torch.bmm(x, c.transpose(1, 2)) + (c * c).sum(-1)[:, None, :]).clamp_min(0).sqrt()
 
     def live(d: Tensor) -> Tensor:  # (B, M, k): distances to inactive centres infinite

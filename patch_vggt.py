@@ -32,6 +32,7 @@ import contextlib
 import functools
 import inspect
 import itertools
+import math
 import os
 import warnings
 from collections.abc import Mapping
@@ -477,22 +478,37 @@ def _rope_map(agg: nn.Module, positions: Tensor | None, tiled: bool) -> RopeMap 
     it once, on a basis), when a frame or global block (or its attention) has forward pre-hooks (they could hand the
     block other positions), and for positions with no version counter (inference tensors, or under torch.compile)
     when a block has any hooks (a forward hook could change them in place unseen)."""
-    if positions is None or not _alike_per_frame(positions, tiled):
-        return None
-    blocks = [_block(b) for b in [*agg.frame_blocks, *agg.global_blocks]]
-    if any(getattr(b.attn, "rope", None) is not agg.rope for b in blocks):
-        return None
-    if agg.rope._forward_pre_hooks or agg.rope._forward_hooks:
-        return None
-    hooked = [m for b in [*agg.frame_blocks, *agg.global_blocks] for m in (b, _block(b), _block(b).attn)]
-    if any(m._forward_pre_hooks for m in hooked):
-        return None
-    unversioned = torch.compiler.is_compiling() or _version(positions) is None
-    if unversioned and any(m._forward_hooks for m in hooked):
+    if positions is None or _no_rope_map(agg, positions, tiled) is not None:
         return None
     rope_map = RopeMap(agg.rope, positions[0])
-    rope_map.version = None if unversioned else _version(positions)
+    rope_map.version = None if _unversioned(positions) else _version(positions)
     return rope_map
+
+
+def _unversioned(positions: Tensor) -> bool:
+    return torch.compiler.is_compiling() or _version(positions) is None
+
+
+def _no_rope_map(agg: nn.Module, positions: Tensor, tiled: bool) -> str | None:
+    """Why the rope cannot run as a RopeMap in this forward (`_rope_map`), or None."""
+    if not _alike_per_frame(positions, tiled):
+        return "the position getter gives frames different positions"
+    named = [(f"{kind}.{i}", b) for kind in ("frame_blocks", "global_blocks") for i, b in enumerate(getattr(agg, kind))]
+    for name, b in named:
+        if getattr(_block(b).attn, "rope", None) is not agg.rope:
+            return f"{name}'s attention has a rope other than the aggregator's"
+    if agg.rope._forward_pre_hooks or agg.rope._forward_hooks:
+        return "the aggregator's rope has hooks (the map calls it once, on a basis)"
+    hooked = [
+        (f"{name}{part}", m) for name, b in named for part, m in (("", b), ("", _block(b)), (".attn", _block(b).attn))
+    ]
+    for name, m in hooked:
+        if m._forward_pre_hooks:
+            return f"{name} has forward pre-hooks (they could hand it other positions)"
+    for name, m in hooked if _unversioned(positions) else ():
+        if m._forward_hooks:
+            return f"{name} has forward hooks and the positions no version counter (an edit in place would go unseen)"
+    return None
 
 
 def _current(rope_map: RopeMap | None, positions: Tensor | None) -> RopeMap | None:
@@ -1189,7 +1205,7 @@ class _ExportedVGGT(nn.Module):
 
     def __init__(self, model: nn.Module, images: Tensor, max_frames: int, kmeans_dtype=None):
         super().__init__()
-        inner = _unwrap(model)
+        inner = _unwrap(model, "look through")  # (a compiled model: its own; the graph is traced anew)
         if (agg := get_aggregator(inner)) is inner:
             raise ValueError("export_vggt needs the whole VGGT model (its heads), got its Aggregator")
         if (config := agg.__dict__.get(_STATE)) is None:
@@ -1209,6 +1225,11 @@ class _ExportedVGGT(nn.Module):
                 "a keyframe_selector does not export (it is Python called on each call's frame count): patch with "
                 "keyframe_selector=None (k-means) for export_vggt"
             )
+        if inner._forward_hooks or inner._forward_pre_hooks:
+            raise ValueError(
+                "export_vggt runs the aggregator and the heads itself (as infer_vggt does), so hooks on the model's "
+                "own forward would not run: put them on the aggregator or the heads"
+            )
         _check_structure(agg)
         _check_forward_not_overridden("the model", inner)
         (H, W), p = images.shape[-2:], _patch_size(agg)
@@ -1216,17 +1237,17 @@ class _ExportedVGGT(nn.Module):
         rope_map = None
         if getattr(agg, "rope", None) is not None:
             pos, tiled = _positions(agg, 2, layout, images.device)
-            if (rope_map := _rope_map(agg, pos, tiled)) is None:
+            if (reason := _no_rope_map(agg, pos, tiled)) is not None:
                 raise ValueError(
-                    "export_vggt rotates every token through a per-position map of the aggregator's rope, which "
-                    "needs every frame at the same positions, every block on the aggregator's rope and no hooks on "
-                    "the rope or on a block's forward input: one of these does not hold"
+                    "export_vggt rotates every token through a per-position map of the aggregator's rope (upstream's "
+                    f"rope does not trace), which this model does not allow: {reason}"
                 )
+            rope_map = RopeMap(agg.rope, pos[0])
             rope_map.version = None
             with torch.inference_mode(False), torch.no_grad():  # the map made now: no rope call in the graph
                 for dtype in {t.dtype for t in inner.parameters() if t.is_floating_point()}:
                     rope_map._map(dtype, _block(agg.global_blocks[0]).attn.head_dim, images.device)
-        self.model = inner
+        self.model, self.max_frames = inner, max_frames
         # (copies of the frame blocks calling the map, registered here: torch.export traces the modules it knows)
         self.frame_blocks = (
             None if rope_map is None else nn.ModuleList(_with_rope(b, rope_map) for b in agg.frame_blocks)
@@ -1243,7 +1264,8 @@ class _ExportedVGGT(nn.Module):
 
     def forward(self, images: Tensor) -> dict:
         model = self.model
-        tokens_list, psi = _aggregate(get_aggregator(model), images, self.call)
+        tokens_list, psi = get_aggregator(model)(images, _call=self.call)  # (its hooks run)
+
         out = {}
         with _heads_autocast(images.device):
             if getattr(model, "camera_head", None) is not None:
@@ -1253,8 +1275,10 @@ class _ExportedVGGT(nn.Module):
                     whole = dict(frames_chunk_size=None) if self.whole[name] else {}
                     head = getattr(model, name)
                     out[keys[0]], out[keys[1]] = head(tokens_list, images=images, patch_start_idx=psi, **whole)
-
-        return out
+        # beyond max_frames the keyframe slots are too few: NaN, never a wrong answer, in a runtime that does not check
+        # the input's size as the program does (ONNX has no assertion)
+        inside = images.new_ones(()) * images.shape[1] <= self.max_frames
+        return {key: torch.where(inside, value, torch.full_like(value, math.nan)) for key, value in out.items()}
 
 
 def export_vggt(
@@ -1282,7 +1306,7 @@ def export_vggt(
             f"(torch.compiler.is_exporting, backed_size_oblivious; tested with torch 2.16), this is torch "
             f"{torch.__version__}"
         )
-    _check_images(images, _patch_size(get_aggregator(_unwrap(model))))
+    _check_images(images, _patch_size(get_aggregator(_unwrap(model, "look through"))))
     if not min_frames <= images.shape[1] <= max_frames:
         raise ValueError(
             f"images must hold min_frames..max_frames = {min_frames}..{max_frames} frames, got shape "

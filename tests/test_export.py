@@ -186,6 +186,8 @@ def test_one_onnx_file_runs_in_onnxruntime_at_every_frame_count(tmp_path, kmeans
         for key, value in zip(OUTPUTS, session.run(None, {"images": images.numpy()})):
             scale = float(ref[key].abs().max())
             assert float(np.abs(value - ref[key].numpy()).max()) <= 1e-4 * scale, (S, key)
+    for value in session.run(None, {"images": make_images(1, 10).numpy()}):  # beyond max_frames: NaN, not wrong
+        assert np.isnan(value).all()
 
 
 def _small_upstream_vggt():
@@ -230,3 +232,41 @@ def test_dense_vggt_exports_as_ratio_1():
     program = export_vggt(patch_vggt(model, ratio=1), make_images(1, 4), max_frames=9)
     for S, expected in dense.items():
         assert_close(program.module()(make_images(1, S, seed=S)), expected, tol=1e-5)
+
+
+def test_float32_k_means_ties_as_float64_does():
+    """Duplicated frames tie in float32 as in float64 (distances from differences: no cancellation to break ties)."""
+    for seed in range(10):
+        g = torch.Generator().manual_seed(seed)
+        repeated = torch.randn(1, 2, 32, generator=g).repeat(1, 4, 1)[:, :7]  # frames A, B, A, B, A, B, A
+        spread = torch.randn(2, 9, 16, generator=g)
+        for features, k in ((repeated, 3), (spread, 1), (spread, 3), (spread, 5)):
+            assert torch.equal(select_keyframes(features, k, work=torch.float32), select_keyframes(features, k))
+
+
+@needs_export
+def test_hooks_on_the_aggregator_run_and_hooks_on_the_model_are_refused():
+    model = patched("paper")
+    model.aggregator.register_forward_pre_hook(lambda module, args: (args[0] * 0.5,))
+    model.aggregator.register_forward_hook(lambda module, args, out: ([t * 2 for t in out[0]], out[1]))
+    program = export_vggt(model, make_images(1, 4), max_frames=9)
+    for S in (2, 6):
+        assert_close(program.module()(make_images(1, S, seed=S)), run(model, make_images(1, S, seed=S)), tol=1e-5)
+    model.register_forward_hook(lambda module, args, out: out)
+    with pytest.raises(ValueError, match="hooks on the model's own forward"):
+        export_vggt(model, make_images(1, 4), max_frames=9)
+
+
+@needs_export
+def test_a_hook_the_rope_map_cannot_keep_is_named():
+    model = patched("paper")
+    model.aggregator.global_blocks[1].register_forward_pre_hook(lambda module, args: None)
+    with pytest.raises(ValueError, match=r"global_blocks\.1 has forward pre-hooks"):
+        export_vggt(model, make_images(1, 4), max_frames=9)
+
+
+@needs_export
+def test_a_compiled_model_exports_its_own_model():
+    model = patched("paper")
+    program = export_vggt(torch.compile(model), make_images(1, 4), max_frames=9)
+    assert_close(program.module()(make_images(1, 6)), run(model, make_images(1, 6)), tol=1e-5)
