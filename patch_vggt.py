@@ -1203,7 +1203,7 @@ class _ExportedVGGT(nn.Module):
     max_frames: the loop with keyframe slots (FrameLayout.max_frames) and every rope through the per-position map made
     here (upstream's rope reads positions.max() on the host), the heads on every frame at once."""
 
-    def __init__(self, model: nn.Module, images: Tensor, max_frames: int, kmeans_dtype=None):
+    def __init__(self, model: nn.Module, images: Tensor, min_frames: int, max_frames: int, kmeans_dtype=None):
         super().__init__()
         inner = _unwrap(model, "look through")  # (a compiled model: its own; the graph is traced anew)
         if (agg := get_aggregator(inner)) is inner:
@@ -1247,7 +1247,7 @@ class _ExportedVGGT(nn.Module):
             with torch.inference_mode(False), torch.no_grad():  # the map made now: no rope call in the graph
                 for dtype in {t.dtype for t in inner.parameters() if t.is_floating_point()}:
                     rope_map._map(dtype, _block(agg.global_blocks[0]).attn.head_dim, images.device)
-        self.model, self.max_frames = inner, max_frames
+        self.model, self.min_frames, self.max_frames = inner, min_frames, max_frames
         # (copies of the frame blocks calling the map, registered here: torch.export traces the modules it knows)
         self.frame_blocks = (
             None if rope_map is None else nn.ModuleList(_with_rope(b, rope_map) for b in agg.frame_blocks)
@@ -1275,9 +1275,10 @@ class _ExportedVGGT(nn.Module):
                     whole = dict(frames_chunk_size=None) if self.whole[name] else {}
                     head = getattr(model, name)
                     out[keys[0]], out[keys[1]] = head(tokens_list, images=images, patch_start_idx=psi, **whole)
-        # beyond max_frames the keyframe slots are too few: NaN, never a wrong answer, in a runtime that does not check
-        # the input's size as the program does (ONNX has no assertion)
-        inside = images.new_ones(()) * images.shape[1] <= self.max_frames
+        # outside min_frames..max_frames (beyond it the keyframe slots are too few): NaN, never a wrong answer, in a
+        # runtime that does not check the input's size as the program does (ONNX has no assertion)
+        frames = images.new_ones(()) * images.shape[1]
+        inside = (frames >= self.min_frames) & (frames <= self.max_frames)
         return {key: torch.where(inside, value, torch.full_like(value, math.nan)) for key, value in out.items()}
 
 
@@ -1314,7 +1315,7 @@ def export_vggt(
         )
     if kmeans_dtype not in (torch.float32, torch.float64):
         raise ValueError(f"kmeans_dtype must be torch.float64 or torch.float32, got {kmeans_dtype!r}")
-    module = _ExportedVGGT(model, images, max_frames, kmeans_dtype)
+    module = _ExportedVGGT(model, images, min_frames, max_frames, kmeans_dtype)
     frames = torch.export.Dim("frames", min=min_frames, max=max_frames)
     # sizes reasoned about as torch.onnx.export does (a frame count of 2 leaves one k-means candidate: no separate
     # graph for a dimension of size 1)

@@ -8,8 +8,10 @@ torch.onnx.export(..., dynamo=True) writes that program as one ONNX file, which 
 on random frames at several frame counts: by default the smallest and largest count and both sides of the
 first keyframe boundary. It prints, for each count, the number of keyframes and the largest difference from
 PyTorch relative to each output's largest value; the file's size, opset and the ONNX ops the attention
-became; and onnxruntime's time against PyTorch eager on this machine at the largest count (a ratio from one
-run, interleaved). Exits 1 if a difference is above --tolerance.
+became; and onnxruntime's time against PyTorch eager on this machine at the largest count: --repeats runs of
+each, interleaved after a warm-up, with their medians, ranges and the ratio of each pair (one process on a
+machine that may be shared: the range says how far to trust it). Exits 1 if a difference is above
+--tolerance.
 
 Without --vggt-checkpoint it exports the small reference VGGT from tests/ with random weights (the outputs
 mean nothing; the export is the same code path). With it, upstream VGGT (`import vggt`) with VGGT-1B's
@@ -151,8 +153,8 @@ def main(argv=None) -> int:
     low, high = args.frames
     slots = num_keyframes(high, every, least) if attn.keyframes and attn.mode == "descriptor" else 0
     print(
-        f"preset {args.preset}: r = {attn.ratio} ({attn.resize}), keyframe_every {every}, min_keyframes {least}: "
-        f"{slots} keyframe slots for {low}..{high} frames"
+        f"preset {args.preset}: r = {attn.ratio} ({attn.resize}), keyframe_every {every}, min_keyframes {least} "
+        f"(keyframes from {max(2, least * every)} frames on): {slots} keyframe slots for {low}..{high} frames"
     )
     g = torch.Generator().manual_seed(0)
     example = torch.rand(1, low, 3, args.height, args.width, generator=g)
@@ -204,13 +206,19 @@ def main(argv=None) -> int:
     feed = {"images": images.numpy()}
     times = {"onnxruntime": [], "eager": []}
     with torch.no_grad():
+        session.run(None, feed), model(images)  # a warm-up of each, not timed
         for _ in range(args.repeats):  # interleaved: both see the same load
             times["onnxruntime"] += timed(lambda: session.run(None, feed), 1)
             times["eager"] += timed(lambda: model(images), 1)
-    ort_s, eager_s = statistics.median(times["onnxruntime"]), statistics.median(times["eager"])
+    ratios = [eager / ort for ort, eager in zip(times["onnxruntime"], times["eager"])]
+
+    def spread(values: list[float], unit: str = " s") -> str:
+        return f"{statistics.median(values):.3f}{unit} (range {min(values):.3f} to {max(values):.3f})"
+
     print(
-        f"time at S = {high} (median of {args.repeats}, {torch.get_num_threads()} threads): onnxruntime "
-        f"{ort_s:.3f} s, PyTorch eager {eager_s:.3f} s: onnxruntime {eager_s / ort_s:.2f}x eager's speed"
+        f"time at S = {high} ({args.repeats} interleaved runs, {torch.get_num_threads()} threads): onnxruntime "
+        f"{spread(times['onnxruntime'])}, PyTorch eager {spread(times['eager'])}; eager's time over onnxruntime's, "
+        f"run by run: {spread(ratios, '')}"
     )
     if worst > args.tolerance:
         print(f"error: a difference {worst:.1e} is above --tolerance {args.tolerance:g}", file=sys.stderr)

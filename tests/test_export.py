@@ -86,6 +86,9 @@ def test_the_exported_program_has_no_guard_on_the_frame_count():
     assert isinstance(images.meta["val"].shape[1], torch.SymInt)
     with pytest.raises(AssertionError, match=r"images.size\(\)\[1\] <= 9"):  # outside the range: refused
         program.module()(make_images(1, 10))
+    unchecked = export_vggt(patch_vggt(make_model(depth=2), keyframes=False), make_images(1, 4), max_frames=9)
+    with torch.no_grad():  # (torch.export does not check sizes 0 and 1: the graph returns NaN, never a wrong answer)
+        assert all(bool(value.isnan().all()) for value in unchecked.module()(make_images(1, 1)).values())
 
 
 @needs_export
