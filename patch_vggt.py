@@ -1287,10 +1287,11 @@ def export_vggt(
 ):
     """torch.export of a patched VGGT for any frame count from min_frames to max_frames: one ExportedProgram taking
     images (B, S, 3, H, W) in [0, 1] and returning a dict of OUTPUTS (pose_enc, depth, depth_conf, world_points,
-    world_points_conf), as model(images) would. images: an example; B, H and W are the graph's, S dynamic. The graph
-    has num_keyframes(max_frames) keyframe slots, k-means filling the first num_keyframes(S) and the rest masked, so
-    that it runs on both sides of a keyframe boundary; no rope is called in it (a per-position map of the aggregator's
-    rope, made here, rotates every token); the heads run on every frame at once. torch.onnx.export(program, ...,
+    world_points_conf), as model(images) would. images: an example; H and W are the graph's, B (any) and S dynamic.
+    The graph has num_keyframes(max_frames) keyframe slots, k-means filling the first num_keyframes(S) and the rest
+    masked, so that it runs on both sides of a keyframe boundary; no rope is called in it (a per-position map of the
+    aggregator's rope, made here, rotates every token); the heads run on every frame at once. Outside
+    min_frames..max_frames it returns NaN (ONNX runtimes check no sizes). torch.onnx.export(program, ...,
     dynamo=True) writes it as one ONNX file. Not exported: stream_vggt (state), infer_vggt (chunks, host copies),
     sequence parallelism, a keyframe_selector (refused with a ValueError). kmeans_dtype: the keyframe k-means'
     arithmetic, float64 as in eager (exact; onnxruntime runs it) or float32, for runtimes without float64 (TensorRT);
@@ -1316,11 +1317,11 @@ def export_vggt(
     if kmeans_dtype not in (torch.float32, torch.float64):
         raise ValueError(f"kmeans_dtype must be torch.float64 or torch.float32, got {kmeans_dtype!r}")
     module = _ExportedVGGT(model, images, min_frames, max_frames, kmeans_dtype)
-    frames = torch.export.Dim("frames", min=min_frames, max=max_frames)
-    # sizes reasoned about as torch.onnx.export does (a frame count of 2 leaves one k-means candidate: no separate
-    # graph for a dimension of size 1)
+    sizes = {0: torch.export.Dim("batch", min=1), 1: torch.export.Dim("frames", min=min_frames, max=max_frames)}
+    # sizes reasoned about as torch.onnx.export does (a frame count of 2 leaves one k-means candidate, a batch may be
+    # 1: no separate graph for a dimension of size 1)
     with torch.no_grad(), shapes.patch(backed_size_oblivious=True):
-        return torch.export.export(module, (images,), dynamic_shapes={"images": {1: frames}}, strict=False)
+        return torch.export.export(module, (images,), dynamic_shapes={"images": sizes}, strict=False)
 
 
 # -- chunk-recursive streaming ---------------------------------------------------------------------

@@ -163,8 +163,9 @@ def main(argv=None) -> int:
     kmeans = getattr(torch, args.kmeans_dtype)
     program = export_vggt(model, example, max_frames=high, min_frames=low, kmeans_dtype=kmeans)
     exported = time.perf_counter() - start
-    (frames,) = program.range_constraints.values()
-    print(f"torch.export: {exported:.1f} s; the frame count ranges over [{frames.lower}, {frames.upper}]")
+    (images,) = [n for n in program.graph.nodes if n.op == "placeholder" and n.name == "images"]
+    frames = program.range_constraints[images.meta["val"].shape[1].node.expr]
+    print(f"torch.export: {exported:.1f} s; the frame count ranges over [{frames.lower}, {frames.upper}], any batch")
     start = time.perf_counter()
     torch.onnx.export(program, (example,), args.out, dynamo=True, input_names=["images"], output_names=list(OUTPUTS))
     written = time.perf_counter() - start

@@ -61,12 +61,12 @@ def test_k_means_in_slots_is_k_means_of_the_active_count():
 @needs_export
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_one_export_runs_at_every_frame_count_as_eager(name):
-    """Exported once; run on both sides of each keyframe boundary (k = 0, then 1, 2, 3 keyframes): as model(images)
-    within 1e-5 of each output's largest value, batch items with keyframes of their own."""
+    """Exported once; run on both sides of each keyframe boundary (k = 0, then 1, 2, 3 keyframes) and at other batch
+    sizes: as model(images) within 1e-5 of each output's largest value, batch items with keyframes of their own."""
     model = patched(name)
     program = export_vggt(model, make_images(2, 4), max_frames=9)
-    for S in COUNTS:
-        images = make_images(2, S, seed=S)
+    for B, S in [(2, S) for S in COUNTS] + [(1, 6), (3, 9)]:
+        images = make_images(B, S, seed=S)
         got = program.module()(images)
         assert set(got) == set(OUTPUTS) == set(KEYS)
         assert_close(got, run(model, images), tol=1e-5)
@@ -77,13 +77,13 @@ def test_the_exported_program_has_no_guard_on_the_frame_count():
     """The frame count's only constraint is the range asked for: no specialisation, no runtime assertion of a size
     (torch.export writes a data-dependent guard as one), no graph per keyframe count."""
     program = export_vggt(patched("paper"), make_images(1, 4), min_frames=2, max_frames=9)
-    (frames,) = program.range_constraints.values()
-    assert (int(frames.lower), int(frames.upper)) == (2, 9)
+    (images,) = [n for n in program.graph.nodes if n.op == "placeholder" and n.name == "images"]
+    batch, frames = (program.range_constraints[size.node.expr] for size in images.meta["val"].shape[:2])
+    assert (int(frames.lower), int(frames.upper)) == (2, 9) and int(batch.lower) == 1 and "oo" in str(batch.upper)
+    assert len(program.range_constraints) == 2  # H and W static, nothing else symbolic
     calls = {str(n.target) for n in program.graph.nodes if n.op == "call_function"}
     size_checks = {"aten._assert_scalar.default", "aten.sym_constrain_range.default", "aten._assert_async.msg"}
     assert "aten.sym_size.int" in calls and not calls & size_checks  # (_assert_tensor_metadata: a dtype's check)
-    (images,) = [n for n in program.graph.nodes if n.op == "placeholder" and n.name == "images"]
-    assert isinstance(images.meta["val"].shape[1], torch.SymInt)
     with pytest.raises(AssertionError, match=r"images.size\(\)\[1\] <= 9"):  # outside the range: refused
         program.module()(make_images(1, 10))
     unchecked = export_vggt(patch_vggt(make_model(depth=2), keyframes=False), make_images(1, 4), max_frames=9)
@@ -183,8 +183,8 @@ def test_one_onnx_file_runs_in_onnxruntime_at_every_frame_count(tmp_path, kmeans
     doubles = [n for n in graph.graph.node if n.op_type == "Cast" and n.attribute[0].i == onnx.TensorProto.DOUBLE]
     assert bool(doubles) == (kmeans == torch.float64)
     session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
-    for S in COUNTS:
-        images = make_images(1, S, seed=S)
+    for B, S in [(1, S) for S in COUNTS] + [(2, 6)]:  # (any batch size too)
+        images = make_images(B, S, seed=S)
         ref = run(model, images)
         for key, value in zip(OUTPUTS, session.run(None, {"images": images.numpy()})):
             scale = float(ref[key].abs().max())
