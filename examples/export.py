@@ -36,6 +36,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.dirname(os.path.abspath(__file__))]
 
+from quickstart import timed  # noqa: E402
 from reconstruct import check_checkpoint, check_vggt_1b  # noqa: E402
 
 from flash_descriptor_attn import num_keyframes  # noqa: E402
@@ -128,15 +129,6 @@ def check_counts(args, every: int, least: int) -> list[int]:
     if boundary is not None:
         counts |= {max(low, boundary - 1), boundary}
     return sorted(counts)
-
-
-def timed(fn, repeats: int) -> list[float]:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return times
 
 
 def main(argv=None) -> int:
